@@ -1,0 +1,56 @@
+# edopipe: `make demo` and `make test` work on a fresh Debian machine with Python 3.11.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+DEMO_DIR ?= data/demo
+
+.PHONY: demo test lint typecheck pytest bench schemas sysdeps clean
+
+# System libraries the Python wheels need (open3d links libusb-1.0 and libgomp).
+sysdeps:
+	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  $(SUDO) apt-get install -y libusb-1.0-0 || { $(SUDO) apt-get update && $(SUDO) apt-get install -y libusb-1.0-0; }; \
+	fi
+	@if ! ldconfig -p | grep -q 'libgomp.so.1'; then \
+	  $(SUDO) apt-get install -y libgomp1 || { $(SUDO) apt-get update && $(SUDO) apt-get install -y libgomp1; }; \
+	fi
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+# Pinned install: every package version comes from constraints.txt; torch is the CPU build.
+$(STAMP): pyproject.toml constraints.txt | $(BIN)/python
+	$(BIN)/python -m pip install -q --upgrade "pip==26.0.1" || true
+	$(BIN)/python -m pip install -q -c constraints.txt "torch==2.13.0"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,ray]"
+	touch $(STAMP)
+
+install: sysdeps $(STAMP)
+
+demo: install
+	$(BIN)/edopipe demo --out $(DEMO_DIR)
+
+lint: install
+	$(BIN)/ruff check edopipe tests benchmarks schemas
+	$(BIN)/ruff format --check edopipe tests benchmarks schemas
+
+typecheck: install
+	$(BIN)/mypy
+
+pytest: install
+	$(BIN)/python -m pytest -q
+
+test: lint typecheck pytest
+
+bench: install
+	$(BIN)/python -m benchmarks
+
+schemas: install
+	$(BIN)/python schemas/generate.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,406 @@
+"""The episode store: write and read one canonical MCAP episode.
+
+An episode is one MCAP file holding the recording of one cloth in one environment. Topics:
+
+======================  ==========================  =============================================
+topic                   schema                      content
+======================  ==========================  =============================================
+``/cloud``              foxglove.PointCloud         point clouds, in the frame they were taken in
+``/tf``                 foxglove.FrameTransforms    gripper and sensor frames
+``/wrench/<id>``        edopipe.Wrench              raw force/torque of sensor ``<id>``
+``/wrench_smoothed/<id>`` edopipe.Wrench            smoothed force/torque (smooth-forces)
+``/graph/mesh``         edopipe.ClothGraph          full-resolution simulation mesh
+``/graph``              edopipe.ClothGraph          the rows x cols model graph (extract-graphs)
+``/action``             edopipe.Action              the discretised actions
+======================  ==========================  =============================================
+
+Point clouds are written into chunks of their own, and every other channel into separate
+chunks, so reading the light channels never decompresses a cloud.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from edopipe import __version__
+from edopipe.errors import CorruptFileError, InputError
+from edopipe.io.atomic import atomic_output
+from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
+from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
+from edopipe.records import (
+    METADATA_NAME,
+    ActionSeries,
+    EpisodeMeta,
+    GraphSeries,
+    PointCloud,
+    TransformSeries,
+    WrenchSeries,
+    canonical_json,
+    check_name,
+    decode_transforms,
+    encode_transforms,
+)
+
+TOPIC_CLOUD = "/cloud"
+TOPIC_TF = "/tf"
+WRENCH_PREFIX = "/wrench/"
+SMOOTHED_PREFIX = "/wrench_smoothed/"
+TOPIC_MESH = "/graph/mesh"
+TOPIC_GRAPH = "/graph"
+TOPIC_ACTION = "/action"
+
+EPISODE_SUFFIX = ".mcap"
+PROFILE = ""  # no MCAP well-known profile fits protobuf episodes
+_COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+
+
+def episode_filename(meta: EpisodeMeta) -> str:
+    """Canonical file name of an episode: ``<sample_id>.<environment>.mcap``."""
+    return f"{meta.sample_id}.{meta.environment.value}{EPISODE_SUFFIX}"
+
+
+class EpisodeWriter:
+    """Write one episode atomically; nothing appears at ``path`` until :meth:`close` succeeds."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        meta: EpisodeMeta,
+        *,
+        overwrite: bool = False,
+        compression: str = "lz4",
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        self.path = Path(path)
+        self.meta = meta
+        if compression not in _COMPRESSION:
+            raise InputError(f"Unknown compression {compression!r}; use none, lz4 or zstd.")
+        self._ctx = atomic_output(self.path, overwrite=overwrite)
+        self._file = self._ctx.__enter__()
+        self._w = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=_COMPRESSION[compression],
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._w.start(profile=PROFILE, library=f"edopipe {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._light: dict[str, tuple[str, list[tuple[int, bytes]]]] = {}
+        self._last_cloud_t: dict[str, int] = {}
+        self._closed = False
+
+    def set_meta(self, meta: EpisodeMeta) -> None:
+        """Replace the metadata; it is written at :meth:`close`, so converters can add to it."""
+        self.meta = meta
+
+    def _channel(self, topic: str, schema_name: str) -> int:
+        if topic in self._channels:
+            cid, existing = self._channels[topic]
+            if existing != schema_name:
+                raise InputError(f"Topic {topic} is already written with schema {existing}.")
+            return cid
+        if schema_name not in self._schemas:
+            self._schemas[schema_name] = self._w.register_schema(
+                schema_name, "protobuf", file_descriptor_set(schema_name)
+            )
+        cid = self._w.register_channel(topic, "protobuf", self._schemas[schema_name])
+        self._channels[topic] = (cid, schema_name)
+        return cid
+
+    def _check_topic(self, topic: str) -> None:
+        if not topic.startswith("/") or any(
+            part != "" and check_name(part, "topic component") != part for part in topic.split("/")
+        ):
+            raise InputError(f"Topic {topic!r} must start with '/'.")
+
+    def add_cloud(self, cloud: PointCloud, topic: str = TOPIC_CLOUD) -> None:
+        """Write one point cloud now, into the cloud chunks."""
+        self._check_topic(topic)
+        last = self._last_cloud_t.get(topic)
+        if last is not None and cloud.t_ns <= last:
+            raise InputError(
+                f"{self.meta.sample_id}: cloud on {topic} at t = {cloud.t_ns} ns is not after "
+                f"the previous one at {last} ns; timestamps must increase."
+            )
+        self._last_cloud_t[topic] = cloud.t_ns
+        cid = self._channel(topic, PointCloud.SCHEMA)
+        self._w.add_message(cid, cloud.t_ns, cloud.encode(), cloud.t_ns)
+
+    def _add_light(self, topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> None:
+        self._check_topic(topic)
+        if topic in self._light:
+            raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
+        items = list(msgs)
+        for (t0, _), (t1, _) in zip(items, items[1:]):
+            if t1 <= t0:
+                raise InputError(
+                    f"{self.meta.sample_id}: on {topic}, t = {t1} ns follows {t0} ns; "
+                    "timestamps must be strictly increasing (sort and de-duplicate first)."
+                )
+        self._light[topic] = (schema, items)
+
+    def add_wrench(self, series: WrenchSeries, topic: str | None = None) -> None:
+        """Add the force/torque series of one sensor (topic ``/wrench/<sensor_id>``)."""
+        check_name(series.sensor_id, "sensor id")
+        self._add_light(topic or WRENCH_PREFIX + series.sensor_id, series.SCHEMA, series.encode())
+
+    def add_graphs(self, series: GraphSeries, topic: str = TOPIC_GRAPH) -> None:
+        """Add a series of cloth graphs."""
+        self._add_light(topic, series.SCHEMA, series.encode())
+
+    def add_actions(self, series: ActionSeries, topic: str = TOPIC_ACTION) -> None:
+        """Add the action series."""
+        self._add_light(topic, series.SCHEMA, series.encode())
+
+    def add_transforms(self, series: Sequence[TransformSeries], topic: str = TOPIC_TF) -> None:
+        """Add frame transforms; samples sharing a stamp go into one FrameTransforms message."""
+        for s in series:
+            for name in (s.parent, s.child):
+                check_name(name, "frame name")
+        self._add_light(topic, TransformSeries.SCHEMA, encode_transforms(series))
+
+    def add_raw(self, topic: str, schema_name: str, msgs: Iterable[tuple[int, bytes]]) -> None:
+        """Add already-encoded messages of a known schema (used when copying episodes)."""
+        if schema_name not in MESSAGE_TYPES:
+            raise InputError(f"Schema {schema_name!r} is not an edopipe episode schema.")
+        if schema_name == PointCloud.SCHEMA:
+            cid = self._channel(topic, schema_name)
+            for t, data in msgs:
+                self._w.add_message(cid, t, data, t)
+        else:
+            self._add_light(topic, schema_name, msgs)
+
+    def close(self) -> Path:
+        """Write the light channels, the summary, fsync and rename into place."""
+        if self._closed:
+            return self.path
+        # End the current cloud chunk so the light channels start chunks of their own. The
+        # mcap writer has no public call for it; tests/test_episodes.py checks the chunk layout.
+        self._w._Writer__finalize_chunk()  # type: ignore[attr-defined]
+        rows: list[tuple[int, int, bytes]] = []
+        for topic in sorted(self._light):
+            schema, items = self._light[topic]
+            cid = self._channel(topic, schema)
+            rows.extend((t, cid, data) for t, data in items)
+        rows.sort(key=lambda r: (r[0], r[1]))
+        for t, cid, data in rows:
+            self._w.add_message(cid, t, data, t)
+        self._w.add_metadata(METADATA_NAME, self.meta.to_mcap())
+        self._w.finish()
+        self._closed = True
+        self._ctx.__exit__(None, None, None)
+        return self.path
+
+    def abort(self, exc: BaseException) -> None:
+        """Discard the partial file."""
+        if not self._closed:
+            self._closed = True
+            self._ctx.__exit__(type(exc), exc, exc.__traceback__)
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is None:
+            self.close()
+        else:
+            self.abort(exc)
+
+
+def write(
+    path: str | Path,
+    meta: EpisodeMeta,
+    *,
+    clouds: Iterable[PointCloud] = (),
+    wrenches: Sequence[WrenchSeries] = (),
+    graphs: dict[str, GraphSeries] | None = None,
+    actions: ActionSeries | None = None,
+    transforms: Sequence[TransformSeries] = (),
+    overwrite: bool = False,
+    compression: str = "lz4",
+) -> Path:
+    """Write a whole episode in one call; returns the path written."""
+    with EpisodeWriter(path, meta, overwrite=overwrite, compression=compression) as w:
+        for c in clouds:
+            w.add_cloud(c)
+        for s in wrenches:
+            w.add_wrench(s)
+        for topic, g in (graphs or {}).items():
+            w.add_graphs(g, topic)
+        if actions is not None:
+            w.add_actions(actions)
+        if transforms:
+            w.add_transforms(transforms)
+    return Path(path)
+
+
+class Episode:
+    """A canonical episode opened for reading. Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
+        self.path = Path(path)
+        self._f = McapFile(self.path, limits)
+        try:
+            if not self._f.has_summary:
+                raise CorruptFileError(
+                    f"{self.path}: {self._f.summary_problem}; an episode written by edopipe "
+                    "always has one. Re-create it, or run `edopipe ingest --salvage` on it."
+                )
+            records = [d for name, d in self._f.metadata() if name == METADATA_NAME]
+            if len(records) != 1:
+                raise CorruptFileError(
+                    f"{self.path}: expected one '{METADATA_NAME}' metadata record, found "
+                    f"{len(records)}; this is not an edopipe episode (ingest it first)."
+                )
+            self.meta = EpisodeMeta.from_mcap(records[0], where=str(self.path))
+            for c in self._f.channels.values():
+                if c.schema_name not in MESSAGE_TYPES or c.message_encoding != "protobuf":
+                    raise CorruptFileError(
+                        f"{self.path}: topic {c.topic} has schema {c.schema_name!r} "
+                        f"({c.message_encoding}), which is not an edopipe episode schema."
+                    )
+        except BaseException:
+            self._f.close()
+            raise
+
+    def close(self) -> None:
+        """Release the file."""
+        self._f.close()
+
+    def __enter__(self) -> Episode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def topics(self) -> dict[str, Channel]:
+        """Channels by topic."""
+        return self._f.topics()
+
+    def message_counts(self) -> dict[str, int]:
+        """Number of messages per topic, from the statistics record."""
+        stats = self._f.statistics
+        counts = dict(stats.channel_message_counts) if stats else {}
+        return {c.topic: int(counts.get(cid, 0)) for cid, c in self._f.channels.items()}
+
+    def raw(self, topics: Iterable[str]) -> dict[str, list[RawMessage]]:
+        """Raw messages of the given topics, in time order, reading only the chunks they are in."""
+        by_topic = self.topics
+        ids = {by_topic[t].id: t for t in topics if t in by_topic}
+        out: dict[str, list[RawMessage]] = {t: [] for t in ids.values()}
+        for m in self._f.iter_messages(ids):
+            out[ids[m.channel_id]].append(m)
+        return out
+
+    def _payloads(self, topic: str) -> list[bytes]:
+        if topic not in self.topics:
+            raise InputError(
+                f"{self.path} (sample {self.meta.sample_id}) has no topic {topic}; "
+                f"it has: {', '.join(sorted(self.topics)) or 'none'}."
+            )
+        return [m.data for m in self.raw([topic])[topic]]
+
+    def _decode(self, topic: str, decoder: Any) -> Any:
+        try:
+            return decoder(self._payloads(topic), where=f"{self.path} {topic}")
+        except (ValueError, struct.error) as err:
+            raise CorruptFileError(f"{self.path}: {topic} does not decode ({err}).") from err
+
+    def wrench_topics(self, prefix: str = WRENCH_PREFIX) -> list[str]:
+        """Wrench topics under ``prefix``, sorted."""
+        return sorted(t for t in self.topics if t.startswith(prefix))
+
+    def wrenches(self, prefix: str = WRENCH_PREFIX) -> dict[str, WrenchSeries]:
+        """Wrench series by sensor id, for topics under ``prefix``."""
+        topics = self.wrench_topics(prefix)
+        raw = self.raw(topics)
+        out = {}
+        for t in topics:
+            try:
+                out[t[len(prefix) :]] = WrenchSeries.decode([m.data for m in raw[t]])
+            except Exception as err:  # protobuf DecodeError and numpy shape errors
+                raise CorruptFileError(f"{self.path}: {t} does not decode ({err}).") from err
+        return out
+
+    def graphs(self, topic: str = TOPIC_GRAPH) -> GraphSeries:
+        """The graph series on ``topic``."""
+        return self._decode(topic, GraphSeries.decode)  # type: ignore[no-any-return]
+
+    def actions(self, topic: str = TOPIC_ACTION) -> ActionSeries | None:
+        """The action series, or None when the episode has none."""
+        if topic not in self.topics:
+            return None
+        return self._decode(topic, ActionSeries.decode)  # type: ignore[no-any-return]
+
+    def transforms(self, topic: str = TOPIC_TF) -> list[TransformSeries]:
+        """All frame transforms, one series per (parent, child)."""
+        if topic not in self.topics:
+            return []
+        return decode_transforms(self._payloads(topic))
+
+    def transform(self, parent: str, child: str) -> TransformSeries:
+        """The transform series child -> parent."""
+        for s in self.transforms():
+            if (s.parent, s.child) == (parent, child):
+                return s
+        raise InputError(
+            f"{self.path} (sample {self.meta.sample_id}) has no transform {parent} -> {child}."
+        )
+
+    def raw_clouds(self, topic: str = TOPIC_CLOUD) -> Iterator[RawMessage]:
+        """Raw cloud messages in time order, one chunk in memory at a time."""
+        if topic not in self.topics:
+            return
+        cid = self.topics[topic].id
+        for ci in sorted(self._f.chunk_indexes, key=lambda c: c.message_start_time):
+            if cid in ci.message_index_offsets:
+                chunk = [m for m in self._f.read_chunk(ci) if m.channel_id == cid]
+                yield from sorted(chunk, key=lambda m: m.log_time)
+
+    def clouds(self, topic: str = TOPIC_CLOUD) -> Iterator[PointCloud]:
+        """Point clouds in time order, decoded one chunk at a time."""
+        for m in self.raw_clouds(topic):
+            yield PointCloud.decode(m.data, where=f"{self.path} {topic}")
+
+    def content_hash(self) -> str:
+        """SHA-256 over the decoded records and metadata, independent of MCAP framing."""
+        return content_hash(self)
+
+
+def open(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Episode:  # noqa: A001
+    """Open an episode for reading; raises EdopipeError when it is not a valid episode."""
+    return Episode(path, limits)
+
+
+def content_hash(ep: Episode) -> str:
+    """Hash of an episode's metadata (minus the writer's version) and every message it holds."""
+    h = hashlib.sha256(b"edopipe-episode-content-v1\0")
+    meta = ep.meta.to_mcap()
+    meta.pop("edopipe_version")
+    h.update(canonical_json(meta).encode())
+    topics = ep.topics
+    light = [t for t, c in topics.items() if c.schema_name != PointCloud.SCHEMA]
+    raw = ep.raw(light)
+    for topic in sorted(topics):
+        c = topics[topic]
+        h.update(b"\0topic\0" + topic.encode() + b"\0" + c.schema_name.encode() + b"\0")
+        msgs: Iterable[RawMessage] = raw[topic] if topic in raw else ep.raw_clouds(topic)
+        for m in msgs:
+            h.update(struct.pack("<QQ", m.log_time, len(m.data)))
+            h.update(m.data)
+    return h.hexdigest()

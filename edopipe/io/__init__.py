@@ -1,0 +1,1 @@
+"""Low-level file formats: protobuf descriptors, safe MCAP reading, atomic output."""

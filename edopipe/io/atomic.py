@@ -1,0 +1,98 @@
+"""Atomic outputs: temporary file, fsync, rename; and an exclusive lock on an output store."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import BinaryIO
+
+from edopipe.errors import LockedError, OutputExistsError
+
+
+def temp_path(final: Path) -> Path:
+    """Temporary sibling of ``final``; never mistaken for a finished output."""
+    return final.with_name(f".{final.name}.partial-{os.getpid()}")
+
+
+def fsync_dir(path: Path) -> None:
+    """Flush a directory entry to disk so a rename survives a crash."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_output(final: Path, *, overwrite: bool = False) -> Iterator[BinaryIO]:
+    """Open a temporary file that replaces ``final`` only when the block finishes cleanly."""
+    final = Path(final)
+    if final.exists() and not overwrite:
+        raise OutputExistsError(
+            f"{final} already exists; remove it or pass --overwrite to replace it."
+        )
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(final)
+    f = open(tmp, "wb")
+    try:
+        yield f
+        f.flush()
+        os.fsync(f.fileno())
+        f.close()
+        os.replace(tmp, final)
+        fsync_dir(final.parent)
+    except BaseException:
+        f.close()
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def write_bytes_atomic(final: Path, data: bytes, *, overwrite: bool = False) -> None:
+    """Write ``data`` to ``final`` atomically."""
+    with atomic_output(final, overwrite=overwrite) as f:
+        f.write(data)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except OSError as err:
+        return err.errno == errno.EPERM
+    return True
+
+
+@contextlib.contextmanager
+def store_lock(directory: Path) -> Iterator[Path]:
+    """Hold ``directory/.edopipe.lock``; refuse when a live process holds it, clear a stale one."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    lock = directory / ".edopipe.lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise LockedError(
+                    f"{directory} is locked by a running edopipe process (pid {pid}); wait for "
+                    f"it to finish, or remove {lock} if that process is not edopipe."
+                ) from None
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        try:
+            yield lock
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+        return
+    raise LockedError(f"Could not take the lock {lock}; remove it if no edopipe is running.")

@@ -1,0 +1,468 @@
+"""A defensive MCAP reader over untrusted bytes.
+
+It parses records itself, from an mmap, so that every declared length is checked against the
+bytes that exist and every chunk's declared uncompressed size against a limit *before* anything
+is allocated or decompressed. Chunk, data-section and summary CRCs are verified. Any failure is a
+:class:`~edopipe.errors.CorruptFileError` naming the file and byte offset; no third-party exception
+escapes. With a summary, messages of chosen channels are read from only the chunks that hold them.
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import lz4.frame
+import zstandard
+from mcap import records as mr
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+
+from edopipe.errors import CorruptFileError, InputError
+
+MAGIC = b"\x89MCAP0\r\n"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
+OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET = 0x0B, 0x0C, 0x0D, 0x0E
+OP_DATA_END = 0x0F
+
+_REC = struct.Struct("<BQ")
+PARSE_ERRORS = (
+    EOFError,
+    ValueError,
+    struct.error,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    McapError,
+    zstandard.ZstdError,
+    RuntimeError,
+)
+_MSG = struct.Struct("<HIQQ")
+
+
+class Limits(NamedTuple):
+    """Upper bounds on what a file may make the reader allocate."""
+
+    max_chunk_bytes: int = 1 << 30
+    max_message_bytes: int = 1 << 30
+
+
+DEFAULT_LIMITS = Limits()
+
+
+@dataclass(frozen=True)
+class Channel:
+    """A channel with its schema resolved."""
+
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+class RawMessage(NamedTuple):
+    """One message as stored: channel id, sequence, log and publish time [ns], payload."""
+
+    channel_id: int
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+@dataclass
+class Loss:
+    """What a salvage pass could not recover."""
+
+    offset: int
+    reason: str
+    lost_bytes: int
+    lost_messages: int = 0
+    unknown_tail: bool = False
+
+    def describe(self) -> str:
+        """One sentence for the user."""
+        msgs = f"{self.lost_messages} message(s)" + (" or more" if self.unknown_tail else "")
+        return f"lost {msgs} ({self.lost_bytes} bytes from offset {self.offset}: {self.reason})"
+
+
+def _parse(cls: Any, body: bytes | memoryview) -> Any:
+    return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+
+
+def parse_message(body: bytes | memoryview) -> RawMessage:
+    """Parse the body of a Message record."""
+    if len(body) < _MSG.size:
+        raise ValueError("message record shorter than its fixed fields")
+    ch, seq, log_t, pub_t = _MSG.unpack_from(body, 0)
+    return RawMessage(ch, seq, log_t, pub_t, bytes(body[_MSG.size :]))
+
+
+def iter_records(
+    buf: bytes | memoryview | mmap.mmap, start: int, end: int
+) -> Iterator[tuple[int, int, memoryview]]:
+    """Yield (offset, opcode, body) of every record in buf[start:end]; raise ValueError if cut."""
+    view = memoryview(buf)
+    pos = start
+    while pos < end:
+        if end - pos < _REC.size:
+            raise EOFError(f"record header cut at offset {pos}")
+        opcode, length = _REC.unpack_from(view, pos)
+        if length > end - pos - _REC.size:
+            raise EOFError(
+                f"record at offset {pos} declares {length} bytes but only "
+                f"{end - pos - _REC.size} remain"
+            )
+        body = view[pos + _REC.size : pos + _REC.size + length]
+        yield pos, opcode, body
+        pos += _REC.size + length
+
+
+def decompress_chunk(chunk: Any, limits: Limits, *, partial: bool = False) -> bytes:
+    """Decompress a chunk's records, bounded by its declared size and the limits; check its CRC."""
+    size = int(chunk.uncompressed_size)
+    if size > limits.max_chunk_bytes:
+        raise ValueError(
+            f"chunk declares {size} uncompressed bytes, over the limit of {limits.max_chunk_bytes}"
+        )
+    comp = chunk.compression
+    data: bytes
+    if comp == "":
+        data = bytes(chunk.data)
+    elif comp == "zstd":
+        dctx = zstandard.ZstdDecompressor()
+        if partial:
+            data = dctx.decompressobj().decompress(bytes(chunk.data))[:size]
+        else:
+            data = dctx.decompress(bytes(chunk.data), max_output_size=size)
+    elif comp == "lz4":
+        dec = lz4.frame.LZ4FrameDecompressor()
+        data = dec.decompress(bytes(chunk.data), max_length=size + 1)
+        if not partial and not dec.eof:
+            raise ValueError("lz4 chunk is incomplete or larger than it declares")
+    else:
+        raise ValueError(f"unsupported chunk compression {comp!r}")
+    if partial:
+        return data
+    if len(data) != size:
+        raise ValueError(f"chunk decompressed to {len(data)} bytes, not the declared {size}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    return data
+
+
+class McapFile:
+    """An MCAP file opened for defensive reading. Use as a context manager."""
+
+    def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
+        self.path = Path(path)
+        self.limits = limits
+        self.schemas: dict[int, Any] = {}
+        self.channels: dict[int, Channel] = {}
+        self.chunk_indexes: list[Any] = []
+        self.metadata_indexes: list[Any] = []
+        self.statistics: Any = None
+        self.header: Any = None
+        self.has_summary = False
+        self.summary_problem: str | None = None
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as err:
+            raise InputError(f"Cannot open {self.path}: {err.strerror}.") from err
+        try:
+            size = self._file.seek(0, io.SEEK_END)
+            if size < len(MAGIC):
+                raise CorruptFileError(f"{self.path}: {size} bytes is too short to be MCAP.")
+            self._mm: mmap.mmap | bytes = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+            self.size = size
+            if self._mm[: len(MAGIC)] != MAGIC:
+                raise CorruptFileError(
+                    f"{self.path}: not an MCAP file (the first bytes are not the MCAP magic)."
+                )
+            self._read_header()
+            self._read_summary()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- context management -------------------------------------------------------------------
+    def close(self) -> None:
+        """Release the mmap and the file."""
+        mm = getattr(self, "_mm", None)
+        if isinstance(mm, mmap.mmap):
+            mm.close()
+        self._file.close()
+
+    def __enter__(self) -> McapFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _corrupt(self, offset: int, what: str) -> CorruptFileError:
+        return CorruptFileError(
+            f"{self.path}: corrupt MCAP at byte {offset}: {what}. "
+            "Re-record or re-export the file, or ingest it with --salvage to keep what is intact."
+        )
+
+    # -- structure ----------------------------------------------------------------------------
+    def _read_header(self) -> None:
+        try:
+            off, op, body = next(iter_records(self._mm, len(MAGIC), self.size))
+            if op != OP_HEADER:
+                raise ValueError("the first record is not a Header")
+            self.header = _parse(mr.Header, body)
+        except (StopIteration, *PARSE_ERRORS) as err:
+            raise self._corrupt(len(MAGIC), f"bad header ({err})") from err
+
+    def _read_summary(self) -> None:
+        """Load schemas, channels and indexes from the summary; leave has_summary False if absent."""
+        footer_at = self.size - len(MAGIC) - _REC.size - 20
+        if footer_at < len(MAGIC) or self._mm[self.size - len(MAGIC) :] != MAGIC:
+            self.summary_problem = "the file does not end with the MCAP magic (truncated?)"
+            return
+        try:
+            op, length = _REC.unpack_from(self._mm, footer_at)
+            if op != OP_FOOTER or length != 20:
+                raise ValueError("no footer record before the closing magic")
+            summary_start, _offsets_start, summary_crc = struct.unpack_from(
+                "<QQI", self._mm, footer_at + _REC.size
+            )
+            if summary_start == 0:
+                self.summary_problem = "the file has no summary section"
+                return
+            if not len(MAGIC) < summary_start <= footer_at:
+                raise ValueError(f"summary start {summary_start} is outside the file")
+            if summary_crc:
+                crc = zlib.crc32(self._mm[summary_start : footer_at + _REC.size + 16])
+                if crc != summary_crc:
+                    raise ValueError("summary CRC mismatch")
+            for _off, opcode, body in iter_records(self._mm, summary_start, footer_at):
+                self._summary_record(opcode, body)
+            self.has_summary = True
+        except PARSE_ERRORS as err:
+            self.summary_problem = f"the summary is corrupt ({err})"
+            self.schemas.clear()
+            self.channels.clear()
+            self.chunk_indexes.clear()
+            self.metadata_indexes.clear()
+
+    def _summary_record(self, opcode: int, body: memoryview) -> None:
+        if opcode == OP_SCHEMA:
+            s = _parse(mr.Schema, body)
+            self.schemas[s.id] = s
+        elif opcode == OP_CHANNEL:
+            self._add_channel(_parse(mr.Channel, body))
+        elif opcode == OP_CHUNK_INDEX:
+            ci = _parse(mr.ChunkIndex, body)
+            if ci.chunk_start_offset + ci.chunk_length > self.size:
+                raise ValueError("a chunk index points past the end of the file")
+            self.chunk_indexes.append(ci)
+        elif opcode == OP_METADATA_INDEX:
+            mi = _parse(mr.MetadataIndex, body)
+            if mi.offset + mi.length > self.size:
+                raise ValueError("a metadata index points past the end of the file")
+            self.metadata_indexes.append(mi)
+        elif opcode == OP_STATISTICS:
+            self.statistics = _parse(mr.Statistics, body)
+
+    def _add_channel(self, c: Any) -> None:
+        if c.schema_id == 0:
+            schema = None
+        elif c.schema_id in self.schemas:
+            schema = self.schemas[c.schema_id]
+        else:
+            raise ValueError(f"channel {c.topic!r} refers to unknown schema {c.schema_id}")
+        self.channels[c.id] = Channel(
+            id=c.id,
+            topic=c.topic,
+            message_encoding=c.message_encoding,
+            schema_name=schema.name if schema else "",
+            schema_encoding=schema.encoding if schema else "",
+            schema_data=bytes(schema.data) if schema else b"",
+            metadata=dict(c.metadata),
+        )
+
+    # -- reading ------------------------------------------------------------------------------
+    def topics(self) -> dict[str, Channel]:
+        """Channels by topic (summary only)."""
+        return {c.topic: c for c in self.channels.values()}
+
+    def metadata(self) -> list[tuple[str, dict[str, str]]]:
+        """All metadata records, from the index when there is one, else by a linear scan."""
+        if not self.has_summary:
+            return [(name, data) for kind, (name, data) in self.walk() if kind == "metadata"]
+        out = []
+        for mi in self.metadata_indexes:
+            try:
+                _off, op, body = next(iter_records(self._mm, mi.offset, mi.offset + mi.length))
+                if op != OP_METADATA:
+                    raise ValueError("the metadata index does not point at a metadata record")
+                rec = _parse(mr.Metadata, body)
+            except (StopIteration, *PARSE_ERRORS) as err:
+                raise self._corrupt(mi.offset, f"bad metadata record ({err})") from err
+            out.append((rec.name, dict(rec.metadata)))
+        return out
+
+    def read_chunk(self, ci: Any) -> Iterator[RawMessage]:
+        """Yield the messages of the chunk an index points at, verifying its CRC."""
+        start = ci.chunk_start_offset
+        try:
+            _off, op, body = next(iter_records(self._mm, start, start + ci.chunk_length))
+            if op != OP_CHUNK:
+                raise ValueError("the chunk index does not point at a chunk")
+            chunk = _parse(mr.Chunk, body)
+            data = decompress_chunk(chunk, self.limits)
+            msgs = [parse_message(b) for _o, o, b in iter_records(data, 0, len(data)) if o == OP_MESSAGE]
+        except (StopIteration, *PARSE_ERRORS) as err:
+            raise self._corrupt(start, f"bad chunk ({err})") from err
+        yield from msgs
+
+    def iter_messages(self, channel_ids: Iterable[int] | None = None) -> Iterator[RawMessage]:
+        """Yield messages of the given channels (all when None), in log-time order per channel.
+
+        With a summary only the chunks whose index lists one of the channels are read.
+        """
+        wanted = None if channel_ids is None else set(channel_ids)
+        if not self.has_summary:
+            for kind, msg in self.walk():
+                if kind == "message" and (wanted is None or msg.channel_id in wanted):
+                    yield msg
+            return
+        batch: list[RawMessage] = []
+        for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if wanted is not None and not wanted & set(ci.message_index_offsets):
+                continue
+            batch.extend(
+                m for m in self.read_chunk(ci) if wanted is None or m.channel_id in wanted
+            )
+        batch.sort(key=lambda m: (m.channel_id, m.log_time, m.sequence))
+        yield from batch
+
+    def walk(
+        self, *, salvage: bool = False, losses: list[Loss] | None = None
+    ) -> Iterator[tuple[str, Any]]:
+        """Linear pass over the data section, verifying every CRC on the way.
+
+        Yields ("schema", rec), ("channel", Channel), ("message", RawMessage) and
+        ("metadata", (name, data)). Strict mode raises CorruptFileError at the first problem;
+        salvage mode appends a :class:`Loss` to ``losses`` and stops there, keeping every
+        complete message before it (and the complete messages of a cut chunk).
+        """
+        pending_index: dict[int, int] = {}
+        channels: dict[int, Channel] = {}
+        self.channels_seen = channels
+        pos = len(MAGIC)
+        try:
+            for pos, opcode, body in iter_records(self._mm, len(MAGIC), self.size):
+                if opcode == OP_SCHEMA:
+                    s = _parse(mr.Schema, body)
+                    self.schemas[s.id] = s
+                    yield "schema", s
+                elif opcode == OP_CHANNEL:
+                    before = dict(self.channels)
+                    self._add_channel(_parse(mr.Channel, body))
+                    new = {k: v for k, v in self.channels.items() if k not in before}
+                    for c in new.values():
+                        channels[c.id] = c
+                        yield "channel", c
+                elif opcode == OP_MESSAGE:
+                    yield "message", parse_message(body)
+                elif opcode == OP_CHUNK:
+                    chunk = _parse(mr.Chunk, body)
+                    data = decompress_chunk(chunk, self.limits)
+                    for _o, op2, b2 in iter_records(data, 0, len(data)):
+                        if op2 == OP_SCHEMA:
+                            s = _parse(mr.Schema, b2)
+                            self.schemas[s.id] = s
+                        elif op2 == OP_CHANNEL:
+                            c = _parse(mr.Channel, b2)
+                            if c.id not in self.channels:
+                                self._add_channel(c)
+                                channels[c.id] = self.channels[c.id]
+                                yield "channel", self.channels[c.id]
+                        elif op2 == OP_MESSAGE:
+                            yield "message", parse_message(b2)
+                elif opcode == OP_MESSAGE_INDEX:
+                    mi = _parse(mr.MessageIndex, body)
+                    pending_index[mi.channel_id] = len(mi.records)
+                elif opcode == OP_METADATA:
+                    rec = _parse(mr.Metadata, body)
+                    yield "metadata", (rec.name, dict(rec.metadata))
+                elif opcode == OP_DATA_END:
+                    (crc,) = struct.unpack_from("<I", body, 0)
+                    if crc and zlib.crc32(self._mm[:pos]) != crc:
+                        raise ValueError("data section CRC mismatch")
+                    return
+                elif opcode == OP_FOOTER:
+                    return
+            raise EOFError("the file ends before its data-end record")
+        except PARSE_ERRORS as err:
+            if not salvage:
+                raise self._corrupt(pos, str(err)) from err
+            loss = Loss(offset=pos, reason=str(err), lost_bytes=self.size - pos, unknown_tail=True)
+            yield from self._salvage_cut_chunk(pos, loss)
+            if losses is not None:
+                losses.append(loss)
+
+    def _salvage_cut_chunk(self, pos: int, loss: Loss) -> Iterator[tuple[str, Any]]:
+        """Recover the complete messages at the start of a chunk cut off at ``pos``."""
+        try:
+            if self._mm[pos] != OP_CHUNK or self.size - pos < _REC.size + 32:
+                return
+            view = memoryview(self._mm)[pos + _REC.size :]
+            stream = ReadDataStream(io.BytesIO(bytes(view[:32])))
+            stream.read8()
+            stream.read8()
+            usize = stream.read8()
+            stream.read4()
+            clen = stream.read4()
+            if clen > 16:
+                return
+            comp = bytes(view[32 : 32 + clen]).decode()
+            data_start = 32 + clen + 8
+            fake = mr.Chunk(
+                compression=comp,
+                data=bytes(view[data_start:]),
+                message_start_time=0,
+                message_end_time=0,
+                uncompressed_crc=0,
+                uncompressed_size=usize,
+            )
+            data = decompress_chunk(fake, self.limits, partial=True)
+        except Exception:  # noqa: BLE001 - salvage is best-effort on bytes already known bad
+            return
+        view2 = memoryview(data)
+        p = 0
+        while p + _REC.size <= len(data):
+            op, length = _REC.unpack_from(view2, p)
+            if length > len(data) - p - _REC.size:
+                break
+            b = view2[p + _REC.size : p + _REC.size + length]
+            try:
+                if op == OP_CHANNEL:
+                    c = _parse(mr.Channel, b)
+                    if c.id not in self.channels:
+                        self._add_channel(c)
+                        yield "channel", self.channels[c.id]
+                elif op == OP_SCHEMA:
+                    s = _parse(mr.Schema, b)
+                    self.schemas[s.id] = s
+                elif op == OP_MESSAGE:
+                    yield "message", parse_message(b)
+            except PARSE_ERRORS:
+                break
+            p += _REC.size + length
+        loss.reason += "; recovered the complete messages at the start of the cut chunk"
