@@ -21,6 +21,7 @@ chunks, so reading the light channels never decompresses a cloud.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -58,7 +59,11 @@ TOPIC_ACTION = "/action"
 
 EPISODE_SUFFIX = ".mcap"
 PROFILE = ""  # no MCAP well-known profile fits protobuf episodes
-_COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+_COMPRESSION = {
+    "none": CompressionType.NONE,
+    "lz4": CompressionType.LZ4,
+    "zstd": CompressionType.ZSTD,
+}
 
 
 def episode_filename(meta: EpisodeMeta) -> str:
@@ -140,7 +145,7 @@ class EpisodeWriter:
         if topic in self._light:
             raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
         items = list(msgs)
-        for (t0, _), (t1, _) in zip(items, items[1:]):
+        for (t0, _), (t1, _) in itertools.pairwise(items):
             if t1 <= t0:
                 raise InputError(
                     f"{self.meta.sample_id}: on {topic}, t = {t1} ns follows {t0} ns; "

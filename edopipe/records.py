@@ -11,7 +11,7 @@ import math
 import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from typing import Any
 
 import numpy as np
@@ -40,14 +40,14 @@ def check_name(name: str, what: str) -> str:
     return name
 
 
-class Source(str, Enum):
+class Source(StrEnum):
     """Where an episode comes from."""
 
     SIM = "sim"
     REAL = "real"
 
 
-class Environment(str, Enum):
+class Environment(StrEnum):
     """The interaction recorded in an episode."""
 
     PULL = "pull"
@@ -55,7 +55,7 @@ class Environment(str, Enum):
     BANDAGE = "bandage"
 
 
-class ActionKind(str, Enum):
+class ActionKind(StrEnum):
     """How an action is commanded."""
 
     DISPLACEMENT = "displacement"
@@ -205,7 +205,9 @@ class WrenchSeries:
     def encode(self) -> Iterator[tuple[int, bytes]]:
         """Yield (t_ns, protobuf bytes) per sample."""
         msg = Wrench_pb2.Wrench(frame_id=self.frame_id, sensor_id=self.sensor_id)
-        for t, f, q in zip(self.t_ns.tolist(), self.force.tolist(), self.torque.tolist()):
+        for t, f, q in zip(
+            self.t_ns.tolist(), self.force.tolist(), self.torque.tolist(), strict=True
+        ):
             _stamp(msg, t)
             msg.force.x, msg.force.y, msg.force.z = f
             msg.torque.x, msg.torque.y, msg.torque.z = q
@@ -313,7 +315,7 @@ class PointCloud:
         pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
         p, o = msg.pose.position, msg.pose.orientation
         quat = (o.x, o.y, o.z, o.w)
-        if quat != (0.0, 0.0, 0.0, 1.0) and quat != (0.0, 0.0, 0.0, 0.0) or (p.x, p.y, p.z) != (
+        if (quat != (0.0, 0.0, 0.0, 1.0) and quat != (0.0, 0.0, 0.0, 0.0)) or (p.x, p.y, p.z) != (
             0.0,
             0.0,
             0.0,
@@ -476,7 +478,9 @@ class ActionSeries:
         msg = Action_pb2.Action(
             kind=kind, unit=self.unit, levels=self.levels, max_value=self.max_value
         )
-        for t, v, i in zip(self.t_ns.tolist(), self.value.tolist(), self.index.tolist()):
+        for t, v, i in zip(
+            self.t_ns.tolist(), self.value.tolist(), self.index.tolist(), strict=True
+        ):
             _stamp(msg, t)
             msg.value, msg.index = v, i
             yield t, msg.SerializeToString()

@@ -35,5 +35,5 @@ def file_descriptor_set(schema_name: str) -> bytes:
             add(dep)
         fd.CopyToProto(fds.file.add())
 
-    add(root)
+    add(root)  # type: ignore[arg-type]
     return fds.SerializeToString(deterministic=True)

@@ -9,6 +9,7 @@ escapes. With a summary, messages of chosen channels are read from only the chun
 
 from __future__ import annotations
 
+import contextlib
 import io
 import mmap
 import struct
@@ -28,7 +29,14 @@ from edopipe.errors import CorruptFileError, InputError
 
 MAGIC = b"\x89MCAP0\r\n"
 
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = (
+    0x01,
+    0x02,
+    0x03,
+    0x04,
+    0x05,
+    0x06,
+)
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
 OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET = 0x0B, 0x0C, 0x0D, 0x0E
 OP_DATA_END = 0x0F
@@ -202,7 +210,9 @@ class McapFile:
         """Release the mmap and the file."""
         mm = getattr(self, "_mm", None)
         if isinstance(mm, mmap.mmap):
-            mm.close()
+            # A traceback may still hold a memoryview into the map; then the GC closes it.
+            with contextlib.suppress(BufferError):
+                mm.close()
         self._file.close()
 
     def __enter__(self) -> McapFile:
@@ -220,7 +230,7 @@ class McapFile:
     # -- structure ----------------------------------------------------------------------------
     def _read_header(self) -> None:
         try:
-            off, op, body = next(iter_records(self._mm, len(MAGIC), self.size))
+            _off, op, body = next(iter_records(self._mm, len(MAGIC), self.size))
             if op != OP_HEADER:
                 raise ValueError("the first record is not a Header")
             self.header = _parse(mr.Header, body)
@@ -228,7 +238,7 @@ class McapFile:
             raise self._corrupt(len(MAGIC), f"bad header ({err})") from err
 
     def _read_summary(self) -> None:
-        """Load schemas, channels and indexes from the summary; leave has_summary False if absent."""
+        """Load schemas, channels and indexes from the summary, when the file has one."""
         footer_at = self.size - len(MAGIC) - _REC.size - 20
         if footer_at < len(MAGIC) or self._mm[self.size - len(MAGIC) :] != MAGIC:
             self.summary_problem = "the file does not end with the MCAP magic (truncated?)"
@@ -325,7 +335,9 @@ class McapFile:
                 raise ValueError("the chunk index does not point at a chunk")
             chunk = _parse(mr.Chunk, body)
             data = decompress_chunk(chunk, self.limits)
-            msgs = [parse_message(b) for _o, o, b in iter_records(data, 0, len(data)) if o == OP_MESSAGE]
+            msgs = [
+                parse_message(b) for _o, o, b in iter_records(data, 0, len(data)) if o == OP_MESSAGE
+            ]
         except (StopIteration, *PARSE_ERRORS) as err:
             raise self._corrupt(start, f"bad chunk ({err})") from err
         yield from msgs
@@ -345,9 +357,7 @@ class McapFile:
         for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
             if wanted is not None and not wanted & set(ci.message_index_offsets):
                 continue
-            batch.extend(
-                m for m in self.read_chunk(ci) if wanted is None or m.channel_id in wanted
-            )
+            batch.extend(m for m in self.read_chunk(ci) if wanted is None or m.channel_id in wanted)
         batch.sort(key=lambda m: (m.channel_id, m.log_time, m.sequence))
         yield from batch
 
@@ -442,7 +452,7 @@ class McapFile:
                 uncompressed_size=usize,
             )
             data = decompress_chunk(fake, self.limits, partial=True)
-        except Exception:  # noqa: BLE001 - salvage is best-effort on bytes already known bad
+        except Exception:
             return
         view2 = memoryview(data)
         p = 0

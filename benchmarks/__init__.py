@@ -1,0 +1,1 @@
+"""Benchmarks of edopipe, run by `make bench`: ratios measured side by side in one run."""

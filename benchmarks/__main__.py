@@ -1,0 +1,39 @@
+"""Run every benchmark module (benchmarks/bench_*.py) and print one table of ratios."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from pathlib import Path
+
+from benchmarks.common import Row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("only", nargs="*", help="module names to run, e.g. bench_episodes")
+    args = parser.parse_args()
+    here = Path(__file__).parent
+    names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if m.name.startswith("bench_"))
+    if args.only:
+        names = [n for n in names if n in args.only]
+    rows: list[tuple[str, Row]] = []
+    for name in names:
+        print(f"running {name} ...", file=sys.stderr, flush=True)
+        mod = importlib.import_module(f"benchmarks.{name}")
+        rows.extend((name, r) for r in mod.run())
+    w = max((len(r.name) for _, r in rows), default=10)
+    print(f"\n| {'benchmark':<{w}} | {'ours':>12} | {'reference':>12} | unit | ratio | target |")
+    print(f"|{'-' * (w + 2)}|{'-' * 14}|{'-' * 14}|------|-------|--------|")
+    for _, r in rows:
+        print(
+            f"| {r.name:<{w}} | {r.ours:>12.4g} | {r.reference:>12.4g} | {r.unit} | "
+            f"{r.ratio:.2f}x | {r.target} |" + (f" {r.note}" if r.note else "")
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

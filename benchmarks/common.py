@@ -1,0 +1,52 @@
+"""Shared helpers for the benchmarks: timing and the result table."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Row:
+    """One measured comparison: ours against a reference, both in ``unit`` (higher is better
+    unless ``lower_is_better``)."""
+
+    name: str
+    ours: float
+    reference: float
+    unit: str
+    target: str = ""
+    lower_is_better: bool = False
+    note: str = ""
+
+    @property
+    def ratio(self) -> float:
+        """ours / reference."""
+        return self.ours / self.reference if self.reference else float("nan")
+
+
+def best_of(fn: Callable[[], object], repeat: int = 5, number: int = 1) -> float:
+    """Best wall time in seconds of ``number`` calls of ``fn``, over ``repeat`` rounds."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / number)
+    return best
+
+
+def interleaved(
+    ours: Callable[[], object], reference: Callable[[], object], repeat: int = 5
+) -> tuple[float, float]:
+    """Best times of two functions run alternately, so machine noise hits both alike."""
+    a = b = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        ours()
+        a = min(a, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        reference()
+        b = min(b, time.perf_counter() - t0)
+    return a, b

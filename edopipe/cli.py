@@ -1,0 +1,303 @@
+"""The `edopipe` command line: each command parses its arguments and calls one library function."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import typer._click as click  # typer 0.29 vendors its own click
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from edopipe import __version__
+from edopipe.errors import EdopipeError, ExitCode, LossyResult, PartialFailure, UsageError
+
+app = typer.Typer(
+    name="edopipe",
+    help="Data and training toolchain for learning cloth elasticity from graph dynamics.\n\n"
+    "Example: edopipe ingest recordings/bag_01 --sample-id t01 --out data/episodes",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+# Wide output when piped, so tables are not cut to 80 columns in logs.
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 160)
+out = Console(width=None if sys.stdout.isatty() else 160)
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"edopipe {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")
+    ] = False,
+) -> None:
+    """Data and training toolchain for learning cloth elasticity from graph dynamics."""
+
+
+def progress_bar(items: Iterator[Path], total: int, label: str = "working") -> Iterator[Path]:
+    """Wrap an iterator of paths in a rich progress bar with a count and an ETA."""
+    with Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.description}"),
+        console=console,
+        transient=False,
+    ) as bar:
+        task = bar.add_task("", total=total)
+        for item in items:
+            bar.update(task, description=item.name)
+            yield item
+            bar.advance(task)
+
+
+def _kv(pairs: list[str], what: str, cast: type = str) -> dict[str, object]:
+    result: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--{what} expects KEY=VALUE, got {pair!r}.")
+        try:
+            result[key] = cast(value)
+        except ValueError as err:
+            raise UsageError(f"--{what} {pair!r}: {value!r} is not a number.") from err
+    return result
+
+
+@app.command()
+def info(
+    path: Annotated[Path, typer.Argument(help="An MCAP file.")],
+) -> None:
+    """Show channels, schemas, counts, time span, rates and metadata of an MCAP file.
+
+    Example: edopipe info data/episodes/t01.bandage.mcap
+    """
+    from edopipe.inspect import info as file_info
+
+    fi = file_info(path)
+    span = fi.span_ns
+    out.print(f"[bold]{fi.path}[/]  {fi.size / 1e6:.2f} MB, written by {fi.library!r}")
+    if span:
+        out.print(
+            f"time span {span[0]} .. {span[1]} ns ({(span[1] - span[0]) / 1e9:.3f} s), "
+            f"{fi.chunks} chunks ({', '.join(fi.compression) or 'none'})"
+            + ("" if fi.indexed else ", [red]no index (truncated?)[/]")
+        )
+    table = Table(title="channels")
+    for col in ("topic", "schema", "encoding", "messages", "rate [Hz]", "first [ns]", "last [ns]"):
+        table.add_column(col, justify="right" if col[0] in "mrfl" else "left")
+    for c in fi.channels:
+        rate = c.rate_hz
+        table.add_row(
+            c.topic,
+            c.schema,
+            c.encoding,
+            str(c.count),
+            f"{rate:.1f}" if rate else "-",
+            str(c.first_ns if c.first_ns is not None else "-"),
+            str(c.last_ns if c.last_ns is not None else "-"),
+        )
+    out.print(table)
+    for name, data in fi.metadata:
+        mt = Table(title=f"metadata: {name}", show_header=False)
+        mt.add_column("key")
+        mt.add_column("value", overflow="fold")
+        for k, v in data.items():
+            mt.add_row(k, v if len(v) < 400 else v[:400] + " ...")
+        out.print(mt)
+
+
+@app.command()
+def validate(
+    paths: Annotated[list[Path], typer.Argument(help="MCAP files or folders of them.")],
+) -> None:
+    """Check CRCs, schema decoding, metadata and time order; one line per problem.
+
+    Example: edopipe validate data/episodes
+    """
+    from edopipe.inspect import mcap_files
+    from edopipe.inspect import validate as check
+
+    files = mcap_files(paths)
+    if not files:
+        raise UsageError(f"No .mcap files found in {', '.join(map(str, paths))}.")
+    problems = [p for f in files for p in check(f)]
+    for p in problems:
+        out.print(str(p), markup=False, highlight=False)
+    if problems:
+        bad = len({p.path for p in problems})
+        raise EdopipeError(f"{bad} of {len(files)} file(s) failed validation.")
+    out.print(f"{len(files)} file(s) valid.")
+
+
+@app.command()
+def ingest(
+    sources: Annotated[list[Path], typer.Argument(help="Bags, .mcap files or cloud folders.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the episodes.")],
+    manifest: Annotated[
+        Path | None, typer.Option(help="TOML or CSV mapping recordings to sample ids.")
+    ] = None,
+    sample_id: Annotated[str | None, typer.Option(help="Sample id (one source only).")] = None,
+    environment: Annotated[str, typer.Option(help="pull, lift or bandage.")] = "bandage",
+    param: Annotated[
+        list[str], typer.Option(help="Physical parameter KEY=FLOAT (repeatable).")
+    ] = [],  # noqa: B006 - typer needs a literal default
+    textile: Annotated[
+        list[str], typer.Option(help="Textile descriptor KEY=VALUE (repeatable).")
+    ] = [],  # noqa: B006
+    jaw_width: Annotated[float | None, typer.Option(help="Gripper jaw width [m].")] = None,
+    cloud_topic: Annotated[str | None, typer.Option(help="Point cloud topic.")] = None,
+    wrench_topic: Annotated[
+        list[str], typer.Option(help="Wrench topic TOPIC=SENSOR_ID (repeatable).")
+    ] = [],  # noqa: B006
+    world_frame: Annotated[str | None, typer.Option(help="The robot's world frame.")] = None,
+    salvage: Annotated[
+        bool, typer.Option(help="Recover what is intact of truncated MCAP; exit 3 if lossy.")
+    ] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace existing episodes.")] = False,
+) -> None:
+    """Turn recordings into validated, typed MCAP episodes.
+
+    Accepts rosbag2 folders (mcap or sqlite3), ROS 1 .bag files, bare ROS 2 .mcap files,
+    edopipe episodes (re-validated and copied) and folders of PLY/PCD clouds with a
+    wrench CSV.
+
+    Example: edopipe ingest bags/t01 bags/t02 --manifest textiles.toml --out data/episodes
+    """
+    from edopipe.ingest import IngestOptions, SampleInfo, SourceKind, detect
+    from edopipe.ingest import ingest as run_ingest
+
+    if sample_id and len(sources) > 1:
+        raise UsageError("--sample-id names one recording; use --manifest for several.")
+    options = IngestOptions(
+        cloud_topic=cloud_topic,
+        wrench_topics={k: str(v) for k, v in _kv(wrench_topic, "wrench-topic").items()},
+        world_frame=world_frame,
+        salvage=salvage,
+    )
+    sensor: dict[str, object] = {}
+    if jaw_width is not None:
+        sensor["jaw_width"] = jaw_width
+    physical = {k: float(v) for k, v in _kv(param, "param", float).items()}  # type: ignore[arg-type]
+    textiles = {k: str(v) for k, v in _kv(textile, "textile").items()}
+    table = None
+    if manifest is not None:
+        from edopipe.ingest.manifest import load_manifest
+
+        table = load_manifest(manifest)
+
+    def infos(source: Path) -> SampleInfo:
+        if table is not None:
+            from edopipe.ingest.manifest import lookup
+
+            return lookup(table, source)
+        if sample_id:
+            return SampleInfo(sample_id, environment, physical, textiles, sensor)
+        if detect(source) is SourceKind.EPISODE:
+            from edopipe.ingest.copy import read_meta
+
+            m = read_meta(source)
+            return SampleInfo(m.sample_id, m.environment.value, m.physical, m.textile)
+        raise UsageError(f"{source}: give --sample-id or --manifest to name the sample.")
+
+    report = run_ingest(
+        sources,
+        out_dir,
+        infos=infos,
+        options=options,
+        overwrite=overwrite,
+        progress=lambda it, n: progress_bar(it, n, "ingest"),
+    )
+    for p in report.written:
+        out.print(f"wrote {p}")
+    for src, why in report.lossy:
+        console.print(f"[yellow]salvaged {src}: {why}[/]")
+    for src, why in report.failed:
+        console.print(f"[red]failed {src}:[/] {why}", highlight=False)
+    out.print(
+        f"{len(report.written)} episode(s) written, {len(report.failed)} failed, "
+        f"{len(report.lossy)} salvaged with losses."
+    )
+    if report.failed:
+        raise PartialFailure(f"{len(report.failed)} of {len(sources)} recording(s) failed.")
+    if report.lossy:
+        raise LossyResult(f"{len(report.lossy)} recording(s) were salvaged with losses.")
+
+
+@app.command()
+def demo(
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo outputs.")] = Path(
+        "data/demo"
+    ),
+) -> None:
+    """Run the main job on the embedded default: a sample recording, ingested and checked.
+
+    Example: edopipe demo --out data/demo
+    """
+    import shutil
+
+    from edopipe.ingest import IngestOptions, SampleInfo
+    from edopipe.ingest import ingest as run_ingest
+    from edopipe.inspect import validate as check
+    from edopipe.samples import SampleSpec, write_sample_bag
+
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    bag = write_sample_bag(out_dir / "recordings" / "t01", SampleSpec())
+    out.print(f"wrote sample recording {bag}")
+    info_ = SampleInfo("t01", "bandage", {}, {"material": "synthetic"}, {"jaw_width": 0.2})
+    report = run_ingest(
+        [bag],
+        out_dir / "episodes",
+        infos=lambda _s: info_,
+        options=IngestOptions(wrench_topics={"/ft_a/wrench": "a", "/ft_b/wrench": "b"}),
+        progress=lambda it, n: progress_bar(it, n, "ingest"),
+    )
+    if report.failed:
+        raise EdopipeError(f"demo ingest failed: {report.failed[0][1]}")
+    for episode in report.written:
+        problems = check(episode)
+        if problems:
+            raise EdopipeError("; ".join(map(str, problems)))
+        out.print(f"validated {episode}")
+        info(episode)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; map exceptions to exit codes (0 ok, 1 error, 2 usage, 3 lossy)."""
+    command = typer.main.get_command(app)
+    try:
+        rc = command.main(args=argv, prog_name="edopipe", standalone_mode=False)
+    except click.exceptions.UsageError as err:
+        err.show()
+        return int(ExitCode.USAGE)
+    except click.exceptions.ClickException as err:
+        err.show()
+        return int(ExitCode.ERROR)
+    except typer.Abort:
+        console.print("aborted")
+        return int(ExitCode.ERROR)
+    except typer.Exit as err:
+        return int(err.exit_code)
+    except EdopipeError as err:
+        console.print(f"[red]error:[/] {err}", highlight=False)
+        return int(err.exit_code)
+    except KeyboardInterrupt:
+        console.print("interrupted")
+        return 130
+    return int(rc) if isinstance(rc, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""What every ingest converter shares: options, the report, and checks on incoming series."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edopipe.errors import InputError
+from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits, Loss
+
+
+class SourceKind(StrEnum):
+    """The kinds of recording `edopipe ingest` accepts."""
+
+    ROS2_BAG = "ros2-bag"  # rosbag2 folder, mcap or sqlite3 storage
+    ROS1_BAG = "ros1-bag"  # ROS 1 .bag file
+    ROS2_MCAP = "ros2-mcap"  # a ROS 2 bag's .mcap without its metadata.yaml
+    EPISODE = "episode"  # an edopipe episode, re-validated and copied
+    CLOUD_FOLDER = "cloud-folder"  # PLY/PCD clouds plus a wrench CSV
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """How to read one recording. Topic names given here win over discovery by message type."""
+
+    cloud_topic: str | None = None
+    # Input wrench topic -> sensor id (e.g. {"/ft_left/wrench": "a"}); empty = discover.
+    wrench_topics: Mapping[str, str] = field(default_factory=dict)
+    tf_topics: tuple[str, ...] = ("/tf", "/tf_static")
+    # Frame the grippers' transforms are expressed in (the robot's world frame).
+    world_frame: str | None = None
+    salvage: bool = False
+    limits: Limits = DEFAULT_LIMITS
+
+
+@dataclass
+class ConvertReport:
+    """What a converter read; becomes part of the episode's sensor configuration."""
+
+    kind: SourceKind
+    topics: dict[str, str] = field(default_factory=dict)  # role -> input topic or file
+    messages: int = 0
+    clouds: int = 0
+    dropped_points: int = 0  # NaN/inf points removed from clouds (is_dense=false)
+    losses: list[Loss] = field(default_factory=list)  # salvage only
+    notes: list[str] = field(default_factory=list)
+
+    def as_config(self) -> dict[str, Any]:
+        """The report as plain data for the episode metadata's config."""
+        return {
+            "kind": self.kind.value,
+            "topics": dict(sorted(self.topics.items())),
+            "messages": self.messages,
+            "clouds": self.clouds,
+            "dropped_points": self.dropped_points,
+            "salvaged_losses": [loss.describe() for loss in self.losses],
+            "notes": list(self.notes),
+        }
+
+
+class Sink(Protocol):
+    """Where a converter puts what it reads (an EpisodeWriter)."""
+
+    def add_cloud(self, cloud: Any, topic: str = ...) -> None: ...
+    def add_wrench(self, series: Any, topic: str | None = ...) -> None: ...
+    def add_transforms(self, series: Any, topic: str = ...) -> None: ...
+
+
+class Converter(Protocol):
+    """Signature of a converter: read ``source`` into ``sink``, return what it did."""
+
+    def __call__(self, source: Path, sink: Sink, options: IngestOptions) -> ConvertReport: ...
+
+
+def check_times(t_ns: NDArray[np.int64], where: str) -> None:
+    """Raise InputError when timestamps are not strictly increasing, naming the first bad one."""
+    t = np.asarray(t_ns, np.int64)
+    if len(t) < 2:
+        return
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if len(bad):
+        i = int(bad[0])
+        kind = "duplicated" if t[i + 1] == t[i] else "going backwards"
+        raise InputError(
+            f"{where}: timestamps are {kind} at sample {i + 1} (t = {int(t[i + 1])} ns after "
+            f"{int(t[i])} ns); {len(bad)} such sample(s). Fix the recording's header stamps."
+        )
+
+
+def check_finite(values: NDArray[np.float64], t_ns: NDArray[np.int64], where: str) -> None:
+    """Raise InputError when a wrench holds NaN or inf, naming the first time it does."""
+    bad = ~np.isfinite(values).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            f"{where}: the wrench holds NaN or inf at t = {int(t_ns[i])} ns "
+            f"({int(bad.sum())} sample(s)); fix or drop those samples before ingesting."
+        )
+
+
+@dataclass(frozen=True)
+class SampleInfo:
+    """Who a recording is: from flags or a sidecar manifest."""
+
+    sample_id: str
+    environment: str = "bandage"
+    physical: Mapping[str, float] = field(default_factory=dict)
+    textile: Mapping[str, str] = field(default_factory=dict)
+    # Sensor configuration, e.g. jaw_width [m], jaw_axis, world_frame, gripper frame names.
+    sensor: Mapping[str, Any] = field(default_factory=dict)

@@ -1,0 +1,73 @@
+"""Shared fixtures: small, real episodes written through the episode store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edopipe import episodes
+from edopipe.records import (
+    ActionSeries,
+    EpisodeMeta,
+    GraphSeries,
+    PointCloud,
+    TransformSeries,
+    WrenchSeries,
+)
+
+
+def make_meta(sample_id: str = "s001", environment: str = "bandage") -> EpisodeMeta:
+    """A typical real-data episode's metadata."""
+    return EpisodeMeta(
+        sample_id=sample_id,
+        source="real",  # type: ignore[arg-type]
+        environment=environment,  # type: ignore[arg-type]
+        physical={"elastic_stiffness": 12.5},
+        textile={"material": "wool", "weave": "knit"},
+        seed=7,
+        config={"sensor": {"jaw_width": 0.08}},
+    )
+
+
+def write_episode(path: Path, *, clouds: int = 4, points: int = 500, seed: int = 0) -> Path:
+    """Write an episode with clouds, two wrenches, graphs, actions and transforms."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(200, dtype=np.int64) * 1_000_000 + 1_000_000_000
+    wrenches = [
+        WrenchSeries(s, f"ft_{s}", t, rng.normal(size=(200, 3)), rng.normal(size=(200, 3)))
+        for s in ("a", "b")
+    ]
+    g = GraphSeries(t[:30:3], rng.normal(size=(10, 64, 3)), 8, 8)
+    a = ActionSeries("force", t[:30:3], np.linspace(0, 5, 10), np.arange(10), 30, 15.0)
+    tf = [
+        TransformSeries(
+            "world", c, t[:10], rng.normal(size=(10, 3)), np.tile([0, 0, 0, 1.0], (10, 1))
+        )
+        for c in ("gripper_a", "gripper_b")
+    ]
+    cl = [
+        PointCloud(
+            int(t[i * 10]),
+            "camera",
+            rng.normal(size=(points, 3)),
+            {"intensity": rng.random(points)},
+        )
+        for i in range(clouds)
+    ]
+    return episodes.write(
+        path,
+        make_meta(),
+        clouds=cl,
+        wrenches=wrenches,
+        graphs={"/graph": g},
+        actions=a,
+        transforms=tf,
+    )
+
+
+@pytest.fixture
+def episode(tmp_path: Path) -> Path:
+    """Path of a freshly written episode."""
+    return write_episode(tmp_path / "s001.bandage.mcap")

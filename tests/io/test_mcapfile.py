@@ -1,0 +1,126 @@
+"""The defensive MCAP reader: truncation, bit flips, decompression bombs, salvage."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from edopipe import episodes
+from edopipe.errors import CorruptFileError, EdopipeError
+from edopipe.inspect import validate
+from edopipe.io.mcapfile import MAGIC, Limits, McapFile
+from tests.conftest import write_episode
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    return write_episode(tmp_path_factory.mktemp("ep") / "e.mcap", clouds=2, points=50).read_bytes()
+
+
+def _try_everything(path: Path) -> None:
+    """Open, read every accessor and validate; only EdopipeError may escape."""
+    try:
+        with episodes.open(path) as ep:
+            ep.wrenches()
+            ep.graphs()
+            ep.actions()
+            ep.transforms()
+            list(ep.clouds())
+            ep.content_hash()
+    except EdopipeError:
+        pass
+    problems = validate(path)
+    assert all(isinstance(str(p), str) for p in problems)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(cut=st.floats(0.0, 1.0))
+def test_truncated_files_only_raise_edopipe_errors(good: bytes, tmp_path: Path, cut: float) -> None:
+    p = tmp_path / "t.mcap"
+    n = int(len(good) * cut)
+    p.write_bytes(good[:n])
+    _try_everything(p)
+    if n < len(good):
+        assert validate(p), "a truncated file must not validate"
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(pos=st.integers(0, 10**9), bit=st.integers(0, 7))
+def test_bit_flips_only_raise_edopipe_errors(
+    good: bytes, tmp_path: Path, pos: int, bit: int
+) -> None:
+    data = bytearray(good)
+    data[pos % len(data)] ^= 1 << bit
+    p = tmp_path / "f.mcap"
+    p.write_bytes(bytes(data))
+    _try_everything(p)
+
+
+def test_every_payload_bit_flip_is_detected(good: bytes, tmp_path: Path) -> None:
+    """With chunk and data CRCs on, a flip anywhere in the data section is reported."""
+    with McapFile(_write(tmp_path / "g.mcap", good)) as f:
+        starts = sorted(ci.chunk_start_offset for ci in f.chunk_indexes)
+    missed = []
+    for pos in range(starts[0] + 40, len(good) // 2, max(1, len(good) // 400)):
+        data = bytearray(good)
+        data[pos] ^= 0x10
+        p = _write(tmp_path / "f.mcap", bytes(data))
+        if not validate(p):
+            missed.append(pos)
+    assert not missed, f"undetected flips at {missed[:5]}"
+
+
+def _write(p: Path, data: bytes) -> Path:
+    p.write_bytes(data)
+    return p
+
+
+def test_declared_chunk_size_is_bounded_before_allocation(good: bytes, tmp_path: Path) -> None:
+    p = _write(tmp_path / "g.mcap", good)
+    with McapFile(p) as f:
+        start = f.chunk_indexes[0].chunk_start_offset
+    data = bytearray(good)
+    # Chunk body: start, end times (16 bytes), then the uncompressed size: claim 1 TB.
+    struct.pack_into("<Q", data, start + 9 + 16, 10**12)
+    p = _write(tmp_path / "bomb.mcap", bytes(data))
+    with McapFile(p) as f, pytest.raises(CorruptFileError, match="over the limit"):
+        list(f.read_chunk(f.chunk_indexes[0]))
+    with (
+        McapFile(p, Limits(max_chunk_bytes=1 << 20)) as f,
+        pytest.raises(CorruptFileError, match="corrupt MCAP at byte"),
+    ):
+        list(f.walk())
+
+
+def test_declared_record_length_is_bounded(tmp_path: Path) -> None:
+    data = MAGIC + struct.pack("<BQ", 0x01, 2**63) + b"xx"
+    p = _write(tmp_path / "r.mcap", data)
+    with pytest.raises(
+        CorruptFileError, match="declares 9223372036854775808 bytes but only 2 remain"
+    ):
+        McapFile(p)
+
+
+def test_salvage_recovers_complete_messages(good: bytes, tmp_path: Path) -> None:
+    p = _write(tmp_path / "g.mcap", good)
+    with McapFile(p) as f:
+        total = sum(1 for k, _ in f.walk() if k == "message")
+        light_start = max(ci.chunk_start_offset for ci in f.chunk_indexes)
+    cut = _write(tmp_path / "cut.mcap", good[: light_start + 2000])
+    with McapFile(cut) as f:
+        assert not f.has_summary
+        with pytest.raises(CorruptFileError, match="ingest it with --salvage"):
+            list(f.walk())
+        losses: list = []
+        got = [r for k, r in f.walk(salvage=True, losses=losses) if k == "message"]
+    assert 2 <= len(got) < total
+    assert losses and losses[0].lost_bytes > 0
+    assert "lost" in losses[0].describe()
