@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
@@ -17,7 +18,7 @@ SPEC = SampleSpec(seconds=1.0, cloud_hz=30, wrench_hz=1000, points=300_000, seed
 
 
 def _raw_copy(src: Path, dst: Path) -> None:
-    """Copy every message with the stock mcap reader and writer (same codec as episodes)."""
+    """Copy every message with the stock mcap reader and writer (same codec and CRCs)."""
     with src.open("rb") as f, dst.open("wb") as g:
         w = Writer(g, compression=CompressionType.LZ4, enable_data_crcs=True)
         w.start()
@@ -34,6 +35,8 @@ def _raw_copy(src: Path, dst: Path) -> None:
                 )
             w.add_message(ids[channel.id], msg.log_time, msg.data, msg.publish_time)
         w.finish()
+        g.flush()
+        os.fsync(g.fileno())  # episodes are fsynced too: compare like with like
 
 
 def run() -> list[Row]:

@@ -240,6 +240,18 @@ _NUMERIC = {
 }
 
 
+_DATA_TAG = bytes([6 << 3 | 2])  # field 6, length-delimited
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
 @dataclass(frozen=True, eq=False)
 class PointCloud:
     """One point cloud: float32 points (N, 3) in ``frame_id`` plus optional per-point fields."""
@@ -252,15 +264,35 @@ class PointCloud:
     SCHEMA = "foxglove.PointCloud"
 
     def __post_init__(self) -> None:
-        pts = np.ascontiguousarray(self.points, dtype=np.float32)
+        pts = np.asarray(self.points, dtype=np.float32)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError("points must have shape (N, 3)")
         object.__setattr__(self, "points", pts)
-        extra = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in self.fields.items()}
+        extra = {k: np.asarray(v, dtype=np.float32) for k, v in self.fields.items()}
         for k, v in extra.items():
             if v.shape != (len(pts),):
                 raise ValueError(f"field {k!r} must have one value per point")
         object.__setattr__(self, "fields", extra)
+        object.__setattr__(self, "_packed", None)
+
+    @classmethod
+    def from_packed(
+        cls, t_ns: int, frame_id: str, packed: NDArray[np.float32], names: Sequence[str]
+    ) -> PointCloud:
+        """A cloud over an (N, 3 + k) little-endian float32 array laid out x, y, z, extras.
+
+        The points and fields are views of ``packed`` and :meth:`encode` writes it as is, so a
+        cloud that arrives in this layout is never unpacked and repacked.
+        """
+        if packed.dtype != np.dtype("<f4") or packed.ndim != 2 or not packed.flags.c_contiguous:
+            raise ValueError("packed must be a C-contiguous (N, 3 + k) little-endian float32 array")
+        if tuple(names[:3]) != ("x", "y", "z") or len(names) != packed.shape[1]:
+            raise ValueError("names must be x, y, z followed by one name per extra column")
+        cloud = cls(
+            t_ns, frame_id, packed[:, :3], {n: packed[:, 3 + i] for i, n in enumerate(names[3:])}
+        )
+        object.__setattr__(cloud, "_packed", packed)
+        return cloud
 
     def __len__(self) -> int:
         return len(self.points)
@@ -269,22 +301,28 @@ class PointCloud:
         """Encode as a foxglove.PointCloud: packed little-endian float32 x, y, z, then extras."""
         names = ["x", "y", "z", *self.fields]
         stride = 4 * len(names)
-        if self.fields:
+        packed: NDArray[np.float32]
+        if getattr(self, "_packed", None) is not None:
+            packed = self._packed  # type: ignore[attr-defined]
+        elif self.fields:
             packed = np.empty((len(self.points), len(names)), dtype="<f4")
             packed[:, :3] = self.points
             for i, v in enumerate(self.fields.values()):
                 packed[:, 3 + i] = v
-            data = packed.tobytes()
         else:
-            data = self.points.astype("<f4", copy=False).tobytes()
-        msg = PointCloud_pb2.PointCloud(frame_id=self.frame_id, point_stride=stride, data=data)
+            packed = np.ascontiguousarray(self.points, dtype="<f4")
+        msg = PointCloud_pb2.PointCloud(frame_id=self.frame_id, point_stride=stride)
         _stamp(msg, self.t_ns)
         msg.pose.orientation.w = 1.0
         for i, name in enumerate(names):
             msg.fields.add(
                 name=name, offset=4 * i, type=PackedElementField_pb2.PackedElementField.FLOAT32
             )
-        return msg.SerializeToString()
+        # Append field 6 (data) by hand: the payload is copied once, straight from the array,
+        # instead of into the message and again out of it. Protobuf parsers accept fields in
+        # any order, and the bytes equal what SerializeToString gives for the same message.
+        body = memoryview(packed).cast("B")  # type: ignore[arg-type]
+        return b"".join((msg.SerializeToString(), _DATA_TAG, _varint(body.nbytes), body))
 
     @classmethod
     def decode(cls, data: bytes, *, where: str = "point cloud") -> PointCloud:

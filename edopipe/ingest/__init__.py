@@ -34,7 +34,11 @@ def detect(source: Path) -> SourceKind:
     if source.is_dir():
         if (source / "metadata.yaml").is_file():
             return SourceKind.ROS2_BAG
-        if any(p.suffix.lower() in (".ply", ".pcd") for p in source.iterdir()):
+        from edopipe.ingest.folder import is_cloud_folder
+
+        if is_cloud_folder(source) or any(
+            p.suffix.lower() in (".ply", ".pcd") for p in source.iterdir()
+        ):
             return SourceKind.CLOUD_FOLDER
         raise InputError(
             f"{source} is a folder but neither a rosbag2 bag (no metadata.yaml) nor a folder "

@@ -110,6 +110,35 @@ def _parse(cls: Any, body: bytes | memoryview) -> Any:
     return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
 
 
+class ChunkView(NamedTuple):
+    """A Chunk record whose compressed data is a view into the file, not a copy."""
+
+    message_start_time: int
+    message_end_time: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data: memoryview
+
+
+_CHUNK_HEAD = struct.Struct("<QQQII")
+
+
+def parse_chunk(body: memoryview) -> ChunkView:
+    """Parse the body of a Chunk record without copying its data."""
+    start, end, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    pos = _CHUNK_HEAD.size
+    if clen > 64 or pos + clen + 8 > len(body):
+        raise ValueError("chunk compression name is malformed")
+    compression = bytes(body[pos : pos + clen]).decode()
+    pos += clen
+    (dlen,) = struct.unpack_from("<Q", body, pos)
+    pos += 8
+    if dlen != len(body) - pos:
+        raise ValueError(f"chunk declares {dlen} data bytes but its record holds {len(body) - pos}")
+    return ChunkView(start, end, size, crc, compression, body[pos:])
+
+
 def parse_message(body: bytes | memoryview) -> RawMessage:
     """Parse the body of a Message record."""
     if len(body) < _MSG.size:
@@ -152,12 +181,12 @@ def decompress_chunk(chunk: Any, limits: Limits, *, partial: bool = False) -> by
     elif comp == "zstd":
         dctx = zstandard.ZstdDecompressor()
         if partial:
-            data = dctx.decompressobj().decompress(bytes(chunk.data))[:size]
+            data = dctx.decompressobj().decompress(chunk.data)[:size]
         else:
-            data = dctx.decompress(bytes(chunk.data), max_output_size=size)
+            data = dctx.decompress(chunk.data, max_output_size=size)
     elif comp == "lz4":
         dec = lz4.frame.LZ4FrameDecompressor()
-        data = dec.decompress(bytes(chunk.data), max_length=size + 1)
+        data = dec.decompress(chunk.data, max_length=size + 1)
         if not partial and not dec.eof:
             raise ValueError("lz4 chunk is incomplete or larger than it declares")
     else:
@@ -333,7 +362,7 @@ class McapFile:
             _off, op, body = next(iter_records(self._mm, start, start + ci.chunk_length))
             if op != OP_CHUNK:
                 raise ValueError("the chunk index does not point at a chunk")
-            chunk = _parse(mr.Chunk, body)
+            chunk = parse_chunk(body)
             data = decompress_chunk(chunk, self.limits)
             msgs = [
                 parse_message(b) for _o, o, b in iter_records(data, 0, len(data)) if o == OP_MESSAGE
@@ -391,7 +420,7 @@ class McapFile:
                 elif opcode == OP_MESSAGE:
                     yield "message", parse_message(body)
                 elif opcode == OP_CHUNK:
-                    chunk = _parse(mr.Chunk, body)
+                    chunk = parse_chunk(body)
                     data = decompress_chunk(chunk, self.limits)
                     for _o, op2, b2 in iter_records(data, 0, len(data)):
                         if op2 == OP_SCHEMA:

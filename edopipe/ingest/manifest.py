@@ -1,0 +1,454 @@
+"""Sidecar manifests: the sample id, environment and properties of each recording.
+
+A manifest sits next to the recordings it describes and maps each one to a
+:class:`~edopipe.ingest.base.SampleInfo`. A recording is named by its path relative to the
+manifest's folder, written with ``/`` (``runs/run_001``, ``day2/cloth.bag``), or by its bare
+name (``run_001``), which matches a recording of that name wherever it lies. Absolute paths
+and ``..`` are refused. Two formats are read, chosen by the file's suffix.
+
+TOML (``.toml``, parsed with the standard library's safe ``tomllib``)::
+
+    [defaults]                      # optional; applies to every entry, an entry wins
+    environment = "bandage"         # pull, lift or bandage
+    sensor = { jaw_width = 0.02, jaw_axis = "y", world_frame = "base_link" }
+
+    [[recording]]
+    recording = "runs/run_001"      # required: path relative to this file, or a bare name
+    sample_id = "cotton-01"         # required: letters, digits, '.', '_', '-'; no '/' or '..'
+    environment = "pull"            # required here or in [defaults]
+    physical = { elastic_stiffness = 12.5, bending = 0.1, mass = 0.031 }   # finite numbers
+    textile = { material = "cotton", weave = "plain" }                     # free-form text
+
+    [[recording]]
+    recording = "run_002"
+    sample_id = "cotton-02"
+    [recording.physical]
+    mass = 0.029
+
+CSV (``.csv``, parsed with the ``csv`` module; a header line, then one recording a line)::
+
+    recording,sample_id,environment,physical.mass,textile.material,sensor.jaw_width
+    runs/run_001,cotton-01,pull,0.031,cotton,0.02
+    run_002,cotton-02,lift,,cotton,0.02
+
+``recording``, ``sample_id`` and ``environment`` are required columns; every other column is
+``physical.<name>``, ``textile.<name>`` or ``sensor.<name>``. An empty cell leaves that value
+out. Blank lines and lines starting with ``#`` are skipped; a line may hold at most
+:data:`MAX_CSV_LINE` characters.
+
+Both formats share the rules:
+
+- ``physical`` values are finite numbers (SI units, e.g. stiffness [N/m], mass [kg]);
+- ``textile`` values are free-form descriptors, kept as text;
+- ``sensor`` keys are the ones in :data:`SENSOR_KEYS`: ``jaw_width`` (a length > 0 [m]);
+  ``jaw_axis`` (the jaws' direction in the world frame) and ``jaw_axis_local`` (in the
+  gripper's frame), each ``x``, ``-y``... or three numbers (a TOML array, or ``"0 1 0"`` in a
+  CSV cell), kept as a unit vector; ``world_frame``, ``cloud_frame``, ``gripper_a_frame``,
+  ``gripper_b_frame`` (frame names); ``camera`` and ``ft_sensor`` (model names, free text);
+- property names are 1-64 letters, digits, ``_`` or ``-``, starting with a letter;
+- any other key or column is an error naming the file and the line or entry;
+- a recording listed twice is an error, and two recordings claiming the same sample id in
+  the same environment raise :class:`~edopipe.errors.DuplicateSampleError` naming both.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import re
+import tomllib
+from collections.abc import Iterator, Mapping
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from edopipe.errors import (
+    ConfigError,
+    DuplicateSampleError,
+    EdopipeError,
+    UnsafeNameError,
+)
+from edopipe.ingest.base import SampleInfo
+from edopipe.records import Environment, check_name
+
+MAX_MANIFEST_BYTES = 16 << 20
+"""Largest manifest file read [bytes]."""
+
+MAX_CSV_LINE = 1 << 16
+"""Longest CSV line read, in characters, for manifests and the CSVs of cloud folders."""
+
+ENVIRONMENTS = tuple(e.value for e in Environment)
+
+SENSOR_KEYS: Mapping[str, str] = {
+    "jaw_width": "length",
+    "jaw_axis": "axis",
+    "jaw_axis_local": "axis",
+    "world_frame": "frame",
+    "cloud_frame": "frame",
+    "gripper_a_frame": "frame",
+    "gripper_b_frame": "frame",
+    "camera": "text",
+    "ft_sensor": "text",
+}
+"""The sensor configuration keys a manifest may set, with the kind of value each takes."""
+
+_PROPERTY_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]{0,63}$")
+_ENTRY_KEYS = ("recording", "sample_id", "environment", "physical", "textile", "sensor")
+_DEFAULT_KEYS = ("environment", "physical", "textile", "sensor")
+_GROUPS = ("physical", "textile", "sensor")
+
+
+class Manifest(dict[str, SampleInfo]):
+    """Samples by recording key, remembering the manifest file (and so the folder) they name."""
+
+    def __init__(self, path: Path, entries: Mapping[str, SampleInfo]) -> None:
+        super().__init__(entries)
+        self.path = path
+        self.root = path.parent
+
+
+def iter_csv(
+    path: Path, what: str, error: type[EdopipeError], *, max_line: int = MAX_CSV_LINE
+) -> Iterator[tuple[int, list[str]]]:
+    """Yield (line, stripped cells) of a CSV file; the first item is the header."""
+
+    def lines(f: Any) -> Iterator[str]:
+        n = 0
+        while True:
+            raw = f.readline(max_line + 1)
+            if not raw:
+                return
+            n += 1
+            if len(raw) > max_line:
+                raise error(
+                    f"{path}, line {n}: the {what} has a line longer than {max_line} "
+                    "characters; this is not a CSV file edopipe reads. Check the file."
+                )
+            try:
+                yield raw.decode("utf-8-sig" if n == 1 else "utf-8")
+            except UnicodeDecodeError as err:
+                raise error(
+                    f"{path}, line {n}: the {what} is not UTF-8 text ({err.reason}); save it "
+                    "as UTF-8."
+                ) from err
+
+    try:
+        f = path.open("rb")
+    except OSError as err:
+        raise error(f"Cannot open the {what} {path} ({err.strerror}); check the path.") from err
+    width = -1
+    with f:
+        reader = csv.reader(lines(f), strict=True)
+        try:
+            for cells in reader:
+                if not cells or all(not c.strip() for c in cells):
+                    continue
+                if cells[0].lstrip().startswith("#"):
+                    continue
+                cells = [c.strip() for c in cells]
+                if width < 0:
+                    width = len(cells)
+                elif len(cells) != width:
+                    raise error(
+                        f"{path}, line {reader.line_num}: {len(cells)} fields where the header "
+                        f"has {width}; fix the {what} so that every line has the header's columns."
+                    )
+                yield reader.line_num, cells
+        except csv.Error as err:
+            raise error(
+                f"{path}, line {reader.line_num}: the {what} is not valid CSV ({err}); "
+                "fix the quoting on that line."
+            ) from err
+    if width < 0:
+        raise error(f"The {what} {path} is empty; it needs a header line and data lines.")
+
+
+def _fail(where: str, message: str) -> ConfigError:
+    return ConfigError(f"{where}: {message}")
+
+
+def _property_name(name: Any, group: str, where: str) -> str:
+    if not isinstance(name, str) or not _PROPERTY_NAME.match(name):
+        raise _fail(
+            where,
+            f"the {group} name {name!r} is not allowed; use 1-64 letters, digits, '_' or '-', "
+            "starting with a letter.",
+        )
+    return name
+
+
+def _number(value: Any, what: str, where: str) -> float:
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise _fail(where, f"{what} is {value!r}, which is not a number.") from None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(where, f"{what} is {value!r}; give a number.")
+    out = float(value)
+    if not math.isfinite(out):
+        raise _fail(where, f"{what} is {value}; give a finite number or leave it out.")
+    return out
+
+
+def _text(value: Any, what: str, where: str) -> str:
+    if isinstance(value, bool) or not isinstance(value, str | int | float):
+        raise _fail(where, f"{what} is {value!r}; give a text or a number.")
+    return str(value)
+
+
+def _frame(value: Any, what: str, where: str) -> str:
+    text = _text(value, what, where)
+    try:
+        return check_name(text, what)
+    except UnsafeNameError as err:
+        raise UnsafeNameError(f"{where}: {err}") from err
+
+
+def _group_value(group: str, name: str, value: Any, where: str) -> Any:
+    what = f"{group}.{name}"
+    if group == "physical":
+        return _number(value, what, where)
+    if group == "textile":
+        return _text(value, what, where)
+    kind = SENSOR_KEYS.get(name)
+    if kind is None:
+        raise _fail(
+            where,
+            f"unknown sensor key {name!r}; the known ones are {', '.join(SENSOR_KEYS)}.",
+        )
+    if kind == "length":
+        width = _number(value, what, where)
+        if width <= 0:
+            raise _fail(where, f"{what} is {width}; give a length in metres greater than 0.")
+        return width
+    if kind == "axis":
+        return _axis(value, what, where)
+    if kind == "frame":
+        return _frame(value, f"frame name {what}", where)
+    return _text(value, what, where)
+
+
+def _axis(value: Any, what: str, where: str) -> list[float]:
+    """A jaw direction as a unit 3-vector: ``x``, ``-y``..., or three numbers."""
+    if isinstance(value, str):
+        text = value.strip().lower().lstrip("+")
+        sign, name = (-1.0, text[1:]) if text.startswith("-") else (1.0, text)
+        if name in ("x", "y", "z"):
+            vec = [0.0, 0.0, 0.0]
+            vec["xyz".index(name)] = sign
+            return vec
+        value = [v for v in re.split(r"[\s,;]+", value.strip()) if v]
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise _fail(where, f"{what} is {value!r}; give x, y, z (or -x, -y, -z) or three numbers.")
+    vec = [_number(v, what, where) for v in value]
+    norm = math.sqrt(sum(v * v for v in vec))
+    if norm < 1e-9:
+        raise _fail(where, f"{what} is the zero vector; give a direction.")
+    return [v / norm for v in vec]
+
+
+def _environment(value: Any, where: str) -> str:
+    if not isinstance(value, str) or value.strip().lower() not in ENVIRONMENTS:
+        raise _fail(where, f"the environment {value!r} is not one of {', '.join(ENVIRONMENTS)}.")
+    return value.strip().lower()
+
+
+def _sample_id(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise _fail(where, f"the sample id {value!r} must be a non-empty text.")
+    try:
+        return check_name(value, "sample id")
+    except UnsafeNameError as err:
+        raise UnsafeNameError(f"{where}: {err}") from err
+
+
+def recording_key(value: Any, where: str = "recording") -> str:
+    """Normalise a recording name or relative path into a manifest key (``a/b``, no ``..``)."""
+    if not isinstance(value, str) or not value.strip():
+        raise _fail(where, f"the recording {value!r} must be a non-empty relative path or name.")
+    text = value.strip()
+    pure = PurePosixPath(text)
+    if pure.is_absolute() or "\\" in text or re.match(r"^[A-Za-z]:", text):
+        raise _fail(
+            where,
+            f"the recording {text!r} must be a path relative to the manifest's folder, "
+            "written with '/', or a bare name.",
+        )
+    parts = [p for p in pure.parts if p != "."]
+    if not parts or ".." in parts:
+        raise _fail(
+            where,
+            f"the recording {text!r} must not use '..'; place the manifest in a folder "
+            "above its recordings.",
+        )
+    return "/".join(parts)
+
+
+def _merge(defaults: Mapping[str, Any], entry: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(defaults)
+    for key, value in entry.items():
+        if key in _GROUPS and isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = {**out[key], **value}
+        else:
+            out[key] = value
+    return out
+
+
+def _sample(fields: Mapping[str, Any], where: str) -> tuple[str, SampleInfo]:
+    """Validate one recording's merged fields into (key, SampleInfo)."""
+    for name in ("recording", "sample_id", "environment"):
+        if name not in fields:
+            raise _fail(where, f"the {name!r} is missing; every recording needs one.")
+    key = recording_key(fields["recording"], where)
+    groups: dict[str, dict[str, Any]] = {}
+    for group in _GROUPS:
+        raw = fields.get(group, {})
+        if not isinstance(raw, Mapping):
+            raise _fail(where, f"{group} must be a table of name = value, not {raw!r}.")
+        groups[group] = {
+            _property_name(n, group, where): _group_value(group, n, v, where)
+            for n, v in sorted(raw.items())
+        }
+    info = SampleInfo(
+        sample_id=_sample_id(fields["sample_id"], where),
+        environment=_environment(fields["environment"], where),
+        physical=groups["physical"],
+        textile=groups["textile"],
+        sensor=groups["sensor"],
+    )
+    return key, info
+
+
+def _check_keys(table: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise _fail(
+            where,
+            f"unknown key(s) {', '.join(map(repr, unknown))}; the allowed keys are "
+            f"{', '.join(allowed)}.",
+        )
+
+
+def _read_toml(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    try:
+        with path.open("rb") as f:
+            doc = tomllib.load(f)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: the manifest is not valid TOML ({err}); fix it.") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: the manifest is not UTF-8 text; save it as UTF-8.") from err
+    _check_keys(doc, ("defaults", "recording"), f"{path}, top level")
+    defaults = doc.get("defaults", {})
+    if not isinstance(defaults, dict):
+        raise ConfigError(f"{path}: [defaults] must be a table.")
+    _check_keys(defaults, _DEFAULT_KEYS, f"{path}, [defaults]")
+    entries = doc.get("recording", [])
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise ConfigError(f"{path}: 'recording' must be an array of tables, [[recording]].")
+    out = []
+    for i, entry in enumerate(entries, 1):
+        name = entry.get("recording")
+        where = f"{path}, [[recording]] entry {i}" + (f" ({name!r})" if name else "")
+        _check_keys(entry, _ENTRY_KEYS, where)
+        out.append((where, _merge(defaults, entry)))
+    return out
+
+
+def _read_csv(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    rows = iter_csv(path, "manifest", ConfigError)
+    line, header = next(rows)
+    columns: list[tuple[str, str | None]] = []  # (group or field, property name)
+    for col in header:
+        group, dot, name = col.partition(".")
+        if dot and group in _GROUPS:
+            columns.append((group, name))
+        elif not dot and col in ("recording", "sample_id", "environment"):
+            columns.append((col, None))
+        else:
+            raise ConfigError(
+                f"{path}, line {line}: unknown column {col!r}; use recording, sample_id, "
+                "environment and physical.<name>, textile.<name> or sensor.<name> columns."
+            )
+    if len(set(header)) != len(header):
+        dup = sorted({c for c in header if header.count(c) > 1})
+        raise ConfigError(f"{path}, line {line}: column(s) {', '.join(dup)} appear twice.")
+    missing = [c for c in ("recording", "sample_id", "environment") if c not in header]
+    if missing:
+        raise ConfigError(f"{path}, line {line}: the header lacks column(s) {', '.join(missing)}.")
+    out = []
+    for line, cells in rows:
+        fields: dict[str, Any] = {g: {} for g in _GROUPS}
+        for (group, prop), cell in zip(columns, cells, strict=True):
+            if prop is None:
+                fields[group] = cell
+            elif cell:
+                fields[group][prop] = cell
+        out.append((f"{path}, line {line}", fields))
+    return out
+
+
+def load_manifest(path: Path) -> Manifest:
+    """Read a TOML or CSV manifest into SampleInfo by recording key, validating every entry."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as err:
+        raise ConfigError(
+            f"Cannot read the manifest {path} ({err.strerror}); check the path."
+        ) from err
+    if size > MAX_MANIFEST_BYTES:
+        raise ConfigError(
+            f"The manifest {path} is {size} bytes, more than the {MAX_MANIFEST_BYTES} edopipe "
+            "reads; split it."
+        )
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        entries = _read_toml(path)
+    elif suffix == ".csv":
+        entries = _read_csv(path)
+    else:
+        raise ConfigError(f"The manifest {path} must be a .toml or a .csv file.")
+    samples: dict[str, SampleInfo] = {}
+    origin: dict[str, str] = {}
+    claims: dict[tuple[str, str], str] = {}
+    for where, fields in entries:
+        key, info = _sample(fields, where)
+        if key in samples:
+            raise ConfigError(
+                f"{where}: the recording {key!r} is listed a second time (first at "
+                f"{origin[key]}); keep one entry per recording."
+            )
+        claim = (info.sample_id, info.environment)
+        if claim in claims:
+            other = claims[claim]
+            raise DuplicateSampleError(
+                f"{path}: recordings {other!r} ({origin[other]}) and {key!r} ({where}) both "
+                f"claim sample {info.sample_id!r} in environment {info.environment!r}; give "
+                "each recording its own sample id."
+            )
+        samples[key], origin[key], claims[claim] = info, where, key
+    return Manifest(path, samples)
+
+
+def lookup(manifest: Mapping[str, SampleInfo], source: Path) -> SampleInfo:
+    """The SampleInfo of ``source``: by its path relative to the manifest's folder, or by name."""
+    source = Path(source)
+    keys: list[str] = []
+    root = getattr(manifest, "root", None)
+    if isinstance(root, Path):
+        with contextlib.suppress(ValueError):
+            keys.append(source.resolve().relative_to(root.resolve()).as_posix())
+    elif not source.is_absolute():
+        keys.append(PurePosixPath(*[p for p in source.parts if p != "."]).as_posix())
+    keys.append(source.name)
+    for key in keys:
+        if key in manifest:
+            return manifest[key]
+    where = getattr(manifest, "path", "the manifest")
+    known = ", ".join(sorted(manifest)) or "none"
+    raise ConfigError(
+        f"The recording {source} is not in {where}; add a [[recording]] entry or CSV line "
+        f"for it (by its path relative to the manifest's folder or by name). "
+        f"Known recordings: {known}."
+    )
