@@ -235,6 +235,94 @@ def ingest(
         raise LossyResult(f"{len(report.lossy)} recording(s) were salvaged with losses.")
 
 
+def _stage_summary(report: object) -> None:
+    from edopipe.process import StageReport
+
+    assert isinstance(report, StageReport)
+    for path, why in report.failed:
+        console.print(f"[red]failed {path}:[/] {why}", highlight=False)
+    out.print(
+        f"{report.stage}: {len(report.written)} written, {len(report.skipped)} skipped "
+        f"(already complete), {len(report.failed)} failed."
+    )
+    if report.failed:
+        raise PartialFailure(f"{len(report.failed)} episode(s) failed in {report.stage}.")
+
+
+ExecutorOpt = Annotated[str, typer.Option(help="process (local pool), ray or serial.")]
+WorkersOpt = Annotated[int | None, typer.Option(help="Parallel workers (default: cores).")]
+
+
+@app.command("extract-graphs")
+def extract_graphs(
+    inputs: Annotated[list[Path], typer.Argument(help="Episodes or folders of them.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the output episodes.")],
+    rows: Annotated[int, typer.Option(help="Graph rows (gripper A to gripper B).")] = 8,
+    cols: Annotated[int, typer.Option(help="Graph columns (along the jaw).")] = 8,
+    jaw_width: Annotated[
+        float | None, typer.Option(help="Jaw width [m]; default: the episode's sensor config.")
+    ] = None,
+    world_frame: Annotated[str, typer.Option(help="The robot's world frame.")] = "world",
+    gripper_frames: Annotated[
+        str, typer.Option(help="Frames of gripper A and B, comma-separated.")
+    ] = "gripper_a,gripper_b",
+    executor: ExecutorOpt = "process",
+    workers: WorkersOpt = None,
+) -> None:
+    """Extract rows x cols cloth graphs from simulation meshes or real point clouds.
+
+    Example: edopipe extract-graphs data/episodes --out data/graphs --rows 8 --cols 8
+    """
+    from edopipe.process import ExtractParams, run_stage
+
+    frames = [f.strip() for f in gripper_frames.split(",")]
+    if len(frames) != 2:
+        raise UsageError(f"--gripper-frames needs two frames, got {gripper_frames!r}.")
+    params = ExtractParams(
+        rows=rows,
+        cols=cols,
+        world_frame=world_frame,
+        gripper_a_frame=frames[0],
+        gripper_b_frame=frames[1],
+        jaw_width=jaw_width,
+    )
+    _stage_summary(
+        run_stage("extract-graphs", inputs, out_dir, params, executor=executor, workers=workers)
+    )
+
+
+@app.command("smooth-forces")
+def smooth_forces(
+    inputs: Annotated[list[Path], typer.Argument(help="Episodes or folders of them.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the output episodes.")],
+    window: Annotated[int, typer.Option(help="Savitzky-Golay window (odd).")] = 21,
+    order: Annotated[int, typer.Option(help="Savitzky-Golay polynomial order.")] = 3,
+    rate: Annotated[
+        float | None, typer.Option(help="Resample to this rate [Hz]; default: median rate.")
+    ] = None,
+    short: Annotated[
+        str, typer.Option(help="Streams shorter than the window: error, or shrink the window.")
+    ] = "error",
+    pair_tolerance_ms: Annotated[
+        float, typer.Option(help="Max distance from a graph to the nearest wrench sample [ms].")
+    ] = 20.0,
+    executor: ExecutorOpt = "process",
+    workers: WorkersOpt = None,
+) -> None:
+    """Smooth every wrench (Savitzky-Golay) and pair the forces with each graph.
+
+    Example: edopipe smooth-forces data/graphs --out data/forces --window 21 --order 3
+    """
+    from edopipe.process import SmoothParams, run_stage
+
+    params = SmoothParams(
+        window=window, order=order, rate_hz=rate, short=short, pair_tolerance_ms=pair_tolerance_ms
+    )
+    _stage_summary(
+        run_stage("smooth-forces", inputs, out_dir, params, executor=executor, workers=workers)
+    )
+
+
 @app.command()
 def demo(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo outputs.")] = Path(

@@ -1,0 +1,367 @@
+"""Episode-to-episode stages: `extract-graphs` and `smooth-forces`.
+
+Each stage reads canonical episodes and writes new ones under ``--out`` with the same file
+names. An output keeps every channel of its input, adds the stage's own channels and appends
+a lineage entry (stage, parameters, the input's content hash, edopipe version) to the metadata.
+Outputs are atomic and byte-deterministic; a rerun skips outputs whose recorded input hash and
+parameters match and whose own content hash still verifies (``<file>.sha256``, written after the
+episode), and redoes the rest. A broken input is reported and skipped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edopipe import __version__
+from edopipe.episodes import (
+    SMOOTHED_PREFIX,
+    TOPIC_CLOUD,
+    TOPIC_GRAPH,
+    TOPIC_MESH,
+    WRENCH_PREFIX,
+    Episode,
+    EpisodeWriter,
+)
+from edopipe.errors import EdopipeError, InputError, UsageError
+from edopipe.io.atomic import store_lock, write_bytes_atomic
+from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
+
+PAIRED_PREFIX = "/wrench_paired/"
+HASH_SUFFIX = ".sha256"
+
+
+@dataclass(frozen=True)
+class ExtractParams:
+    """Parameters of extract-graphs."""
+
+    rows: int = 8
+    cols: int = 8
+    # Real clouds: gripper frames in the world frame, and the jaw geometry when known.
+    world_frame: str = "world"
+    gripper_a_frame: str = "gripper_a"
+    gripper_b_frame: str = "gripper_b"
+    jaw_width: float | None = None  # m; default: the episode's sensor configuration
+    slab: float | None = None  # m, slab thickness; default half the column spacing
+    min_points: int = 20  # points a slab needs for a valid curve
+    degree: int = 5
+
+
+@dataclass(frozen=True)
+class SmoothParams:
+    """Parameters of smooth-forces."""
+
+    window: int = 21
+    order: int = 3
+    rate_hz: float | None = None
+    short: str = "error"  # or "shrink"
+    pair_tolerance_ms: float = 20.0
+
+
+@dataclass
+class StageReport:
+    """What one stage run did, per input."""
+
+    stage: str
+    written: list[Path] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
+    failed: list[tuple[Path, str]] = field(default_factory=list)
+
+
+def hash_record(path: Path) -> Path:
+    """Where the content hash of a finished episode is recorded."""
+    return path.with_name(path.name + HASH_SUFFIX)
+
+
+def finish_record(path: Path) -> str:
+    """Record the content hash of a just-written episode; returns the hash."""
+    with Episode(path) as ep:
+        digest = ep.content_hash()
+    write_bytes_atomic(hash_record(path), (digest + "\n").encode(), overwrite=True)
+    return digest
+
+
+def is_complete(path: Path, *, stage: str, input_hash: str, params: dict[str, Any]) -> bool:
+    """True when ``path`` is a finished output of ``stage`` for this input and parameters."""
+    record = hash_record(path)
+    if not path.exists() or not record.exists():
+        return False
+    try:
+        with Episode(path) as ep:
+            last = ep.meta.lineage[-1] if ep.meta.lineage else {}
+            if (
+                last.get("stage") != stage
+                or last.get("input_hash") != input_hash
+                or last.get("params") != params
+            ):
+                return False
+            return ep.content_hash() == record.read_text().strip()
+    except EdopipeError:
+        return False
+
+
+def _copy_channels(src: Episode, w: EpisodeWriter, skip: set[str]) -> None:
+    light = [
+        t for t, c in src.topics.items() if t not in skip and c.schema_name != PointCloud.SCHEMA
+    ]
+    raw = src.raw(light)
+    for topic in sorted(raw):
+        w.add_raw(topic, src.topics[topic].schema_name, ((m.log_time, m.data) for m in raw[topic]))
+    for topic, c in sorted(src.topics.items()):
+        if c.schema_name == PointCloud.SCHEMA and topic not in skip:
+            w.add_raw(topic, c.schema_name, ((m.log_time, m.data) for m in src.raw_clouds(topic)))
+
+
+def _write_stage_output(
+    src: Episode,
+    dst: Path,
+    stage: str,
+    params: dict[str, Any],
+    input_hash: str,
+    add: Callable[[EpisodeWriter], dict[str, Any]],
+    replaces: set[str],
+) -> None:
+    with EpisodeWriter(dst, src.meta, overwrite=True) as w:
+        _copy_channels(src, w, replaces)
+        notes = add(w)
+        entry = {
+            "stage": stage,
+            "input": src.path.name,
+            "input_hash": input_hash,
+            "params": params,
+            "edopipe_version": __version__,
+            **({"notes": notes} if notes else {}),
+        }
+        w.set_meta(replace(src.meta, lineage=(*src.meta.lineage, entry)))
+    finish_record(dst)
+
+
+# -- extract-graphs -------------------------------------------------------------------------------
+
+
+def _graphs_from_mesh(ep: Episode, p: ExtractParams) -> GraphSeries:
+    from edopipe.graphs import grid_from_mesh
+
+    mesh = ep.graphs(TOPIC_MESH)
+    rest = None
+    if isinstance(ep.meta.config.get("rest_positions"), list):
+        rest = np.asarray(ep.meta.config["rest_positions"], np.float64)
+    nodes = grid_from_mesh(mesh.positions, mesh.rows, mesh.cols, p.rows, p.cols, rest=rest)
+    return GraphSeries(mesh.t_ns, nodes, p.rows, p.cols, mesh.frame_id, NodeOrder.ROW_MAJOR_A_TO_B)
+
+
+def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dict[str, Any]]:
+    from edopipe.graphs import GripperPose, graph_from_cloud, transform_points
+
+    tfs = {(s.parent, s.child): s for s in ep.transforms()}
+    sensor = ep.meta.config.get("sensor", {}) if isinstance(ep.meta.config, dict) else {}
+    jaw = p.jaw_width if p.jaw_width is not None else sensor.get("jaw_width")
+    jaw_axis = sensor.get("jaw_axis")
+    jaw_axis_local = sensor.get("jaw_axis_local")
+    for frame in (p.gripper_a_frame, p.gripper_b_frame):
+        if (p.world_frame, frame) not in tfs:
+            raise InputError(
+                f"{ep.path} (sample {ep.meta.sample_id}): no transform {p.world_frame} -> {frame}, "
+                "so the grippers cannot be located; pass --world-frame/--gripper-frames or "
+                "re-ingest with the gripper frames."
+            )
+    times, positions, valid = [], [], []
+    estimated = False
+    for cloud in ep.clouds(TOPIC_CLOUD):
+        where = f"{ep.path} (sample {ep.meta.sample_id}) cloud at t = {cloud.t_ns} ns"
+        pts = cloud.points
+        if cloud.frame_id != p.world_frame:
+            key = (p.world_frame, cloud.frame_id)
+            if key not in tfs:
+                raise InputError(
+                    f"{where}: the cloud is in frame {cloud.frame_id!r} and there is no transform "
+                    f"{p.world_frame} -> {cloud.frame_id} to move it into the world frame."
+                )
+            pts = transform_points(pts, tfs[key].matrix_at(cloud.t_ns))
+        a = GripperPose.at(tfs[(p.world_frame, p.gripper_a_frame)], cloud.t_ns)
+        b = GripperPose.at(tfs[(p.world_frame, p.gripper_b_frame)], cloud.t_ns)
+        g = graph_from_cloud(
+            pts,
+            a,
+            b,
+            rows=p.rows,
+            cols=p.cols,
+            jaw_width=float(jaw) if jaw is not None else None,
+            jaw_axis=np.asarray(jaw_axis, np.float64) if jaw_axis is not None else None,
+            jaw_axis_local=(
+                np.asarray(jaw_axis_local, np.float64) if jaw_axis_local is not None else None
+            ),
+            slab=p.slab,
+            min_points=p.min_points,
+            degree=p.degree,
+            where=where,
+        )
+        estimated = estimated or g.estimated_jaw
+        times.append(cloud.t_ns)
+        positions.append(g.positions)
+        valid.append(g.valid)
+    if not times:
+        raise InputError(
+            f"{ep.path} (sample {ep.meta.sample_id}) has neither a simulation mesh "
+            f"({TOPIC_MESH}) nor point clouds ({TOPIC_CLOUD}) to extract graphs from."
+        )
+    series = GraphSeries(
+        np.array(times, np.int64),
+        np.stack(positions),
+        p.rows,
+        p.cols,
+        p.world_frame,
+        NodeOrder.ROW_MAJOR_A_TO_B,
+        valid=np.stack(valid),
+    )
+    return series, {"jaw_width_estimated_from_points": estimated}
+
+
+def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
+    """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'."""
+    p = asdict(params)
+    with Episode(src_path) as src:
+        h = src.content_hash()
+        if is_complete(dst, stage="extract-graphs", input_hash=h, params=p):
+            return "skipped"
+
+        def add(w: EpisodeWriter) -> dict[str, Any]:
+            notes: dict[str, Any] = {}
+            if TOPIC_MESH in src.topics:
+                graphs = _graphs_from_mesh(src, params)
+                notes["from"] = "simulation mesh"
+            else:
+                graphs, extra = _graphs_from_clouds(src, params)
+                notes.update(extra, **{"from": "point clouds"})
+            w.add_graphs(graphs, TOPIC_GRAPH)
+            return notes
+
+        _write_stage_output(src, dst, "extract-graphs", p, h, add, {TOPIC_GRAPH})
+    return "written"
+
+
+# -- smooth-forces --------------------------------------------------------------------------------
+
+
+def smooth_episode(src_path: Path, dst: Path, params: SmoothParams) -> str:
+    """Smooth every wrench of one episode and pair it with the graphs; 'written' or 'skipped'."""
+    from edopipe.forces import pair, smooth
+
+    if params.short not in ("error", "shrink"):
+        raise UsageError(f"--short must be 'error' or 'shrink', not {params.short!r}.")
+    p = asdict(params)
+    with Episode(src_path) as src:
+        h = src.content_hash()
+        if is_complete(dst, stage="smooth-forces", input_hash=h, params=p):
+            return "skipped"
+        where = f"{src.path} (sample {src.meta.sample_id})"
+        raw = src.wrenches(WRENCH_PREFIX)
+        if not raw:
+            raise InputError(f"{where} has no wrench topics ({WRENCH_PREFIX}<sensor>) to smooth.")
+        graphs = src.graphs(TOPIC_GRAPH) if TOPIC_GRAPH in src.topics else None
+        smoothed, paired, used = {}, {}, {}
+        for sensor, series in sorted(raw.items()):
+            s = smooth(
+                series,
+                window=params.window,
+                order=params.order,
+                rate_hz=params.rate_hz,
+                short=params.short,  # type: ignore[arg-type]
+                where=where,
+            )
+            smoothed[sensor], used[sensor] = s.series, s.parameters()
+            if graphs is not None:
+                ft = pair(
+                    graphs.t_ns,
+                    s.series,
+                    tolerance_ns=round(params.pair_tolerance_ms * 1e6),
+                    where=where,
+                )
+                paired[sensor] = WrenchSeries(
+                    sensor, series.frame_id, graphs.t_ns, ft[:, :3], ft[:, 3:]
+                )
+
+        def add(w: EpisodeWriter) -> dict[str, Any]:
+            for sensor in sorted(smoothed):
+                w.add_wrench(smoothed[sensor], SMOOTHED_PREFIX + sensor)
+            for sensor in sorted(paired):
+                w.add_wrench(paired[sensor], PAIRED_PREFIX + sensor)
+            return {"smoothing": used, "paired": bool(paired)}
+
+        replaced = {SMOOTHED_PREFIX + s for s in raw} | {PAIRED_PREFIX + s for s in raw}
+        _write_stage_output(src, dst, "smooth-forces", p, h, add, replaced)
+    return "written"
+
+
+# -- running a stage over many episodes -----------------------------------------------------------
+
+
+def _task(args: tuple[str, str, str, Any]) -> str:
+    stage, src, dst, params = args
+    fn = extract_episode if stage == "extract-graphs" else smooth_episode
+    return fn(Path(src), Path(dst), params)
+
+
+def episode_inputs(inputs: Sequence[Path]) -> list[Path]:
+    """Expand folders into their episode files, sorted; refuse an empty selection."""
+    files: list[Path] = []
+    for p in map(Path, inputs):
+        if p.is_dir():
+            files.extend(sorted(q for q in p.glob("*.mcap") if not q.name.startswith(".")))
+        else:
+            files.append(p)
+    if not files:
+        raise UsageError(f"No episodes (.mcap) found in {', '.join(map(str, inputs))}.")
+    names = [f.name for f in files]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise UsageError(f"Two inputs share the file name {dupes[0]}; outputs would collide.")
+    return files
+
+
+def run_stage(
+    stage: str,
+    inputs: Sequence[Path],
+    out_dir: Path,
+    params: ExtractParams | SmoothParams,
+    *,
+    executor: str = "process",
+    workers: int | None = None,
+) -> StageReport:
+    """Run extract-graphs or smooth-forces over episodes with the chosen executor."""
+    from edopipe.executors import run_tasks
+
+    if stage not in ("extract-graphs", "smooth-forces"):
+        raise UsageError(f"Unknown stage {stage!r}.")
+    files = episode_inputs(inputs)
+    out_dir = Path(out_dir)
+    report = StageReport(stage)
+    with store_lock(out_dir):
+        if any(f.resolve().parent == out_dir.resolve() for f in files):
+            raise UsageError(f"--out {out_dir} must differ from the input folder.")
+        tasks = [(stage, str(f), str(out_dir / f.name), params) for f in files]
+        for task, result in run_tasks(
+            _task,
+            tasks,
+            executor=executor,
+            workers=workers or os.cpu_count() or 1,
+            progress=stage,
+        ):
+            src = Path(task[1])
+            if isinstance(result, BaseException):
+                if not isinstance(result, EdopipeError):
+                    raise result
+                report.failed.append((src, str(result)))
+                with contextlib.suppress(FileNotFoundError):
+                    hash_record(Path(task[2])).unlink()
+            elif result == "skipped":
+                report.skipped.append(Path(task[2]))
+            else:
+                report.written.append(Path(task[2]))
+    return report

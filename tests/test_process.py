@@ -1,0 +1,168 @@
+"""extract-graphs and smooth-forces over real episode files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edopipe import episodes
+from edopipe.errors import InputError
+from edopipe.forces import PairingError
+from edopipe.process import (
+    PAIRED_PREFIX,
+    ExtractParams,
+    SmoothParams,
+    extract_episode,
+    hash_record,
+    run_stage,
+    smooth_episode,
+)
+from edopipe.records import (
+    ActionSeries,
+    EpisodeMeta,
+    GraphSeries,
+    NodeOrder,
+    PointCloud,
+    TransformSeries,
+    WrenchSeries,
+)
+
+MESH = 15
+
+
+def sim_episode(path: Path, *, seed: int = 0, wrench_n: int = 400) -> Path:
+    """A simulated-looking episode: a 15x15 mesh over 30 levels, two wrenches at 1 kHz."""
+    rng = np.random.default_rng(seed)
+    levels = 30
+    t_graph = (np.arange(levels, dtype=np.int64) + 1) * 10_000_000
+    u, v = np.meshgrid(np.linspace(0, 0.3, MESH), np.linspace(0, 0.3, MESH), indexing="ij")
+    base = np.stack([u, v, np.zeros_like(u)], -1).reshape(-1, 3)
+    pos = np.stack([base + np.array([0, 0, 0.001 * i]) for i in range(levels)])
+    mesh = GraphSeries(t_graph, pos, MESH, MESH, node_order=NodeOrder.MESH_VERTEX_ORDER)
+    tw = np.arange(wrench_n, dtype=np.int64) * 1_000_000
+    wr = [
+        WrenchSeries(
+            s, f"ft_{s}", tw, rng.normal(size=(wrench_n, 3)), rng.normal(size=(wrench_n, 3))
+        )
+        for s in ("a", "b")
+    ]
+    act = ActionSeries(
+        "displacement", t_graph, np.linspace(0, 0.1, levels), np.arange(levels), 30, 0.1
+    )
+    meta = EpisodeMeta(
+        "k10-b0.5", "sim", "lift", physical={"elastic_stiffness": 10.0, "bending_stiffness": 0.5}
+    )
+    return episodes.write(path, meta, wrenches=wr, graphs={"/graph/mesh": mesh}, actions=act)
+
+
+def test_extract_from_mesh_picks_grid_nodes(tmp_path: Path) -> None:
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    dst = tmp_path / "out" / src.name
+    assert extract_episode(src, dst, ExtractParams()) == "written"
+    with episodes.open(dst) as ep, episodes.open(src) as orig:
+        g = ep.graphs()
+        mesh = orig.graphs("/graph/mesh")
+        assert g.rows == g.cols == 8 and g.positions.shape == (30, 64, 3)
+        np.testing.assert_array_equal(g.positions[:, 0], mesh.positions[:, 0])
+        np.testing.assert_array_equal(g.positions[:, -1], mesh.positions[:, -1])
+        assert set(orig.topics) < set(ep.topics)
+        last = ep.meta.lineage[-1]
+        assert last["stage"] == "extract-graphs" and last["input_hash"] == orig.content_hash()
+    assert hash_record(dst).exists()
+
+
+def test_stage_output_is_byte_deterministic_and_resumable(tmp_path: Path) -> None:
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    a, b = tmp_path / "a" / src.name, tmp_path / "b" / src.name
+    extract_episode(src, a, ExtractParams())
+    extract_episode(src, b, ExtractParams())
+    assert a.read_bytes() == b.read_bytes()
+    assert extract_episode(src, a, ExtractParams()) == "skipped"
+    assert extract_episode(src, a, ExtractParams(rows=6, cols=6)) == "written"
+    # A corrupted output is detected and redone.
+    data = bytearray(a.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    a.write_bytes(bytes(data))
+    assert extract_episode(src, a, ExtractParams(rows=6, cols=6)) == "written"
+
+
+def test_smooth_and_pair(tmp_path: Path) -> None:
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    g = tmp_path / "g" / src.name
+    extract_episode(src, g, ExtractParams())
+    s = tmp_path / "s" / src.name
+    assert smooth_episode(g, s, SmoothParams()) == "written"
+    with episodes.open(s) as ep:
+        raw = ep.wrenches()
+        smooth = ep.wrenches("/wrench_smoothed/")
+        paired = ep.wrenches(PAIRED_PREFIX)
+        assert sorted(raw) == sorted(smooth) == sorted(paired) == ["a", "b"]
+        assert raw["a"].force.std() > 2 * smooth["a"].force.std()
+        np.testing.assert_array_equal(paired["a"].t_ns, ep.graphs().t_ns)
+        lineage = [e["stage"] for e in ep.meta.lineage]
+        assert lineage == ["extract-graphs", "smooth-forces"]
+
+
+def test_pairing_beyond_tolerance_lists_gaps(tmp_path: Path) -> None:
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap", wrench_n=150)
+    g = tmp_path / "g" / src.name
+    extract_episode(src, g, ExtractParams())
+    with pytest.raises(PairingError, match="k10-b0.5"):
+        smooth_episode(g, tmp_path / "s" / src.name, SmoothParams(pair_tolerance_ms=5))
+    assert not (tmp_path / "s" / src.name).exists()
+
+
+def test_run_stage_skips_broken_input_and_reports(tmp_path: Path) -> None:
+    good = sim_episode(tmp_path / "in" / "good.lift.mcap")
+    bad = tmp_path / "in" / "bad.lift.mcap"
+    bad.write_bytes(good.read_bytes()[:-4000])
+    report = run_stage(
+        "extract-graphs", [tmp_path / "in"], tmp_path / "out", ExtractParams(), executor="serial"
+    )
+    assert [p.name for p in report.written] == ["good.lift.mcap"]
+    assert report.failed and "bad.lift.mcap" in report.failed[0][1]
+    again = run_stage(
+        "extract-graphs", [tmp_path / "in"], tmp_path / "out", ExtractParams(), executor="serial"
+    )
+    assert [p.name for p in again.skipped] == ["good.lift.mcap"]
+
+
+def _flat_cloud_episode(path: Path) -> Path:
+    """A real-looking episode: a flat 0.2 m cloth seen by a camera, grippers on opposite edges."""
+    rng = np.random.default_rng(0)
+    n = 6000
+    x, y = rng.random(n) * 0.2, (rng.random(n) - 0.5) * 0.2
+    world = np.stack([x, y, np.full(n, 0.5)], 1) + rng.normal(0, 0.001, (n, 3))
+    camera = np.array([0.1, 0.0, 1.0])
+    t = np.array([1_000_000, 2_000_000], np.int64)
+    clouds = [PointCloud(int(ti), "camera", world - camera) for ti in t]
+    q = np.tile([0, 0, 0, 1.0], (2, 1))
+    tfs = [
+        TransformSeries("world", "gripper_a", t, np.tile([0.0, 0, 0.5], (2, 1)), q),
+        TransformSeries("world", "gripper_b", t, np.tile([0.2, 0, 0.5], (2, 1)), q),
+        TransformSeries("world", "camera", t, np.tile(camera, (2, 1)), q),
+    ]
+    meta = EpisodeMeta(
+        "t01", "real", "bandage", config={"sensor": {"jaw_width": 0.2, "jaw_axis": [0, 1, 0]}}
+    )
+    return episodes.write(path, meta, clouds=clouds, transforms=tfs)
+
+
+def test_extract_from_real_clouds_moves_them_into_the_world_frame(tmp_path: Path) -> None:
+    src = _flat_cloud_episode(tmp_path / "in" / "t01.bandage.mcap")
+    dst = tmp_path / "out" / src.name
+    extract_episode(src, dst, ExtractParams())
+    with episodes.open(dst) as ep:
+        g = ep.graphs()
+    assert g.frame_id == "world" and g.positions.shape == (2, 64, 3)
+    assert np.abs(g.positions[..., 2] - 0.5).max() < 0.005
+    grid = g.grid[0]
+    assert abs(grid[0, 0, 0] - 0.0) < 0.01 and abs(grid[-1, 0, 0] - 0.2) < 0.01
+
+
+def test_extract_without_gripper_frames_is_an_error(tmp_path: Path) -> None:
+    src = _flat_cloud_episode(tmp_path / "in" / "t01.bandage.mcap")
+    with pytest.raises(InputError, match="no transform world -> left"):
+        extract_episode(src, tmp_path / "o.mcap", ExtractParams(gripper_a_frame="left"))
