@@ -28,12 +28,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
 
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.io.atomic import atomic_output
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
+from edopipe.io.mcapwriter import McapWriter
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
 from edopipe.records import (
     METADATA_NAME,
@@ -59,11 +59,8 @@ TOPIC_ACTION = "/action"
 
 EPISODE_SUFFIX = ".mcap"
 PROFILE = ""  # no MCAP well-known profile fits protobuf episodes
-_COMPRESSION = {
-    "none": CompressionType.NONE,
-    "lz4": CompressionType.LZ4,
-    "zstd": CompressionType.ZSTD,
-}
+_COMPRESSION = ("none", "lz4", "zstd")
+_CLOUDS, _LIGHT = "clouds", "light"  # chunk groups: clouds never share a chunk with the rest
 
 
 def episode_filename(meta: EpisodeMeta) -> str:
@@ -82,26 +79,29 @@ class EpisodeWriter:
         overwrite: bool = False,
         compression: str = "lz4",
         chunk_size: int = 1 << 20,
+        compute_hash: bool = False,
     ) -> None:
         self.path = Path(path)
         self.meta = meta
+        self._compute_hash = compute_hash
         if compression not in _COMPRESSION:
             raise InputError(f"Unknown compression {compression!r}; use none, lz4 or zstd.")
         self._ctx = atomic_output(self.path, overwrite=overwrite)
         self._file = self._ctx.__enter__()
-        self._w = Writer(
+        self._w = McapWriter(
             self._file,
+            library=f"edopipe {__version__}",
+            profile=PROFILE,
+            compression=compression,
             chunk_size=chunk_size,
-            compression=_COMPRESSION[compression],
-            enable_crcs=True,
-            enable_data_crcs=True,
         )
-        self._w.start(profile=PROFILE, library=f"edopipe {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._light: dict[str, tuple[str, list[tuple[int, bytes]]]] = {}
         self._last_cloud_t: dict[str, int] = {}
+        self._cloud_hash: dict[str, Any] = {}
         self._closed = False
+        self.content_hash: str | None = None
 
     def set_meta(self, meta: EpisodeMeta) -> None:
         """Replace the metadata; it is written at :meth:`close`, so converters can add to it."""
@@ -137,8 +137,21 @@ class EpisodeWriter:
                 f"the previous one at {last} ns; timestamps must increase."
             )
         self._last_cloud_t[topic] = cloud.t_ns
+        self._add_cloud_bytes(topic, cloud.t_ns, cloud.encode())
+
+    def _add_cloud_bytes(self, topic: str, t: int, data: bytes) -> None:
         cid = self._channel(topic, PointCloud.SCHEMA)
-        self._w.add_message(cid, cloud.t_ns, cloud.encode(), cloud.t_ns)
+        if not self._compute_hash:
+            self._w.add_messages([(cid, t, data)], group=_CLOUDS)
+            return
+        if topic not in self._cloud_hash:
+            self._cloud_hash[topic] = hashlib.sha256(
+                b"topic\0" + topic.encode() + b"\0" + PointCloud.SCHEMA.encode() + b"\0"
+            )
+        h = self._cloud_hash[topic]
+        h.update(struct.pack("<QQ", t, len(data)))
+        h.update(data)
+        self._w.add_messages([(cid, t, data)], group=_CLOUDS)
 
     def _add_light(self, topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> None:
         self._check_topic(topic)
@@ -178,9 +191,12 @@ class EpisodeWriter:
         if schema_name not in MESSAGE_TYPES:
             raise InputError(f"Schema {schema_name!r} is not an edopipe episode schema.")
         if schema_name == PointCloud.SCHEMA:
-            cid = self._channel(topic, schema_name)
             for t, data in msgs:
-                self._w.add_message(cid, t, data, t)
+                last = self._last_cloud_t.get(topic)
+                if last is not None and t <= last:
+                    raise InputError(f"{self.meta.sample_id}: clouds on {topic} are not in order.")
+                self._last_cloud_t[topic] = t
+                self._add_cloud_bytes(topic, t, data)
         else:
             self._add_light(topic, schema_name, msgs)
 
@@ -188,19 +204,21 @@ class EpisodeWriter:
         """Write the light channels, the summary, fsync and rename into place."""
         if self._closed:
             return self.path
-        # End the current cloud chunk so the light channels start chunks of their own. The
-        # mcap writer has no public call for it; tests/test_episodes.py checks the chunk layout.
-        self._w._Writer__finalize_chunk()  # type: ignore[attr-defined]
+        self._w.flush_group(_CLOUDS)
         rows: list[tuple[int, int, bytes]] = []
         for topic in sorted(self._light):
             schema, items = self._light[topic]
             cid = self._channel(topic, schema)
-            rows.extend((t, cid, data) for t, data in items)
-        rows.sort(key=lambda r: (r[0], r[1]))
-        for t, cid, data in rows:
-            self._w.add_message(cid, t, data, t)
+            rows.extend((cid, t, data) for t, data in items)
+        rows.sort(key=lambda r: (r[1], r[0]))
+        self._w.add_messages(rows, group=_LIGHT)
         self._w.add_metadata(METADATA_NAME, self.meta.to_mcap())
         self._w.finish()
+        if self._compute_hash:
+            digests = {t: h.digest() for t, h in self._cloud_hash.items()}
+            for topic, (schema, items) in self._light.items():
+                digests[topic] = topic_digest(topic, schema, items)
+            self.content_hash = combine_digests(self.meta, digests)
         self._closed = True
         self._ctx.__exit__(None, None, None)
         return self.path
@@ -258,6 +276,7 @@ class Episode:
 
     def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = Path(path)
+        self._cache: dict[str, list[RawMessage]] = {}
         self._f = McapFile(self.path, limits)
         try:
             if not self._f.has_summary:
@@ -304,13 +323,29 @@ class Episode:
         return {c.topic: int(counts.get(cid, 0)) for cid, c in self._f.channels.items()}
 
     def raw(self, topics: Iterable[str]) -> dict[str, list[RawMessage]]:
-        """Raw messages of the given topics, in time order, reading only the chunks they are in."""
+        """Raw messages of the given topics, in time order, reading only the chunks they are in.
+
+        Light topics are read once and kept, so decoding, hashing and copying share one read.
+        """
         by_topic = self.topics
-        ids = {by_topic[t].id: t for t in topics if t in by_topic}
-        out: dict[str, list[RawMessage]] = {t: [] for t in ids.values()}
-        for m in self._f.iter_messages(ids):
-            out[ids[m.channel_id]].append(m)
-        return out
+        wanted = [t for t in topics if t in by_topic]
+        missing = {by_topic[t].id: t for t in wanted if t not in self._cache}
+        if not missing:
+            return {t: self._cache[t] for t in wanted}
+        clouds = {c.id for c in by_topic.values() if c.schema_name == PointCloud.SCHEMA}
+        # Every light message in the chunks we read is kept: they are decompressed anyway.
+        keep = set(missing) if set(missing) & clouds else set(self._f.channels) - clouds
+        fresh: dict[int, list[RawMessage]] = {cid: [] for cid in keep | set(missing)}
+        for m in self._f.iter_messages(set(missing), keep_channels=keep):
+            fresh[m.channel_id].append(m)
+        result = {}
+        for cid, msgs in fresh.items():
+            topic = self._f.channels[cid].topic
+            if cid not in clouds:
+                self._cache.setdefault(topic, msgs)
+            if cid in missing:
+                result[topic] = msgs
+        return {t: self._cache.get(t) or result[t] for t in wanted}
 
     def _payloads(self, topic: str) -> list[bytes]:
         if topic not in self.topics:
@@ -392,20 +427,33 @@ def open(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Episode:  # noqa:
     return Episode(path, limits)
 
 
-def content_hash(ep: Episode) -> str:
-    """Hash of an episode's metadata (minus the writer's version) and every message it holds."""
+def topic_digest(topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> bytes:
+    """SHA-256 of one topic's messages (log time, length, payload), in time order."""
+    h = hashlib.sha256(b"topic\0" + topic.encode() + b"\0" + schema.encode() + b"\0")
+    for t, data in msgs:
+        h.update(struct.pack("<QQ", t, len(data)))
+        h.update(data)
+    return h.digest()
+
+
+def combine_digests(meta: EpisodeMeta, digests: dict[str, bytes]) -> str:
+    """The content hash from the metadata (minus the writer's version) and per-topic digests."""
     h = hashlib.sha256(b"edopipe-episode-content-v1\0")
-    meta = ep.meta.to_mcap()
-    meta.pop("edopipe_version")
-    h.update(canonical_json(meta).encode())
+    fields = meta.to_mcap()
+    fields.pop("edopipe_version")
+    h.update(canonical_json(fields).encode())
+    for topic in sorted(digests):
+        h.update(b"\0" + topic.encode() + b"\0" + digests[topic])
+    return h.hexdigest()
+
+
+def content_hash(ep: Episode) -> str:
+    """Hash of an episode's metadata and every message it holds, independent of MCAP framing."""
     topics = ep.topics
     light = [t for t, c in topics.items() if c.schema_name != PointCloud.SCHEMA]
     raw = ep.raw(light)
-    for topic in sorted(topics):
-        c = topics[topic]
-        h.update(b"\0topic\0" + topic.encode() + b"\0" + c.schema_name.encode() + b"\0")
+    digests = {}
+    for topic, c in topics.items():
         msgs: Iterable[RawMessage] = raw[topic] if topic in raw else ep.raw_clouds(topic)
-        for m in msgs:
-            h.update(struct.pack("<QQ", m.log_time, len(m.data)))
-            h.update(m.data)
-    return h.hexdigest()
+        digests[topic] = topic_digest(topic, c.schema_name, ((m.log_time, m.data) for m in msgs))
+    return combine_digests(ep.meta, digests)

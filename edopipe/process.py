@@ -79,10 +79,11 @@ def hash_record(path: Path) -> Path:
     return path.with_name(path.name + HASH_SUFFIX)
 
 
-def finish_record(path: Path) -> str:
-    """Record the content hash of a just-written episode; returns the hash."""
-    with Episode(path) as ep:
-        digest = ep.content_hash()
+def finish_record(path: Path, digest: str | None = None) -> str:
+    """Record the content hash of a just-written episode (computed if not given)."""
+    if digest is None:
+        with Episode(path) as ep:
+            digest = ep.content_hash()
     write_bytes_atomic(hash_record(path), (digest + "\n").encode(), overwrite=True)
     return digest
 
@@ -127,7 +128,7 @@ def _write_stage_output(
     add: Callable[[EpisodeWriter], dict[str, Any]],
     replaces: set[str],
 ) -> None:
-    with EpisodeWriter(dst, src.meta, overwrite=True) as w:
+    with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True) as w:
         _copy_channels(src, w, replaces)
         notes = add(w)
         entry = {
@@ -139,7 +140,7 @@ def _write_stage_output(
             **({"notes": notes} if notes else {}),
         }
         w.set_meta(replace(src.meta, lineage=(*src.meta.lineage, entry)))
-    finish_record(dst)
+    finish_record(dst, w.content_hash)
 
 
 # -- extract-graphs -------------------------------------------------------------------------------

@@ -216,15 +216,19 @@ class WrenchSeries:
     @classmethod
     def decode(cls, payloads: Sequence[bytes]) -> WrenchSeries:
         """Decode protobuf payloads of one sensor into a series."""
-        n = len(payloads)
-        t = np.empty(n, np.int64)
-        fq = np.empty((n, 6), np.float64)
+        parse = Wrench_pb2.Wrench.FromString
+        times: list[int] = []
+        values: list[tuple[float, ...]] = []
         sensor = frame = ""
-        for i, data in enumerate(payloads):
-            m = Wrench_pb2.Wrench.FromString(data)
-            t[i] = _unstamp(m)
-            fq[i] = (m.force.x, m.force.y, m.force.z, m.torque.x, m.torque.y, m.torque.z)
+        for data in payloads:
+            m = parse(data)
+            ts, f, q = m.timestamp, m.force, m.torque
+            times.append(ts.seconds * 1_000_000_000 + ts.nanos)
+            values.append((f.x, f.y, f.z, q.x, q.y, q.z))
+        if payloads:
             sensor, frame = m.sensor_id, m.frame_id
+        t = np.array(times, np.int64)
+        fq = np.array(values, np.float64).reshape(-1, 6)
         return cls(sensor, frame, t, fq[:, :3], fq[:, 3:])
 
 

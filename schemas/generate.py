@@ -63,9 +63,10 @@ def main() -> int:
         if args.check:
             fresh, committed = _tree(out), _tree(TARGET) if TARGET.exists() else {}
             if fresh != committed:
-                changed = sorted(set(fresh) ^ set(committed) | {
-                    k for k in fresh.keys() & committed.keys() if fresh[k] != committed[k]
-                })
+                changed = sorted(
+                    set(fresh) ^ set(committed)
+                    | {k for k in fresh.keys() & committed.keys() if fresh[k] != committed[k]}
+                )
                 print("generated code is out of date: " + ", ".join(changed), file=sys.stderr)
                 print("run `make schemas` and commit the result", file=sys.stderr)
                 return 1

@@ -190,3 +190,12 @@ def test_graph_validity_mask_and_explicit_edges(tmp_path: Path) -> None:
         back = ep.graphs()
     assert back.valid is not None and not back.valid[1, 2] and back.valid.sum() == 7
     assert back.edges is not None and back.edges.tolist() == [[0, 1], [1, 2]]
+
+
+def test_writer_knows_the_content_hash(tmp_path: Path) -> None:
+    p = tmp_path / "w.mcap"
+    with episodes.EpisodeWriter(p, make_meta(), compute_hash=True) as w:
+        w.add_cloud(PointCloud(5, "c", np.ones((3, 3))))
+        w.add_wrench(WrenchSeries("a", "f", [1, 2], np.zeros((2, 3)), np.ones((2, 3))))
+    with episodes.open(p) as ep:
+        assert w.content_hash == ep.content_hash()

@@ -371,22 +371,29 @@ class McapFile:
             raise self._corrupt(start, f"bad chunk ({err})") from err
         yield from msgs
 
-    def iter_messages(self, channel_ids: Iterable[int] | None = None) -> Iterator[RawMessage]:
+    def iter_messages(
+        self,
+        channel_ids: Iterable[int] | None = None,
+        *,
+        keep_channels: Iterable[int] | None = None,
+    ) -> Iterator[RawMessage]:
         """Yield messages of the given channels (all when None), in log-time order per channel.
 
-        With a summary only the chunks whose index lists one of the channels are read.
+        With a summary only the chunks whose index lists one of the channels are read;
+        ``keep_channels`` widens what is yielded from those chunks without reading more.
         """
         wanted = None if channel_ids is None else set(channel_ids)
+        keep = wanted if keep_channels is None or wanted is None else wanted | set(keep_channels)
         if not self.has_summary:
             for kind, msg in self.walk():
-                if kind == "message" and (wanted is None or msg.channel_id in wanted):
+                if kind == "message" and (keep is None or msg.channel_id in keep):
                     yield msg
             return
         batch: list[RawMessage] = []
         for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
             if wanted is not None and not wanted & set(ci.message_index_offsets):
                 continue
-            batch.extend(m for m in self.read_chunk(ci) if wanted is None or m.channel_id in wanted)
+            batch.extend(m for m in self.read_chunk(ci) if keep is None or m.channel_id in keep)
         batch.sort(key=lambda m: (m.channel_id, m.log_time, m.sequence))
         yield from batch
 

@@ -1,0 +1,248 @@
+"""An MCAP writer with separate chunk groups and a fast path for many small messages.
+
+The stock Python writer puts every channel into one chunk stream, so a reader that wants the
+light channels (wrenches, graphs) must decompress the point clouds too, and it spends about
+10 us of Python per message. This writer keeps one chunk builder per *group* (clouds and light
+channels are different groups), packs message records with one ``struct`` call each, and writes
+the full summary: schemas, channels, statistics, chunk and metadata indexes, summary offsets,
+and chunk, data-section and summary CRCs. Record layouts come from ``mcap.records`` except for
+Message and MessageIndex, which are packed here (see the MCAP specification, version 0).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import BinaryIO
+
+import lz4.frame
+import zstandard
+from mcap import records as mr
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+
+MAGIC = b"\x89MCAP0\r\n"
+_MSG_HEAD = struct.Struct("<BQHIQQ")
+_MSG_FIXED = 22  # channel id, sequence, log time, publish time
+
+
+class _Chunk:
+    """Message records of one group waiting to become a chunk."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.start = 0
+        self.end = 0
+        self.count = 0
+        self.index: dict[int, list[tuple[int, int]]] = defaultdict(list)
+
+    def add(self, channel_id: int, sequence: int, t: int, data: bytes) -> None:
+        if self.count == 0:
+            self.start = self.end = t
+        else:
+            self.start, self.end = min(self.start, t), max(self.end, t)
+        self.index[channel_id].append((t, self.size))
+        head = _MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t)
+        self.parts.append(head)
+        self.parts.append(data)
+        self.size += len(head) + len(data)
+        self.count += 1
+
+
+class McapWriter:
+    """Write an MCAP file to an open binary stream; call :meth:`finish` once at the end."""
+
+    def __init__(
+        self,
+        stream: BinaryIO,
+        *,
+        library: str,
+        profile: str = "",
+        compression: str = "lz4",
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        if compression not in ("", "none", "lz4", "zstd"):
+            raise ValueError(f"unsupported compression {compression!r}")
+        self._f = stream
+        self._compression = "" if compression == "none" else compression
+        self._chunk_size = chunk_size
+        self._pos = 0
+        self._crc = 0
+        self._schemas: list[mr.Schema] = []
+        self._channels: list[mr.Channel] = []
+        self._chunk_indexes: list[mr.ChunkIndex] = []
+        self._metadata_indexes: list[mr.MetadataIndex] = []
+        self._groups: dict[str, _Chunk] = {}
+        self._counts: dict[int, int] = defaultdict(int)
+        self._start: int | None = None
+        self._end = 0
+        self._metadata_count = 0
+        self._emit(MAGIC)
+        b = RecordBuilder()
+        mr.Header(profile=profile, library=library).write(b)
+        self._emit(b.end())
+
+    def _emit(self, data: bytes | bytearray | memoryview) -> None:
+        self._f.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """Write a schema record; returns its id."""
+        schema = mr.Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        b = RecordBuilder()
+        schema.write(b)
+        self._emit(b.end())
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        """Write a channel record; returns its id."""
+        channel = mr.Channel(
+            id=len(self._channels),
+            topic=topic,
+            message_encoding=message_encoding,
+            metadata={},
+            schema_id=schema_id,
+        )
+        self._channels.append(channel)
+        b = RecordBuilder()
+        channel.write(b)
+        self._emit(b.end())
+        return channel.id
+
+    def add_messages(self, messages: Iterable[tuple[int, int, bytes]], *, group: str) -> None:
+        """Add (channel id, log time, payload) messages to the chunks of ``group``."""
+        chunk = self._groups.setdefault(group, _Chunk())
+        counts = self._counts
+        for cid, t, data in messages:
+            chunk.add(cid, counts[cid], t, data)
+            counts[cid] += 1
+            if self._start is None or t < self._start:
+                self._start = t
+            if t > self._end:
+                self._end = t
+            if chunk.size >= self._chunk_size:
+                self.flush_group(group)
+                chunk = self._groups.setdefault(group, _Chunk())
+
+    def flush_group(self, group: str) -> None:
+        """Write the pending messages of ``group`` as one chunk and its message indexes."""
+        chunk = self._groups.pop(group, None)
+        if chunk is None or chunk.count == 0:
+            return
+        raw = b"".join(chunk.parts)
+        if self._compression == "lz4":
+            data = lz4.frame.compress(raw)
+        elif self._compression == "zstd":
+            data = zstandard.ZstdCompressor().compress(raw)
+        else:
+            data = raw
+        comp = self._compression.encode()
+        body_len = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(data)
+        start = self._pos
+        head = struct.pack(
+            f"<BQQQQII{len(comp)}sQ",
+            Opcode.CHUNK,
+            body_len,
+            chunk.start,
+            chunk.end,
+            len(raw),
+            zlib.crc32(raw),
+            len(comp),
+            comp,
+            len(data),
+        )
+        self._emit(head)
+        self._emit(data)
+        chunk_length = self._pos - start
+        index_offsets: dict[int, int] = {}
+        index_start = self._pos
+        for cid in sorted(chunk.index):
+            entries = chunk.index[cid]
+            index_offsets[cid] = self._pos
+            payload = struct.pack(
+                f"<HI{2 * len(entries)}Q",
+                cid,
+                16 * len(entries),
+                *(v for pair in entries for v in pair),
+            )
+            self._emit(struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(payload)) + payload)
+        self._chunk_indexes.append(
+            mr.ChunkIndex(
+                message_start_time=chunk.start,
+                message_end_time=chunk.end,
+                chunk_start_offset=start,
+                chunk_length=chunk_length,
+                message_index_offsets=index_offsets,
+                message_index_length=self._pos - index_start,
+                compression=self._compression,
+                compressed_size=len(data),
+                uncompressed_size=len(raw),
+            )
+        )
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write a metadata record (indexed in the summary)."""
+        b = RecordBuilder()
+        mr.Metadata(name=name, metadata=data).write(b)
+        rec = b.end()
+        self._metadata_indexes.append(
+            mr.MetadataIndex(offset=self._pos, length=len(rec), name=name)
+        )
+        self._emit(rec)
+        self._metadata_count += 1
+
+    def finish(self) -> None:
+        """Flush every group, then write the data end, the summary and the footer."""
+        for group in sorted(self._groups):
+            self.flush_group(group)
+        b = RecordBuilder()
+        mr.DataEnd(data_section_crc=self._crc).write(b)
+        self._emit(b.end())
+        summary_start = self._pos
+        offsets: list[mr.SummaryOffset] = []
+        builder = RecordBuilder()
+
+        def group(opcode: int, recs: list[object]) -> None:
+            if not recs:
+                return
+            begin = builder.count
+            for r in recs:
+                r.write(builder)  # type: ignore[attr-defined]
+            offsets.append(
+                mr.SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + begin,
+                    group_length=builder.count - begin,
+                )
+            )
+
+        stats = mr.Statistics(
+            message_count=sum(self._counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=self._metadata_count,
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start or 0,
+            message_end_time=self._end,
+            channel_message_counts=dict(sorted(self._counts.items())),
+        )
+        group(Opcode.SCHEMA, list(self._schemas))
+        group(Opcode.CHANNEL, list(self._channels))
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
+        group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
+        offset_start = summary_start + builder.count
+        for o in offsets:
+            o.write(builder)
+        summary = builder.end()
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self._emit(summary)
+        self._emit(footer_head + struct.pack("<I", crc))
+        self._emit(MAGIC)
