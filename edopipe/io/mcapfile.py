@@ -147,6 +147,38 @@ def parse_message(body: bytes | memoryview) -> RawMessage:
     return RawMessage(ch, seq, log_t, pub_t, bytes(body[_MSG.size :]))
 
 
+class CutRecord(EOFError):
+    """A record header or body runs past the end of the bytes available."""
+
+    def __init__(self, message: str, offset: int) -> None:
+        super().__init__(message)
+        self.offset = offset
+
+
+_MSG_REC = struct.Struct("<BQHIQQ")
+
+
+def messages_in(data: bytes) -> list[RawMessage]:
+    """Every Message record in decompressed chunk bytes, in one tight loop."""
+    out: list[RawMessage] = []
+    pos, n = 0, len(data)
+    rec, unpack = _REC.unpack_from, _MSG_REC.unpack_from
+    while pos < n:
+        if n - pos < _REC.size:
+            raise CutRecord(f"record header cut at offset {pos} of a chunk", pos)
+        opcode, length = rec(data, pos)
+        end = pos + _REC.size + length
+        if end > n:
+            raise CutRecord(f"record at offset {pos} of a chunk runs past the chunk", pos)
+        if opcode == OP_MESSAGE:
+            if length < _MSG.size:
+                raise ValueError(f"message record at offset {pos} of a chunk is too short")
+            _, _, ch, seq, log_t, pub_t = unpack(data, pos)
+            out.append(RawMessage(ch, seq, log_t, pub_t, data[pos + _MSG_REC.size : end]))
+        pos = end
+    return out
+
+
 def iter_records(
     buf: bytes | memoryview | mmap.mmap, start: int, end: int
 ) -> Iterator[tuple[int, int, memoryview]]:
@@ -155,12 +187,13 @@ def iter_records(
     pos = start
     while pos < end:
         if end - pos < _REC.size:
-            raise EOFError(f"record header cut at offset {pos}")
+            raise CutRecord(f"record header cut at offset {pos}", pos)
         opcode, length = _REC.unpack_from(view, pos)
         if length > end - pos - _REC.size:
-            raise EOFError(
+            raise CutRecord(
                 f"record at offset {pos} declares {length} bytes but only "
-                f"{end - pos - _REC.size} remain"
+                f"{end - pos - _REC.size} remain",
+                pos,
             )
         body = view[pos + _REC.size : pos + _REC.size + length]
         yield pos, opcode, body
@@ -364,9 +397,7 @@ class McapFile:
                 raise ValueError("the chunk index does not point at a chunk")
             chunk = parse_chunk(body)
             data = decompress_chunk(chunk, self.limits)
-            msgs = [
-                parse_message(b) for _o, o, b in iter_records(data, 0, len(data)) if o == OP_MESSAGE
-            ]
+            msgs = messages_in(data)
         except (StopIteration, *PARSE_ERRORS) as err:
             raise self._corrupt(start, f"bad chunk ({err})") from err
         yield from msgs
@@ -456,6 +487,9 @@ class McapFile:
                     return
             raise EOFError("the file ends before its data-end record")
         except PARSE_ERRORS as err:
+            # A cut record is reported where it starts, not at the record before it.
+            if isinstance(err, CutRecord) and err.offset > pos:
+                pos = err.offset
             if not salvage:
                 raise self._corrupt(pos, str(err)) from err
             loss = Loss(offset=pos, reason=str(err), lost_bytes=self.size - pos, unknown_tail=True)

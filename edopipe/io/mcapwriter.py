@@ -134,15 +134,23 @@ class McapWriter:
         chunk = self._groups.pop(group, None)
         if chunk is None or chunk.count == 0:
             return
-        raw = b"".join(chunk.parts)
+        # Compress and checksum part by part: a cloud payload is never joined into a copy.
+        parts = chunk.parts
+        raw_crc = 0
+        for part in parts:
+            raw_crc = zlib.crc32(part, raw_crc)
+        pieces: list[bytes]
         if self._compression == "lz4":
-            data = lz4.frame.compress(raw)
+            comp_lz4 = lz4.frame.LZ4FrameCompressor()
+            pieces = [comp_lz4.begin(), *(comp_lz4.compress(p) for p in parts), comp_lz4.flush()]
         elif self._compression == "zstd":
-            data = zstandard.ZstdCompressor().compress(raw)
+            comp_zstd = zstandard.ZstdCompressor().compressobj(size=chunk.size)
+            pieces = [*(comp_zstd.compress(p) for p in parts), comp_zstd.flush()]
         else:
-            data = raw
+            pieces = parts
+        data_len = sum(len(p) for p in pieces)
         comp = self._compression.encode()
-        body_len = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(data)
+        body_len = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + data_len
         start = self._pos
         head = struct.pack(
             f"<BQQQQII{len(comp)}sQ",
@@ -150,14 +158,15 @@ class McapWriter:
             body_len,
             chunk.start,
             chunk.end,
-            len(raw),
-            zlib.crc32(raw),
+            chunk.size,
+            raw_crc,
             len(comp),
             comp,
-            len(data),
+            data_len,
         )
         self._emit(head)
-        self._emit(data)
+        for piece in pieces:
+            self._emit(piece)
         chunk_length = self._pos - start
         index_offsets: dict[int, int] = {}
         index_start = self._pos
@@ -180,8 +189,8 @@ class McapWriter:
                 message_index_offsets=index_offsets,
                 message_index_length=self._pos - index_start,
                 compression=self._compression,
-                compressed_size=len(data),
-                uncompressed_size=len(raw),
+                compressed_size=data_len,
+                uncompressed_size=chunk.size,
             )
         )
 
@@ -207,7 +216,7 @@ class McapWriter:
         offsets: list[mr.SummaryOffset] = []
         builder = RecordBuilder()
 
-        def group(opcode: int, recs: list[object]) -> None:
+        def add_group(opcode: int, recs: list[object]) -> None:
             if not recs:
                 return
             begin = builder.count
@@ -232,11 +241,11 @@ class McapWriter:
             message_end_time=self._end,
             channel_message_counts=dict(sorted(self._counts.items())),
         )
-        group(Opcode.SCHEMA, list(self._schemas))
-        group(Opcode.CHANNEL, list(self._channels))
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
-        group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
+        add_group(Opcode.SCHEMA, list(self._schemas))
+        add_group(Opcode.CHANNEL, list(self._channels))
+        add_group(Opcode.STATISTICS, [stats])
+        add_group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
+        add_group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
         offset_start = summary_start + builder.count
         for o in offsets:
             o.write(builder)

@@ -124,3 +124,25 @@ def test_salvage_recovers_complete_messages(good: bytes, tmp_path: Path) -> None
     assert 2 <= len(got) < total
     assert losses and losses[0].lost_bytes > 0
     assert "lost" in losses[0].describe()
+
+
+def test_salvage_reports_the_cut_offset_and_never_duplicates(good: bytes, tmp_path: Path) -> None:
+    p = _write(tmp_path / "g.mcap", good)
+    with McapFile(p) as f:
+        full = [(r.channel_id, r.log_time) for k, r in f.walk() if k == "message"]
+        light_start = max(ci.chunk_start_offset for ci in f.chunk_indexes)
+    for cut_at in (light_start + 5, light_start + 3000, len(good) - 100):
+        cut = _write(tmp_path / "cut.mcap", good[:cut_at])
+        losses: list = []
+        with McapFile(cut) as f:
+            got = [
+                (r.channel_id, r.log_time)
+                for k, r in f.walk(salvage=True, losses=losses)
+                if k == "message"
+            ]
+        assert len(got) == len(set(got)), "salvage yielded a message twice"
+        assert set(got) <= set(full)
+        if cut_at > len(good) - 200:  # only the summary is cut: every message survives
+            assert sorted(got) == sorted(full) and not losses
+            continue
+        assert losses and light_start <= losses[0].offset <= cut_at
