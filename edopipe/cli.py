@@ -162,6 +162,9 @@ def ingest(
         list[str], typer.Option(help="Wrench topic TOPIC=SENSOR_ID (repeatable).")
     ] = [],  # noqa: B006
     world_frame: Annotated[str | None, typer.Option(help="The robot's world frame.")] = None,
+    topics: Annotated[
+        Path | None, typer.Option(help="TOML topic mapping (cloud_topic, [wrench_topics], ...).")
+    ] = None,
     salvage: Annotated[
         bool, typer.Option(help="Recover what is intact of truncated MCAP; exit 3 if lossy.")
     ] = False,
@@ -175,7 +178,7 @@ def ingest(
 
     Example: edopipe ingest bags/t01 bags/t02 --manifest textiles.toml --out data/episodes
     """
-    from edopipe.ingest import IngestOptions, SampleInfo, SourceKind, detect
+    from edopipe.ingest import IngestOptions, SampleInfo, SourceKind, detect, load_topic_map
     from edopipe.ingest import ingest as run_ingest
 
     if sample_id and len(sources) > 1:
@@ -186,6 +189,8 @@ def ingest(
         world_frame=world_frame,
         salvage=salvage,
     )
+    if topics is not None:
+        options = load_topic_map(topics, options)
     sensor: dict[str, object] = {}
     if jaw_width is not None:
         sensor["jaw_width"] = jaw_width

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from edopipe.episodes import EpisodeWriter, episode_filename
 from edopipe.errors import (
+    ConfigError,
     DuplicateSampleError,
     EdopipeError,
     InputError,
@@ -26,6 +27,7 @@ __all__ = [
     "detect",
     "ingest",
     "ingest_one",
+    "load_topic_map",
 ]
 
 
@@ -71,6 +73,46 @@ def detect(source: Path) -> SourceKind:
     raise InputError(
         f"{source} is not a recording edopipe reads: expected a rosbag2 folder, a ROS 1 .bag, "
         "an .mcap file or a folder of .ply/.pcd clouds."
+    )
+
+
+def load_topic_map(path: Path, base: IngestOptions = IngestOptions()) -> IngestOptions:
+    """Read a topic mapping file (TOML) into ingest options.
+
+    Keys: ``cloud_topic = "/camera/points"``, ``world_frame = "world"``,
+    ``tf_topics = ["/tf", "/tf_static"]`` and a ``[wrench_topics]`` table mapping each wrench
+    topic to its sensor id (``"/ft_left/wrench" = "a"``).
+    """
+    import tomllib
+
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(f"Cannot read the topic mapping {path}: {err.strerror}.") from err
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"The topic mapping {path} is not valid TOML: {err}.") from err
+    known = {"cloud_topic", "world_frame", "tf_topics", "wrench_topics"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(
+            f"The topic mapping {path} has unknown key(s) {', '.join(unknown)}; "
+            f"use {', '.join(sorted(known))}."
+        )
+    wrench = data.get("wrench_topics", {})
+    tf = data.get("tf_topics", list(base.tf_topics))
+    if not isinstance(wrench, dict) or not all(isinstance(v, str) for v in wrench.values()):
+        raise ConfigError(f"In {path}, [wrench_topics] must map topic names to sensor ids.")
+    if not isinstance(tf, list) or not all(isinstance(t, str) for t in tf):
+        raise ConfigError(f"In {path}, tf_topics must be a list of topic names.")
+    for key in ("cloud_topic", "world_frame"):
+        if key in data and not isinstance(data[key], str):
+            raise ConfigError(f"In {path}, {key} must be a string.")
+    return replace(
+        base,
+        cloud_topic=data.get("cloud_topic", base.cloud_topic),
+        world_frame=data.get("world_frame", base.world_frame),
+        tf_topics=tuple(tf),
+        wrench_topics={**wrench, **base.wrench_topics},
     )
 
 

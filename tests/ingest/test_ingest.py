@@ -106,3 +106,20 @@ def test_store_is_locked_against_a_concurrent_run(episode: Path, tmp_path: Path)
     # The holder is dead now: its stale lock is cleared and the run goes ahead.
     report = ingest([episode], out, infos=lambda s: SampleInfo("s001"), options=IngestOptions())
     assert report.written and not (out / ".edopipe.lock").exists()
+
+
+def test_topic_mapping_file(tmp_path: Path) -> None:
+    from edopipe.errors import ConfigError
+    from edopipe.ingest import load_topic_map
+
+    m = tmp_path / "topics.toml"
+    m.write_text('cloud_topic = "/cam/points"\n[wrench_topics]\n"/ft_l/wrench" = "a"\n')
+    opts = load_topic_map(m, IngestOptions(wrench_topics={"/ft_r/wrench": "b"}))
+    assert opts.cloud_topic == "/cam/points"
+    assert opts.wrench_topics == {"/ft_l/wrench": "a", "/ft_r/wrench": "b"}
+    m.write_text('cloud = "/x"\n')
+    with pytest.raises(ConfigError, match="unknown key\\(s\\) cloud; use cloud_topic"):
+        load_topic_map(m)
+    m.write_text("cloud_topic = [\n")
+    with pytest.raises(ConfigError, match="is not valid TOML"):
+        load_topic_map(m)
