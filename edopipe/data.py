@@ -1,0 +1,661 @@
+"""The PyTorch side of an export: Datasets, a collate function and whole-split tensors.
+
+Shards are memory-mapped copy-on-write and wrapped as tensors without copying: a column of a
+shard is one ``torch.from_numpy`` view of the mapped Arrow buffer. Reading an item returns views;
+a batch (``dataset[indices]`` via ``__getitems__``, which ``DataLoader`` calls) is one gather per
+column. Writing into a returned view never reaches the file, but changes what later reads of the
+same process see: clone before editing in place.
+
+A directory that is not a complete export (no or altered ``dataset.json``, a shard missing or of
+the wrong size, or with ``verify=True`` of the wrong SHA-256) is refused with an EdopipeError.
+"""
+
+from __future__ import annotations
+
+import bisect
+import mmap
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from edopipe.datasets.export import ENVIRONMENTS, DatasetCard, read_card
+from edopipe.errors import CorruptFileError, DuplicateSampleError, UsageError
+
+__all__ = [
+    "Batch",
+    "BatchIndices",
+    "ExplorationDataset",
+    "InteractionDataset",
+    "SplitTensors",
+    "collate",
+    "dataset_version",
+    "load_split",
+    "loader",
+    "statistics",
+]
+
+_NP = {pa.float32(): np.float32, pa.int32(): np.int32, pa.int8(): np.int8, pa.float64(): np.float64}
+
+
+class Batch(dict[str, Tensor]):
+    """A batch already gathered by a dataset; :func:`collate` passes it through unchanged."""
+
+
+class _Shard:
+    """One Arrow IPC shard, mapped copy-on-write, with zero-copy column tensors."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        with open(path, "rb") as f:
+            try:
+                self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+            except ValueError as err:
+                raise CorruptFileError(f"{path} is empty; re-run `edopipe export`.") from err
+        buf = pa.py_buffer(self._mm)
+        self._base = buf.address
+        try:
+            reader = pa.ipc.open_file(buf)
+            if reader.num_record_batches != 1:
+                raise CorruptFileError(
+                    f"{path} holds {reader.num_record_batches} record batches, not one; it was "
+                    "not written by `edopipe export`."
+                )
+            self.batch = reader.get_batch(0)
+        except pa.ArrowInvalid as err:
+            raise CorruptFileError(f"{path} is not a readable Arrow IPC file ({err}).") from err
+
+    def __len__(self) -> int:
+        return int(self.batch.num_rows)
+
+    def column(self, name: str) -> pa.Array:
+        """The Arrow column ``name``; raise CorruptFileError when it is not there."""
+        if name not in self.batch.schema.names:
+            raise CorruptFileError(
+                f"{self.path} has no column {name!r}; re-run `edopipe export` with this edopipe."
+            )
+        return self.batch.column(name)
+
+    def tensor(self, name: str, shape: Sequence[int], dtype_name: str | None = None) -> Tensor:
+        """Column ``name`` as a (rows, *shape) tensor sharing memory with the mapped file.
+
+        ``dtype_name`` is the card's dtype of the column (``float32``, ``dictionary<int8, ...>``).
+        """
+        arr = self.column(name)
+        if isinstance(arr, pa.DictionaryArray):
+            arr = arr.indices
+        while pa.types.is_fixed_size_list(arr.type):
+            if arr.null_count:
+                raise CorruptFileError(f"{self.path}: column {name!r} has nulls.")
+            arr = arr.flatten()
+        if arr.type not in _NP or arr.null_count:
+            raise CorruptFileError(
+                f"{self.path}: column {name!r} has type {arr.type} with {arr.null_count} nulls; "
+                "expected plain numbers."
+            )
+        dtype = np.dtype(_NP[arr.type])
+        if dtype_name is not None:
+            want = dtype_name.removeprefix("dictionary<").split(",")[0].strip()
+            if np.dtype(want) != dtype:
+                raise CorruptFileError(
+                    f"{self.path}: column {name!r} holds {dtype}, but the card says {dtype_name}; "
+                    "re-run `edopipe export`."
+                )
+        count = len(self) * int(np.prod(shape, dtype=np.int64))
+        if len(arr) != count:
+            raise CorruptFileError(
+                f"{self.path}: column {name!r} holds {len(arr)} values, not {count} for shape "
+                f"{list(shape)}; the card and the shard disagree, re-run `edopipe export`."
+            )
+        data = arr.buffers()[1]
+        if data is None or count == 0:
+            np_arr = np.zeros(count, dtype)
+        else:
+            offset = data.address - self._base + arr.offset * dtype.itemsize
+            np_arr = np.frombuffer(self._mm, dtype=dtype, count=count, offset=offset)
+        return torch.from_numpy(np_arr).view(len(self), *shape)
+
+
+def _check_rows(
+    shard: _Shard, samples: Sequence[str], split: str, where: Path, *, per_sample: bool = False
+) -> None:
+    """Every row's sample_id must be the split's sample at its sample_index.
+
+    With ``per_sample`` the shard must hold exactly one row per sample, in sample order.
+    """
+    sid = shard.column("sample_id")
+    idx = shard.column("sample_index")
+    if len(shard) == 0 and not per_sample:
+        return
+    if len(shard) and (pc.max(idx).as_py() >= len(samples) or pc.min(idx).as_py() < 0):
+        raise CorruptFileError(f"{shard.path}: a sample index is outside the {split} split.")
+    names = pa.array(list(samples), pa.string())
+    if len(shard) and not pc.all(pc.equal(sid, pc.take(names, idx))).as_py():
+        stray = sorted(set(pc.filter(sid, pc.invert(pc.is_in(sid, names))).to_pylist()))
+        if stray:
+            raise DuplicateSampleError(
+                f"{shard.path} holds sample(s) {', '.join(stray[:5])} that the card of {where} "
+                f"does not list in the {split!r} split; a sample would be in two splits. "
+                "Re-run `edopipe export`."
+            )
+        raise CorruptFileError(
+            f"{shard.path}: sample ids and sample indices disagree; re-run `edopipe export`."
+        )
+    if per_sample and sid.to_pylist() != list(samples):
+        raise CorruptFileError(
+            f"{shard.path} does not hold the {len(samples)} samples of the {split!r} split in "
+            f"order; re-run `edopipe export`."
+        )
+
+
+class _Column:
+    """A column over several shards: item views and batched gathers."""
+
+    def __init__(self, parts: Sequence[Tensor]) -> None:
+        self.parts = list(parts)
+        self.starts = [0]
+        for p in self.parts:
+            self.starts.append(self.starts[-1] + len(p))
+        self.single = self.parts[0] if len(self.parts) == 1 else None
+
+    def __len__(self) -> int:
+        return self.starts[-1]
+
+    def item(self, i: int) -> Tensor:
+        if self.single is not None:
+            return self.single[i]
+        k = bisect.bisect_right(self.starts, i) - 1
+        return self.parts[k][i - self.starts[k]]
+
+    def take(self, idx: Tensor) -> Tensor:
+        if self.single is not None:
+            return self.single.index_select(0, idx)
+        first = self.parts[0]
+        out = torch.empty((len(idx), *first.shape[1:]), dtype=first.dtype)
+        bounds = torch.tensor(self.starts[1:-1], dtype=torch.long)
+        which = torch.bucketize(idx, bounds, right=True)
+        for k in torch.unique(which).tolist():
+            m = which == k
+            out[m] = self.parts[k].index_select(0, idx[m] - self.starts[k])
+        return out
+
+    def whole(self) -> Tensor:
+        return self.single if self.single is not None else torch.cat(self.parts)
+
+
+def _safe(std: Sequence[float | None]) -> Tensor:
+    s = torch.tensor([1.0 if not v else float(v) for v in std], dtype=torch.float32)
+    return s
+
+
+def statistics(directory: Path) -> dict[str, tuple[Tensor, Tensor]]:
+    """Normalisation (mean, std) tensors from the card: positions, delta, force, action/<env>, ...
+
+    Where a std is 0 it is given as 1, as the datasets divide by it.
+    """
+    return _stats(read_card(Path(directory), check=False))
+
+
+def _stats(card: DatasetCard) -> dict[str, tuple[Tensor, Tensor]]:
+    st = card.statistics
+    out: dict[str, tuple[Tensor, Tensor]] = {}
+    for key in (
+        "positions",
+        "delta",
+        "force",
+        "explore_positions",
+        "explore_forces",
+        "explore_actions",
+    ):
+        out[key] = (torch.tensor(st[key]["mean"], dtype=torch.float32), _safe(st[key]["std"]))
+    mean = torch.zeros(len(ENVIRONMENTS))
+    std = torch.ones(len(ENVIRONMENTS))
+    for env, s in st["action"].items():
+        out[f"action/{env}"] = (torch.tensor(s["mean"], dtype=torch.float32), _safe(s["std"]))
+        mean[ENVIRONMENTS.index(env)] = float(s["mean"][0])
+        std[ENVIRONMENTS.index(env)] = float(_safe(s["std"])[0])
+    out["action"] = (mean, std)
+    return out
+
+
+class _Export:
+    """One split of an export, opened and checked."""
+
+    def __init__(self, directory: Path, split: str, *, verify: bool) -> None:
+        self.directory = Path(directory)
+        self.card = read_card(self.directory, check=True, sha256=verify)
+        entry = self.card.split(split)
+        self.split = split
+        self.sample_ids: tuple[str, ...] = tuple(entry["samples"])
+        shapes = self.card.data["shapes"]
+        inter = shapes["interactions"]
+        self.shards = [_Shard(self.directory / rel) for rel in entry["interactions"]]
+        for s in self.shards:
+            _check_rows(s, self.sample_ids, split, self.directory)
+        self.columns = {
+            name: _Column(
+                [s.tensor(col, inter[col]["shape"], inter[col]["dtype"]) for s in self.shards]
+            )
+            for name, col in (
+                ("g0", "g0"),
+                ("gt", "gt"),
+                ("delta", "delta"),
+                ("action", "action"),
+                ("force", "force"),
+                ("sample", "sample_index"),
+                ("level", "level"),
+                ("env", "environment"),
+            )
+        }
+        for k in ("sample", "level", "env"):  # tiny index columns: widened once, at open
+            self.columns[k] = _Column([t.to(torch.long) for t in self.columns[k].parts])
+        env_dict = self.shards[0].column("environment").dictionary.to_pylist()
+        if env_dict != list(ENVIRONMENTS):
+            raise CorruptFileError(
+                f"{self.shards[0].path}: the environment codes are {env_dict}, not "
+                f"{list(ENVIRONMENTS)}; re-run `edopipe export` with this edopipe."
+            )
+        explo = shapes["exploration"]
+        self.explore_shard = _Shard(self.directory / entry["exploration"])
+        _check_rows(self.explore_shard, self.sample_ids, split, self.directory, per_sample=True)
+        self.explore = {
+            k: self.explore_shard.tensor(k, explo[k]["shape"], explo[k]["dtype"])
+            for k in ("graphs", "forces", "actions")
+        }
+        ps = _Shard(self.directory / entry["params"])
+        _check_rows(ps, self.sample_ids, split, self.directory, per_sample=True)
+        self.param_names: tuple[str, ...] = tuple(self.card.data["param_names"])
+        cols = [ps.tensor(k, []) for k in self.param_names]
+        self.params = (
+            torch.stack(cols, dim=1).to(torch.float32)
+            if cols
+            else torch.zeros((len(self.sample_ids), 0), dtype=torch.float32)
+        )
+        self.stats = _stats(self.card)
+
+
+def _env_code(env: str | None) -> int | None:
+    if env is None:
+        return None
+    if env not in ENVIRONMENTS:
+        raise UsageError(f"Unknown environment {env!r}; use one of {', '.join(ENVIRONMENTS)}.")
+    return ENVIRONMENTS.index(env)
+
+
+_FLOATS = ("g0", "gt", "delta", "action", "force")
+_INDEX = ("sample", "env", "level")
+
+
+def _as_index(indices: Sequence[int] | Tensor) -> Tensor:
+    if isinstance(indices, Tensor) and indices.dtype == torch.long:
+        return indices
+    return torch.as_tensor(indices, dtype=torch.long)
+
+
+class InteractionDataset(Dataset[dict[str, Tensor]]):
+    """Datapoints (G0, a, Gt, δG, force) of one split, optionally of one environment.
+
+    Items are dicts of tensors: ``g0``, ``gt``, ``delta`` (V, 3), ``action`` (), ``force`` (F,),
+    ``sample`` (index into the split's exploration arrays), ``env`` (code), ``level``; with
+    ``explore=T`` also ``explore_graphs`` (T, V, 3) and ``explore_forces`` (T, F) of the sample,
+    with ``with_params`` its ground-truth ``params`` (P,). ``normalised`` applies the train
+    statistics of the card. ``dataset[indices]`` (a list or tensor) gathers a whole batch.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        split: str,
+        env: str | None = None,
+        normalised: bool = True,
+        *,
+        explore: int | None = None,
+        with_params: bool = False,
+        verify: bool = False,
+    ) -> None:
+        self._args = (Path(directory), split, env, normalised)
+        self._kw = {"explore": explore, "with_params": with_params, "verify": verify}
+        self.export = _Export(Path(directory), split, verify=verify)
+        self.normalised = normalised
+        self.with_params = with_params
+        code = _env_code(env)
+        self.env = env
+        envs = self.export.columns["env"].whole()
+        self._rows: Tensor | None = (
+            None if code is None else torch.nonzero(envs == code).flatten().to(torch.long)
+        )
+        length = self.export.explore["graphs"].shape[1]
+        if explore is not None and not 1 <= explore <= length:
+            raise UsageError(f"explore must be between 1 and the recorded {length}, not {explore}.")
+        self.explore = explore
+        c = self.export.columns
+        self._single = {k: c[k].single for k in (*_FLOATS, *_INDEX)}
+        st = self.export.stats
+        # x -> (x - mean) / std as one fused x * scale + shift
+        self._affine: dict[str, tuple[Tensor, Tensor]] = {}
+        for key, stat in (
+            ("g0", "positions"),
+            ("gt", "positions"),
+            ("delta", "delta"),
+            ("force", "force"),
+            ("action", "action"),
+            ("explore_graphs", "explore_positions"),
+            ("explore_forces", "explore_forces"),
+        ):
+            mean, std = st[stat]
+            scale, shift = 1.0 / std, -mean / std
+            if key in ("g0", "gt", "delta", "explore_graphs"):
+                # expanded to (V, 3): a contiguous inner block vectorises, a trailing 3 does not
+                v = self.export.columns["g0"].parts[0].shape[1]
+                scale, shift = scale.expand(v, 3).contiguous(), shift.expand(v, 3).contiguous()
+            self._affine[key] = (scale, shift)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (type(self), self._args, self._kw))
+
+    @property
+    def sample_ids(self) -> tuple[str, ...]:
+        """Sample ids of the split, indexed by the ``sample`` field."""
+        return self.export.sample_ids
+
+    @property
+    def card(self) -> DatasetCard:
+        """The dataset card."""
+        return self.export.card
+
+    def __len__(self) -> int:
+        return len(self.export.columns["g0"]) if self._rows is None else len(self._rows)
+
+    def _scale(
+        self, key: str, x: Tensor, env: Tensor | None = None, inplace: bool = False
+    ) -> Tensor:
+        scale, shift = self._affine[key]
+        if env is not None:
+            scale, shift = scale[env], shift[env]
+        if inplace:
+            return torch.addcmul(shift, x, scale, out=x)
+        return x * scale + shift
+
+    def __getitem__(self, i: int | Sequence[int] | Tensor) -> dict[str, Tensor]:
+        if not isinstance(i, int):
+            return self.__getitems__(i)
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"index {i} is out of range for {n} datapoints")
+        i = i % n
+        row = i if self._rows is None else int(self._rows[i])
+        c = self.export.columns
+        out = {k: c[k].item(row) for k in (*_FLOATS, *_INDEX)}
+        if self.normalised:
+            for k in ("g0", "gt", "delta", "force"):
+                out[k] = self._scale(k, out[k])
+            out["action"] = self._scale("action", out["action"], out["env"])
+        s = int(out["sample"])
+        if self.explore is not None:
+            g = self.export.explore["graphs"][s, : self.explore]
+            f = self.export.explore["forces"][s, : self.explore]
+            if self.normalised:
+                g, f = self._scale("explore_graphs", g), self._scale("explore_forces", f)
+            out["explore_graphs"], out["explore_forces"] = g, f
+        if self.with_params:
+            out["params"] = self.export.params[s]
+        return out
+
+    def __getitems__(self, indices: Sequence[int] | Tensor) -> Batch:
+        """A whole batch, gathered column by column (what DataLoader calls)."""
+        idx = _as_index(indices)
+        if self._rows is not None:
+            idx = self._rows.index_select(0, idx)
+        single = self._single
+        if single["g0"] is not None:
+            out = Batch({k: t.index_select(0, idx) for k, t in single.items()})  # type: ignore[union-attr]
+        else:
+            c = self.export.columns
+            out = Batch({k: c[k].take(idx) for k in (*_FLOATS, *_INDEX)})
+        if self.normalised:
+            for k in ("g0", "gt", "delta", "force"):
+                self._scale(k, out[k], inplace=True)
+            self._scale("action", out["action"], out["env"], inplace=True)
+        if self.explore is not None or self.with_params:
+            s = out["sample"]
+            if self.explore is not None:
+                x = self.export.explore
+                g = x["graphs"][:, : self.explore].index_select(0, s)
+                f = x["forces"][:, : self.explore].index_select(0, s)
+                if self.normalised:
+                    self._scale("explore_graphs", g, inplace=True)
+                    self._scale("explore_forces", f, inplace=True)
+                out["explore_graphs"], out["explore_forces"] = g, f
+            if self.with_params:
+                out["params"] = self.export.params.index_select(0, s)
+        return out
+
+
+class ExplorationDataset(Dataset[dict[str, Tensor]]):
+    """The exploratory pull sequences of one split, one sample per item.
+
+    Items: ``graphs`` (T, V, 3), ``forces`` (T, F), ``actions`` (T,), ``sample``; with
+    ``with_params`` the ground-truth ``params`` (P,). ``T`` (default: the recorded length L)
+    keeps the first T observations. ``dataset[indices]`` gathers a whole batch.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        split: str,
+        normalised: bool = True,
+        *,
+        T: int | None = None,
+        with_params: bool = False,
+        verify: bool = False,
+    ) -> None:
+        self._args = (Path(directory), split, normalised)
+        self._kw = {"T": T, "with_params": with_params, "verify": verify}
+        self.export = _Export(Path(directory), split, verify=verify)
+        length = self.export.explore["graphs"].shape[1]
+        if T is not None and not 1 <= T <= length:
+            raise UsageError(f"T must be between 1 and the recorded {length}, not {T}.")
+        self.T = length if T is None else T
+        self.normalised = normalised
+        self.with_params = with_params
+        st = self.export.stats
+        self._affine = {
+            k: (1.0 / st[stat][1], -st[stat][0] / st[stat][1])
+            for k, stat in (
+                ("graphs", "explore_positions"),
+                ("forces", "explore_forces"),
+                ("actions", "explore_actions"),
+            )
+        }
+        v = self.export.explore["graphs"].shape[2]
+        scale, shift = self._affine["graphs"]
+        self._affine["graphs"] = (scale.expand(v, 3).contiguous(), shift.expand(v, 3).contiguous())
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (type(self), self._args, self._kw))
+
+    @property
+    def sample_ids(self) -> tuple[str, ...]:
+        """Sample ids, in item order."""
+        return self.export.sample_ids
+
+    def __len__(self) -> int:
+        return len(self.export.sample_ids)
+
+    def _pick(self, idx: Tensor | int) -> dict[str, Tensor]:
+        x = self.export.explore
+        out = {}
+        for k in ("graphs", "forces", "actions"):
+            col = x[k][:, : self.T]
+            v = col.index_select(0, idx) if isinstance(idx, Tensor) else col[idx]
+            if self.normalised:
+                scale, shift = self._affine[k]
+                v = v * scale + shift
+            out[k] = v
+        return out
+
+    def __getitem__(self, i: int | Sequence[int] | Tensor) -> dict[str, Tensor]:
+        if not isinstance(i, int):
+            return self.__getitems__(i)
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"index {i} is out of range for {n} samples")
+        i = i % n
+        out = self._pick(i)
+        out["sample"] = torch.tensor(i, dtype=torch.long)
+        if self.with_params:
+            out["params"] = self.export.params[i]
+        return out
+
+    def __getitems__(self, indices: Sequence[int] | Tensor) -> Batch:
+        """A whole batch of samples."""
+        idx = _as_index(indices)
+        out = Batch(self._pick(idx))
+        out["sample"] = idx
+        if self.with_params:
+            out["params"] = self.export.params.index_select(0, idx)
+        return out
+
+
+def _rebuild(cls: Any, args: tuple[Any, ...], kw: Mapping[str, Any]) -> Any:
+    return cls(*args, **kw)
+
+
+def collate(items: Sequence[Mapping[str, Tensor]] | Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Stack item dicts into a dict of batched tensors; a gathered Batch passes through."""
+    if isinstance(items, Mapping):
+        return dict(items)
+    if not items:
+        raise UsageError("Cannot collate an empty batch.")
+    keys = list(items[0])
+    return {k: torch.stack([it[k] for it in items]) for k in keys}
+
+
+class BatchIndices(Sampler[Tensor]):
+    """Index tensors of whole batches, reshuffled each epoch from a seeded generator."""
+
+    def __init__(
+        self,
+        n: int,
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        drop_last: bool = False,
+    ) -> None:
+        if batch_size < 1:
+            raise UsageError(f"The batch size must be at least 1, not {batch_size}.")
+        self.n, self.batch_size, self.shuffle, self.drop_last = n, batch_size, shuffle, drop_last
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        full, rest = divmod(self.n, self.batch_size)
+        return full + (1 if rest and not self.drop_last else 0)
+
+    def __iter__(self) -> Iterator[Tensor]:
+        if len(self) == 0:
+            return
+        order = (
+            torch.randperm(self.n, generator=self.generator)
+            if self.shuffle
+            else torch.arange(self.n)
+        )
+        yield from order[: len(self) * self.batch_size].split(self.batch_size)
+
+
+def loader(
+    dataset: InteractionDataset | ExplorationDataset,
+    batch_size: int = 8,
+    *,
+    shuffle: bool = True,
+    seed: int = 0,
+    drop_last: bool = False,
+    **kwargs: Any,
+) -> DataLoader[Any]:
+    """A DataLoader yielding batched dicts: one gather per column per batch, seeded shuffle."""
+    sampler = BatchIndices(
+        len(dataset), batch_size, shuffle=shuffle, seed=seed, drop_last=drop_last
+    )
+    return DataLoader(dataset, batch_size=None, sampler=sampler, collate_fn=collate, **kwargs)
+
+
+class SplitTensors(NamedTuple):
+    """A whole split as tensors, for trainers that keep every datapoint resident on a device."""
+
+    g0: Tensor  # (N, V, 3)
+    gt: Tensor  # (N, V, 3)
+    delta: Tensor  # (N, V, 3)
+    action: Tensor  # (N,)
+    force: Tensor  # (N, F)
+    sample: Tensor  # (N,) index into the explore_* and params rows
+    explore_graphs: Tensor  # (S, L, V, 3)
+    explore_forces: Tensor  # (S, L, F)
+    params: Tensor  # (S, P), ground truth, for the oracle baselines and probes only
+    sample_ids: tuple[str, ...]  # (S,)
+    env: Tensor  # (N,) environment codes, index into edopipe.datasets.export.ENVIRONMENTS
+    level: Tensor  # (N,) action level
+
+
+def load_split(
+    directory: Path,
+    split: str,
+    env: str | None = None,
+    device: torch.device | str | None = None,
+    *,
+    normalised: bool = False,
+    verify: bool = False,
+) -> SplitTensors:
+    """Every datapoint of ``split`` (of ``env``) as whole tensors, on ``device`` if given.
+
+    On the CPU, with no ``env`` filter and raw values, the tensors map the shards (no copy).
+    """
+    ex = _Export(Path(directory), split, verify=verify)
+    c = {k: col.whole() for k, col in ex.columns.items()}
+    code = _env_code(env)
+    if code is not None:
+        rows = torch.nonzero(c["env"] == code).flatten()
+        c = {k: v.index_select(0, rows) for k, v in c.items()}
+    xg, xf = ex.explore["graphs"], ex.explore["forces"]
+    if normalised:
+        st = ex.stats
+
+        def norm(x: Tensor, stat: str, env: Tensor | None = None) -> Tensor:
+            mean, std = st[stat]
+            scale, shift = 1.0 / std, -mean / std
+            if env is not None:
+                scale, shift = scale[env], shift[env]
+            return x * scale + shift
+
+        c["g0"], c["gt"] = norm(c["g0"], "positions"), norm(c["gt"], "positions")
+        c["delta"], c["force"] = norm(c["delta"], "delta"), norm(c["force"], "force")
+        c["action"] = norm(c["action"], "action", c["env"])
+        xg, xf = norm(xg, "explore_positions"), norm(xf, "explore_forces")
+
+    def dev(t: Tensor) -> Tensor:
+        return t if device is None else t.to(device)
+
+    return SplitTensors(
+        g0=dev(c["g0"]),
+        gt=dev(c["gt"]),
+        delta=dev(c["delta"]),
+        action=dev(c["action"]),
+        force=dev(c["force"]),
+        sample=dev(c["sample"].to(torch.long)),
+        explore_graphs=dev(xg),
+        explore_forces=dev(xf),
+        params=dev(ex.params),
+        sample_ids=ex.sample_ids,
+        env=dev(c["env"].to(torch.long)),
+        level=dev(c["level"].to(torch.long)),
+    )
+
+
+def dataset_version(directory: Path) -> str:
+    """The version id of the export in ``directory`` (after checking it is complete)."""
+    return read_card(Path(directory), check=True).version_id

@@ -1,0 +1,524 @@
+"""`edopipe split`: assign samples (cloths) to train/val/test, by sample id, never by datapoint.
+
+All episodes of one sample (its pull, lift and bandage recordings) land in the same split. The
+split is a function of the sorted sample ids, the ratios, the options and the seed only, so the
+order the inputs are listed in does not matter.
+
+Options:
+
+- ``stratify``: draw each non-train split (val, then test) over the physical-parameter grid so
+  that every parameter's quantile bins and the joint grid cells fill evenly (each draw is a random
+  one of the samples in the emptiest bins), so val and test cover the whole parameter range.
+- ``holdout``: parameter ranges (closed intervals, all of them must hold) whose samples all go
+  to the last split (test) and nowhere else, for extrapolation tests. The other samples are then
+  divided among the other splits by their ratios.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edopipe import __version__
+from edopipe import episodes as ep_mod
+from edopipe.datasets.versioning import (
+    digest,
+    dump_json,
+    episode_stages,
+    read_json,
+    version_id,
+)
+from edopipe.errors import (
+    CorruptFileError,
+    DuplicateSampleError,
+    InputError,
+    OutputExistsError,
+    UsageError,
+)
+from edopipe.io.atomic import write_bytes_atomic
+from edopipe.records import EpisodeMeta, Source
+
+SPLIT_SCHEMA = "edopipe.split"
+SPLIT_SCHEMA_VERSION = "1.0"
+SPLIT_CODE_VERSION = "1"
+DEFAULT_RATIOS: dict[Source, tuple[float, ...]] = {
+    Source.SIM: (0.8, 0.1, 0.1),
+    Source.REAL: (0.8, 0.2),
+}
+SPLIT_NAMES: dict[int, tuple[str, ...]] = {2: ("train", "test"), 3: ("train", "val", "test")}
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """An episode the split saw: file name, sample, environment and content hash."""
+
+    file: str
+    sample_id: str
+    environment: str
+    content_hash: str
+
+    def to_json(self) -> dict[str, str]:
+        """JSON-ready data."""
+        return {
+            "file": self.file,
+            "sample_id": self.sample_id,
+            "environment": self.environment,
+            "content_hash": self.content_hash,
+        }
+
+
+@dataclass(frozen=True)
+class SplitFile:
+    """A split file as read back: which sample is in which split, and what it was made from."""
+
+    id: str
+    source: str
+    ratios: tuple[float, ...]
+    seed: int
+    options: Mapping[str, Any]
+    splits: Mapping[str, tuple[str, ...]]
+    episodes: tuple[EpisodeRecord, ...]
+    physical: Mapping[str, Mapping[str, float]]
+    upstream: tuple[Mapping[str, Any], ...] = ()
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Split names in order (train first)."""
+        return tuple(self.splits)
+
+    def params(self) -> dict[str, Any]:
+        """The parameters that made this split: ratios, seed and options."""
+        return {"ratios": list(self.ratios), "seed": self.seed, "options": dict(self.options)}
+
+    def split_of(self) -> dict[str, str]:
+        """Split name by sample id."""
+        return {sid: name for name, ids in self.splits.items() for sid in ids}
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Number of samples per split."""
+        return {k: len(v) for k, v in self.splits.items()}
+
+
+@dataclass(frozen=True)
+class SplitResult:
+    """What :func:`split` wrote: the split file's path and its content."""
+
+    path: Path
+    split: SplitFile
+
+    @property
+    def id(self) -> str:
+        """The split's version id."""
+        return self.split.id
+
+    @property
+    def splits(self) -> Mapping[str, tuple[str, ...]]:
+        """Sample ids per split."""
+        return self.split.splits
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Number of samples per split."""
+        return self.split.counts
+
+
+@dataclass(frozen=True)
+class _Seen:
+    path: Path
+    meta: EpisodeMeta
+    content_hash: str
+
+
+def expand_inputs(inputs: Iterable[Path]) -> list[Path]:
+    """Episode files of ``inputs`` (files, or folders searched for ``*.mcap``), sorted, unique."""
+    out: dict[Path, Path] = {}
+    for p in inputs:
+        p = Path(p)
+        if p.is_dir():
+            for q in sorted(p.glob("*" + ep_mod.EPISODE_SUFFIX)):
+                out.setdefault(q.resolve(), q)
+        elif p.is_file():
+            if p.suffix != ep_mod.EPISODE_SUFFIX:
+                raise InputError(f"{p} is not an episode (.mcap); give episode files or folders.")
+            out.setdefault(p.resolve(), p)
+        else:
+            raise InputError(f"{p} does not exist; give episode files or folders of them.")
+    return sorted(out.values(), key=lambda q: (q.name, str(q)))
+
+
+def _read_all(inputs: Iterable[Path]) -> list[_Seen]:
+    paths = expand_inputs(inputs)
+    if not paths:
+        raise InputError("No episodes were given; pass episode files or folders holding them.")
+    seen: list[_Seen] = []
+    by_key: dict[tuple[str, str], Path] = {}
+    for p in paths:
+        with ep_mod.open(p) as ep:
+            meta, h = ep.meta, ep.content_hash()
+        key = (meta.sample_id, meta.environment.value)
+        if key in by_key:
+            raise DuplicateSampleError(
+                f"Sample {key[0]!r} has two {key[1]} episodes: {by_key[key].name} and {p.name}. "
+                "Each cloth must have one episode per environment; remove one, or give the "
+                "other cloth its own sample id."
+            )
+        by_key[key] = p
+        seen.append(_Seen(p, meta, h))
+    return seen
+
+
+def _physical(seen: Sequence[_Seen]) -> dict[str, dict[str, float]]:
+    phys: dict[str, dict[str, float]] = {}
+    where: dict[str, str] = {}
+    for s in seen:
+        sid = s.meta.sample_id
+        p = {k: float(v) for k, v in sorted(s.meta.physical.items())}
+        if sid in phys and phys[sid] != p:
+            raise DuplicateSampleError(
+                f"Sample id {sid!r} is used for two different cloths: {where[sid]} has physical "
+                f"parameters {phys[sid]} but {s.path.name} has {p}. Give each cloth its own "
+                "sample id (a sample id must not end up in two splits)."
+            )
+        phys[sid] = p
+        where[sid] = s.path.name
+    return phys
+
+
+def check_ratios(ratios: Sequence[float]) -> tuple[float, ...]:
+    """Validate split ratios: 2 (train/test) or 3 (train/val/test) non-negative, summing to 1."""
+    r = tuple(float(x) for x in ratios)
+    if len(r) not in SPLIT_NAMES:
+        raise UsageError(
+            f"Give 2 ratios (train/test) or 3 (train/val/test), not {len(r)}: {list(r)}."
+        )
+    if any(not math.isfinite(x) or x < 0 for x in r) or r[0] <= 0:
+        raise UsageError(f"Split ratios must be non-negative with train > 0, got {list(r)}.")
+    if abs(sum(r) - 1.0) > 1e-6:
+        raise UsageError(f"Split ratios must sum to 1, got {list(r)} (sum {sum(r):.6g}).")
+    return r
+
+
+def split_counts(n: int, ratios: Sequence[float]) -> list[int]:
+    """Samples per split: largest remainders, and at least one per non-zero ratio when possible."""
+    raw = [n * r for r in ratios]
+    counts = [math.floor(x) for x in raw]
+    order = sorted(range(len(raw)), key=lambda i: (-(raw[i] - counts[i]), i))
+    for i in order[: n - sum(counts)]:
+        counts[i] += 1
+    positive = [i for i, r in enumerate(ratios) if r > 0]
+    if n >= len(positive):
+        for i in positive:
+            if counts[i] == 0:
+                j = max(range(len(counts)), key=lambda k: (counts[k], -k))
+                counts[j] -= 1
+                counts[i] += 1
+    return counts
+
+
+def _in_box(p: Mapping[str, float], box: Mapping[str, tuple[float, float]], sid: str) -> bool:
+    for key, (lo, hi) in box.items():
+        if key not in p:
+            raise InputError(
+                f"Sample {sid!r} has no physical parameter {key!r}, so the holdout range on it "
+                f"cannot place it; its parameters are {sorted(p) or 'none'}."
+            )
+        if not lo <= p[key] <= hi:
+            return False
+    return True
+
+
+def _check_holdout(holdout: Mapping[str, Sequence[float]] | None) -> dict[str, tuple[float, float]]:
+    out: dict[str, tuple[float, float]] = {}
+    for key, rng in sorted((holdout or {}).items()):
+        vals = tuple(float(x) for x in rng)
+        if len(vals) != 2 or not vals[0] <= vals[1]:
+            raise UsageError(
+                f"The holdout range of {key!r} must be [low, high] with low <= high, not "
+                f"{list(rng)}."
+            )
+        out[str(key)] = (vals[0], vals[1])
+    return out
+
+
+def _param_keys(ids: Sequence[str], phys: Mapping[str, Mapping[str, float]]) -> list[str]:
+    keys = sorted({k for s in ids for k in phys[s]})
+    if not keys:
+        raise UsageError(
+            "Stratifying needs physical parameters, but none of the samples has any; split "
+            "without --stratify."
+        )
+    for s in ids:
+        missing = [k for k in keys if k not in phys[s]]
+        if missing:
+            raise UsageError(
+                f"Sample {s!r} lacks the physical parameter(s) {missing}, so it cannot be placed "
+                "on the parameter grid; split without --stratify or complete its metadata."
+            )
+    return keys
+
+
+def param_bins(
+    ids: Sequence[str], phys: Mapping[str, Mapping[str, float]], keys: Sequence[str], bins: int
+) -> dict[str, tuple[int, ...]]:
+    """Per sample, its quantile bin (of the distinct values) along each parameter in ``keys``."""
+    out: dict[str, list[int]] = {s: [] for s in ids}
+    for k in keys:
+        uniq = sorted({phys[s][k] for s in ids})
+        rank = {v: i for i, v in enumerate(uniq)}
+        nb = max(1, min(bins, len(uniq)))
+        for s in ids:
+            out[s].append(rank[phys[s][k]] * nb // len(uniq))
+    return {s: tuple(b) for s, b in out.items()}
+
+
+def _balanced_draw(
+    pool: Sequence[str],
+    count: int,
+    phys: Mapping[str, Mapping[str, float]],
+    keys: Sequence[str],
+    rng: np.random.Generator,
+) -> list[str]:
+    """Draw ``count`` of ``pool`` so each parameter's bins and the joint cells fill evenly.
+
+    Each draw takes, at random, one of the samples whose marginal bins (``count`` quantile bins
+    per parameter) plus joint cell (``ceil(count ** (1 / d))`` bins per parameter) hold the
+    fewest samples drawn so far.
+    """
+    if count <= 0:
+        return []
+    marg = param_bins(pool, phys, keys, count)
+    cell = param_bins(pool, phys, keys, max(1, math.ceil(count ** (1 / len(keys)))))
+    filled_m: list[dict[int, int]] = [{} for _ in keys]
+    filled_c: dict[tuple[int, ...], int] = {}
+    left = list(pool)
+    chosen: list[str] = []
+    for _ in range(count):
+        scores = np.array(
+            [
+                sum(filled_m[d].get(b, 0) for d, b in enumerate(marg[s])) + filled_c.get(cell[s], 0)
+                for s in left
+            ]
+        )
+        best = np.flatnonzero(scores == scores.min())
+        pick = left.pop(int(best[int(rng.integers(len(best)))]))
+        chosen.append(pick)
+        for d, b in enumerate(marg[pick]):
+            filled_m[d][b] = filled_m[d].get(b, 0) + 1
+        filled_c[cell[pick]] = filled_c.get(cell[pick], 0) + 1
+    return chosen
+
+
+def _assign(
+    ids: list[str],
+    names: Sequence[str],
+    ratios: Sequence[float],
+    rng: np.random.Generator,
+    stratify: bool,
+    phys: Mapping[str, Mapping[str, float]],
+) -> dict[str, list[str]]:
+    counts = split_counts(len(ids), ratios)
+    out: dict[str, list[str]] = {n: [] for n in names}
+    if not stratify:
+        perm = rng.permutation(len(ids))
+        pos = 0
+        for name, c in zip(names, counts, strict=True):
+            out[name] = sorted(ids[i] for i in perm[pos : pos + c])
+            pos += c
+        return out
+    if not ids:
+        return out
+    keys = _param_keys(ids, phys)
+    remaining = list(ids)
+    for name, c in list(zip(names, counts, strict=True))[1:]:
+        picked = _balanced_draw(remaining, c, phys, keys, rng)
+        out[name] = sorted(picked)
+        taken = set(picked)
+        remaining = [s for s in remaining if s not in taken]
+    out[names[0]] = sorted(remaining)
+    return out
+
+
+def _check_disjoint(splits: Mapping[str, Sequence[str]], where: str) -> None:
+    home: dict[str, str] = {}
+    for name, ids in splits.items():
+        for sid in ids:
+            if sid in home:
+                raise DuplicateSampleError(
+                    f"{where}: sample {sid!r} is in both the {home[sid]!r} and the {name!r} "
+                    "split; a sample (all of its episodes) must be in exactly one split. "
+                    "Re-run `edopipe split`, or remove it from one of them."
+                )
+            home[sid] = name
+
+
+def split(
+    inputs: list[Path],
+    out: Path,
+    *,
+    ratios: Sequence[float] | None = None,
+    seed: int = 0,
+    stratify: bool = False,
+    holdout: Mapping[str, tuple[float, float]] | None = None,
+    overwrite: bool = False,
+) -> SplitResult:
+    """Split the samples of ``inputs`` by sample id and write the split file ``out``.
+
+    ``ratios`` default to 80/10/10 for simulated and 80/20 for real episodes (from
+    ``meta.source``). The result depends on the set of sample ids, never on the input order.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise OutputExistsError(f"{out} already exists; remove it or pass --overwrite.")
+    seen = _read_all(inputs)
+    sources = sorted({s.meta.source.value for s in seen})
+    if ratios is None:
+        if len(sources) != 1:
+            raise UsageError(
+                f"The episodes mix sources ({', '.join(sources)}), so there is no default ratio; "
+                "give the ratios explicitly."
+            )
+        ratios = DEFAULT_RATIOS[Source(sources[0])]
+    r = check_ratios(ratios)
+    names = SPLIT_NAMES[len(r)]
+    box = _check_holdout(holdout)
+    phys = _physical(seen)
+    ids = sorted(phys)
+    rng = np.random.default_rng(int(seed))
+    if box:
+        held = [s for s in ids if _in_box(phys[s], box, s)]
+        if not held:
+            raise UsageError(
+                f"No sample falls inside the holdout range {box}; widen it or leave it out."
+            )
+        pool = [s for s in ids if s not in set(held)]
+        rest = r[:-1]
+        total = sum(rest)
+        assigned = _assign(pool, names[:-1], [x / total for x in rest], rng, stratify, phys)
+        assigned[names[-1]] = held
+    else:
+        assigned = _assign(ids, names, r, rng, stratify, phys)
+    splits = {n: tuple(sorted(assigned.get(n, []))) for n in names}
+    _check_disjoint(splits, str(out))
+    envs: dict[str, list[str]] = {}
+    for s in seen:
+        envs.setdefault(s.meta.sample_id, []).append(s.meta.environment.value)
+    episodes = sorted(
+        (
+            EpisodeRecord(s.path.name, s.meta.sample_id, s.meta.environment.value, s.content_hash)
+            for s in seen
+        ),
+        key=lambda e: e.file,
+    )
+    options = {"stratify": bool(stratify), "holdout": {k: list(v) for k, v in box.items()} or None}
+    params = {"ratios": list(r), "seed": int(seed), "options": options}
+    sid = version_id(
+        "split", {e.file: e.content_hash for e in episodes}, params, SPLIT_CODE_VERSION
+    )
+    data: dict[str, Any] = {
+        "schema": SPLIT_SCHEMA,
+        "schema_version": SPLIT_SCHEMA_VERSION,
+        "id": sid,
+        "code_version": SPLIT_CODE_VERSION,
+        "edopipe_version": __version__,
+        "source": sources[0] if len(sources) == 1 else "mixed",
+        "names": list(names),
+        "ratios": list(r),
+        "seed": int(seed),
+        "options": options,
+        "splits": {n: list(v) for n, v in splits.items()},
+        "samples": {
+            s: {"physical": phys[s], "environments": sorted(envs[s])} for s in sorted(phys)
+        },
+        "episodes": [e.to_json() for e in episodes],
+        "upstream": episode_stages(list(s.meta.lineage) for s in seen),
+    }
+    data["digest"] = digest(data)
+    write_bytes_atomic(out, dump_json(data), overwrite=overwrite)
+    return SplitResult(out, _from_data(data, out))
+
+
+def _from_data(data: Mapping[str, Any], path: Path) -> SplitFile:
+    try:
+        names = [str(n) for n in data.get("names", list(data["splits"]))]
+        splits = {n: tuple(str(s) for s in data["splits"].get(n, [])) for n in names}
+        samples = data.get("samples", {})
+        return SplitFile(
+            id=str(data["id"]) if "id" in data else digest(data)[:16],
+            source=str(data.get("source", "")),
+            ratios=tuple(float(x) for x in data.get("ratios", [])),
+            seed=int(data.get("seed", 0)),
+            options=dict(data.get("options", {})),
+            splits=splits,
+            episodes=tuple(
+                EpisodeRecord(
+                    str(e["file"]),
+                    str(e["sample_id"]),
+                    str(e["environment"]),
+                    str(e["content_hash"]),
+                )
+                for e in data.get("episodes", [])
+            ),
+            physical={
+                str(k): {str(p): float(x) for p, x in v.get("physical", {}).items()}
+                for k, v in samples.items()
+            },
+            upstream=tuple(data.get("upstream", [])),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise CorruptFileError(
+            f"{path} is not a valid split file ({err!r}); re-create it with `edopipe split`."
+        ) from err
+
+
+def check_split_file(path: Path) -> list[str]:
+    """Problems with a split file: duplicate samples, edits after writing, a wrong id."""
+    try:
+        read_split(path)
+    except InputError as err:
+        return [str(err)]
+    return []
+
+
+def read_split(path: Path) -> SplitFile:
+    """Read a split file; raise DuplicateSampleError when a sample is in two splits."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "split.json"
+    data = read_json(path, "split")
+    if data.get("schema") != SPLIT_SCHEMA:
+        raise CorruptFileError(
+            f"{path} is not an edopipe split file (its 'schema' is {data.get('schema')!r})."
+        )
+    version = str(data.get("schema_version", ""))
+    if not version.split(".")[0].isdigit() or int(version.split(".")[0]) > 1:
+        raise CorruptFileError(
+            f"{path}: split schema version {version!r} is not one this edopipe {__version__} "
+            "reads; upgrade edopipe."
+        )
+    if not isinstance(data.get("splits"), dict):
+        raise CorruptFileError(f"{path} has no 'splits' table; re-create it with `edopipe split`.")
+    order = [n for n in data.get("names", []) if n in data["splits"]]
+    order += [n for n in data["splits"] if n not in order]
+    _check_disjoint({n: data["splits"][n] for n in order}, str(path))
+    if "digest" in data and data["digest"] != digest(data):
+        raise CorruptFileError(
+            f"{path} was edited after `edopipe split` wrote it (its digest does not match); "
+            "re-run the split, or delete the 'digest' field to use a hand-made split."
+        )
+    sf = _from_data(data, path)
+    if "digest" in data:
+        want = version_id(
+            "split",
+            {e.file: e.content_hash for e in sf.episodes},
+            sf.params(),
+            str(data.get("code_version", SPLIT_CODE_VERSION)),
+        )
+        if want != sf.id:
+            raise CorruptFileError(f"{path}: the split id {sf.id} does not match its content.")
+    return sf

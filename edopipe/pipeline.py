@@ -1,0 +1,574 @@
+"""`edopipe run PIPELINE.toml`: run declared stages into a content-addressed store, reusing outputs.
+
+A pipeline file lists stages in order (simulate or ingest -> extract-graphs -> smooth-forces ->
+split -> export -> train -> evaluate), each with its parameters::
+
+    [pipeline]
+    name = "sim-quick"
+    store = "../data/store"          # relative to this file; `run(store=...)` overrides it
+
+    [[stages]]
+    stage = "split"                  # a name registered in STAGES
+    id = "split"                     # optional, defaults to the stage name; unique
+    inputs = ["smooth-forces"]       # optional: ids of earlier stages to read
+    sources = ["../recordings"]      # optional: external files or folders (relative to this file)
+    [stages.params]
+    ratios = [0.8, 0.1, 0.1]
+
+**Stage protocol.** A stage is ``fn(inputs: list[Path], out_dir: Path, params: dict) -> None``:
+``inputs`` are the files of its upstream outputs (sorted, without manifests) followed by its
+sources; ``out_dir`` is a fresh, empty temporary directory; the function writes plain files
+there, deterministically, and nothing elsewhere. The runner then writes ``manifest.json`` and
+renames the directory to ``<store>/<stage>/<version-id>``. The version id hashes the inputs'
+SHA-256, the params (minus the stage's execution-only params such as ``workers``) and the
+stage's code version, so an unchanged stage is skipped, a changed one gets a new directory beside
+the old, and everything downstream of a changed output reruns.
+
+A cached output is reused only after :func:`edopipe.datasets.versioning.verify` passes; a corrupt
+one is rebuilt. The store is locked while a run writes; a run that was killed leaves partial
+directories (no manifest) that the next run removes before redoing those stages.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import inspect
+import os
+import shutil
+import time
+import tomllib
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, Protocol
+
+from edopipe.datasets.export import EXPORT_CODE_VERSION, export
+from edopipe.datasets.split import SPLIT_CODE_VERSION, split
+from edopipe.datasets.versioning import (
+    MANIFEST_NAME,
+    SPLIT_NAME,
+    InputRef,
+    Manifest,
+    dump_json,
+    sha256_file,
+    tree_files,
+    verify,
+    version_id,
+    write_manifest,
+)
+from edopipe.errors import ConfigError, EdopipeError
+from edopipe.io.atomic import fsync_dir, store_lock, write_bytes_atomic
+
+STAGE_ORDER = (
+    "simulate",
+    "ingest",
+    "extract-graphs",
+    "smooth-forces",
+    "split",
+    "export",
+    "train",
+    "evaluate",
+)
+"""The usual order of stages (documentation; a pipeline declares its own order)."""
+DEFAULT_STORE = Path("data/store")
+REFS_DIR = "refs"
+
+
+class StageFn(Protocol):
+    """A stage: read ``inputs``, write plain files into the empty ``out_dir``; no return value."""
+
+    def __call__(self, inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None: ...
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A registered stage: its callable, code version, and the kinds of output it reads/writes.
+
+    ``consumes`` names output kinds ("episodes", "split", "dataset", "model"); each is resolved
+    to the latest earlier stage producing it, unless the pipeline file gives ``inputs``.
+    """
+
+    name: str
+    fn: StageFn
+    code_version: str
+    consumes: tuple[str, ...] = ("episodes",)
+    produces: str = "episodes"
+    execution_params: frozenset[str] = frozenset({"workers"})
+    description: str = ""
+
+
+STAGES: dict[str, StageSpec] = {}
+"""The stage registry, by name."""
+
+
+def register_stage(
+    name: str,
+    fn: StageFn,
+    code_version: str,
+    *,
+    consumes: Sequence[str] = ("episodes",),
+    produces: str = "episodes",
+    execution_params: Iterable[str] = ("workers",),
+    description: str = "",
+    replace: bool = True,
+) -> StageSpec:
+    """Register (or with ``replace`` re-register) a stage callable under ``name``."""
+    if not replace and name in STAGES:
+        raise ConfigError(f"A stage named {name!r} is already registered.")
+    spec = StageSpec(
+        name=name,
+        fn=fn,
+        code_version=str(code_version),
+        consumes=tuple(consumes),
+        produces=produces,
+        execution_params=frozenset(execution_params),
+        description=description,
+    )
+    STAGES[name] = spec
+    return spec
+
+
+class StageError(EdopipeError):
+    """A stage that failed while running; earlier stages' outputs are kept."""
+
+
+class StageStatus(Enum):
+    """What the runner did with one stage."""
+
+    RAN = "ran"
+    SKIPPED = "skipped"
+    REBUILT = "rebuilt"
+
+
+@dataclass(frozen=True)
+class StageDecl:
+    """One stage as declared in a pipeline file."""
+
+    id: str
+    stage: str
+    params: Mapping[str, Any]
+    inputs: tuple[str, ...] | None = None
+    sources: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A parsed pipeline file."""
+
+    name: str
+    path: Path
+    store: Path
+    stages: tuple[StageDecl, ...]
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class StageRun:
+    """The outcome of one stage in a run."""
+
+    id: str
+    stage: str
+    version_id: str
+    status: StageStatus
+    out_dir: Path
+    seconds: float = 0.0
+    note: str = ""
+
+    def line(self) -> str:
+        """One human-readable line."""
+        note = f": {self.note}" if self.note else ""
+        took = f" in {self.seconds:.1f} s" if self.status is not StageStatus.SKIPPED else ""
+        return f"{self.id} {self.version_id} {self.status.value}{took}{note}"
+
+
+@dataclass(frozen=True)
+class RunReport:
+    """What a run did, stage by stage."""
+
+    pipeline: str
+    store: Path
+    stages: tuple[StageRun, ...]
+    cleared: tuple[str, ...] = field(default=())
+
+    @property
+    def ran(self) -> list[str]:
+        """Ids of the stages that ran (including rebuilt ones)."""
+        return [s.id for s in self.stages if s.status is not StageStatus.SKIPPED]
+
+    @property
+    def skipped(self) -> list[str]:
+        """Ids of the stages reused from the store."""
+        return [s.id for s in self.stages if s.status is StageStatus.SKIPPED]
+
+    def output(self, stage_id: str) -> Path:
+        """The output directory of stage ``stage_id``."""
+        for s in self.stages:
+            if s.id == stage_id:
+                return s.out_dir
+        raise ConfigError(f"The run of {self.pipeline} has no stage {stage_id!r}.")
+
+    def lines(self) -> list[str]:
+        """Human-readable lines."""
+        out = [f"removed {c}, left by an interrupted run" for c in self.cleared]
+        return out + [s.line() for s in self.stages]
+
+
+# --------------------------------------------------------------------------------------------
+# Pipeline files
+
+_STAGE_KEYS = {"stage", "id", "params", "inputs", "sources"}
+_PIPELINE_KEYS = {"name", "description", "store"}
+
+
+def _strings(value: Any, what: str, where: str) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{where}: {what} must be a list of strings, not {value!r}.")
+    return tuple(value)
+
+
+def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
+    """Parse and check a pipeline file; raise ConfigError naming the file and the stage."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise ConfigError(f"The pipeline file {path} does not exist.") from err
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{path} is not a valid TOML pipeline file ({err}).") from err
+    head = data.get("pipeline", {})
+    if not isinstance(head, dict) or set(head) - _PIPELINE_KEYS:
+        raise ConfigError(
+            f"{path}: the [pipeline] table may hold {', '.join(sorted(_PIPELINE_KEYS))} only."
+        )
+    extra = set(data) - {"pipeline", "stages"}
+    if extra:
+        raise ConfigError(
+            f"{path}: unknown top-level key(s) {', '.join(sorted(extra))}; use [pipeline] and "
+            "[[stages]]."
+        )
+    raw = data.get("stages")
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError(f"{path} declares no stages; add [[stages]] tables.")
+    decls: list[StageDecl] = []
+    ids: set[str] = set()
+    for i, s in enumerate(raw, 1):
+        where = f"{path}, stage {i}"
+        if not isinstance(s, dict) or "stage" not in s:
+            raise ConfigError(f"{where}: every [[stages]] table needs a 'stage' name.")
+        unknown = set(s) - _STAGE_KEYS
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown key(s) {', '.join(sorted(unknown))}; stage tables take "
+                f"{', '.join(sorted(_STAGE_KEYS))} (put stage options under [stages.params])."
+            )
+        sid = str(s.get("id", s["stage"]))
+        if sid in ids:
+            raise ConfigError(f"{where}: the stage id {sid!r} is used twice; give one an 'id'.")
+        params = s.get("params", {})
+        if not isinstance(params, dict):
+            raise ConfigError(f"{where}: 'params' must be a table.")
+        inputs = _strings(s["inputs"], "inputs", where) if "inputs" in s else None
+        for up in inputs or ():
+            if up not in ids:
+                raise ConfigError(
+                    f"{where}: input {up!r} is not the id of an earlier stage "
+                    f"({', '.join(sorted(ids)) or 'there is none'})."
+                )
+        sources = _strings(s.get("sources", []), "sources", where)
+        decls.append(StageDecl(sid, str(s["stage"]), params, inputs, sources))
+        ids.add(sid)
+    if store is None:
+        store = path.parent / head["store"] if "store" in head else DEFAULT_STORE
+    return Pipeline(
+        name=str(head.get("name", path.stem)),
+        path=path,
+        store=Path(store),
+        stages=tuple(decls),
+        description=str(head.get("description", "")),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+@dataclass(frozen=True)
+class _Output:
+    decl: StageDecl
+    spec: StageSpec
+    dir: Path
+    manifest: Manifest
+
+
+def _spec(d: StageDecl, pipe: Pipeline) -> StageSpec:
+    if d.stage not in STAGES:
+        raise ConfigError(
+            f"{pipe.path}: stage {d.id!r} uses {d.stage!r}, which is not registered (registered: "
+            f"{', '.join(sorted(STAGES)) or 'none'}). Register it with "
+            "edopipe.pipeline.register_stage(), or run up to an earlier stage."
+        )
+    return STAGES[d.stage]
+
+
+def _upstream(
+    d: StageDecl, spec: StageSpec, before: Sequence[StageDecl], specs: Mapping[str, StageSpec]
+) -> list[str]:
+    if d.inputs is not None:
+        return list(d.inputs)
+    out: list[str] = []
+    for kind in spec.consumes:
+        found = [b.id for b in before if specs[b.id].produces == kind]
+        if not found:
+            if d.sources:
+                continue
+            raise ConfigError(
+                f"Stage {d.id!r} ({d.stage}) reads {kind!r}, but no earlier stage produces it; "
+                "add one before it, or name its inputs explicitly."
+            )
+        if found[-1] not in out:
+            out.append(found[-1])
+    return out
+
+
+def _source_hash(path: Path) -> str:
+    if path.is_file():
+        return sha256_file(path)
+    h = hashlib.sha256(b"edopipe-tree-v1\0")
+    for rel in tree_files(path):
+        h.update(rel.encode() + b"\0" + sha256_file(path / rel).encode() + b"\0")
+    return h.hexdigest()
+
+
+def _clear_partials(store: Path) -> list[str]:
+    cleared: list[str] = []
+    if not store.is_dir():
+        return cleared
+    for stage_dir in sorted(p for p in store.iterdir() if p.is_dir()):
+        for p in sorted(stage_dir.iterdir()):
+            if p.name.startswith(".") and (".partial-" in p.name or ".old-" in p.name):
+                shutil.rmtree(p, ignore_errors=True)
+                cleared.append(f"{stage_dir.name}/{p.name}")
+    return cleared
+
+
+def _execute(spec: StageSpec, d: StageDecl, paths: list[Path], tmp: Path, where: str) -> None:
+    try:
+        spec.fn(paths, tmp, dict(d.params))
+    except EdopipeError as err:
+        raise StageError(
+            f"{where} failed: {err} The outputs of the earlier stages are kept in the store; fix "
+            "the cause and run the pipeline again to resume from this stage."
+        ) from err
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except Exception as err:
+        raise StageError(
+            f"{where} failed with {type(err).__name__}: {err}. The earlier stages' outputs are "
+            "kept; fix the cause and run again to resume from this stage."
+        ) from err
+
+
+def run(
+    pipeline_toml: Path,
+    *,
+    store: Path | None = None,
+    force: bool = False,
+    until: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> RunReport:
+    """Run a pipeline file's stages in order into the store, skipping unchanged verified outputs.
+
+    ``force`` reruns every stage; ``until`` stops after the stage with that id; ``progress`` is
+    called with one line per stage as it finishes.
+    """
+    pipe = load_pipeline(Path(pipeline_toml), store=store)
+    decls = list(pipe.stages)
+    if until is not None:
+        ids = [d.id for d in decls]
+        if until not in ids:
+            raise ConfigError(f"{pipe.path} has no stage {until!r}; its stages are {ids}.")
+        decls = decls[: ids.index(until) + 1]
+    specs = {d.id: _spec(d, pipe) for d in decls}
+    for i, d in enumerate(decls):
+        _upstream(d, specs[d.id], decls[:i], specs)
+    root = pipe.store
+    runs: list[StageRun] = []
+    with store_lock(root):
+        cleared = _clear_partials(root)
+        outputs: dict[str, _Output] = {}
+        for i, d in enumerate(decls):
+            spec = specs[d.id]
+            t0 = time.monotonic()
+            refs: list[InputRef] = []
+            paths: list[Path] = []
+            for up_id in _upstream(d, spec, decls[:i], specs):
+                o = outputs[up_id]
+                for rel, entry in sorted(o.manifest.files.items()):
+                    refs.append(
+                        InputRef(
+                            f"{up_id}/{rel}", entry.sha256, o.decl.stage, o.manifest.version_id, rel
+                        )
+                    )
+                    paths.append(o.dir / rel)
+            for src in d.sources:
+                p = pipe.path.parent / src
+                if not p.exists():
+                    raise ConfigError(
+                        f"{pipe.path}: stage {d.id!r} names the source {src!r}, which does not "
+                        f"exist (paths are relative to the pipeline file)."
+                    )
+                refs.append(InputRef(f"source:{src}", _source_hash(p), path=src))
+                paths.append(p)
+            key_params = {k: v for k, v in d.params.items() if k not in spec.execution_params}
+            vid = version_id(d.stage, {r.name: r.hash for r in refs}, key_params, spec.code_version)
+            final = root / d.stage / vid
+            status, note = StageStatus.RAN, ""
+            if final.exists():
+                problems = (
+                    verify(final)
+                    if (final / MANIFEST_NAME).is_file()
+                    else [f"{final.name} has no {MANIFEST_NAME}"]
+                )
+                if not problems and not force:
+                    outputs[d.id] = _Output(d, spec, final, Manifest.read(final / MANIFEST_NAME))
+                    runs.append(
+                        StageRun(
+                            d.id,
+                            d.stage,
+                            vid,
+                            StageStatus.SKIPPED,
+                            final,
+                            note="inputs and parameters unchanged; output verified",
+                        )
+                    )
+                    if progress:
+                        progress(runs[-1].line())
+                    continue
+                if problems:
+                    status = StageStatus.REBUILT
+                    more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+                    note = f"the cached output was corrupt: {problems[0]}{more}"
+                else:
+                    note = "forced"
+            tmp = root / d.stage / f".{vid}.partial-{os.getpid()}"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir(parents=True)
+            where = f"Stage {d.id!r} ({d.stage}, version {vid}) of {pipe.name}"
+            try:
+                _execute(spec, d, paths, tmp, where)
+                manifest = write_manifest(
+                    tmp,
+                    stage=d.stage,
+                    version_id=vid,
+                    code_version=spec.code_version,
+                    params=key_params,
+                    inputs=refs,
+                )
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            old = root / d.stage / f".{vid}.old-{os.getpid()}"
+            if final.exists():
+                os.replace(final, old)
+            os.replace(tmp, final)
+            fsync_dir(final.parent)
+            if old.exists():
+                shutil.rmtree(old, ignore_errors=True)
+            outputs[d.id] = _Output(d, spec, final, manifest)
+            runs.append(StageRun(d.id, d.stage, vid, status, final, time.monotonic() - t0, note))
+            if progress:
+                progress(runs[-1].line())
+        _write_ref(pipe, runs, complete=len(decls) == len(pipe.stages))
+    return RunReport(pipe.name, root, tuple(runs), tuple(cleared))
+
+
+def _write_ref(pipe: Pipeline, runs: Sequence[StageRun], *, complete: bool) -> None:
+    """Record the versions of the pipeline's latest run in ``<store>/refs/<name>.json``."""
+    data = {
+        "pipeline": pipe.name,
+        "complete": complete,
+        "stages": [
+            {
+                "id": r.id,
+                "stage": r.stage,
+                "version_id": r.version_id,
+                "path": f"{r.stage}/{r.version_id}",
+            }
+            for r in runs
+        ],
+    }
+    write_bytes_atomic(pipe.store / REFS_DIR / f"{pipe.name}.json", dump_json(data), overwrite=True)
+
+
+# --------------------------------------------------------------------------------------------
+# The stages edopipe.datasets provides
+
+
+def _keywords(fn: Callable[..., Any], params: Mapping[str, Any], stage: str) -> dict[str, Any]:
+    names = {
+        p.name
+        for p in inspect.signature(fn).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
+    unknown = sorted(set(params) - names)
+    if unknown:
+        raise ConfigError(
+            f"Stage {stage!r} has no parameter(s) {', '.join(unknown)}; it takes "
+            f"{', '.join(sorted(names - {'overwrite'}))}."
+        )
+    return dict(params)
+
+
+def split_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `split`: episodes -> ``split.json``."""
+    kw = _keywords(split, params, "split")
+    episodes = [p for p in inputs if p.suffix == ".mcap" or p.is_dir()]
+    split(episodes, out_dir / SPLIT_NAME, **kw)
+
+
+def export_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `export`: episodes + ``split.json`` -> shards and ``dataset.json``."""
+    kw = _keywords(export, params, "export")
+    splits = [p for p in inputs if p.name == SPLIT_NAME]
+    if len(splits) != 1:
+        raise ConfigError(
+            f"The export stage needs exactly one {SPLIT_NAME} among its inputs, got {len(splits)}; "
+            "put a split stage before it."
+        )
+    episodes = [p for p in inputs if p.suffix == ".mcap"]
+    export(episodes, splits[0], out_dir, **kw)
+
+
+register_stage(
+    "split",
+    split_stage,
+    SPLIT_CODE_VERSION,
+    consumes=("episodes",),
+    produces="split",
+    description="assign samples to train/val/test by sample id",
+)
+register_stage(
+    "export",
+    export_stage,
+    EXPORT_CODE_VERSION,
+    consumes=("episodes", "split"),
+    produces="dataset",
+    description="Arrow IPC shards and the dataset card",
+)
+
+
+@contextlib.contextmanager
+def registered(name: str, fn: StageFn, code_version: str, **kw: Any) -> Any:
+    """Register a stage for the duration of a ``with`` block (for tests and scripts)."""
+    previous = STAGES.get(name)
+    register_stage(name, fn, code_version, **kw)
+    try:
+        yield STAGES[name]
+    finally:
+        if previous is None:
+            STAGES.pop(name, None)
+        else:
+            STAGES[name] = previous
