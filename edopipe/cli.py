@@ -328,6 +328,174 @@ def smooth_forces(
     )
 
 
+def _ratios(text: str | None) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        parts = [float(x) for x in text.replace(",", "/").split("/")]
+    except ValueError as err:
+        raise UsageError(f"--ratios expects numbers like 80/10/10, got {text!r}.") from err
+    total = sum(parts)
+    if total <= 0 or any(x < 0 for x in parts):
+        raise UsageError(f"--ratios must be non-negative and not all zero, got {text!r}.")
+    return tuple(x / total for x in parts)
+
+
+@app.command("split")
+def split_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Episodes or folders of them.")],
+    out_file: Annotated[Path, typer.Option("--out", help="The split file to write (JSON).")],
+    ratios: Annotated[
+        str | None,
+        typer.Option(help="train/val/test, e.g. 80/10/10 (sim default) or 80/20 (real default)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the assignment.")] = 0,
+    stratify: Annotated[
+        bool, typer.Option(help="Stratify over the physical-parameter grid.")
+    ] = False,
+    holdout: Annotated[
+        list[str],
+        typer.Option(help="Hold out a parameter range for test: NAME=LOW:HIGH (repeatable)."),
+    ] = [],  # noqa: B006
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing split file.")] = False,
+) -> None:
+    """Split samples (never datapoints) into train/val/test by sample id.
+
+    Example: edopipe split data/forces --out data/split.json --ratios 80/10/10 --seed 0
+    """
+    from edopipe.datasets import split
+    from edopipe.process import episode_inputs
+
+    ranges: dict[str, tuple[float, float]] = {}
+    for item in holdout:
+        name, sep, rng = item.partition("=")
+        lo, sep2, hi = rng.partition(":")
+        try:
+            ranges[name] = (float(lo), float(hi))
+        except ValueError as err:
+            raise UsageError(f"--holdout expects NAME=LOW:HIGH, got {item!r}.") from err
+        if not (sep and sep2 and name):
+            raise UsageError(f"--holdout expects NAME=LOW:HIGH, got {item!r}.")
+    result = split(
+        episode_inputs(inputs),
+        out_file,
+        ratios=_ratios(ratios),
+        seed=seed,
+        stratify=stratify,
+        holdout=ranges or None,
+        overwrite=overwrite,
+    )
+    for name, ids in result.splits.items():
+        out.print(f"{name}: {len(ids)} samples")
+    out.print(f"wrote {result.path} (split {result.id})")
+
+
+@app.command("export")
+def export_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Processed episodes or folders of them.")],
+    split_file: Annotated[Path, typer.Option("--split", help="The split file (JSON).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the shards.")],
+    rows: Annotated[int, typer.Option(help="Graph rows.")] = 8,
+    cols: Annotated[int, typer.Option(help="Graph columns.")] = 8,
+    explore_length: Annotated[
+        int, typer.Option(help="Observations kept per exploratory sequence.")
+    ] = 30,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing export.")] = False,
+) -> None:
+    """Write Arrow IPC shards and the dataset card (dataset.json) for training.
+
+    Example: edopipe export data/forces --split data/split.json --out data/dataset
+    """
+    from edopipe.datasets import export
+    from edopipe.process import episode_inputs
+
+    result = export(
+        episode_inputs(inputs),
+        split_file,
+        out_dir,
+        rows=rows,
+        cols=cols,
+        explore_length=explore_length,
+        overwrite=overwrite,
+    )
+    for name, n in result.samples.items():
+        points = ", ".join(f"{e} {k}" for e, k in result.datapoints.get(name, {}).items())
+        out.print(f"{name}: {n} samples ({points})")
+    out.print(f"wrote {result.out_dir} (dataset version {result.version_id})")
+
+
+@app.command()
+def verify(
+    path: Annotated[Path, typer.Argument(help="A dataset, store entry, split file or run.")],
+) -> None:
+    """Rehash everything and name any file or byte that changed.
+
+    Example: edopipe verify data/dataset
+    """
+    from edopipe.datasets import verify as check
+
+    problems = check(path)
+    for line in problems:
+        out.print(line, markup=False, highlight=False)
+    if problems:
+        raise EdopipeError(f"{path} does not verify: {len(problems)} problem(s).")
+    out.print(f"{path}: every file matches its recorded hash.")
+
+
+@app.command()
+def diff(
+    a: Annotated[Path, typer.Argument(help="First dataset version (export or split file).")],
+    b: Annotated[Path, typer.Argument(help="Second dataset version.")],
+) -> None:
+    """List what differs between two dataset versions.
+
+    Example: edopipe diff data/store/export/1f2e3d4c5b6a7980 data/store/export/0a1b2c3d4e5f6789
+    """
+    from edopipe.datasets import diff as compare
+
+    d = compare(a, b)
+    for line in d.lines():
+        out.print(line, markup=False, highlight=False)
+
+
+@app.command()
+def lineage(
+    path: Annotated[Path, typer.Argument(help="A dataset, store entry, episode or run.")],
+) -> None:
+    """Show the chain of inputs and stages that produced a dataset or a model.
+
+    Example: edopipe lineage data/store/train/0123456789abcdef
+    """
+    from edopipe.datasets import lineage as trace
+
+    for line in trace(path).lines():
+        out.print(line, markup=False, highlight=False)
+
+
+app.command("log", help="Alias of lineage.\n\nExample: edopipe log data/dataset")(lineage)
+
+
+@app.command()
+def run(
+    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
+    store: Annotated[
+        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage.")] = False,
+    until: Annotated[str | None, typer.Option(help="Stop after this stage.")] = None,
+) -> None:
+    """Run a declared pipeline, skipping stages whose inputs and parameters are unchanged.
+
+    Example: edopipe run pipelines/sim-quick.toml
+    """
+    from edopipe.pipeline import run as run_pipeline
+
+    report = run_pipeline(
+        pipeline, store=store, force=force, until=until, progress=lambda line: out.print(line)
+    )
+    out.print(f"{report.pipeline}: {len(report.ran)} stage(s) ran, {len(report.skipped)} skipped")
+
+
 @app.command()
 def demo(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo outputs.")] = Path(

@@ -54,3 +54,31 @@ def test_console_script_is_installed() -> None:
     exe = Path(sys.executable).with_name("edopipe")
     proc = subprocess.run([str(exe), "--version"], capture_output=True, text=True)
     assert proc.returncode == 0 and __version__ in proc.stdout
+
+
+def test_split_export_verify_diff_lineage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tests.datasets.fixtures import write_samples
+
+    eps = tmp_path / "eps"
+    write_samples(eps, 10)
+    split_file = tmp_path / "split.json"
+    assert main(["split", str(eps), "--out", str(split_file), "--ratios", "80/10/10"]) == 0
+    assert "train: 8 samples" in capsys.readouterr().out
+    assert main(["split", str(eps), "--out", str(split_file)]) == 1  # refuses to overwrite
+    assert main(["split", str(eps), "--out", str(tmp_path / "x.json"), "--ratios", "a/b"]) == 2
+    ds = tmp_path / "ds"
+    assert main(["export", str(eps), "--split", str(split_file), "--out", str(ds)]) == 0
+    assert "dataset version" in capsys.readouterr().out
+    assert main(["verify", str(ds)]) == 0
+    assert main(["lineage", str(ds)]) == 0
+    assert "split" in capsys.readouterr().out
+    assert main(["diff", str(ds), str(ds)]) == 0
+    shard = next(ds.glob("train/interactions-*.arrow"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 1
+    shard.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main(["verify", str(ds)]) == 1
+    assert shard.name in capsys.readouterr().out
