@@ -28,13 +28,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.io.atomic import atomic_output
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
-from edopipe.io.mcapwriter import McapWriter
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
+from edopipe.io.mcapwriter import McapWriter
 from edopipe.records import (
     METADATA_NAME,
     ActionSeries,
@@ -61,6 +60,30 @@ EPISODE_SUFFIX = ".mcap"
 PROFILE = ""  # no MCAP well-known profile fits protobuf episodes
 _COMPRESSION = ("none", "lz4", "zstd")
 _CLOUDS, _LIGHT = "clouds", "light"  # chunk groups: clouds never share a chunk with the rest
+
+
+HASH_SUFFIX = ".sha256"
+
+
+def hash_record_path(path: Path) -> Path:
+    """Where a finished episode's content hash is recorded: ``<file>.sha256``, written after it."""
+    return path.with_name(path.name + HASH_SUFFIX)
+
+
+def hash_record_bytes(path: Path, digest: str) -> bytes:
+    """The content of the hash record of episode ``path``."""
+    return (canonical_json({"content_sha256": digest, "episode": path.name}) + "\n").encode()
+
+
+def read_hash_record(path: Path) -> str | None:
+    """The content hash recorded for episode ``path``, or None when absent or unreadable."""
+    import json
+
+    try:
+        value = json.loads(hash_record_path(path).read_text(encoding="utf-8"))["content_sha256"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return value if isinstance(value, str) else None
 
 
 def episode_filename(meta: EpisodeMeta) -> str:

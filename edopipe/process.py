@@ -28,13 +28,15 @@ from edopipe.episodes import (
     WRENCH_PREFIX,
     Episode,
     EpisodeWriter,
+    hash_record_bytes,
+    hash_record_path,
+    read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
 from edopipe.io.atomic import store_lock, write_bytes_atomic
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
 
 PAIRED_PREFIX = "/wrench_paired/"
-HASH_SUFFIX = ".sha256"
 
 
 @dataclass(frozen=True)
@@ -74,24 +76,19 @@ class StageReport:
     failed: list[tuple[Path, str]] = field(default_factory=list)
 
 
-def hash_record(path: Path) -> Path:
-    """Where the content hash of a finished episode is recorded."""
-    return path.with_name(path.name + HASH_SUFFIX)
-
-
 def finish_record(path: Path, digest: str | None = None) -> str:
     """Record the content hash of a just-written episode (computed if not given)."""
     if digest is None:
         with Episode(path) as ep:
             digest = ep.content_hash()
-    write_bytes_atomic(hash_record(path), (digest + "\n").encode(), overwrite=True)
+    write_bytes_atomic(hash_record_path(path), hash_record_bytes(path, digest), overwrite=True)
     return digest
 
 
 def is_complete(path: Path, *, stage: str, input_hash: str, params: dict[str, Any]) -> bool:
     """True when ``path`` is a finished output of ``stage`` for this input and parameters."""
-    record = hash_record(path)
-    if not path.exists() or not record.exists():
+    recorded = read_hash_record(path)
+    if not path.exists() or recorded is None:
         return False
     try:
         with Episode(path) as ep:
@@ -102,7 +99,7 @@ def is_complete(path: Path, *, stage: str, input_hash: str, params: dict[str, An
                 or last.get("params") != params
             ):
                 return False
-            return ep.content_hash() == record.read_text().strip()
+            return ep.content_hash() == recorded
     except EdopipeError:
         return False
 
@@ -360,7 +357,7 @@ def run_stage(
                     raise result
                 report.failed.append((src, str(result)))
                 with contextlib.suppress(FileNotFoundError):
-                    hash_record(Path(task[2])).unlink()
+                    hash_record_path(Path(task[2])).unlink()
             elif result == "skipped":
                 report.skipped.append(Path(task[2]))
             else:

@@ -42,7 +42,14 @@ from pathlib import Path
 import numpy as np
 
 from edopipe import episodes
-from edopipe.episodes import TOPIC_MESH, EpisodeWriter, episode_filename
+from edopipe.episodes import (
+    HASH_SUFFIX,
+    TOPIC_MESH,
+    EpisodeWriter,
+    episode_filename,
+    hash_record_bytes,
+    hash_record_path,
+)
 from edopipe.errors import (
     ConfigError,
     EdopipeError,
@@ -62,13 +69,11 @@ from edopipe.records import (
     Source,
     TransformSeries,
     WrenchSeries,
-    canonical_json,
 )
 from edopipe.sim.cloth import grid_mesh, surface_cloud
 from edopipe.sim.envs import GRIPPERS, EnvResult, run_env
 from edopipe.sim.grid import Grid, Sample, SimConfig, load_grid
 
-HASH_SUFFIX = ".sha256"
 """Suffix of the content-hash record written next to each episode."""
 
 _IDENTITY = (0.0, 0.0, 0.0, 1.0)
@@ -314,13 +319,8 @@ def simulate_episode(task: EpisodeTask) -> EncodedEpisode:
         return EncodedEpisode(path.read_bytes(), digest)
 
 
-def hash_record_path(path: Path) -> Path:
-    """Path of the content-hash record of an episode file."""
-    return path.with_name(path.name + HASH_SUFFIX)
-
-
 def _record_text(name: str, digest: str) -> bytes:
-    return (canonical_json({"content_sha256": digest, "episode": name}) + "\n").encode()
+    return hash_record_bytes(Path(name), digest)
 
 
 def _comparable(meta: EpisodeMeta) -> dict[str, str]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from edopipe import episodes
+from edopipe.episodes import hash_record_path
 from edopipe.errors import InputError
 from edopipe.forces import PairingError
 from edopipe.process import (
@@ -15,7 +16,6 @@ from edopipe.process import (
     ExtractParams,
     SmoothParams,
     extract_episode,
-    hash_record,
     run_stage,
     smooth_episode,
 )
@@ -70,7 +70,7 @@ def test_extract_from_mesh_picks_grid_nodes(tmp_path: Path) -> None:
         assert set(orig.topics) < set(ep.topics)
         last = ep.meta.lineage[-1]
         assert last["stage"] == "extract-graphs" and last["input_hash"] == orig.content_hash()
-    assert hash_record(dst).exists()
+    assert hash_record_path(dst).exists()
 
 
 def test_stage_output_is_byte_deterministic_and_resumable(tmp_path: Path) -> None:
