@@ -328,6 +328,63 @@ def smooth_forces(
     )
 
 
+@app.command()
+def simulate(
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Folder for the episodes.")] = None,
+    env: Annotated[str, typer.Option(help="Environments, comma-separated.")] = (
+        "pull,lift,bandage"
+    ),
+    grid: Annotated[str, typer.Option(help="quick, paper, or a grid TOML file.")] = "quick",
+    seed: Annotated[int, typer.Option(help="Seed of the simulation noise.")] = 0,
+    cloud: Annotated[
+        bool, typer.Option(help="Also record a synthetic point cloud with noise and holes.")
+    ] = False,
+    executor: ExecutorOpt = "process",
+    workers: WorkersOpt = None,
+    dry_run: Annotated[bool, typer.Option(help="Print the grid and simulate nothing.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Redo complete episodes too.")] = False,
+) -> None:
+    """Simulate cloths of a parameter grid in the pull, lift and bandage environments.
+
+    Example: edopipe simulate --env pull,lift,bandage --grid quick --out data/sim
+    """
+    from edopipe.sim.grid import load_grid
+    from edopipe.simulate import simulate as run_sim
+
+    the_grid = load_grid(grid)
+    if dry_run:
+        table = Table(title=f"grid {the_grid.name}: {len(the_grid)} samples")
+        table.add_column("#", justify="right")
+        table.add_column("sample id")
+        table.add_column("elastic stiffness", justify="right")
+        table.add_column("bending stiffness", justify="right")
+        for i, row in enumerate(the_grid.rows()):
+            table.add_row(
+                str(i),
+                row["sample_id"],
+                f"{row['elastic_stiffness']:g}",
+                f"{row['bending_stiffness']:g}",
+            )
+        out.print(table)
+    if out_dir is None:
+        if dry_run:
+            return
+        raise UsageError("Give --out DIR for the episodes.")
+    report = run_sim(
+        env,
+        the_grid,
+        out_dir,
+        workers=workers,
+        executor=executor,
+        seed=seed,
+        cloud=cloud,
+        dry_run=dry_run,
+        overwrite=overwrite,
+    )
+    out.print(report.summary(), markup=False, highlight=False)
+    report.raise_for_failures()
+
+
 def _ratios(text: str | None) -> tuple[float, ...] | None:
     if text is None:
         return None

@@ -383,6 +383,8 @@ def run(
     ``force`` reruns every stage; ``until`` stops after the stage with that id; ``progress`` is
     called with one line per stage as it finishes.
     """
+    import edopipe.stages  # noqa: F401  (registers the built-in stages)
+
     pipe = load_pipeline(Path(pipeline_toml), store=store)
     decls = list(pipe.stages)
     if until is not None:

@@ -82,3 +82,10 @@ def test_split_export_verify_diff_lineage(
     capsys.readouterr()
     assert main(["verify", str(ds)]) == 1
     assert shard.name in capsys.readouterr().out
+
+
+def test_simulate_dry_run_shows_the_paper_grid(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", "--grid", "paper", "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "143 samples" in text and "k46.0-b5.01" in text and "k10.0-b0.01" in text
+    assert main(["simulate", "--grid", "quick"]) == 2
