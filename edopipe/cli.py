@@ -525,7 +525,14 @@ def lineage(
     """
     from edopipe.datasets import lineage as trace
 
-    for line in trace(path).lines():
+    is_run = (path / "run.json").is_file() and not (path / "manifest.json").is_file()
+    if is_run:
+        from edopipe.train import run_lineage
+
+        chain = run_lineage(path)
+    else:
+        chain = trace(path)
+    for line in chain.lines():
         out.print(line, markup=False, highlight=False)
 
 
@@ -551,45 +558,138 @@ def run(
         pipeline, store=store, force=force, until=until, progress=lambda line: out.print(line)
     )
     out.print(f"{report.pipeline}: {len(report.ran)} stage(s) ran, {len(report.skipped)} skipped")
+    _show_results(report)
+
+
+@app.command("train")
+def train_cmd(
+    dataset: Annotated[Path, typer.Argument(help="An export folder (with dataset.json).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="The run folder.")],
+    variant: Annotated[str, typer.Option(help="EDO, NC, EDO1, OF, OS (inverse: OI too).")] = "EDO",
+    env: Annotated[str, typer.Option(help="Interaction environment: bandage or lift.")] = (
+        "bandage"
+    ),
+    t: Annotated[
+        int | None, typer.Option("--T", help="Exploratory observations (default 5).")
+    ] = None,
+    epochs: Annotated[int, typer.Option(help="Epochs (the paper uses 5000).")] = 100,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    weight_decay: Annotated[float, typer.Option(help="Adam weight decay.")] = 1e-5,
+    seed: Annotated[int, typer.Option(help="Seed of the initialisation and batches.")] = 0,
+    device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
+    inverse: Annotated[bool, typer.Option(help="Train the inverse dynamics model.")] = False,
+    init_from: Annotated[
+        Path | None, typer.Option(help="A run to start from (e.g. bandage f_φ for lift).")
+    ] = None,
+    freeze_adaptation: Annotated[
+        bool, typer.Option(help="Keep the loaded adaptation module f_φ fixed.")
+    ] = False,
+    resume: Annotated[bool, typer.Option(help="Continue from the run's last checkpoint.")] = False,
+    threads: Annotated[int, typer.Option(help="CPU threads for torch.")] = 1,
+) -> None:
+    """Train EDO-Net or a baseline on exported shards; keeps the best checkpoint on val.
+
+    Example: edopipe train data/dataset --out runs/edo-bandage --variant EDO --env bandage
+    """
+    import torch
+
+    from edopipe.train import train
+
+    torch.set_num_threads(threads)
+    r = train(
+        dataset,
+        out_dir,
+        variant=variant,
+        env=env,
+        T=t,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        seed=seed,
+        device=device,
+        resume=resume,
+        inverse=inverse,
+        init_from=init_from,
+        freeze_adaptation=freeze_adaptation,
+    )
+    out.print(
+        f"{r.run_dir}: best epoch {r.best_epoch} ({r.selection_split} loss {r.best_loss:.4g}), "
+        f"dataset {r.dataset_version}"
+    )
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    runs: Annotated[list[Path], typer.Argument(help="Training run folders.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the report.")],
+    probe_epochs: Annotated[int, typer.Option(help="Epochs of the z -> parameters probe.")] = 1000,
+    seed: Annotated[int, typer.Option(help="Seed of the probe.")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    threads: Annotated[int, typer.Option(help="CPU threads for torch.")] = 1,
+) -> None:
+    """Reproduce the paper's evaluations on unseen test samples: tables and PNG figures.
+
+    Example: edopipe evaluate runs/edo-bandage runs/nc-bandage --out reports/quick
+    """
+    import torch
+
+    from edopipe.evaluate import evaluate
+
+    torch.set_num_threads(threads)
+    report = evaluate(runs, out_dir, probe_epochs=probe_epochs, seed=seed, device=device)
+    out.print(report.generalisation, markup=False, highlight=False)
+    for name, path in sorted(report.figures.items()):
+        out.print(f"figure {name}: {path}")
+    out.print(f"report: {report.report}")
+
+
+def _show_results(report: object) -> None:
+    """Print the generalisation table and the figure paths of a run's evaluate stage."""
+    from edopipe.pipeline import RunReport
+
+    assert isinstance(report, RunReport)
+    for stage in report.stages:
+        if stage.stage != "evaluate":
+            continue
+        table = stage.out_dir / "generalisation.md"
+        if table.is_file():
+            out.print(table.read_text(encoding="utf-8"), markup=False, highlight=False)
+        for png in sorted(stage.out_dir.glob("*.png")):
+            out.print(f"figure: {png}")
+        report_md = stage.out_dir / "report.md"
+        if report_md.is_file():
+            out.print(f"report: {report_md}")
 
 
 @app.command()
 def demo(
-    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo outputs.")] = Path(
-        "data/demo"
+    pipeline: Annotated[Path, typer.Option(help="The pipeline to run.")] = Path(
+        "pipelines/sim-quick.toml"
     ),
+    store: Annotated[
+        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
+    ] = None,
 ) -> None:
-    """Run the main job on the embedded default: a sample recording, ingested and checked.
+    """Run the main job on the embedded default: the sim-quick pipeline, then show its results.
 
-    Example: edopipe demo --out data/demo
+    Simulates the quick grid, extracts graphs, smooths forces, splits, exports, trains EDO-Net
+    and NC, evaluates them, shows `edopipe info` of one simulated episode and prints the
+    generalisation table and the figure paths.
+
+    Example: edopipe demo --pipeline pipelines/sim-quick.toml
     """
-    import shutil
+    from edopipe.pipeline import run as run_pipeline
 
-    from edopipe.ingest import IngestOptions, SampleInfo
-    from edopipe.ingest import ingest as run_ingest
-    from edopipe.inspect import validate as check
-    from edopipe.samples import SampleSpec, write_sample_bag
-
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    bag = write_sample_bag(out_dir / "recordings" / "t01", SampleSpec())
-    out.print(f"wrote sample recording {bag}")
-    info_ = SampleInfo("t01", "bandage", {}, {"material": "synthetic"}, {"jaw_width": 0.2})
-    report = run_ingest(
-        [bag],
-        out_dir / "episodes",
-        infos=lambda _s: info_,
-        options=IngestOptions(wrench_topics={"/ft_a/wrench": "a", "/ft_b/wrench": "b"}),
-        progress=lambda it, n: progress_bar(it, n, "ingest"),
-    )
-    if report.failed:
-        raise EdopipeError(f"demo ingest failed: {report.failed[0][1]}")
-    for episode in report.written:
-        problems = check(episode)
-        if problems:
-            raise EdopipeError("; ".join(map(str, problems)))
-        out.print(f"validated {episode}")
-        info(episode)
+    report = run_pipeline(pipeline, store=store, progress=lambda line: out.print(line))
+    for stage in report.stages:
+        if stage.stage in ("simulate", "ingest"):
+            episode = next(iter(sorted(stage.out_dir.glob("*.mcap"))), None)
+            if episode is not None:
+                info(episode)
+            break
+    _show_results(report)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,6 +8,8 @@ registers them; :func:`edopipe.pipeline.run` does so itself.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,22 @@ from edopipe.pipeline import register_stage
 
 STAGE_CODE_VERSION = "1"
 _EXECUTION = ("workers", "executor")
+_SHARED = ("edopipe.records", "edopipe.episodes", "edopipe.io.mcapwriter", "edopipe.io.mcapfile")
+
+
+def code_version(*modules: str) -> str:
+    """A stage's code version: its manual version plus a hash of the modules that implement it.
+
+    Editing any of them changes the version, so a cached output is never reused across a code
+    change by mistake.
+    """
+    h = hashlib.sha256(STAGE_CODE_VERSION.encode())
+    for name in sorted({*modules, *_SHARED}):
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            raise ConfigError(f"Cannot find the module {name} to version a stage.")
+        h.update(name.encode() + b"\0" + Path(spec.origin).read_bytes())
+    return f"{STAGE_CODE_VERSION}+{h.hexdigest()[:12]}"
 
 
 def _episodes(inputs: list[Path]) -> list[Path]:
@@ -117,13 +135,95 @@ def _episode_stage(stage: str, params_cls: Any, allowed: set[str]) -> Any:
     return fn
 
 
+_TRAIN_KEYS = {
+    "T",
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "seed",
+    "device",
+    "inverse",
+    "os_weight",
+    "threads",
+}
+
+
+def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
+    """The training runs a train stage declares: one per variant x env, or an explicit list."""
+    if "runs" in p:
+        runs = p["runs"]
+        if not isinstance(runs, list) or not all(isinstance(r, dict) for r in runs):
+            raise ConfigError("The train stage's `runs` must be a list of tables.")
+        return [dict(r) for r in runs]
+    variants = p.get("variants", [p.get("variant", "EDO")])
+    envs = p.get("envs", [p.get("env", "bandage")])
+    return [{"variant": v, "env": e} for e in envs for v in variants]
+
+
+def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `train`: an export -> one run folder per declared model."""
+    import torch
+
+    from edopipe.train import train
+
+    p = _take(params, _TRAIN_KEYS | {"variant", "variants", "env", "envs", "runs"}, "train")
+    cards = [q for q in inputs if q.name == "dataset.json"]
+    if len(cards) != 1:
+        raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
+    dataset = cards[0].parent
+    torch.set_num_threads(int(p.pop("threads", 1)))
+    common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
+    done: dict[str, Path] = {}
+    for run in _runs_spec(p):
+        unknown = sorted(
+            set(run) - _TRAIN_KEYS - {"variant", "env", "name", "init_from", "freeze_adaptation"}
+        )
+        if unknown:
+            raise ConfigError(f"A train run has unknown key(s) {', '.join(unknown)}.")
+        name = str(run.get("name") or f"{run['variant']}-{run['env']}".lower())
+        kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}}
+        init = run.get("init_from")
+        if init is not None and str(init) not in done:
+            raise ConfigError(f"Run {name} starts from {init!r}, which is not an earlier run.")
+        train(
+            dataset,
+            out_dir / name,
+            variant=str(run["variant"]),
+            env=str(run["env"]),
+            init_from=done[str(init)] if init is not None else None,
+            freeze_adaptation=bool(run.get("freeze_adaptation", False)),
+            epochs=int(kw.pop("epochs", 100)),
+            progress=False,
+            **kw,
+        )
+        done[name] = out_dir / name
+
+
+def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `evaluate`: run folders (+ their export) -> tables and figures."""
+    import torch
+
+    from edopipe.evaluate import evaluate
+
+    p = _take(params, {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}, "evaluate")
+    torch.set_num_threads(int(p.pop("threads", 1)))
+    runs = sorted({q.parent for q in inputs if q.name == "run.json"})
+    if not runs:
+        raise ConfigError("The evaluate stage needs training runs (run.json) upstream.")
+    datasets = sorted({q.parent for q in inputs if q.name == "dataset.json"})
+    evaluate(runs, out_dir, dataset_dirs=datasets, **p)
+
+
 def _register() -> None:
     from edopipe.process import ExtractParams, SmoothParams
 
     register_stage(
         "simulate",
         simulate_stage,
-        STAGE_CODE_VERSION,
+        code_version(
+            "edopipe.simulate", "edopipe.sim.cloth", "edopipe.sim.envs", "edopipe.sim.grid"
+        ),
         consumes=(),
         produces="episodes",
         execution_params=_EXECUTION,
@@ -132,7 +232,14 @@ def _register() -> None:
     register_stage(
         "ingest",
         ingest_stage,
-        STAGE_CODE_VERSION,
+        code_version(
+            "edopipe.ingest",
+            "edopipe.ingest.base",
+            "edopipe.ingest.rosbag",
+            "edopipe.ingest.folder",
+            "edopipe.ingest.manifest",
+            "edopipe.ingest.copy",
+        ),
         consumes=(),
         produces="episodes",
         execution_params=_EXECUTION,
@@ -143,16 +250,36 @@ def _register() -> None:
     register_stage(
         "extract-graphs",
         _episode_stage("extract-graphs", ExtractParams, extract_fields),
-        STAGE_CODE_VERSION,
+        code_version("edopipe.process", "edopipe.graphs"),
         execution_params=_EXECUTION,
         description="rows x cols graphs from meshes or clouds",
     )
     register_stage(
         "smooth-forces",
         _episode_stage("smooth-forces", SmoothParams, smooth_fields),
-        STAGE_CODE_VERSION,
+        code_version("edopipe.process", "edopipe.forces"),
         execution_params=_EXECUTION,
         description="Savitzky-Golay forces paired with the graphs",
+    )
+    register_stage(
+        "train",
+        train_stage,
+        code_version(
+            "edopipe.train", "edopipe.model.edonet", "edopipe.model.config", "edopipe.data"
+        ),
+        consumes=("dataset",),
+        produces="runs",
+        execution_params=("threads", "device"),
+        description="EDO-Net and baselines trained on an export",
+    )
+    register_stage(
+        "evaluate",
+        evaluate_stage,
+        code_version("edopipe.evaluate", "edopipe.report", "edopipe.train", "edopipe.model.edonet"),
+        consumes=("runs", "dataset"),
+        produces="report",
+        execution_params=("threads", "device"),
+        description="the paper's tables and figures on unseen samples",
     )
 
 

@@ -70,9 +70,11 @@ def test_paper_grid_has_143_samples() -> None:
     }
 
 
-def test_quick_grid_is_the_four_corners_on_a_coarse_mesh() -> None:
+def test_quick_grid_spans_the_paper_corners_on_a_coarse_mesh() -> None:
     g = load_grid("quick")
-    assert [s.sample_id for s in g] == ["k10.0-b0.01", "k10.0-b5.01", "k46.0-b0.01", "k46.0-b5.01"]
+    ids = [s.sample_id for s in g]
+    assert len(ids) == 12
+    assert {"k10.0-b0.01", "k10.0-b5.01", "k46.0-b0.01", "k46.0-b5.01"} <= set(ids)
     assert (g.config.rows, g.config.cols) == (9, 9)
 
 

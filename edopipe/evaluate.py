@@ -1,0 +1,769 @@
+"""`edopipe evaluate RUN... --out REPORT_DIR`: the paper's experiments on unseen test samples.
+
+Every given run (a folder written by :func:`edopipe.train.train`) is evaluated on the ``test``
+split of the export it was trained on (found through its run card, or among ``dataset_dirs``),
+and sorted by its card into the experiments of Section VI:
+
+1. **Generalisation** (Table II): forward runs trained directly on their environment.
+   Test MSE of the predicted state, in normalised units: the MSE of the normalised
+   displacement δĜ against δG (the state error Ĝ_t - G_t divided by the train std of δG), per
+   test sample (mean over its datapoints, nodes and axes), then mean ± std (population std)
+   across the test samples, per environment.
+2. **Decoding physical properties** (the regression figure): for every forward EDO, EDO1 or OS
+   run, f_φ is frozen and an MLP (3 hidden layers of 64, ReLU) is trained, full batch with Adam,
+   from z to the normalised ground-truth parameters of the train samples; MSE against T on the
+   train (seen) and test (unseen) samples. T observations are taken as in training (evenly
+   spaced, ending at the last recorded one); EDO1 only at T = 1.
+3. **Bandage2Lifting** (Table I a): forward runs started from another environment's run
+   (``init_from``), against the runs trained directly on the target environment: NC, OF and
+   EDO as EDO(L)-Net.
+4. **Inverse dynamics** (Table I b): runs with ``inverse=True``; MSE of the normalised action.
+5. **Qualitative figure**: for two test cloths with the most different parameters, the initial,
+   true and predicted graphs (at the largest action) of EDO-Net and NC side by side.
+
+Outputs in ``out_dir``: ``<table>.md`` and ``<table>.csv`` per table, ``results.csv`` (every
+number), PNG figures and ``report.md`` linking them all.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from edopipe.data import SplitTensors, load_split, statistics
+from edopipe.datasets.export import DatasetCard, read_card
+from edopipe.datasets.versioning import CARD_NAME
+from edopipe.errors import InputError, UsageError
+from edopipe.model import Variant
+from edopipe.report import (
+    GraphPanel,
+    Line,
+    csv_bytes,
+    markdown_table,
+    mean_std,
+    plot_bars,
+    plot_graphs,
+    plot_lines,
+    write_text,
+)
+from edopipe.train import (
+    EVAL_CHUNK,
+    DeviceData,
+    LoadedRun,
+    TrainConfig,
+    display_name,
+    exploration_indices,
+    load_run,
+    param_statistics,
+    prepare_data,
+    resolve_device,
+)
+
+__all__ = ["DEFAULT_PROBE_T", "EvaluateReport", "ProbeRow", "ResultRow", "evaluate"]
+
+DEFAULT_PROBE_T = (1, 2, 5, 10, 20, 30)
+FORWARD_ORDER = ("NC", "EDO1", "EDO", "OS", "OF")
+INVERSE_ORDER = ("NC", "EDO1", "EDO", "OS", "OI")
+FORWARD_SCALE = 1e3  # forward MSEs are shown x 10^-3, as in the paper
+
+
+@dataclass(frozen=True)
+class ResultRow:
+    """One model's test MSE in one table: mean and std across test samples."""
+
+    table: str  # generalisation, bandage2lifting or inverse
+    label: str
+    variant: str
+    env: str
+    dataset_version: str
+    run: str  # the run folder's name
+    T: int
+    split: str
+    samples: int
+    mean: float
+    std: float
+    selection: str  # the split the run's best checkpoint was chosen on
+
+
+@dataclass(frozen=True)
+class ProbeRow:
+    """MSE of the parameters decoded from a frozen f_φ's z, at one T."""
+
+    label: str
+    variant: str
+    env: str
+    run: str
+    T: int
+    train_T: int
+    seen: float
+    unseen: float
+
+
+@dataclass(frozen=True)
+class EvaluateReport:
+    """What :func:`evaluate` wrote: table and figure paths, and every number."""
+
+    out_dir: Path
+    report: Path
+    tables: Mapping[str, Path]  # name -> Markdown
+    csv: Mapping[str, Path]  # name -> CSV
+    figures: Mapping[str, Path]  # name -> PNG
+    generalisation: str  # the Markdown generalisation table (Table II), for printing
+    rows: tuple[ResultRow, ...]
+    probe: tuple[ProbeRow, ...]
+    skipped: Mapping[str, str] = field(default_factory=dict)  # section -> why it is empty
+
+    def paths(self) -> list[Path]:
+        """Every written file."""
+        return [self.report, *self.tables.values(), *self.csv.values(), *self.figures.values()]
+
+
+# --------------------------------------------------------------------------------------------
+# Runs and their data
+
+
+@dataclass(frozen=True)
+class _Run:
+    loaded: LoadedRun
+    dataset_dir: Path
+    role: str  # generalisation, transfer, inverse
+
+    @property
+    def cfg(self) -> TrainConfig:
+        return self.loaded.config
+
+    @property
+    def env(self) -> str:
+        return str(self.cfg.env) if self.cfg.env is not None else "all"
+
+
+def _find_dataset(run_dir: Path, card: Mapping[str, Any], candidates: Sequence[Path]) -> Path:
+    """The export a run was trained on: among ``candidates``, else where its card points."""
+    want = card["dataset"]["version_id"]
+    tried = []
+    for c in candidates:
+        c = Path(c)
+        if (c / CARD_NAME).is_file():
+            got = read_card(c, check=False).version_id
+            if got == want:
+                return c
+            tried.append(f"{c} (version {got})")
+        else:
+            tried.append(f"{c} (not an export)")
+    rel = card["dataset"].get("path")
+    if rel:
+        p = run_dir / rel
+        if (p / CARD_NAME).is_file():
+            got = read_card(p, check=False).version_id
+            if got == want:
+                return p
+            tried.append(f"{p} (version {got})")
+        else:
+            tried.append(f"{p} (missing)")
+    raise InputError(
+        f"Run {run_dir.name} was trained on dataset version {want}, but that export was not "
+        f"found (looked at {', '.join(tried) or 'nothing'}); pass its folder with dataset_dirs "
+        "(--dataset)."
+    )
+
+
+def _role(loaded: LoadedRun) -> str:
+    cfg = loaded.config
+    if cfg.inverse:
+        return "inverse"
+    init = cfg.init_from
+    if init and init.get("env") != cfg.env:
+        return "transfer"
+    return "generalisation"
+
+
+class _Data:
+    """Split tensors per (export, split, env), loaded once and resident on the device."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self._splits: dict[tuple[str, str, str | None], SplitTensors] = {}
+        self._cards: dict[str, DatasetCard] = {}
+
+    def card(self, d: Path) -> DatasetCard:
+        key = str(d)
+        if key not in self._cards:
+            self._cards[key] = read_card(d, check=True)
+        return self._cards[key]
+
+    def split(self, d: Path, split: str, env: str | None) -> SplitTensors:
+        key = (str(d), split, env)
+        if key not in self._splits:
+            card = self.card(d)
+            if split not in card.splits:
+                raise InputError(
+                    f"{d} has no {split!r} split to evaluate on (it has "
+                    f"{', '.join(card.splits)}); pass split= one of those."
+                )
+            self._splits[key] = load_split(d, split, env, self.device, normalised=True)
+        return self._splits[key]
+
+    def length(self, d: Path) -> int:
+        return int(self.card(d).data["shapes"]["exploration"]["graphs"]["shape"][0])
+
+    def prepared(self, run: _Run, split: str, T: int | None = None) -> DeviceData:
+        cfg = run.cfg
+        st = self.split(run.dataset_dir, split, cfg.env)
+        if st.g0.shape[0] == 0:
+            raise InputError(
+                f"The {split!r} split of {run.dataset_dir} has no {run.env} datapoints to "
+                f"evaluate {run.loaded.name} on."
+            )
+        t = cfg.T if T is None else T
+        idx = (
+            exploration_indices(self.length(run.dataset_dir), t) if cfg.uses_observations else None
+        )
+        pnorm = param_statistics(self.card(run.dataset_dir)) if cfg.variant.uses_params else None
+        return prepare_data(st, indices=idx, params_norm=pnorm, device=self.device)
+
+
+@torch.no_grad()
+def _predict(run: _Run, d: DeviceData) -> tuple[Tensor, Tensor]:
+    """Predictions and targets of every datapoint (δG, or the action for inverse models)."""
+    model = run.loaded.model
+    preds = []
+    for idx in torch.arange(d.n, device=d.g0.device).split(EVAL_CHUNK):
+        s = d.sample.index_select(0, idx)
+        kw = {
+            "obs_graphs": None if d.obs_graphs is None else d.obs_graphs.index_select(0, s),
+            "obs_forces": None if d.obs_forces is None else d.obs_forces.index_select(0, s),
+            "params": None if d.params is None else d.params.index_select(0, s),
+        }
+        g0 = d.g0.index_select(0, idx)
+        if run.cfg.inverse:
+            preds.append(model(g0, d.gt.index_select(0, idx), **kw).action)
+        else:
+            preds.append(model(g0, d.action.index_select(0, idx), **kw).delta)
+    target = d.action if run.cfg.inverse else d.delta
+    return torch.cat(preds), target
+
+
+def _per_sample(err: Tensor, sample: Tensor) -> Tensor:
+    """Mean of ``err`` (N,) within each sample present, (S_present,) in sample order."""
+    s = int(sample.max().item()) + 1 if sample.numel() else 0
+    sums = torch.zeros(s, dtype=torch.float64, device=err.device).index_add_(
+        0, sample, err.double()
+    )
+    counts = torch.bincount(sample, minlength=s)
+    present = counts > 0
+    return (sums[present] / counts[present]).cpu()
+
+
+def _score(run: _Run, data: _Data, split: str) -> tuple[float, float, int, Tensor]:
+    d = data.prepared(run, split)
+    pred, target = _predict(run, d)
+    err = (pred - target).pow(2).flatten(1).mean(1)
+    per = _per_sample(err, d.sample)
+    std = float(per.std(unbiased=False)) if per.numel() else math.nan
+    return float(per.mean()) if per.numel() else math.nan, std, int(per.numel()), pred
+
+
+# --------------------------------------------------------------------------------------------
+# Labels and tables
+
+
+def _ordered(rows: list[ResultRow], order: Sequence[str]) -> list[ResultRow]:
+    def key(r: ResultRow) -> tuple[int, str, str]:
+        rank = order.index(r.variant) if r.variant in order else len(order)
+        return (rank, r.label, r.run)
+
+    return sorted(rows, key=key)
+
+
+def _unique_labels(rows: list[ResultRow]) -> list[ResultRow]:
+    """Give duplicated labels within one column the run's name."""
+    seen: dict[tuple[str, str, str], int] = {}
+    for r in rows:
+        k = (r.label, r.env, r.dataset_version)
+        seen[k] = seen.get(k, 0) + 1
+    out = []
+    for r in rows:
+        if seen[(r.label, r.env, r.dataset_version)] > 1:
+            r = replace(r, label=f"{r.label} [{r.run}]")
+        out.append(r)
+    return out
+
+
+def _columns(rows: Sequence[ResultRow]) -> list[tuple[str, str]]:
+    cols = sorted({(r.env, r.dataset_version) for r in rows})
+    return cols
+
+
+def _column_name(col: tuple[str, str], multi: bool, names: Mapping[str, str]) -> str:
+    env, version = col
+    return f"{env} ({names.get(version, version)})" if multi else env
+
+
+def _pivot(
+    rows: Sequence[ResultRow], scale: float, unit: str, names: Mapping[str, str]
+) -> tuple[str, list[list[str]]]:
+    cols = _columns(rows)
+    multi = len({c[1] for c in cols}) > 1
+    labels = list(dict.fromkeys(r.label for r in rows))
+    headers = ["Model"] + [f"{_column_name(c, multi, names)} MSE{unit}" for c in cols]
+    body = []
+    for label in labels:
+        cells = [label]
+        for c in cols:
+            hit = [r for r in rows if r.label == label and (r.env, r.dataset_version) == c]
+            cells.append(mean_std(hit[0].mean, hit[0].std, scale) if hit else "-")
+        body.append(cells)
+    return markdown_table(headers, body), body
+
+
+_CSV_HEADER = (
+    "table",
+    "label",
+    "variant",
+    "env",
+    "dataset_version",
+    "run",
+    "T",
+    "split",
+    "samples",
+    "mean",
+    "std",
+    "selection",
+)
+
+
+def _csv_rows(rows: Sequence[ResultRow]) -> list[list[Any]]:
+    return [[getattr(r, k) for k in _CSV_HEADER] for r in rows]
+
+
+def _b2l_row(run: _Run, row: ResultRow) -> ResultRow:
+    """Label a run of the Bandage2Lifting table: transferred as is, direct ones as X(L)."""
+    var = run.cfg.variant
+    label = display_name(var)
+    if run.role != "transfer" and var.uses_observations:
+        letter = run.env[:1].upper()
+        label = f"EDO({letter})-Net" if var is Variant.EDO else f"{label}({letter})"
+    return replace(row, table="bandage2lifting", label=label)
+
+
+def _b2l_key(r: ResultRow) -> tuple[int, int, str]:
+    """NC first, then the transferred models, then the direct references, OF last."""
+    direct = r.label.endswith(")") or r.label.endswith(")-Net")
+    group = 0 if r.variant == "NC" else 3 if r.variant == "OF" else 2 if direct else 1
+    rank = FORWARD_ORDER.index(r.variant) if r.variant in FORWARD_ORDER else len(FORWARD_ORDER)
+    return (group, rank, r.label)
+
+
+# --------------------------------------------------------------------------------------------
+# The probe
+
+
+def _probe_mlp(p: int, out: int) -> nn.Module:
+    return nn.Sequential(
+        nn.Linear(p, 64),
+        nn.ReLU(),
+        nn.Linear(64, 64),
+        nn.ReLU(),
+        nn.Linear(64, 64),
+        nn.ReLU(),
+        nn.Linear(64, out),
+    )
+
+
+@torch.no_grad()
+def _z(run: _Run, d: DeviceData) -> Tensor:
+    adaptation = getattr(run.loaded.model, "adaptation", None)
+    assert adaptation is not None and d.obs_graphs is not None and d.obs_forces is not None
+    return adaptation(d.obs_graphs, d.obs_forces)  # type: ignore[no-any-return]
+
+
+def _fit_probe(z_train: Tensor, y_train: Tensor, epochs: int, seed: int) -> nn.Module:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        mlp = _probe_mlp(z_train.shape[1], y_train.shape[1])
+    mlp.to(z_train.device)
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+    for _ in range(epochs):
+        opt.zero_grad(set_to_none=True)
+        loss = torch.nn.functional.mse_loss(mlp(z_train), y_train)
+        loss.backward()
+        opt.step()
+    return mlp.eval()
+
+
+def _probe_run(
+    run: _Run, data: _Data, split: str, T_values: Sequence[int], epochs: int, seed: int
+) -> list[ProbeRow]:
+    card = data.card(run.dataset_dir)
+    mean, std = param_statistics(card)
+    mean, std = mean.to(data.device), std.to(data.device)
+    length = data.length(run.dataset_dir)
+    rows = []
+    Ts = [1] if run.cfg.variant is Variant.EDO1 else [t for t in T_values if 1 <= t <= length]
+    for T in Ts:
+        idx = exploration_indices(length, T)
+        zs = {}
+        ys = {}
+        for name in ("train", split):
+            st = data.split(run.dataset_dir, name, run.cfg.env)
+            d = prepare_data(st, indices=idx, params_norm=None, device=data.device)
+            zs[name] = _z(run, d)
+            ys[name] = (st.params.to(data.device, torch.float32) - mean) / std
+        mlp = _fit_probe(zs["train"], ys["train"], epochs, seed)
+        with torch.no_grad():
+            seen = torch.nn.functional.mse_loss(mlp(zs["train"]), ys["train"])
+            unseen = torch.nn.functional.mse_loss(mlp(zs[split]), ys[split])
+        rows.append(
+            ProbeRow(
+                label=display_name(run.cfg.variant),
+                variant=run.cfg.variant.value,
+                env=run.env,
+                run=run.loaded.name,
+                T=T,
+                train_T=run.cfg.T,
+                seen=float(seen),
+                unseen=float(unseen),
+            )
+        )
+    return rows
+
+
+def _has_params(data: _Data, run: _Run, split: str) -> bool:
+    if not data.card(run.dataset_dir).data.get("param_names"):
+        return False
+    for name in ("train", split):
+        p = data.split(run.dataset_dir, name, run.cfg.env).params
+        if p.numel() == 0 or bool(torch.isnan(p).any()):
+            return False
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# The qualitative figure
+
+
+def _pick_samples(params: Tensor, present: list[int]) -> list[int]:
+    """Two samples with the most different (normalised) parameters, or the first and last."""
+    if len(present) <= 2:
+        return present
+    p = params[present]
+    if p.numel() and not bool(torch.isnan(p).any()):
+        std = p.std(0, unbiased=False)
+        q = (p - p.mean(0)) / torch.where(std > 0, std, torch.ones_like(std))
+        best = max(
+            itertools.combinations(range(len(present)), 2),
+            key=lambda ij: float((q[ij[0]] - q[ij[1]]).pow(2).sum()),
+        )
+        return [present[best[0]], present[best[1]]]
+    return [present[0], present[-1]]
+
+
+def _qualitative(
+    env_runs: Sequence[_Run], data: _Data, split: str, out: Path, names: Sequence[str]
+) -> Path | None:
+    edo = next((r for r in env_runs if r.cfg.variant is Variant.EDO), None)
+    nc = next((r for r in env_runs if r.cfg.variant is Variant.NC), None)
+    runs = [r for r in (edo, nc) if r is not None]
+    if not runs:
+        return None
+    first = runs[0]
+    st = data.split(first.dataset_dir, split, first.cfg.env)
+    stats = statistics(first.dataset_dir)
+    pm, ps = (t.to(data.device) for t in stats["positions"])
+    dm, ds = (t.to(data.device) for t in stats["delta"])
+    present = sorted(set(st.sample.tolist()))
+    chosen = _pick_samples(st.params.cpu(), present)
+    preds = {id(r): _predict(r, data.prepared(r, split))[0] for r in runs}
+    card = data.card(first.dataset_dir)
+    rows, cols = int(card.graph["rows"]), int(card.graph["cols"])
+    figure_rows = []
+    for s in chosen:
+        rows_of_s = torch.nonzero(st.sample == s).flatten()
+        i = int(rows_of_s[torch.argmax(st.level.index_select(0, rows_of_s))])
+        g0 = (st.g0[i] * ps + pm).cpu().numpy()
+        gt = (st.gt[i] * ps + pm).cpu().numpy()
+        panels = [
+            GraphPanel("G0 (initial)", g0, rows, cols),
+            GraphPanel("Gt (true)", gt, rows, cols),
+        ]
+        for r in runs:
+            delta = (preds[id(r)][i] * ds + dm).cpu().numpy()
+            panels.append(
+                GraphPanel(f"{display_name(r.cfg.variant)}", g0 + delta, rows, cols, reference=gt)
+            )
+        # Name only the parameters that vary across the split (mass, size... are constant).
+        allp = st.params.cpu()
+        vary = [j for j in range(allp.shape[1]) if float(allp[:, j].std()) > 0]
+        p = [float(st.params[s, j]) for j in vary]
+        known = all(math.isfinite(v) for v in p)
+        shown = [names[j] for j in vary if j < len(names)]
+        desc = ", ".join(f"{n} {v:.3g}" for n, v in zip(shown, p, strict=False)) if known else ""
+        figure_rows.append((f"{st.sample_ids[s]}" + (f" ({desc})" if desc else ""), panels))
+    title = f"{first.env}: initial, true and predicted graphs on test cloths (grey: truth)"
+    return plot_graphs(figure_rows, out, title=title)
+
+
+# --------------------------------------------------------------------------------------------
+# evaluate()
+
+
+def evaluate(
+    runs: Sequence[Path],
+    out_dir: Path,
+    *,
+    probe_epochs: int = 1000,
+    seed: int = 0,
+    split: str = "test",
+    probe_T: Sequence[int] | None = None,
+    dataset_dirs: Sequence[Path] = (),
+    device: str | torch.device = "auto",
+) -> EvaluateReport:
+    """Evaluate finished runs on unseen samples; write Markdown/CSV tables and PNG figures."""
+    if not runs:
+        raise UsageError("Give at least one training run folder to evaluate.")
+    if not isinstance(probe_epochs, int) or probe_epochs < 1:
+        raise UsageError(f"probe_epochs must be a positive integer, not {probe_epochs!r}.")
+    out_dir = Path(out_dir)
+    dev = resolve_device(device)
+    data = _Data(dev)
+    loaded_runs: list[_Run] = []
+    for r in runs:
+        lr = load_run(Path(r), device=dev)
+        ds = _find_dataset(Path(r), lr.card, dataset_dirs)
+        loaded_runs.append(_Run(lr, ds, _role(lr)))
+        data.split(ds, split, lr.config.env)  # a missing split is refused before any work
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = {
+        r.loaded.dataset_version: str(r.loaded.card["dataset"].get("name") or "")
+        or r.loaded.dataset_version
+        for r in loaded_runs
+    }
+
+    # Scores of every run.
+    scored: list[tuple[_Run, ResultRow]] = []
+    for run in loaded_runs:
+        mean, std, n, _ = _score(run, data, split)
+        cfg = run.cfg
+        label = display_name(cfg.variant)
+        scored.append(
+            (
+                run,
+                ResultRow(
+                    table="inverse" if run.role == "inverse" else "generalisation",
+                    label=label,
+                    variant=cfg.variant.value,
+                    env=run.env,
+                    dataset_version=run.loaded.dataset_version,
+                    run=run.loaded.name,
+                    T=cfg.T,
+                    split=split,
+                    samples=n,
+                    mean=mean,
+                    std=std,
+                    selection=str(run.loaded.card["selection"]["split"]),
+                ),
+            )
+        )
+
+    tables: dict[str, Path] = {}
+    csvs: dict[str, Path] = {}
+    figures: dict[str, Path] = {}
+    skipped: dict[str, str] = {}
+    sections: list[str] = []
+    all_rows: list[ResultRow] = []
+
+    def emit(name: str, title: str, rows: list[ResultRow], scale: float, unit: str) -> str:
+        rows = _unique_labels(rows)
+        md, _ = _pivot(rows, scale, unit, names)
+        tables[name] = write_text(out_dir / f"{name}.md", f"## {title}\n\n{md}")
+        csvs[name] = write_text(out_dir / f"{name}.csv", csv_bytes(_CSV_HEADER, _csv_rows(rows)))
+        all_rows.extend(rows)
+        sections.append(f"## {title}\n\n{md}")
+        return md
+
+    # 1. Generalisation (Table II).
+    gen = _ordered([row for run, row in scored if run.role == "generalisation"], FORWARD_ORDER)
+    generalisation_md = ""
+    if gen:
+        generalisation_md = emit(
+            "generalisation",
+            f"Generalisation to unseen cloths (Table II): {split} MSE of the predicted state, "
+            "normalised units, mean ± std across samples",
+            gen,
+            FORWARD_SCALE,
+            " (×10⁻³)",
+        )
+        panels = {
+            env: [(r.label, r.mean, r.std) for r in gen if r.env == env]
+            for env in dict.fromkeys(r.env for r in gen)
+        }
+        figures["generalisation"] = plot_bars(
+            panels,
+            out_dir / "generalisation.png",
+            ylabel=f"{split} MSE (normalised)",
+            title="Generalisation to unseen cloths",
+        )
+    else:
+        skipped["generalisation"] = "no forward run trained directly on its environment"
+
+    # 2. Decoding physical properties (the regression figure).
+    probe_rows: list[ProbeRow] = []
+    T_values = sorted(set(probe_T if probe_T is not None else DEFAULT_PROBE_T))
+    probe_runs = [
+        r for r in loaded_runs if r.role == "generalisation" and r.cfg.variant.uses_observations
+    ]
+    no_params = [r for r in probe_runs if not _has_params(data, r, split)]
+    for pr in probe_runs:
+        if pr in no_params:
+            continue
+        Ts = sorted(set(T_values) | {pr.cfg.T})
+        probe_rows.extend(_probe_run(pr, data, split, Ts, probe_epochs, seed))
+    if probe_rows:
+        head = ["Model", "env", "run", "T", "seen MSE", "unseen MSE"]
+        body = [
+            [p.label, p.env, p.run, str(p.T), f"{p.seen:.4f}", f"{p.unseen:.4f}"]
+            for p in probe_rows
+        ]
+        title = (
+            "Decoding physical properties from z (frozen f_φ, MLP 3 x 64): MSE of the "
+            "normalised parameters against T"
+        )
+        md = markdown_table(head, body)
+        tables["probe"] = write_text(out_dir / "probe.md", f"## {title}\n\n{md}")
+        csvs["probe"] = write_text(
+            out_dir / "probe.csv",
+            csv_bytes(
+                ["label", "variant", "env", "run", "T", "train_T", "seen", "unseen"],
+                [
+                    [p.label, p.variant, p.env, p.run, p.T, p.train_T, p.seen, p.unseen]
+                    for p in probe_rows
+                ],
+            ),
+        )
+        sections.append(f"## {title}\n\n{md}")
+        lines: dict[str, list[Line]] = {}
+        runs_seen = list(dict.fromkeys((p.env, p.run, p.label) for p in probe_rows))
+        colours = list(dict.fromkeys(label for _, _, label in runs_seen))
+        for env, run_name, label in runs_seen:
+            pts = [p for p in probe_rows if p.run == run_name]
+            many = sum(1 for e, _, lab in runs_seen if e == env and lab == label) > 1
+            name = f"{label} [{run_name}]" if many else label
+            x, c = [float(p.T) for p in pts], colours.index(label)
+            lines.setdefault(env, []).append(
+                Line(x, [p.unseen for p in pts], f"{name} unseen", False, c)
+            )
+            lines.setdefault(env, []).append(
+                Line(x, [p.seen for p in pts], f"{name} seen", True, c)
+            )
+        figures["probe"] = plot_lines(
+            lines,
+            out_dir / "probe_mse_vs_T.png",
+            xlabel="T (exploratory observations)",
+            ylabel="MSE of the parameters (normalised)",
+            title="Decoding physical properties from z",
+        )
+    elif not probe_runs:
+        skipped["probe"] = "no forward EDO, EDO1 or OS run"
+    else:
+        skipped["probe"] = "the exports record no ground-truth parameters for these runs"
+    if no_params and probe_rows:
+        skipped["probe (some runs)"] = "no ground-truth parameters: " + ", ".join(
+            r.loaded.name for r in no_params
+        )
+
+    # 3. Bandage2Lifting (Table I a).
+    transfer = [run for run, _ in scored if run.role == "transfer"]
+    if transfer:
+        targets = {(run.env, run.loaded.dataset_version) for run in transfer}
+        b2l = [
+            _b2l_row(run, row)
+            for run, row in scored
+            if run.role != "inverse" and (run.env, row.dataset_version) in targets
+        ]
+        emit(
+            "bandage2lifting",
+            "Bandage2Lifting (Table I a): f_φ pretrained on another environment and frozen, "
+            f"g fine-tuned; {split} MSE of δG, normalised units (X(L): trained on the target "
+            "environment directly)",
+            sorted(b2l, key=_b2l_key),
+            FORWARD_SCALE,
+            " (×10⁻³)",
+        )
+    else:
+        skipped["bandage2lifting"] = (
+            "no run trained with init_from on another environment (train(..., init_from=RUN, "
+            "freeze_adaptation=True, env='lift'))"
+        )
+
+    # 4. Inverse dynamics (Table I b).
+    inv = _ordered([row for run, row in scored if run.role == "inverse"], INVERSE_ORDER)
+    if inv:
+        emit(
+            "inverse",
+            f"Inverse dynamics (Table I b): {split} MSE of the normalised action",
+            inv,
+            1.0,
+            "",
+        )
+    else:
+        skipped["inverse"] = "no run trained with inverse=True"
+
+    # 5. Qualitative figure per environment.
+    gen_runs = [r for r in loaded_runs if r.role == "generalisation"]
+    for env, version in sorted({(r.env, r.loaded.dataset_version) for r in gen_runs}):
+        env_runs = [r for r in gen_runs if r.env == env and r.loaded.dataset_version == version]
+        multi = len({r.loaded.dataset_version for r in gen_runs}) > 1
+        key = f"qualitative_{env}" + (f"_{version}" if multi else "")
+        pn = list(data.card(env_runs[0].dataset_dir).data.get("param_names", []))
+        path = _qualitative(env_runs, data, split, out_dir / f"{key}.png", pn)
+        if path is not None:
+            figures[key] = path
+    if not any(k.startswith("qualitative") for k in figures):
+        skipped["qualitative"] = "no EDO-Net or NC forward run"
+
+    # Everything, and the index.
+    csvs["results"] = write_text(
+        out_dir / "results.csv", csv_bytes(_CSV_HEADER, _csv_rows(all_rows))
+    )
+    runs_md = markdown_table(
+        ["run", "model", "env", "T", "role", "dataset", "best epoch", "selection"],
+        [
+            [
+                r.loaded.name,
+                display_name(r.cfg.variant) + (" (inverse)" if r.cfg.inverse else ""),
+                r.env,
+                str(r.cfg.T),
+                r.role,
+                r.loaded.dataset_version,
+                str(r.loaded.card["metrics"]["best_epoch"]),
+                str(r.loaded.card["selection"]["split"]),
+            ]
+            for r in loaded_runs
+        ],
+    )
+    fig_md = "\n".join(f"![{k}]({p.name})" for k, p in figures.items())
+    skip_md = "\n".join(f"- {k}: {v}" for k, v in skipped.items())
+    text = "# EDO-Net evaluation\n\n## Runs\n\n" + runs_md + "\n" + "\n".join(sections)
+    if fig_md:
+        text += "\n## Figures\n\n" + fig_md + "\n"
+    if skip_md:
+        text += "\n## Not evaluated\n\n" + skip_md + "\n"
+    report = write_text(out_dir / "report.md", text)
+    return EvaluateReport(
+        out_dir=out_dir,
+        report=report,
+        tables=tables,
+        csv=csvs,
+        figures=figures,
+        generalisation=generalisation_md,
+        rows=tuple(all_rows),
+        probe=tuple(probe_rows),
+        skipped=skipped,
+    )

@@ -1,0 +1,118 @@
+"""Configuration of the EDO-Net models: the variant switch and the sizes of every module."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from enum import Enum
+from typing import Any
+
+from edopipe.errors import ConfigError
+
+
+class Variant(Enum):
+    """Which model of the paper (Section VI) one implementation is switched to."""
+
+    EDO = "EDO"  # EDO-Net: z from the adaptation module f_φ over T observations
+    NC = "NC"  # non-conditioned: no z at all
+    EDO1 = "EDO1"  # EDO-Net with a single exploratory observation (T = 1)
+    OF = "OF"  # oracle forward model: z encoded from the ground-truth parameters
+    OS = "OS"  # oracle supervised: EDO-Net plus a head z -> parameters for an auxiliary loss
+    OI = "OI"  # oracle inverse model: conditioned on the ground-truth parameters
+
+    @property
+    def uses_observations(self) -> bool:
+        """Whether z comes from the adaptation module over exploratory observations."""
+        return self in (Variant.EDO, Variant.EDO1, Variant.OS)
+
+    @property
+    def uses_params(self) -> bool:
+        """Whether the model is conditioned on the ground-truth physical parameters."""
+        return self in (Variant.OF, Variant.OI)
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether the model has a condition (z or parameters) at all."""
+        return self is not Variant.NC
+
+
+FORWARD_VARIANTS = (Variant.EDO, Variant.NC, Variant.EDO1, Variant.OF, Variant.OS)
+INVERSE_VARIANTS = (Variant.EDO, Variant.NC, Variant.EDO1, Variant.OS, Variant.OI)
+
+
+class Connectivity(Enum):
+    """Which grid nodes are 1st-order neighbours; 2nd order is always 'exactly two hops'."""
+
+    FOUR = 4  # up/down/left/right, the ClothGraph GRID topology
+    EIGHT = 8  # plus the diagonals
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and switches of EDO-Net, its baselines and the inverse model (paper Sec. V-B)."""
+
+    variant: Variant = Variant.EDO
+    rows: int = 8
+    cols: int = 8
+    force_dim: int = 12  # per observation: the paired wrench of the two grippers, e.g. 2 x 6
+    param_dim: int = 2  # ground-truth parameters (stiffness, bending) for OF, OS and OI
+    action_dim: int = 1
+    hidden: int = 32  # hidden size of every MLP and of the node/edge embeddings
+    p: int = 32  # size of z and of the RNN hidden state
+    M: int = 4  # message-passing steps
+    connectivity: Connectivity = Connectivity.FOUR
+    residual: bool = True  # h_m = h_(m-1) + Φ(...) as in the cited propagation networks
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.variant, Variant):
+            raise ConfigError(f"The model variant must be a Variant, not {self.variant!r}.")
+        if not isinstance(self.connectivity, Connectivity):
+            raise ConfigError(
+                f"The grid connectivity must be a Connectivity, not {self.connectivity!r}."
+            )
+        if not isinstance(self.residual, bool):
+            raise ConfigError(
+                f"The model switch residual must be true or false, not {self.residual!r}."
+            )
+        for name in ("rows", "cols"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 2:
+                raise ConfigError(f"The grid needs at least 2 {name}, got {getattr(self, name)!r}.")
+        for name in ("force_dim", "param_dim", "action_dim", "hidden", "p", "M"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ConfigError(
+                    f"The model size {name} must be a positive integer, not {value!r}."
+                )
+
+    @property
+    def nodes(self) -> int:
+        """Number of graph nodes, rows * cols."""
+        return self.rows * self.cols
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready data (enums as their values), for checkpoints and model cards."""
+        out = asdict(self)
+        out["variant"] = self.variant.value
+        out["connectivity"] = self.connectivity.value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys or values raise ConfigError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"Unknown model config keys: {', '.join(unknown)}.")
+        kw = dict(data)
+        try:
+            if "variant" in kw:
+                kw["variant"] = Variant(kw["variant"])
+            if "connectivity" in kw:
+                kw["connectivity"] = Connectivity(kw["connectivity"])
+        except ValueError as exc:
+            raise ConfigError(f"Invalid model config value: {exc}.") from None
+        return cls(**kw)
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)

@@ -1,0 +1,380 @@
+"""EDO-Net (adaptation module f_φ and forward module g_θ), its baselines and the inverse model.
+
+One implementation with switches (:class:`~edopipe.model.config.Variant`), written as dense
+batched tensor operations over the fixed grid: neighbours are gathered through padded (V, K)
+index tables, never through edge lists and scatter.
+
+Shapes: B batch, T exploratory observations, V = rows * cols nodes (row-major), H hidden,
+p size of z, F force features, P ground-truth parameters, A action size.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from edopipe.errors import UsageError
+from edopipe.model.config import FORWARD_VARIANTS, INVERSE_VARIANTS, ModelConfig, Variant
+from edopipe.model.grid import GridNeighbours, grid_neighbours
+
+NODE_DIM = 3  # node features: 3D position
+EDGE_GEO_DIM = 4  # relative position (3) and distance (1) of the two nodes of an edge
+
+
+class MLP(nn.Module):
+    """Two linear layers with one hidden ReLU layer: the paper's 'MLP with one hidden layer'."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_dim, hidden)
+        self.fc2 = nn.Linear(hidden, out_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., in_dim) -> (..., out_dim)."""
+        return self.fc2(F.relu(self.fc1(x)))
+
+
+class ForwardOutput(NamedTuple):
+    """What :class:`EdoNet` returns."""
+
+    delta: Tensor  # (B, V, 3) predicted displacement δG
+    z: Tensor | None  # (B, p) the condition, None for NC
+    params_pred: Tensor | None  # (B, P) OS only: the auxiliary prediction of the parameters
+
+
+class InverseOutput(NamedTuple):
+    """What :class:`InverseModel` returns."""
+
+    action: Tensor  # (B, A) predicted action
+    z: Tensor | None  # (B, p) z from f_φ for EDO, EDO1 and OS; None otherwise
+
+
+class AdaptationModule(nn.Module):
+    """f_φ: node encoder over (positions, force), attention pooling over nodes, RNN from z0."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.force_dim = config.force_dim
+        self.node_encoder = MLP(NODE_DIM + config.force_dim, config.hidden, config.p)
+        self.attention = nn.Linear(config.p, 1)
+        self.rnn = nn.RNN(config.p, config.p, num_layers=1, nonlinearity="tanh", batch_first=True)
+        self.z0 = nn.Parameter(torch.zeros(config.p))
+
+    def _hidden(self, obs_graphs: Tensor, obs_forces: Tensor) -> Tensor:
+        # fc1 over [position, force broadcast to nodes], computed as two products so the
+        # force is never copied V times: W [x; f] + b = W_x x + (W_f f + b).
+        fc1 = self.node_encoder.fc1
+        force_term = F.linear(obs_forces, fc1.weight[:, NODE_DIM:], fc1.bias).unsqueeze(2)
+        return F.linear(obs_graphs, fc1.weight[:, :NODE_DIM]).add_(force_term).relu_()
+
+    def pool(self, obs_graphs: Tensor, obs_forces: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-observation estimates ẑ_t (B, T, p) and attention weights α (B, T, V)."""
+        act = self._hidden(obs_graphs, obs_forces)  # (B, T, V, H)
+        fc2, att = self.node_encoder.fc2, self.attention
+        # o_v = W2 act_v + b2 is affine and Σ_v α_v = 1, so α_v = softmax(a·o_v + c) needs
+        # only (a W2) act_v and Σ_v α_v o_v = fc2(Σ_v α_v act_v): fc2 runs once per pooled vector.
+        logits = F.linear(act, att.weight @ fc2.weight, att.weight @ fc2.bias + att.bias)
+        alpha = torch.softmax(logits.squeeze(-1), dim=-1)
+        z_hat = fc2(torch.matmul(alpha.unsqueeze(-2), act).squeeze(-2))
+        return z_hat, alpha
+
+    def forward(self, obs_graphs: Tensor, obs_forces: Tensor) -> Tensor:
+        """(B, T, V, 3) positions and (B, T, F) forces -> z (B, p), the RNN's last hidden state."""
+        z_hat, _ = self.pool(obs_graphs, obs_forces)
+        h0 = self.z0.expand(1, z_hat.shape[0], -1).contiguous()
+        _, h_last = self.rnn(z_hat, h0)
+        return h_last[-1]
+
+
+class ForwardModule(nn.Module):
+    """g_θ: node/edge encoders, M MixHop message-passing steps over 1st and 2nd order, decoder.
+
+    The edge feature of the pair (v, s) is [x_s - x_v, |x_s - x_v|, z, a]; the message is
+    Ψ_k([h_v, h_s, e_vs]) with one MLP per order k, summed over the neighbours of that order;
+    the update is h_v = Φ([Σ_{N¹} Ψ_1, Σ_{N²} Ψ_2]).
+    """
+
+    def __init__(self, config: ModelConfig, cond_dim: int) -> None:
+        super().__init__()
+        h = config.hidden
+        self.hidden = h
+        self.steps = config.M
+        self.cond_dim = cond_dim
+        self.residual = config.residual
+        self.node_encoder = MLP(NODE_DIM, h, h)
+        self.edge_encoder = MLP(EDGE_GEO_DIM + cond_dim + config.action_dim, h, h)
+        self.message_hop1 = MLP(3 * h, h, h)
+        self.message_hop2 = MLP(3 * h, h, h)
+        self.update = MLP(2 * h, h, h)
+        self.decoder = MLP(h, h, NODE_DIM)
+        self.neighbours = grid_neighbours(config.rows, config.cols, config.connectivity)
+        self._register_tables(self.neighbours)
+
+    def _register_tables(self, nb: GridNeighbours) -> None:
+        # Per order j: neighbour indices padded to that order's largest degree K_j, flattened
+        # to (V * K_j,). Padding slots repeat a real neighbour, so their geometry stays
+        # non-degenerate, and get a -inf message bias, so their ReLU message is exactly 0
+        # (value and gradient) without a mask pass in every step.
+        self.slots: list[int] = []
+        for order in (1, 2):
+            k = nb.max_degree(order)
+            lists = nb.hop(order)
+            idx = torch.tensor([list(n) + [n[0]] * (k - len(n)) for n in lists])
+            pad = torch.tensor([[0.0] * len(n) + [-math.inf] * (k - len(n)) for n in lists])
+            self.slots.append(k)
+            self.register_buffer(f"nbr_{order}", idx.reshape(-1), persistent=False)
+            # Row of the sender term of order j in the (B, 4V, H) projections [s1, s2, r1, r2].
+            sender = idx.reshape(-1) * 4 + order - 1
+            self.register_buffer(f"sender_{order}", sender, persistent=False)
+            self.register_buffer(f"pad_bias_{order}", pad.unsqueeze(-1), persistent=False)
+        degree = torch.tensor([[len(a), len(b)] for a, b in zip(nb.hop1, nb.hop2, strict=True)])
+        self.register_buffer("degree", degree.float(), persistent=False)  # (V, 2)
+
+    def forward(self, pos: Tensor, action: Tensor, z: Tensor | None) -> Tensor:
+        """(B, V, 3) positions, (B, A) action, (B, cond) condition or None -> δG (B, V, 3).
+
+        Computes exactly the MLPs of the module docstring, but products of consecutive linear
+        maps (with no ReLU between them) are multiplied out once per call, so that per step
+        only one node-level and no edge-level matrix product remains.
+        """
+        b, v, _ = pos.shape
+        h_dim = self.hidden
+        psi = (self.message_hop1, self.message_hop2)
+        enc1, enc2 = self.edge_encoder.fc1, self.edge_encoder.fc2
+        # The edge encoder's fc1 splits into the per-edge geometry and the per-sample [z, a],
+        # which is added by broadcasting instead of being copied to every edge.
+        cond = action if z is None else torch.cat([z, action], dim=-1)
+        cond_term = F.linear(cond, enc1.weight[:, EDGE_GEO_DIM:], enc1.bias).view(b, 1, 1, h_dim)
+        # Ψ_j's fc1 splits into [h_v | h_s | e]; the e part is constant over the steps and
+        # folds with enc2 into one matrix per order.
+        e_terms = []
+        for j in range(2):
+            k = self.slots[j]
+            rel = pos.index_select(1, self.get_buffer(f"nbr_{j + 1}")).view(b, v, k, -1)
+            rel = rel - pos.unsqueeze(2)
+            geo = torch.cat([rel, torch.linalg.vector_norm(rel, dim=-1, keepdim=True)], dim=-1)
+            act = F.linear(geo, enc1.weight[:, :EDGE_GEO_DIM]).add_(cond_term).relu_()
+            w_e = psi[j].fc1.weight[:, 2 * h_dim :]
+            e_term = F.linear(act, w_e @ enc2.weight, w_e @ enc2.bias + psi[j].fc1.bias)
+            e_terms.append(e_term.add_(self.get_buffer(f"pad_bias_{j + 1}")))
+
+        # The [h_v | h_s] parts of both Ψ_j as one (4H, H) node projection
+        # [sender 1, sender 2, receiver 1, receiver 2]: computed per node, gathered per edge.
+        w_nodes = torch.cat(
+            [m.fc1.weight[:, h_dim : 2 * h_dim] for m in psi]
+            + [m.fc1.weight[:, :h_dim] for m in psi],
+            dim=0,
+        )
+        # Ψ_j's fc2 commutes with the neighbour sum; folded into Φ's fc1 it leaves a per-node
+        # bias deg_j(v) U_j b_j.
+        u1 = self.update.fc1
+        u_blocks = [u1.weight[:, j * h_dim : (j + 1) * h_dim] for j in range(2)]
+        w_agg = torch.cat([u_blocks[j] @ psi[j].fc2.weight for j in range(2)], dim=1)
+        b_agg = torch.stack([u_blocks[j] @ psi[j].fc2.bias for j in range(2)])  # (2, H)
+        b_node = self.get_buffer("degree") @ b_agg + u1.bias  # (V, H)
+
+        senders = (self.get_buffer("sender_1"), self.get_buffer("sender_2"))
+        h = self.node_encoder(pos)
+        for _ in range(self.steps):
+            proj = F.linear(h, w_nodes)  # (B, V, 4H)
+            rows = proj.view(b, 4 * v, h_dim)
+            sums = []
+            for j in range(2):
+                sender = rows.index_select(1, senders[j]).view(b, v, self.slots[j], h_dim)
+                receiver = proj[:, :, (2 + j) * h_dim : (3 + j) * h_dim].unsqueeze(2)
+                sums.append((sender + e_terms[j]).add_(receiver).relu_().sum(2))
+            act = F.linear(torch.cat(sums, dim=-1), w_agg).add_(b_node).relu_()
+            update = self.update.fc2(act)
+            h = h + update if self.residual else update
+        return self.decoder(h)
+
+
+def _check_shape(what: str, t: Tensor, shape: tuple[int | str, ...]) -> None:
+    ok = t.dim() == len(shape) and all(
+        isinstance(want, str) or got == want for got, want in zip(t.shape, shape, strict=False)
+    )
+    if not ok:
+        want_s = ", ".join(str(s) for s in shape)
+        raise UsageError(f"The {what} must have shape ({want_s}); got {tuple(t.shape)}.")
+
+
+class _Conditioned(nn.Module):
+    """Shared condition logic: z from f_φ over observations, from the parameters, or none."""
+
+    config: ModelConfig
+    adaptation: AdaptationModule | None
+
+    def _observation_z(
+        self, obs_graphs: Tensor | None, obs_forces: Tensor | None, b: int
+    ) -> Tensor:
+        cfg = self.config
+        if obs_graphs is None or obs_forces is None or self.adaptation is None:
+            raise UsageError(
+                f"The {cfg.variant.value} model needs the exploratory observations "
+                "(obs_graphs and obs_forces)."
+            )
+        _check_shape("observation graphs", obs_graphs, (b, "T", cfg.nodes, NODE_DIM))
+        _check_shape("observation forces", obs_forces, (b, obs_graphs.shape[1], cfg.force_dim))
+        t = obs_graphs.shape[1]
+        if t < 1:
+            raise UsageError("At least one exploratory observation is needed; got T = 0.")
+        if cfg.variant is Variant.EDO1 and t != 1:
+            raise UsageError(
+                f"The EDO1 model takes exactly one exploratory observation (T = 1); got T = {t}. "
+                "Pass only the first or the last observation."
+            )
+        return self.adaptation(obs_graphs, obs_forces)
+
+    def _check_params(self, params: Tensor | None, b: int) -> Tensor:
+        cfg = self.config
+        if params is None:
+            raise UsageError(
+                f"The {cfg.variant.value} model is conditioned on the ground-truth parameters; "
+                "pass params."
+            )
+        _check_shape("parameters", params, (b, cfg.param_dim))
+        return params
+
+    def _check_action(self, action: Tensor, b: int) -> Tensor:
+        a = self.config.action_dim
+        if action.dim() == 1 and a == 1:
+            action = action.unsqueeze(-1)
+        _check_shape("action", action, (b, a))
+        return action
+
+    def describe(self) -> dict[str, Any]:
+        """Sizes of the model for tests and the model card (plain JSON-ready data)."""
+        cfg = self.config
+        nb = grid_neighbours(cfg.rows, cfg.cols, cfg.connectivity)
+        return {
+            "model": type(self).__name__,
+            "config": cfg.to_dict(),
+            "nodes": cfg.nodes,
+            "neighbours": {
+                "hop1_max": nb.max_degree(1),
+                "hop2_max": nb.max_degree(2),
+                "edges_hop1": nb.edge_count(1),
+                "edges_hop2": nb.edge_count(2),
+            },
+            "parameters": count_parameters(self),
+            "modules": {
+                name: count_parameters(m) for name, m in self.named_children() if m is not None
+            },
+        }
+
+
+class EdoNet(_Conditioned):
+    """Forward dynamics δĜ = g_θ(G, a, z) with z = f_φ(O, z0), switched by the variant.
+
+    EDO, EDO1 and OS take z from f_φ (EDO1 with T = 1); OS also predicts the parameters from z;
+    OF encodes the ground-truth parameters into z; NC has no z.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        if config.variant not in FORWARD_VARIANTS:
+            names = ", ".join(v.value for v in FORWARD_VARIANTS)
+            raise UsageError(
+                f"{config.variant.value} is not a forward-model variant; use one of {names}."
+            )
+        self.config = config
+        var, h, p = config.variant, config.hidden, config.p
+        self.adaptation = AdaptationModule(config) if var.uses_observations else None
+        self.param_encoder = MLP(config.param_dim, h, p) if var is Variant.OF else None
+        self.param_head = MLP(p, h, config.param_dim) if var is Variant.OS else None
+        self.dynamics = ForwardModule(config, cond_dim=p if var.conditioned else 0)
+
+    def encode(
+        self,
+        obs_graphs: Tensor | None = None,
+        obs_forces: Tensor | None = None,
+        params: Tensor | None = None,
+        *,
+        batch: int | None = None,
+    ) -> Tensor | None:
+        """The condition z (B, p): f_φ(O, z0), the encoded parameters (OF), or None (NC)."""
+        var = self.config.variant
+        if var.uses_observations:
+            b = batch if batch is not None else (-1 if obs_graphs is None else obs_graphs.shape[0])
+            return self._observation_z(obs_graphs, obs_forces, b)
+        if var is Variant.OF:
+            b = batch if batch is not None else (-1 if params is None else params.shape[0])
+            assert self.param_encoder is not None
+            return self.param_encoder(self._check_params(params, b))
+        return None
+
+    def forward(
+        self,
+        graph: Tensor,
+        action: Tensor,
+        *,
+        obs_graphs: Tensor | None = None,
+        obs_forces: Tensor | None = None,
+        params: Tensor | None = None,
+    ) -> ForwardOutput:
+        """G (B, V, 3), a (B, A) or (B,); O as (B, T, V, 3) and (B, T, F); params (B, P)."""
+        cfg = self.config
+        _check_shape("graph", graph, ("B", cfg.nodes, NODE_DIM))
+        b = graph.shape[0]
+        action = self._check_action(action, b)
+        z = self.encode(obs_graphs, obs_forces, params, batch=b)
+        delta = self.dynamics(graph, action, z)
+        params_pred = self.param_head(z) if self.param_head is not None else None
+        return ForwardOutput(delta=delta, z=z, params_pred=params_pred)
+
+
+class InverseModel(_Conditioned):
+    """Inverse dynamics â = mean_v Linear([MLP(G0_v, Gt_v), MLP(c)]), c = z or the parameters.
+
+    EDO, EDO1 and OS take z from their own f_φ (load it from the trained forward model and
+    freeze it, as in the paper); OI encodes the ground-truth parameters; NC has no condition.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        if config.variant not in INVERSE_VARIANTS:
+            names = ", ".join(v.value for v in INVERSE_VARIANTS)
+            raise UsageError(
+                f"{config.variant.value} is not an inverse-model variant; use one of {names}."
+            )
+        self.config = config
+        var, h = config.variant, config.hidden
+        self.adaptation = AdaptationModule(config) if var.uses_observations else None
+        self.node_encoder = MLP(2 * NODE_DIM, h, h)
+        cond_in = config.p if var.uses_observations else config.param_dim
+        self.cond_encoder = MLP(cond_in, h, h) if var.conditioned else None
+        self.projection = nn.Linear(2 * h if var.conditioned else h, config.action_dim)
+
+    def forward(
+        self,
+        g0: Tensor,
+        gt: Tensor,
+        *,
+        obs_graphs: Tensor | None = None,
+        obs_forces: Tensor | None = None,
+        params: Tensor | None = None,
+    ) -> InverseOutput:
+        """G0 and Gt (B, V, 3); O as (B, T, V, 3) and (B, T, F); params (B, P) -> â (B, A)."""
+        cfg = self.config
+        _check_shape("initial graph", g0, ("B", cfg.nodes, NODE_DIM))
+        b = g0.shape[0]
+        _check_shape("target graph", gt, (b, cfg.nodes, NODE_DIM))
+        nodes = self.node_encoder(torch.cat([g0, gt], dim=-1))  # (B, V, H)
+        z: Tensor | None = None
+        if self.cond_encoder is not None:
+            if cfg.variant.uses_observations:
+                z = self._observation_z(obs_graphs, obs_forces, b)
+                c = self.cond_encoder(z)
+            else:
+                c = self.cond_encoder(self._check_params(params, b))
+            nodes = torch.cat([nodes, c.unsqueeze(1).expand(-1, nodes.shape[1], -1)], dim=-1)
+        return InverseOutput(action=self.projection(nodes).mean(dim=1), z=z)
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
+    """Number of scalar parameters of a module (only those with requires_grad if asked)."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)

@@ -1,0 +1,216 @@
+"""Tables (Markdown, CSV) and figures (PNG, matplotlib's Agg canvas) of `edopipe evaluate`.
+
+Figures are drawn on :class:`matplotlib.figure.Figure` with an Agg canvas, never through pyplot,
+so no global backend or figure state is touched. Every file is written atomically; nothing
+written depends on the clock.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edopipe.io.atomic import write_bytes_atomic
+
+PNG_METADATA = {"Software": "edopipe"}
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+
+
+def mean_std(mean: float, std: float, scale: float = 1.0, digits: int = 3) -> str:
+    """'m ± s' of ``mean`` and ``std`` multiplied by ``scale``."""
+    if not math.isfinite(mean):
+        return "-"
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+
+
+def _numeric(cell: str) -> bool:
+    head = cell.split(" ± ")[0].strip()
+    try:
+        float(head)
+    except ValueError:
+        return head == "-"
+    return True
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub-flavoured Markdown table; columns of numbers right-aligned, text left-aligned."""
+    widths = [len(h) for h in headers]
+    for r in rows:
+        widths = [max(w, len(c)) for w, c in zip(widths, r, strict=True)]
+    right = [bool(rows) and all(_numeric(r[i]) for r in rows) for i in range(len(headers))]
+
+    def line(cells: Sequence[str]) -> str:
+        out = [
+            c.rjust(w) if a else c.ljust(w) for c, w, a in zip(cells, widths, right, strict=True)
+        ]
+        return "| " + " | ".join(out) + " |"
+
+    rule = "|".join(
+        ("-" * (w + 1) + ":") if a else "-" * (w + 2) for w, a in zip(widths, right, strict=True)
+    )
+    return "\n".join([line(headers), "|" + rule + "|", *(line(r) for r in rows)]) + "\n"
+
+
+def csv_bytes(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> bytes:
+    """CSV text (``\\n`` line ends) of a header and rows; floats written with repr precision."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow(["" if v is None else repr(v) if isinstance(v, float) else v for v in r])
+    return buf.getvalue().encode()
+
+
+def write_text(path: Path, text: str | bytes) -> Path:
+    """Write a text file atomically, replacing an earlier one."""
+    data = text.encode() if isinstance(text, str) else text
+    write_bytes_atomic(Path(path), data, overwrite=True)
+    return Path(path)
+
+
+def _figure(width: float, height: float) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_png(fig: Any, path: Path) -> Path:
+    """Render ``fig`` to PNG bytes and write them atomically."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata=PNG_METADATA)
+    return write_text(path, buf.getvalue())
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+
+
+@dataclass(frozen=True)
+class Line:
+    """One line of a line plot: x values, y values, a label, and a style."""
+
+    x: Sequence[float]
+    y: Sequence[float]
+    label: str
+    dashed: bool = False
+    colour: int = 0
+
+
+def plot_lines(
+    panels: Mapping[str, Sequence[Line]], path: Path, *, xlabel: str, ylabel: str, title: str
+) -> Path:
+    """One subplot per panel (e.g. per environment) of lines; log-scaled y when it spans >20x."""
+    n = max(len(panels), 1)
+    fig = _figure(4.6 * n, 3.6)
+    for k, (name, lines) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, n, k + 1)
+        ys = [v for ln in lines for v in ln.y if math.isfinite(v) and v > 0]
+        for ln in lines:
+            ax.plot(
+                ln.x,
+                ln.y,
+                linestyle="--" if ln.dashed else "-",
+                marker="o",
+                markersize=4,
+                color=_COLOURS[ln.colour % len(_COLOURS)],
+                label=ln.label,
+            )
+        if ys and max(ys) / min(ys) > 20:
+            ax.set_yscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(name)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def plot_bars(
+    panels: Mapping[str, Sequence[tuple[str, float, float]]],
+    path: Path,
+    *,
+    ylabel: str,
+    title: str,
+) -> Path:
+    """One subplot per panel of (label, mean, std) bars with error bars, log-scaled y."""
+    n = max(len(panels), 1)
+    fig = _figure(max(4.0, 0.9 * max((len(v) for v in panels.values()), default=1) + 1.5) * n, 3.6)
+    for k, (name, bars) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, n, k + 1)
+        x = np.arange(len(bars))
+        means = np.array([b[1] for b in bars])
+        stds = np.array([b[2] for b in bars])
+        ax.bar(x, means, yerr=stds, capsize=3, color=[_COLOURS[i % 7] for i in range(len(bars))])
+        ax.set_xticks(x, [b[0] for b in bars], rotation=20, fontsize=8)
+        if len(means) and np.all(means > 0):
+            ax.set_yscale("log")
+        ax.set_ylabel(ylabel)
+        ax.set_title(name)
+        ax.grid(True, axis="y", alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+@dataclass(frozen=True)
+class GraphPanel:
+    """One drawn cloth graph: (V, 3) positions on a rows x cols grid, with a title."""
+
+    title: str
+    positions: NDArray[np.floating[Any]]
+    rows: int
+    cols: int
+    reference: NDArray[np.floating[Any]] | None = None  # drawn faintly behind (e.g. the truth)
+
+
+def _draw_grid(ax: Any, pos: NDArray[np.floating[Any]], rows: int, cols: int, **kw: Any) -> None:
+    g = pos.reshape(rows, cols, 3)
+    for r in range(rows):
+        ax.plot(g[r, :, 0], g[r, :, 1], g[r, :, 2], **kw)
+    for c in range(cols):
+        ax.plot(g[:, c, 0], g[:, c, 1], g[:, c, 2], **kw)
+
+
+def plot_graphs(
+    rows_of_panels: Sequence[tuple[str, Sequence[GraphPanel]]], path: Path, *, title: str
+) -> Path:
+    """A grid of 3D wireframe cloth graphs: one figure row per case, panels side by side."""
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
+
+    nrows = max(len(rows_of_panels), 1)
+    ncols = max((len(p) for _, p in rows_of_panels), default=1)
+    fig = _figure(3.2 * ncols, 3.0 * nrows + 0.4)
+    for i, (row_title, panels) in enumerate(rows_of_panels):
+        # Each axis spans its own range (shared along the row), so that small deformations of
+        # a flat cloth stay visible: the axes are not to scale.
+        pts = np.concatenate([p.positions.reshape(-1, 3) for p in panels])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-6) * 1.08
+        for j, p in enumerate(panels):
+            ax = fig.add_subplot(nrows, ncols, i * ncols + j + 1, projection="3d")
+            if p.reference is not None:
+                _draw_grid(ax, p.reference, p.rows, p.cols, color="0.75", linewidth=0.6)
+            colour = _COLOURS[j % len(_COLOURS)]
+            _draw_grid(ax, p.positions, p.rows, p.cols, color=colour, linewidth=1.0)
+            ax.scatter(*p.positions.reshape(-1, 3).T, s=4, color=colour)
+            for k, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+                setter(mid[k] - half[k], mid[k] + half[k])
+            ax.set_title(f"{p.title}\n{row_title}" if j == 0 else p.title, fontsize=8)
+            ax.tick_params(labelsize=5)
+            ax.view_init(elev=12, azim=-60)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_png(fig, path)
