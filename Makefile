@@ -5,7 +5,6 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
-DEMO_DIR ?= data/demo
 
 .PHONY: demo test lint typecheck pytest bench schemas sysdeps clean
 
@@ -32,7 +31,7 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 install: sysdeps $(STAMP)
 
 demo: install
-	$(BIN)/edopipe demo --out $(DEMO_DIR)
+	$(BIN)/edopipe demo
 
 lint: install
 	$(BIN)/ruff check edopipe tests benchmarks schemas
