@@ -4,7 +4,7 @@
   stepping of the same scene with the same commands for the same number of steps, on the
   pull episode at the paper's mesh size (the cheapest steps, so the largest relative
   overhead); target <= 1.10x;
-- speed-up of 2 process workers against 1 on the quick grid (all three environments); target >= 1.8x;
+- speed-up of 2 process workers against 1 on the quick grid (three environments); target >= 1.8x;
 - episodes per minute of each environment at the paper's mesh size, and from them the wall
   time of the whole paper grid (143 samples x 3 environments) on 1 and on 2 workers.
 """
@@ -126,8 +126,9 @@ def run() -> list[Row]:
         speedup = one_worker / two_workers
         rows.append(
             Row(
-                f"simulate 2 workers vs 1 (quick grid, {3 * len(quick)} episodes)", one_worker, two_workers,
-                "s", ">= 1.8x", False, "ratio = speed-up; best of 3, a new pool each time",
+                f"simulate 2 workers vs 1 (quick grid, {3 * len(quick)} episodes)",
+                one_worker, two_workers, "s", ">= 1.8x", False,
+                "ratio = speed-up; best of 3, a new pool each time",
             )
         )  # fmt: skip
 
