@@ -1,4 +1,4 @@
-"""End to end: simulate -> extract-graphs -> smooth-forces -> split -> export -> train -> evaluate."""
+"""End to end: simulate, extract-graphs, smooth-forces, split, export, train, evaluate."""
 
 from __future__ import annotations
 
