@@ -317,7 +317,7 @@ def test_split_and_export_are_registered() -> None:
     )
 
 
-@pytest.mark.parametrize("name", ["sim-quick", "sim-paper", "real-bandage"])
+@pytest.mark.parametrize("name", ["sim-quick", "sim-paper", "sim-paper-subset", "real-bandage"])
 def test_shipped_pipelines_parse(name: str) -> None:
     pipe = load_pipeline(ROOT / "pipelines" / f"{name}.toml")
     order = [s.stage for s in pipe.stages]
@@ -329,5 +329,7 @@ def test_shipped_pipelines_parse(name: str) -> None:
         assert sp.params["ratios"] == [0.8, 0.2]
         ex = next(s for s in pipe.stages if s.stage == "export")
         assert ex.params["interaction_envs"] == ["bandage"]
+    elif name == "sim-quick":  # 12 cloths: 60/20/20 leaves two unseen test cloths
+        assert sp.params["ratios"] == [0.6, 0.2, 0.2]
     else:
         assert sp.params["ratios"] == [0.8, 0.1, 0.1]
