@@ -509,12 +509,9 @@ def _write_ref(pipe: Pipeline, runs: Sequence[StageRun], *, complete: bool) -> N
 # The stages edopipe.datasets provides
 
 
-def _keywords(fn: Callable[..., Any], params: Mapping[str, Any], stage: str) -> dict[str, Any]:
-    names = {
-        p.name
-        for p in inspect.signature(fn).parameters.values()
-        if p.kind is inspect.Parameter.KEYWORD_ONLY
-    }
+def check_params(params: Mapping[str, Any], allowed: Iterable[str], stage: str) -> dict[str, Any]:
+    """A copy of a stage's parameters; raise ConfigError naming any the stage does not take."""
+    names = set(allowed)
     unknown = sorted(set(params) - names)
     if unknown:
         raise ConfigError(
@@ -522,6 +519,15 @@ def _keywords(fn: Callable[..., Any], params: Mapping[str, Any], stage: str) -> 
             f"{', '.join(sorted(names - {'overwrite'}))}."
         )
     return dict(params)
+
+
+def _keywords(fn: Callable[..., Any], params: Mapping[str, Any], stage: str) -> dict[str, Any]:
+    names = {
+        p.name
+        for p in inspect.signature(fn).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
+    return check_params(params, names, stage)
 
 
 def split_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError, PartialFailure, UsageError
-from edopipe.pipeline import register_stage
+from edopipe.pipeline import check_params, register_stage
 
 STAGE_CODE_VERSION = "1"
 _EXECUTION = ("workers", "executor")
@@ -40,21 +40,11 @@ def _episodes(inputs: list[Path]) -> list[Path]:
     return sorted(p for p in inputs if p.suffix == ".mcap" and not p.name.startswith("."))
 
 
-def _take(params: dict[str, Any], allowed: set[str], stage: str) -> dict[str, Any]:
-    unknown = sorted(set(params) - allowed)
-    if unknown:
-        raise ConfigError(
-            f"The {stage} stage has unknown parameter(s) {', '.join(unknown)}; "
-            f"it takes {', '.join(sorted(allowed))}."
-        )
-    return dict(params)
-
-
 def simulate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `simulate`: a parameter grid -> simulated episodes."""
     from edopipe.simulate import simulate
 
-    p = _take(params, {"grid", "envs", "seed", "cloud", "workers", "executor"}, "simulate")
+    p = check_params(params, {"grid", "envs", "seed", "cloud", "workers", "executor"}, "simulate")
     grid = p.get("grid", "quick")
     grid_files = [q for q in inputs if q.suffix == ".toml"]
     if grid_files and grid not in ("quick", "paper"):
@@ -76,7 +66,7 @@ def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> N
     from edopipe.ingest import IngestOptions, ingest
     from edopipe.ingest.manifest import load_manifest, lookup
 
-    p = _take(
+    p = check_params(
         params,
         {"manifest", "world_frame", "wrench_topics", "cloud_topic", "salvage", "workers"},
         "ingest",
@@ -107,7 +97,7 @@ def _episode_stage(stage: str, params_cls: Any, allowed: set[str]) -> Any:
     def fn(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
         from edopipe.process import run_stage
 
-        p = _take(params, allowed | set(_EXECUTION), stage)
+        p = check_params(params, allowed | set(_EXECUTION), stage)
         fields = {f.name for f in dataclasses.fields(params_cls)}
         try:
             stage_params = params_cls(**{k: v for k, v in p.items() if k in fields})
@@ -167,7 +157,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
 
     from edopipe.train import train
 
-    p = _take(params, _TRAIN_KEYS | {"variant", "variants", "env", "envs", "runs"}, "train")
+    p = check_params(params, _TRAIN_KEYS | {"variant", "variants", "env", "envs", "runs"}, "train")
     cards = [q for q in inputs if q.name == "dataset.json"]
     if len(cards) != 1:
         raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
@@ -206,7 +196,9 @@ def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
 
     from edopipe.evaluate import evaluate
 
-    p = _take(params, {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}, "evaluate")
+    p = check_params(
+        params, {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}, "evaluate"
+    )
     torch.set_num_threads(int(p.pop("threads", 1)))
     runs = sorted({q.parent for q in inputs if q.name == "run.json"})
     if not runs:
