@@ -453,9 +453,22 @@ def open(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Episode:  # noqa:
 def topic_digest(topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> bytes:
     """SHA-256 of one topic's messages (log time, length, payload), in time order."""
     h = hashlib.sha256(b"topic\0" + topic.encode() + b"\0" + schema.encode() + b"\0")
+    pack = struct.Struct("<QQ").pack
+    batch: list[bytes] = []
+    size = 0
     for t, data in msgs:
-        h.update(struct.pack("<QQ", t, len(data)))
-        h.update(data)
+        batch.append(pack(t, len(data)))
+        if len(data) > 1 << 16:
+            h.update(b"".join(batch))
+            h.update(data)
+            batch, size = [], 0
+            continue
+        batch.append(data)
+        size += len(data)
+        if size > 1 << 20:  # hash in batches: one update per MiB, not two per message
+            h.update(b"".join(batch))
+            batch, size = [], 0
+    h.update(b"".join(batch))
     return h.digest()
 
 

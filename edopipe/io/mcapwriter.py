@@ -42,13 +42,26 @@ class _Chunk:
     def add(self, channel_id: int, sequence: int, t: int, data: bytes) -> None:
         if self.count == 0:
             self.start = self.end = t
-        else:
-            self.start, self.end = min(self.start, t), max(self.end, t)
+        elif t < self.start:
+            self.start = t
+        elif t > self.end:
+            self.end = t
         self.index[channel_id].append((t, self.size))
-        head = _MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t)
-        self.parts.append(head)
-        self.parts.append(data)
-        self.size += len(head) + len(data)
+        if len(data) > 65536:
+            # A large payload (a cloud) stays its own part: never copied into a record.
+            head = _MSG_HEAD.pack(
+                Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t
+            )
+            self.parts.append(head)
+            self.parts.append(data)
+            self.size += len(head) + len(data)
+        else:
+            rec = (
+                _MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t)
+                + data
+            )
+            self.parts.append(rec)
+            self.size += len(rec)
         self.count += 1
 
 
@@ -134,8 +147,9 @@ class McapWriter:
         chunk = self._groups.pop(group, None)
         if chunk is None or chunk.count == 0:
             return
-        # Compress and checksum part by part: a cloud payload is never joined into a copy.
-        parts = chunk.parts
+        # A few large parts (clouds) are compressed and checksummed one by one, so a cloud
+        # payload is never joined into a copy; many small ones are joined first.
+        parts = chunk.parts if len(chunk.parts) <= 16 else [b"".join(chunk.parts)]
         raw_crc = 0
         for part in parts:
             raw_crc = zlib.crc32(part, raw_crc)
