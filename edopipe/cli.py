@@ -645,6 +645,15 @@ def evaluate_cmd(
     out.print(f"report: {report.report}")
 
 
+def _shown(path: Path) -> str:
+    """A path as the user would type it: relative to the working folder when inside it."""
+    resolved = path.resolve()
+    try:
+        return str(resolved.relative_to(Path.cwd()))
+    except ValueError:
+        return str(resolved)
+
+
 def _show_results(report: object) -> None:
     """Print the generalisation table and the figure paths of a run's evaluate stage."""
     from edopipe.pipeline import RunReport
@@ -657,10 +666,10 @@ def _show_results(report: object) -> None:
         if table.is_file():
             out.print(table.read_text(encoding="utf-8"), markup=False, highlight=False)
         for png in sorted(stage.out_dir.glob("*.png")):
-            out.print(f"figure: {png}")
+            out.print(f"figure: {_shown(png)}")
         report_md = stage.out_dir / "report.md"
         if report_md.is_file():
-            out.print(f"report: {report_md}")
+            out.print(f"report: {_shown(report_md)}")
 
 
 @app.command()
