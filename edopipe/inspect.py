@@ -70,12 +70,13 @@ class FileInfo:
         )
 
 
-def mcap_files(paths: Iterable[str | Path]) -> list[Path]:
-    """Expand folders into the MCAP files under them, sorted; files are kept as given."""
+def mcap_files(paths: Iterable[str | Path], *, recursive: bool = True) -> list[Path]:
+    """Expand folders into the MCAP files in (or under) them, sorted; files are kept as given."""
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out.extend(sorted(q for q in p.rglob("*.mcap") if not q.name.startswith(".")))
+            found = p.rglob("*.mcap") if recursive else p.glob("*.mcap")
+            out.extend(sorted(q for q in found if not q.name.startswith(".")))
         else:
             out.append(p)
     return out

@@ -308,12 +308,9 @@ def _task(args: tuple[str, str, str, Any]) -> str:
 
 def episode_inputs(inputs: Sequence[Path]) -> list[Path]:
     """Expand folders into their episode files, sorted; refuse an empty selection."""
-    files: list[Path] = []
-    for p in map(Path, inputs):
-        if p.is_dir():
-            files.extend(sorted(q for q in p.glob("*.mcap") if not q.name.startswith(".")))
-        else:
-            files.append(p)
+    from edopipe.inspect import mcap_files
+
+    files = mcap_files(inputs, recursive=False)
     if not files:
         raise UsageError(f"No episodes (.mcap) found in {', '.join(map(str, inputs))}.")
     names = [f.name for f in files]

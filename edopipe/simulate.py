@@ -319,10 +319,6 @@ def simulate_episode(task: EpisodeTask) -> EncodedEpisode:
         return EncodedEpisode(path.read_bytes(), digest)
 
 
-def _record_text(name: str, digest: str) -> bytes:
-    return hash_record_bytes(Path(name), digest)
-
-
 def _comparable(meta: EpisodeMeta) -> dict[str, str]:
     d = meta.to_mcap()
     d.pop("edopipe_version")
@@ -457,7 +453,7 @@ def simulate(
                     record.unlink()  # never leave an old record next to a new episode
                 write_bytes_atomic(path, res.data, overwrite=True)
                 write_bytes_atomic(
-                    record, _record_text(t.filename, res.content_hash), overwrite=True
+                    record, hash_record_bytes(path, res.content_hash), overwrite=True
                 )
             except OSError as err:
                 outcomes[t.filename] = _outcome(
