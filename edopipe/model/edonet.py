@@ -90,6 +90,56 @@ class AdaptationModule(nn.Module):
         return h_last[-1]
 
 
+class _EdgeSums(torch.autograd.Function):
+    """Per-order Σ_s ReLU(sender_s + receiver_v + e_vs), as one autograd node.
+
+    ``proj`` (V, B, 4H) holds each node's projections [sender 1, sender 2, receiver 1,
+    receiver 2]; ``e`` (K, V, B * H) the edge terms of the K = K1 + K2 slots, slot-major with
+    the order-1 slots first; ``sender`` (K * V,) the row of each slot's sender term in the
+    (4V, B * H) node-major view of ``proj``. Returns (V, B, 2H): the sums over the order-1 and
+    the order-2 slots side by side. The backward is a handful of whole-tensor kernels (masked
+    gradient, two sums, one index_add_) instead of autograd's chain over views; at batch 8 the
+    per-operation overhead, not arithmetic, bounds a training step.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, proj: Tensor, e: Tensor, sender: Tensor, k1: int, b: int) -> Tensor:
+        """See the class docstring."""
+        vb, h4 = proj.shape
+        v, h = vb // b, h4 // 4
+        rows = proj.view(v, b, 4, h).transpose(1, 2).reshape(v, 4, b * h)
+        act = rows.view(4 * v, b * h).index_select(0, sender).view_as(e).add_(e)
+        act[:k1].add_(rows[:, 2])
+        act[k1:].add_(rows[:, 3])
+        act.relu_()
+        ctx.save_for_backward(act, sender)
+        ctx.k1 = k1
+        out = proj.new_empty(v, 2, b * h)
+        torch.sum(act[:k1], 0, out=out[:, 0])
+        torch.sum(act[k1:], 0, out=out[:, 1])
+        return out.view(v, 2, b, h).transpose(1, 2).reshape(vb, 2 * h)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        """Gradients for ``proj`` and ``e``."""
+        act, sender = ctx.saved_tensors
+        k1 = ctx.k1
+        k, v, bh = act.shape
+        vb, h2 = grad.shape
+        b, h = vb // v, h2 // 2
+        per_order = grad.reshape(v, b, 2, h).transpose(1, 2).reshape(v, 2, bh)
+        g = torch.empty_like(act)
+        mask = torch.ops.aten.threshold_backward.grad_input
+        mask(per_order[:, 0].expand(k1, v, bh), act[:k1], 0.0, grad_input=g[:k1])
+        mask(per_order[:, 1].expand(k - k1, v, bh), act[k1:], 0.0, grad_input=g[k1:])
+        grad_rows = torch.zeros(v, 4, bh, dtype=g.dtype, device=g.device)
+        grad_rows.view(4 * v, bh).index_add_(0, sender, g.view(-1, bh))
+        torch.sum(g[:k1], 0, out=grad_rows[:, 2])
+        torch.sum(g[k1:], 0, out=grad_rows[:, 3])
+        grad_proj = grad_rows.view(v, 4, b, h).transpose(1, 2).reshape(vb, 4 * h)
+        return grad_proj, g, None, None, None
+
+
 class ForwardModule(nn.Module):
     """g_θ: node/edge encoders, M MixHop message-passing steps over 1st and 2nd order, decoder.
 
@@ -115,82 +165,86 @@ class ForwardModule(nn.Module):
         self._register_tables(self.neighbours)
 
     def _register_tables(self, nb: GridNeighbours) -> None:
-        # Per order j: neighbour indices padded to that order's largest degree K_j, flattened
-        # to (V * K_j,). Padding slots repeat a real neighbour, so their geometry stays
-        # non-degenerate, and get a -inf message bias, so their ReLU message is exactly 0
-        # (value and gradient) without a mask pass in every step.
-        self.slots: list[int] = []
+        # Edge slots are slot-major: slot i of every node, for the K1 order-1 slots and then the
+        # K2 order-2 slots, each order padded to its largest degree. Padding slots repeat a real
+        # neighbour, so their geometry stays non-degenerate, and get a -inf message bias, so
+        # their ReLU message is exactly 0 (value and gradient) without a mask pass per step.
+        idx, senders, pads = [], [], []
         for order in (1, 2):
             k = nb.max_degree(order)
             lists = nb.hop(order)
-            idx = torch.tensor([list(n) + [n[0]] * (k - len(n)) for n in lists])
-            pad = torch.tensor([[0.0] * len(n) + [-math.inf] * (k - len(n)) for n in lists])
-            self.slots.append(k)
-            self.register_buffer(f"nbr_{order}", idx.reshape(-1), persistent=False)
-            # Row of the sender term of order j in the (B, 4V, H) projections [s1, s2, r1, r2].
-            sender = idx.reshape(-1) * 4 + order - 1
-            self.register_buffer(f"sender_{order}", sender, persistent=False)
-            self.register_buffer(f"pad_bias_{order}", pad.unsqueeze(-1), persistent=False)
+            table = torch.tensor([list(n) + [n[0]] * (k - len(n)) for n in lists]).T  # (K, V)
+            idx.append(table)
+            senders.append(table * 4 + order - 1)  # row of that order's sender term
+            pads.append(
+                torch.tensor([[0.0] * len(n) + [-math.inf] * (k - len(n)) for n in lists]).T
+            )
+        self.k1 = int(idx[0].shape[0])
+        self.register_buffer("nbr", torch.cat(idx).reshape(-1), persistent=False)
+        self.register_buffer("sender", torch.cat(senders).reshape(-1), persistent=False)
+        self.register_buffer("pad_bias", torch.cat(pads).unsqueeze(-1), persistent=False)
         degree = torch.tensor([[len(a), len(b)] for a, b in zip(nb.hop1, nb.hop2, strict=True)])
         self.register_buffer("degree", degree.float(), persistent=False)  # (V, 2)
+        # (V, 2H): each node's degree of order 1, then of order 2, repeated over the H features.
+        rep = degree.float().repeat_interleave(self.hidden, dim=1)
+        self.register_buffer("degree_rep", rep, persistent=False)
 
     def forward(self, pos: Tensor, action: Tensor, z: Tensor | None) -> Tensor:
         """(B, V, 3) positions, (B, A) action, (B, cond) condition or None -> δG (B, V, 3).
 
         Computes exactly the MLPs of the module docstring, but products of consecutive linear
         maps (with no ReLU between them) are multiplied out once per call, so that per step
-        only one node-level and no edge-level matrix product remains.
+        only one node-level and no edge-level matrix product remains. Inside, tensors are
+        node-major, (V, B, ·) and (K, V, B, ·), so that gathering neighbours and scattering
+        their gradients move whole rows of B * H values.
         """
         b, v, _ = pos.shape
-        h_dim = self.hidden
+        h_dim, k1 = self.hidden, self.k1
         psi = (self.message_hop1, self.message_hop2)
         enc1, enc2 = self.edge_encoder.fc1, self.edge_encoder.fc2
+        # Weight blocks, taken with split (one backward op) rather than slicing.
+        geo_w, cond_w = enc1.weight.split([EDGE_GEO_DIM, enc1.in_features - EDGE_GEO_DIM], 1)
+        recv_1, send_1, edge_1 = psi[0].fc1.weight.split(h_dim, 1)
+        recv_2, send_2, edge_2 = psi[1].fc1.weight.split(h_dim, 1)
+
+        x = pos.transpose(0, 1).reshape(v * b, NODE_DIM)  # node-major rows (V * B, 3)
         # The edge encoder's fc1 splits into the per-edge geometry and the per-sample [z, a],
         # which is added by broadcasting instead of being copied to every edge.
         cond = action if z is None else torch.cat([z, action], dim=-1)
-        cond_term = F.linear(cond, enc1.weight[:, EDGE_GEO_DIM:], enc1.bias).view(b, 1, 1, h_dim)
+        cond_term = F.linear(cond, cond_w, enc1.bias)  # (B, H)
+        x3 = x.view(v, b, NODE_DIM)
+        rel = (x3.index_select(0, self.get_buffer("nbr")).view(-1, v, b, NODE_DIM) - x3).view(-1, 3)
+        geo = torch.cat([rel, torch.linalg.vector_norm(rel, dim=-1, keepdim=True)], dim=-1)
+        act = F.linear(geo, geo_w).view(-1, b, h_dim).add_(cond_term).relu_().view(-1, h_dim)
         # Ψ_j's fc1 splits into [h_v | h_s | e]; the e part is constant over the steps and
         # folds with enc2 into one matrix per order.
-        e_terms = []
-        for j in range(2):
-            k = self.slots[j]
-            rel = pos.index_select(1, self.get_buffer(f"nbr_{j + 1}")).view(b, v, k, -1)
-            rel = rel - pos.unsqueeze(2)
-            geo = torch.cat([rel, torch.linalg.vector_norm(rel, dim=-1, keepdim=True)], dim=-1)
-            act = F.linear(geo, enc1.weight[:, :EDGE_GEO_DIM]).add_(cond_term).relu_()
-            w_e = psi[j].fc1.weight[:, 2 * h_dim :]
-            e_term = F.linear(act, w_e @ enc2.weight, w_e @ enc2.bias + psi[j].fc1.bias)
-            e_terms.append(e_term.add_(self.get_buffer(f"pad_bias_{j + 1}")))
+        n1 = k1 * v * b
+        e_parts = [
+            torch.addmm(torch.addmv(m.fc1.bias, w_e, enc2.bias), part, (w_e @ enc2.weight).T)
+            for part, w_e, m in zip(
+                act.split([n1, act.shape[0] - n1]), (edge_1, edge_2), psi, strict=True
+            )
+        ]
+        e = torch.cat(e_parts).view(-1, v, b * h_dim).add_(self.get_buffer("pad_bias"))
 
         # The [h_v | h_s] parts of both Ψ_j as one (4H, H) node projection
         # [sender 1, sender 2, receiver 1, receiver 2]: computed per node, gathered per edge.
-        w_nodes = torch.cat(
-            [m.fc1.weight[:, h_dim : 2 * h_dim] for m in psi]
-            + [m.fc1.weight[:, :h_dim] for m in psi],
-            dim=0,
-        )
+        w_nodes = torch.cat([send_1, send_2, recv_1, recv_2]).T
         # Ψ_j's fc2 commutes with the neighbour sum; folded into Φ's fc1 it leaves a per-node
         # bias deg_j(v) U_j b_j.
         u1 = self.update.fc1
-        u_blocks = [u1.weight[:, j * h_dim : (j + 1) * h_dim] for j in range(2)]
-        w_agg = torch.cat([u_blocks[j] @ psi[j].fc2.weight for j in range(2)], dim=1)
-        b_agg = torch.stack([u_blocks[j] @ psi[j].fc2.bias for j in range(2)])  # (2, H)
-        b_node = self.get_buffer("degree") @ b_agg + u1.bias  # (V, H)
+        w_agg = (u1.weight @ torch.block_diag(psi[0].fc2.weight, psi[1].fc2.weight)).T  # (2H, H)
+        b_msg = torch.cat([psi[0].fc2.bias, psi[1].fc2.bias])
+        b_node = F.linear(self.get_buffer("degree_rep") * b_msg, u1.weight, u1.bias)  # (V, H)
+        b_rows = b_node.unsqueeze(1).expand(v, b, h_dim).reshape(v * b, h_dim)
 
-        senders = (self.get_buffer("sender_1"), self.get_buffer("sender_2"))
-        h = self.node_encoder(pos)
+        sender = self.get_buffer("sender")
+        h = self.node_encoder(x)  # (V * B, H)
         for _ in range(self.steps):
-            proj = F.linear(h, w_nodes)  # (B, V, 4H)
-            rows = proj.view(b, 4 * v, h_dim)
-            sums = []
-            for j in range(2):
-                sender = rows.index_select(1, senders[j]).view(b, v, self.slots[j], h_dim)
-                receiver = proj[:, :, (2 + j) * h_dim : (3 + j) * h_dim].unsqueeze(2)
-                sums.append((sender + e_terms[j]).add_(receiver).relu_().sum(2))
-            act = F.linear(torch.cat(sums, dim=-1), w_agg).add_(b_node).relu_()
-            update = self.update.fc2(act)
+            sums = _EdgeSums.apply(torch.mm(h, w_nodes), e, sender, k1, b)  # (V * B, 2H)
+            update = self.update.fc2(torch.addmm(b_rows, sums, w_agg).relu_())
             h = h + update if self.residual else update
-        return self.decoder(h)
+        return self.decoder(h).view(v, b, NODE_DIM).transpose(0, 1)
 
 
 def _check_shape(what: str, t: Tensor, shape: tuple[int | str, ...]) -> None:
