@@ -21,12 +21,13 @@ chunks, so reading the light channels never decompresses a cloud.
 from __future__ import annotations
 
 import hashlib
-import itertools
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+import numpy as np
 
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
@@ -34,6 +35,7 @@ from edopipe.io.atomic import atomic_output
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
 from edopipe.io.mcapwriter import McapWriter
+from edopipe.payloads import Payloads, interleave
 from edopipe.records import (
     METADATA_NAME,
     ActionSeries,
@@ -120,7 +122,8 @@ class EpisodeWriter:
         )
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
-        self._light: dict[str, tuple[str, list[tuple[int, bytes]]]] = {}
+        self._light: dict[str, tuple[str, Payloads]] = {}
+        self._known_digests: dict[str, bytes] = {}
         self._last_cloud_t: dict[str, int] = {}
         self._cloud_hash: dict[str, Any] = {}
         self._closed = False
@@ -176,17 +179,20 @@ class EpisodeWriter:
         h.update(data)
         self._w.add_messages([(cid, t, data)], group=_CLOUDS)
 
-    def _add_light(self, topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> None:
+    def _add_light(
+        self, topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]
+    ) -> None:
         self._check_topic(topic)
         if topic in self._light:
             raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
-        items = list(msgs)
-        for (t0, _), (t1, _) in itertools.pairwise(items):
-            if t1 <= t0:
-                raise InputError(
-                    f"{self.meta.sample_id}: on {topic}, t = {t1} ns follows {t0} ns; "
-                    "timestamps must be strictly increasing (sort and de-duplicate first)."
-                )
+        items = msgs if isinstance(msgs, Payloads) else Payloads.from_pairs(msgs)
+        if not items.strictly_increasing():
+            bad = int(np.flatnonzero(np.diff(items.t_ns) <= 0)[0])
+            raise InputError(
+                f"{self.meta.sample_id}: on {topic}, t = {int(items.t_ns[bad + 1])} ns follows "
+                f"{int(items.t_ns[bad])} ns; timestamps must be strictly increasing "
+                "(sort and de-duplicate first)."
+            )
         self._light[topic] = (schema, items)
 
     def add_wrench(self, series: WrenchSeries, topic: str | None = None) -> None:
@@ -209,8 +215,19 @@ class EpisodeWriter:
                 check_name(name, "frame name")
         self._add_light(topic, TransformSeries.SCHEMA, encode_transforms(series))
 
-    def add_raw(self, topic: str, schema_name: str, msgs: Iterable[tuple[int, bytes]]) -> None:
-        """Add already-encoded messages of a known schema (used when copying episodes)."""
+    def add_raw(
+        self,
+        topic: str,
+        schema_name: str,
+        msgs: Payloads | Iterable[tuple[int, bytes]],
+        *,
+        digest: bytes | None = None,
+    ) -> None:
+        """Add already-encoded messages of a known schema (used when copying episodes).
+
+        ``digest`` is the :func:`topic_digest` of exactly these messages when the caller has it
+        already (a copy of a topic whose source was hashed), so it is not computed twice.
+        """
         if schema_name not in MESSAGE_TYPES:
             raise InputError(f"Schema {schema_name!r} is not an edopipe episode schema.")
         if schema_name == PointCloud.SCHEMA:
@@ -222,29 +239,46 @@ class EpisodeWriter:
                 self._add_cloud_bytes(topic, t, data)
         else:
             self._add_light(topic, schema_name, msgs)
+            if digest is not None:
+                self._known_digests[topic] = digest
 
     def close(self) -> Path:
         """Write the light channels, the summary, fsync and rename into place."""
         if self._closed:
             return self.path
         self._w.flush_group(_CLOUDS)
-        rows: list[tuple[int, int, bytes]] = []
-        for topic in sorted(self._light):
-            schema, items = self._light[topic]
-            cid = self._channel(topic, schema)
-            rows.extend((cid, t, data) for t, data in items)
-        rows.sort(key=lambda r: (r[1], r[0]))
-        self._w.add_messages(rows, group=_LIGHT)
+        self._write_light()
         self._w.add_metadata(METADATA_NAME, self.meta.to_mcap())
         self._w.finish()
         if self._compute_hash:
             digests = {t: h.digest() for t, h in self._cloud_hash.items()}
             for topic, (schema, items) in self._light.items():
-                digests[topic] = topic_digest(topic, schema, items)
+                known = self._known_digests.get(topic)
+                digests[topic] = known if known is not None else topic_digest(topic, schema, items)
             self.content_hash = combine_digests(self.meta, digests)
         self._closed = True
         self._ctx.__exit__(None, None, None)
         return self.path
+
+    def _write_light(self) -> None:
+        # One batch, topic after topic (sorted), each in time order: payloads stay consecutive,
+        # so the records are packed with one masked copy. Readers order by log time through
+        # the message indexes; MCAP does not ask chunks to be time-ordered.
+        topics = sorted(self._light)
+        if not topics:
+            return
+        batches = [self._light[t][1] for t in topics]
+        cids = np.concatenate(
+            [
+                np.full(len(b), self._channel(t, self._light[t][0]))
+                for t, b in zip(topics, batches, strict=True)
+            ]
+        )
+        data = np.concatenate([b.data for b in batches])
+        lengths = np.concatenate([b.lengths for b in batches])
+        starts = np.cumsum(lengths) - lengths
+        times = np.concatenate([b.t_ns for b in batches])
+        self._w.add_batch(cids, times, data, starts, lengths, group=_LIGHT)
 
     def abort(self, exc: BaseException) -> None:
         """Discard the partial file."""
@@ -300,6 +334,8 @@ class Episode:
     def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = Path(path)
         self._cache: dict[str, list[RawMessage]] = {}
+        self._digests: dict[str, bytes] | None = None
+        self._payloads_cache: dict[str, Payloads] = {}
         self._f = McapFile(self.path, limits)
         try:
             if not self._f.has_summary:
@@ -444,15 +480,47 @@ class Episode:
         """SHA-256 over the decoded records and metadata, independent of MCAP framing."""
         return content_hash(self)
 
+    def payloads(self, topics: Iterable[str]) -> dict[str, Payloads]:
+        """Raw messages of light topics as :class:`Payloads`, built once per topic."""
+        wanted = list(topics)
+        todo = [t for t in wanted if t not in self._payloads_cache]
+        if todo:
+            for topic, msgs in self.raw(todo).items():
+                self._payloads_cache[topic] = payloads_of(msgs)
+        return {t: self._payloads_cache[t] for t in wanted if t in self._payloads_cache}
+
+    def topic_digests(self) -> dict[str, bytes]:
+        """:func:`topic_digest` of every topic, computed once per open episode."""
+        if self._digests is None:
+            digests = {}
+            topics = self.topics
+            light = [t for t, c in topics.items() if c.schema_name != PointCloud.SCHEMA]
+            batches = self.payloads(light)
+            for topic, c in topics.items():
+                if topic in batches:
+                    digests[topic] = topic_digest(topic, c.schema_name, batches[topic])
+                else:
+                    pairs = ((m.log_time, m.data) for m in self.raw_clouds(topic))
+                    digests[topic] = topic_digest(topic, c.schema_name, pairs)
+            self._digests = digests
+        return dict(self._digests)
+
 
 def open(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Episode:  # noqa: A001
     """Open an episode for reading; raises EdopipeError when it is not a valid episode."""
     return Episode(path, limits)
 
 
-def topic_digest(topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> bytes:
+def topic_digest(topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]) -> bytes:
     """SHA-256 of one topic's messages (log time, length, payload), in time order."""
     h = hashlib.sha256(b"topic\0" + topic.encode() + b"\0" + schema.encode() + b"\0")
+    if isinstance(msgs, Payloads):
+        if len(msgs):
+            heads = np.empty((len(msgs), 2), "<u8")
+            heads[:, 0], heads[:, 1] = msgs.t_ns, msgs.lengths
+            flat = heads.view(np.uint8).reshape(len(msgs), 16)
+            h.update(interleave(flat, msgs.data, msgs.offsets[:-1], msgs.lengths).data)
+        return h.digest()
     pack = struct.Struct("<QQ").pack
     batch: list[bytes] = []
     size = 0
@@ -485,11 +553,9 @@ def combine_digests(meta: EpisodeMeta, digests: dict[str, bytes]) -> str:
 
 def content_hash(ep: Episode) -> str:
     """Hash of an episode's metadata and every message it holds, independent of MCAP framing."""
-    topics = ep.topics
-    light = [t for t, c in topics.items() if c.schema_name != PointCloud.SCHEMA]
-    raw = ep.raw(light)
-    digests = {}
-    for topic, c in topics.items():
-        msgs: Iterable[RawMessage] = raw[topic] if topic in raw else ep.raw_clouds(topic)
-        digests[topic] = topic_digest(topic, c.schema_name, ((m.log_time, m.data) for m in msgs))
-    return combine_digests(ep.meta, digests)
+    return combine_digests(ep.meta, ep.topic_digests())
+
+
+def payloads_of(msgs: Sequence[RawMessage]) -> Payloads:
+    """Raw messages of one topic as :class:`Payloads`."""
+    return Payloads.from_lists([m.log_time for m in msgs], [m.data for m in msgs])

@@ -108,9 +108,10 @@ def _copy_channels(src: Episode, w: EpisodeWriter, skip: set[str]) -> None:
     light = [
         t for t, c in src.topics.items() if t not in skip and c.schema_name != PointCloud.SCHEMA
     ]
-    raw = src.raw(light)
-    for topic in sorted(raw):
-        w.add_raw(topic, src.topics[topic].schema_name, ((m.log_time, m.data) for m in raw[topic]))
+    batches = src.payloads(light)
+    digests = src.topic_digests()  # already computed for the input hash: reused for the copy
+    for topic in sorted(batches):
+        w.add_raw(topic, src.topics[topic].schema_name, batches[topic], digest=digests[topic])
     for topic, c in sorted(src.topics.items()):
         if c.schema_name == PointCloud.SCHEMA and topic not in skip:
             w.add_raw(topic, c.schema_name, ((m.log_time, m.data) for m in src.raw_clouds(topic)))

@@ -21,6 +21,7 @@ from edopipe import __version__
 from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
+from edopipe.payloads import Payloads
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -202,8 +203,42 @@ class WrenchSeries:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def encode(self) -> Iterator[tuple[int, bytes]]:
-        """Yield (t_ns, protobuf bytes) per sample."""
+    def encode(self) -> Payloads:
+        """The protobuf messages of every sample, built with numpy (byte-identical to protobuf).
+
+        The wire format is laid out in fixed-width rows and the bytes proto3 leaves out are
+        masked away: zero varints of the timestamp, and doubles whose bits are all zero (+0.0;
+        -0.0 is kept). Negative times, which the row layout does not cover, go through protobuf.
+        """
+        n = len(self.t_ns)
+        if n == 0 or int(self.t_ns.min()) < 0:
+            return Payloads.from_pairs(self.encode_protobuf())
+        sec, nanos = np.divmod(self.t_ns, 1_000_000_000)
+        ts_rows, ts_keep = _varint_field_rows([(1, sec), (2, nanos)])
+        ts_len = ts_keep.sum(axis=1)
+        ts_head = np.stack([np.full(n, 0x0A), ts_len], axis=1).astype(np.uint8)
+        names = b""
+        for field_no, text in ((2, self.frame_id), (3, self.sensor_id)):
+            raw = text.encode()
+            if raw:
+                names += bytes([field_no << 3 | 2]) + _varint(len(raw)) + raw
+        parts_rows = [
+            ts_head,
+            ts_rows,
+            np.broadcast_to(np.frombuffer(names, np.uint8), (n, len(names))),
+        ]
+        parts_keep = [np.ones((n, 2), bool), ts_keep, np.ones((n, len(names)), bool)]
+        for field_no, vec in ((4, self.force), (5, self.torque)):
+            rows, keep = _vector3_rows(vec)
+            head = np.stack([np.full(n, field_no << 3 | 2), keep.sum(axis=1)], axis=1)
+            parts_rows += [head.astype(np.uint8), rows]
+            parts_keep += [np.ones((n, 2), bool), keep]
+        return Payloads.from_rows(
+            self.t_ns, np.concatenate(parts_rows, axis=1), np.concatenate(parts_keep, axis=1)
+        )
+
+    def encode_protobuf(self) -> Iterator[tuple[int, bytes]]:
+        """Yield (t_ns, protobuf bytes) per sample through the protobuf library (the reference)."""
         msg = Wrench_pb2.Wrench(frame_id=self.frame_id, sensor_id=self.sensor_id)
         for t, f, q in zip(
             self.t_ns.tolist(), self.force.tolist(), self.torque.tolist(), strict=True
@@ -230,6 +265,37 @@ class WrenchSeries:
         t = np.array(times, np.int64)
         fq = np.array(values, np.float64).reshape(-1, 6)
         return cls(sensor, frame, t, fq[:, :3], fq[:, 3:])
+
+
+def _varint_field_rows(
+    fields: Sequence[tuple[int, NDArray[np.int64]]],
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 6 per field) of tag + varint for non-negative values < 2**35; zeros omitted."""
+    rows, keep = [], []
+    shifts = np.arange(5) * 7
+    for field_no, values in fields:
+        v = values.astype(np.uint64)[:, None]
+        groups = (v >> shifts.astype(np.uint64)) & np.uint64(0x7F)
+        more = (v >> (shifts + 7).astype(np.uint64)) != 0
+        body = (groups | (more.astype(np.uint64) << np.uint64(7))).astype(np.uint8)
+        present = values != 0
+        used = np.concatenate([np.ones((len(v), 1), bool), more[:, :-1]], axis=1)
+        rows.append(np.concatenate([np.full((len(v), 1), field_no << 3, np.uint8), body], axis=1))
+        keep.append(np.concatenate([present[:, None], used & present[:, None]], axis=1))
+    return np.concatenate(rows, axis=1), np.concatenate(keep, axis=1)
+
+
+def _vector3_rows(vec: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 27) of the x, y, z double fields of a foxglove.Vector3; all-zero bits omitted."""
+    n = len(vec)
+    values = np.ascontiguousarray(vec, "<f8")
+    present = values.view(np.uint64) != 0  # (N, 3)
+    tags = np.broadcast_to(np.array([0x09, 0x11, 0x19], np.uint8)[:, None], (3, 1))
+    rows = np.concatenate(
+        [np.broadcast_to(tags, (n, 3, 1)), values.view(np.uint8).reshape(n, 3, 8)], axis=2
+    )
+    keep = np.repeat(present, 9, axis=1)
+    return rows.reshape(n, 27), keep
 
 
 _NUMERIC = {

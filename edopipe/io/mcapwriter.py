@@ -15,17 +15,31 @@ import struct
 import zlib
 from collections import defaultdict
 from collections.abc import Iterable
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap import records as mr
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
+from numpy.typing import NDArray
+
+from edopipe.payloads import interleave
 
 MAGIC = b"\x89MCAP0\r\n"
 _MSG_HEAD = struct.Struct("<BQHIQQ")
 _MSG_FIXED = 22  # channel id, sequence, log time, publish time
+_MSG_DTYPE = np.dtype(
+    [
+        ("opcode", "u1"),
+        ("length", "<u8"),
+        ("channel", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+    ]
+)  # the Message record header, packed: the same 31 bytes as _MSG_HEAD
 
 
 class _Chunk:
@@ -142,6 +156,69 @@ class McapWriter:
                 self.flush_group(group)
                 chunk = self._groups.setdefault(group, _Chunk())
 
+    def add_batch(
+        self,
+        channel_ids: NDArray[np.integer[Any]],
+        log_times: NDArray[np.int64],
+        data: NDArray[np.uint8],
+        starts: NDArray[np.int64],
+        lengths: NDArray[np.int64],
+        *,
+        group: str,
+    ) -> None:
+        """Add many small messages at once: message i is ``data[starts[i]:+lengths[i]]``.
+
+        The records are packed with numpy instead of one Python call per message; messages of
+        ``group`` still pending from :meth:`add_messages` are written first. Chunks are cut
+        like :meth:`add_messages` cuts them, at the message that reaches the chunk size.
+        """
+        n = len(log_times)
+        if n == 0:
+            return
+        self.flush_group(group)
+        cids = np.asarray(channel_ids, np.int64)
+        times = np.asarray(log_times, np.int64)
+        seq = np.empty(n, np.int64)
+        for cid in np.unique(cids).tolist():
+            at = np.flatnonzero(cids == cid)
+            seq[at] = self._counts[cid] + np.arange(len(at))
+            self._counts[cid] += len(at)
+        lo, hi = int(times.min()), int(times.max())
+        self._start = lo if self._start is None else min(self._start, lo)
+        self._end = max(self._end, hi)
+        heads = np.empty(n, _MSG_DTYPE)
+        heads["opcode"] = Opcode.MESSAGE
+        heads["length"] = _MSG_FIXED + lengths
+        heads["channel"] = cids
+        heads["sequence"] = seq
+        heads["log_time"] = times
+        heads["publish_time"] = times
+        sizes = _MSG_DTYPE.itemsize + lengths
+        ends = np.cumsum(sizes)
+        begin = 0
+        while begin < n:
+            base = int(ends[begin - 1]) if begin else 0
+            # the first message whose record brings the chunk to the chunk size closes it
+            stop = int(np.searchsorted(ends, base + self._chunk_size, side="left")) + 1
+            stop = min(max(stop, begin + 1), n)
+            sl = slice(begin, stop)
+            body = interleave(
+                heads[sl].view(np.uint8).reshape(stop - begin, -1),
+                data,
+                starts[sl],
+                lengths[sl],
+            )
+            offsets = ends[sl] - sizes[sl] - base
+            index = {}
+            for cid in np.unique(cids[sl]).tolist():
+                at = np.flatnonzero(cids[sl] == cid)
+                pairs = np.stack([times[sl][at], offsets[at]], axis=1).astype("<u8")
+                index[cid] = (len(at), pairs.tobytes())
+            self._write_chunk(
+                [body.tobytes()], len(body), int(times[sl].min()), int(times[sl].max()), index
+            )
+            begin = stop
+
     def flush_group(self, group: str) -> None:
         """Write the pending messages of ``group`` as one chunk and its message indexes."""
         chunk = self._groups.pop(group, None)
@@ -150,6 +227,21 @@ class McapWriter:
         # A few large parts (clouds) are compressed and checksummed one by one, so a cloud
         # payload is never joined into a copy; many small ones are joined first.
         parts = chunk.parts if len(chunk.parts) <= 16 else [b"".join(chunk.parts)]
+        index = {
+            cid: (len(e), struct.pack(f"<{2 * len(e)}Q", *(v for pair in e for v in pair)))
+            for cid, e in chunk.index.items()
+        }
+        self._write_chunk(parts, chunk.size, chunk.start, chunk.end, index)
+
+    def _write_chunk(
+        self,
+        parts: list[bytes],
+        size: int,
+        start_time: int,
+        end_time: int,
+        index: dict[int, tuple[int, bytes]],
+    ) -> None:
+        """Compress and write one chunk, then its message indexes (count, packed pairs)."""
         raw_crc = 0
         for part in parts:
             raw_crc = zlib.crc32(part, raw_crc)
@@ -158,7 +250,7 @@ class McapWriter:
             comp_lz4 = lz4.frame.LZ4FrameCompressor()
             pieces = [comp_lz4.begin(), *(comp_lz4.compress(p) for p in parts), comp_lz4.flush()]
         elif self._compression == "zstd":
-            comp_zstd = zstandard.ZstdCompressor().compressobj(size=chunk.size)
+            comp_zstd = zstandard.ZstdCompressor().compressobj(size=size)
             pieces = [*(comp_zstd.compress(p) for p in parts), comp_zstd.flush()]
         else:
             pieces = parts
@@ -170,9 +262,9 @@ class McapWriter:
             f"<BQQQQII{len(comp)}sQ",
             Opcode.CHUNK,
             body_len,
-            chunk.start,
-            chunk.end,
-            chunk.size,
+            start_time,
+            end_time,
+            size,
             raw_crc,
             len(comp),
             comp,
@@ -184,27 +276,22 @@ class McapWriter:
         chunk_length = self._pos - start
         index_offsets: dict[int, int] = {}
         index_start = self._pos
-        for cid in sorted(chunk.index):
-            entries = chunk.index[cid]
+        for cid in sorted(index):
+            count, pairs = index[cid]
             index_offsets[cid] = self._pos
-            payload = struct.pack(
-                f"<HI{2 * len(entries)}Q",
-                cid,
-                16 * len(entries),
-                *(v for pair in entries for v in pair),
-            )
+            payload = struct.pack("<HI", cid, 16 * count) + pairs
             self._emit(struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(payload)) + payload)
         self._chunk_indexes.append(
             mr.ChunkIndex(
-                message_start_time=chunk.start,
-                message_end_time=chunk.end,
+                message_start_time=start_time,
+                message_end_time=end_time,
                 chunk_start_offset=start,
                 chunk_length=chunk_length,
                 message_index_offsets=index_offsets,
                 message_index_length=self._pos - index_start,
                 compression=self._compression,
                 compressed_size=data_len,
-                uncompressed_size=chunk.size,
+                uncompressed_size=size,
             )
         )
 

@@ -1,0 +1,112 @@
+"""Many encoded messages of one topic as three arrays, and vectorised record packing.
+
+Light channels hold thousands of small messages (a 1 kHz wrench is 3,000 per 3 s episode).
+Handling them one Python object at a time costs microseconds per message in every stage that
+copies, hashes or writes them; :class:`Payloads` keeps them as log times, one byte buffer and
+offsets, and :func:`interleave` lays fixed-size headers and payloads out alternately with a few
+numpy operations (MCAP message records, hash input).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True, eq=False)
+class Payloads:
+    """Messages of one topic: log times (N,), payload bytes, and offsets (N + 1,) into them."""
+
+    t_ns: NDArray[np.int64]
+    data: NDArray[np.uint8]
+    offsets: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        n = len(self.t_ns)
+        if self.offsets.shape != (n + 1,) or self.offsets[0] != 0:
+            raise ValueError("offsets must have shape (N + 1,) and start at 0")
+        if self.offsets[-1] != len(self.data):
+            raise ValueError("the last offset must equal the payload size")
+
+    @classmethod
+    def from_lists(cls, t_ns: Sequence[int], payloads: Sequence[bytes]) -> Payloads:
+        """Payloads from parallel lists of log times and payload bytes."""
+        if len(t_ns) != len(payloads):
+            raise ValueError("t_ns and payloads must have the same length")
+        offsets = np.zeros(len(payloads) + 1, np.int64)
+        np.cumsum(np.fromiter(map(len, payloads), np.int64, len(payloads)), out=offsets[1:])
+        data = np.frombuffer(b"".join(payloads), np.uint8)
+        return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets)
+
+    @classmethod
+    def from_pairs(cls, items: Iterable[tuple[int, bytes]]) -> Payloads:
+        """Payloads from (log time, payload) pairs."""
+        pairs = list(items)
+        return cls.from_lists([t for t, _ in pairs], [d for _, d in pairs])
+
+    @classmethod
+    def from_rows(
+        cls, t_ns: NDArray[np.int64], rows: NDArray[np.uint8], keep: NDArray[np.bool_]
+    ) -> Payloads:
+        """Payloads from fixed-width byte rows (N, L) and the mask (N, L) of bytes each keeps."""
+        offsets = np.zeros(len(rows) + 1, np.int64)
+        np.cumsum(keep.sum(axis=1), out=offsets[1:])
+        return cls(np.ascontiguousarray(t_ns, np.int64), rows[keep], offsets)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def lengths(self) -> NDArray[np.int64]:
+        """Payload size of each message."""
+        return np.diff(self.offsets)
+
+    def payload(self, i: int) -> bytes:
+        """The payload of message ``i``."""
+        return self.data[self.offsets[i] : self.offsets[i + 1]].tobytes()
+
+    def __iter__(self) -> Iterator[tuple[int, bytes]]:
+        """(log time, payload) per message; slow, for callers that want objects."""
+        buf = self.data.tobytes()
+        off = self.offsets.tolist()
+        for i, t in enumerate(self.t_ns.tolist()):
+            yield t, buf[off[i] : off[i + 1]]
+
+    def strictly_increasing(self) -> bool:
+        """True when the log times strictly increase."""
+        return bool(np.all(np.diff(self.t_ns) > 0))
+
+
+def interleave(
+    heads: NDArray[np.uint8],
+    data: NDArray[np.uint8],
+    starts: NDArray[np.int64],
+    lengths: NDArray[np.int64],
+) -> NDArray[np.uint8]:
+    """head[0] + data[starts[0]:+lengths[0]] + head[1] + ... as one byte array.
+
+    ``heads`` is (N, H): one fixed-size header per record. Payloads may be taken from ``data``
+    in any order; when they are already consecutive the copy is a single masked assignment.
+    """
+    n, width = heads.shape
+    ends = np.cumsum(width + lengths)
+    out = np.empty(int(ends[-1]) if n else 0, np.uint8)
+    if n == 0:
+        return out
+    first = ends - width - lengths  # where each record starts
+    head_at = (first[:, None] + np.arange(width)).ravel()
+    is_payload = np.ones(len(out), bool)
+    is_payload[head_at] = False
+    out[head_at] = heads.ravel()
+    total = int(lengths.sum())
+    consecutive = n == 1 or bool(np.all(starts[1:] == starts[:-1] + lengths[:-1]))
+    if consecutive:
+        out[is_payload] = data[int(starts[0]) : int(starts[0]) + total]
+    else:
+        before = np.cumsum(lengths) - lengths
+        src = np.arange(total, dtype=np.int64) + np.repeat(starts - before, lengths)
+        out[is_payload] = data[src]
+    return out

@@ -1,0 +1,52 @@
+"""Payloads and the vectorised record packing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from edopipe.payloads import Payloads, interleave
+
+messages = st.lists(st.binary(max_size=40), max_size=30)
+
+
+@given(payloads=messages, width=st.integers(0, 5), data=st.data())
+def test_interleave_equals_joining_headers_and_payloads(
+    payloads: list[bytes], width: int, data: st.DataObject
+) -> None:
+    batch = Payloads.from_lists(list(range(len(payloads))), payloads)
+    heads = np.arange(len(payloads) * width, dtype=np.uint8).reshape(len(payloads), width)
+    order = data.draw(st.permutations(range(len(payloads))))
+    starts = batch.offsets[:-1][list(order)] if payloads else batch.offsets[:0]
+    lengths = batch.lengths[list(order)] if payloads else batch.lengths
+    got = interleave(heads, batch.data, starts, lengths).tobytes()
+    want = b"".join(heads[i].tobytes() + payloads[j] for i, j in enumerate(order))
+    assert got == want
+
+
+@given(payloads=messages)
+def test_payloads_round_trip_pairs(payloads: list[bytes]) -> None:
+    pairs = [(10 * i, p) for i, p in enumerate(payloads)]
+    batch = Payloads.from_pairs(pairs)
+    assert list(batch) == pairs
+    assert len(batch) == len(pairs)
+    assert [batch.payload(i) for i in range(len(batch))] == payloads
+    assert batch.strictly_increasing()
+
+
+def test_rows_and_mask_give_the_kept_bytes() -> None:
+    rows = np.array([[1, 2, 3], [4, 5, 6]], np.uint8)
+    keep = np.array([[True, False, True], [False, False, True]])
+    batch = Payloads.from_rows(np.array([5, 7]), rows, keep)
+    assert list(batch) == [(5, b"\x01\x03"), (7, b"\x06")]
+
+
+@pytest.mark.parametrize(
+    ("offsets", "match"),
+    [([1, 2], r"offsets must have shape \(N \+ 1,\) and start at 0"), ([0, 5], "payload size")],
+)
+def test_inconsistent_offsets_are_refused(offsets: list[int], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Payloads(np.array([1]), np.zeros(2, np.uint8), np.array(offsets))

@@ -1,0 +1,45 @@
+"""Record encodings that edopipe writes without the protobuf library."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from edopipe.records import WrenchSeries
+
+specials = st.sampled_from([0.0, -0.0, float("nan"), float("inf"), float("-inf"), 5e-324])
+values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), specials)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    times=st.lists(st.integers(0, 2**63 - 1), min_size=1, max_size=20, unique=True),
+    data=st.data(),
+    sensor=st.sampled_from(["", "a", "left_gripper", "é"]),
+    frame=st.sampled_from(["", "tool0", "x" * 200]),
+)
+def test_wrench_encoding_is_byte_identical_to_protobuf(
+    times: list[int], data: st.DataObject, sensor: str, frame: str
+) -> None:
+    t = np.sort(np.array(times, np.int64))
+    t[0] = data.draw(st.sampled_from([0, 1, 10**9, int(t[0])]))
+    t = np.unique(t)
+    fq = data.draw(hnp.arrays(np.float64, (len(t), 6), elements=values))
+    series = WrenchSeries(sensor, frame, t, fq[:, :3], fq[:, 3:])
+    assert list(series.encode()) == list(series.encode_protobuf())
+
+
+def test_negative_times_fall_back_to_protobuf() -> None:
+    series = WrenchSeries("a", "f", np.array([-5, 3]), np.ones((2, 3)), np.zeros((2, 3)))
+    assert list(series.encode()) == list(series.encode_protobuf())
+
+
+def test_encoded_wrenches_decode_to_the_same_series() -> None:
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.integers(1, 10**7, 500))
+    series = WrenchSeries("a", "f", t, rng.normal(size=(500, 3)), rng.normal(size=(500, 3)))
+    back = WrenchSeries.decode([p for _, p in series.encode()])
+    assert np.array_equal(back.t_ns, t)
+    assert np.array_equal(back.force, series.force) and np.array_equal(back.torque, series.torque)
