@@ -8,7 +8,8 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: demo test lint typecheck pytest bench schemas sysdeps clean
 
-# System libraries the Python wheels need (open3d links libusb-1.0 and libgomp).
+# System libraries the Python wheels need (open3d links libusb-1.0 and libgomp), and g++ for
+# the CPU edge kernels (without it training falls back to plain torch operations).
 sysdeps:
 	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
 	  echo "installing libusb-1.0-0 (needed by open3d)"; \
@@ -16,6 +17,10 @@ sysdeps:
 	fi
 	@if ! ldconfig -p | grep -q 'libgomp.so.1'; then \
 	  $(SUDO) apt-get install -y libgomp1 || { $(SUDO) apt-get update && $(SUDO) apt-get install -y libgomp1; }; \
+	fi
+	@if ! command -v g++ >/dev/null; then \
+	  echo "installing g++ (builds edopipe's CPU edge kernels on first use)"; \
+	  $(SUDO) apt-get install -y g++ || { $(SUDO) apt-get update && $(SUDO) apt-get install -y g++; } || true; \
 	fi
 
 $(BIN)/python:

@@ -1,8 +1,10 @@
 """EDO-Net training speed: the dense grid model against the edge-list (index_add_) reference.
 
-Both train the same EDO-Net (8 x 8 grid, T = 5 observations, paper sizes) with the paper's
-Adam settings on random normalised data; each timed call runs several full training steps
-(forward, backward, Adam step), and the two models are timed alternately.
+Both train the same EDO-Net (8 x 8 grid, T = 5 observations, paper sizes) with the trainer's
+Adam (edopipe.train.adam) and allocator setting on random normalised data; each timed call runs
+several full training steps (forward, backward, Adam step), and the two models are timed
+alternately. The dense model runs as the trainer runs it: hand-written backward passes and,
+on the CPU, the fused edge kernels; one more CPU row runs it with the kernels disabled.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import torch.nn.functional as F
 from benchmarks.common import Row, interleaved
 from benchmarks.reference_edgelist import EdgeListEdoNet
 from edopipe.model import EdoNet, ModelConfig
+from edopipe.model.kernels import disabled, edge_kernels, tune_cpu_allocator
+from edopipe.train import adam
 
 T_OBS = 5
 THREADS_ENV = "EDOPIPE_BENCH_THREADS"
@@ -25,13 +29,6 @@ def _threads() -> int:
     """CPU threads for the run: $EDOPIPE_BENCH_THREADS, else every core this process may use."""
     env = os.environ.get(THREADS_ENV, "")
     return int(env) if env.isdigit() and int(env) > 0 else len(os.sched_getaffinity(0))
-
-
-def _adam(model: torch.nn.Module) -> torch.optim.Optimizer:
-    try:
-        return torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-5, fused=True)
-    except (RuntimeError, TypeError):  # a build without fused Adam for this device
-        return torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-5)
 
 
 def _trainer(model: EdoNet, batch: int, steps: int, device: torch.device) -> Callable[[], None]:
@@ -45,7 +42,7 @@ def _trainer(model: EdoNet, batch: int, steps: int, device: torch.device) -> Cal
     graph, target = rand(batch, cfg.nodes, 3), rand(batch, cfg.nodes, 3)
     action = rand(batch, cfg.action_dim)
     obs_graphs, obs_forces = rand(batch, T_OBS, cfg.nodes, 3), rand(batch, T_OBS, cfg.force_dim)
-    opt = _adam(model)
+    opt = adam(list(model.parameters()), lr=1e-3, weight_decay=1e-5)
 
     def run() -> None:
         for _ in range(steps):
@@ -102,10 +99,25 @@ def run() -> list[Row]:
     """Training throughput of EDO-Net, dense against edge-list, on the CPU and on CUDA if any."""
     threads, before = _threads(), torch.get_num_threads()
     torch.set_num_threads(threads)
+    tune_cpu_allocator()  # as the trainer does on the CPU
     try:
         load = os.getloadavg()[0]
         label = f"CPU, {threads} thread{'s' if threads > 1 else ''}, load {load:.1f}"
-        rows = _rows(torch.device("cpu"), label, {8: (20, 5), 256: (2, 3)})
+        kernels = (
+            "fused edge kernels" if edge_kernels() is not None else "no kernels (build failed)"
+        )
+        rows = _rows(torch.device("cpu"), f"{label}, {kernels}", {8: (20, 5), 256: (2, 3)})
+        with disabled():
+            ours, ref = _compare(torch.device("cpu"), 8, 20, 5)
+        rows.append(
+            Row(
+                f"EDO-Net train steps/s, batch 8 ({label}, kernels off)",
+                1 / ours,
+                1 / ref,
+                "steps/s",
+                note=f"torch operations only: {ours * 1e3:.2f} ms vs {ref * 1e3:.2f} ms per step",
+            )
+        )
         if torch.cuda.is_available():
             name = torch.cuda.get_device_name(0)
             rows += _rows(torch.device("cuda"), f"CUDA, {name}", {8: (50, 5), 256: (20, 5)})

@@ -70,6 +70,7 @@ from edopipe.errors import (
 )
 from edopipe.io.atomic import atomic_output, write_bytes_atomic
 from edopipe.model import EdoNet, InverseModel, ModelConfig, Variant, count_parameters
+from edopipe.model.kernels import tune_cpu_allocator
 
 __all__ = [
     "BEST_CHECKPOINT",
@@ -331,6 +332,14 @@ def _epoch_seed(seed: int, epoch: int) -> int:
     return (int(seed) * 1_000_003 + int(epoch)) % (2**63 - 1)
 
 
+def adam(params: list[nn.Parameter], *, lr: float, weight_decay: float) -> torch.optim.Adam:
+    """The paper's Adam, fused into one kernel where torch has it (CPU and CUDA), else foreach."""
+    try:
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError):  # a device or build without fused Adam
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, foreach=True)
+
+
 class Trainer:
     """Model, optimizer and device-resident splits; one call per epoch, no per-step host sync."""
 
@@ -349,10 +358,9 @@ class Trainer:
         self.device = device
         self.aux = config.variant is Variant.OS and not config.inverse and config.os_weight > 0
         trainable = [p for p in self.model.parameters() if p.requires_grad]
-        kw: dict[str, Any] = {"fused": True} if device.type == "cuda" else {"foreach": True}
-        self.optimizer = torch.optim.Adam(
-            trainable, lr=config.lr, weight_decay=config.weight_decay, **kw
-        )
+        self.optimizer = adam(trainable, lr=config.lr, weight_decay=config.weight_decay)
+        if device.type == "cpu":
+            tune_cpu_allocator()
 
     def _losses(self, d: DeviceData, idx: Tensor) -> tuple[Tensor, Tensor]:
         pred, target, pp, pt = _forward(self.model, self.config.inverse, d, idx)

@@ -1,0 +1,100 @@
+"""Fused CPU kernels for the message-passing edge block, built on first use.
+
+The edge block of a training step (gather, three additions, ReLU and per-order sums, then the
+masked gradient, scatter and sums of the backward) is about a quarter of a CPU step at batch 8
+when written as torch operations, because each of them makes a pass over the (K, V, B * H)
+edge tensors. ``edge_kernels.cpp`` does each direction in one pass. It is compiled with
+``torch.utils.cpp_extension`` (g++ and ninja) into torch's extension cache the first time a
+float32 CPU model runs, which takes about half a minute once per machine. Without a compiler,
+or with ``EDOPIPE_KERNELS=0``, the torch operations in :mod:`edopipe.model.edonet` run instead
+and give the same result to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import Tensor
+
+ENV = "EDOPIPE_KERNELS"
+_SOURCE = Path(__file__).with_name("edge_kernels.cpp")
+_state: dict[str, ModuleType | None] = {}
+
+
+def _build() -> ModuleType | None:
+    import hashlib
+
+    from torch.utils.cpp_extension import load
+
+    digest = hashlib.sha256(_SOURCE.read_bytes()).hexdigest()[:12]
+    # Vector instructions only where this CPU has them; the capability is part of the name, so
+    # a build cached in a home folder shared with other machines is reused only where it runs.
+    capability = torch.backends.cpu.get_cpu_capability().lower()
+    flags = ["-O3", "-mavx2", "-mfma"] if capability in ("avx2", "avx512") else ["-O3"]
+    try:
+        return load(
+            name=f"edopipe_edge_kernels_{digest}_{capability}",
+            sources=[str(_SOURCE)],
+            extra_cflags=flags,
+            verbose=False,
+        )
+    except Exception as err:  # no compiler, no ninja, no headers: fall back, say so once
+        warnings.warn(
+            f"edopipe could not build its CPU edge kernels ({type(err).__name__}: {err}); "
+            f"training runs on plain torch operations instead, slower at small batches. "
+            f"Install g++ and ninja, or set {ENV}=0 to silence this.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+
+
+def edge_kernels() -> ModuleType | None:
+    """The compiled kernels, or None when disabled or unavailable (built once per process)."""
+    if "module" not in _state:
+        enabled = os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "no", "off")
+        _state["module"] = _build() if enabled else None
+    return _state["module"]
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the torch operations instead of the kernels inside the block (tests, benchmarks)."""
+    saved = dict(_state)
+    _state["module"] = None
+    try:
+        yield
+    finally:
+        _state.clear()
+        _state.update(saved)
+
+
+def tune_cpu_allocator() -> bool:
+    """Keep memory that tensors free inside the process, for the next tensors (glibc only).
+
+    By default glibc returns large freed blocks to the system, so the next tensor of that size
+    takes page faults on first touch: about a thousand per CPU training step, some 10% of it.
+    Returns whether the setting took (False on other C libraries).
+    """
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        ok = libc.mallopt(m_mmap_threshold, 1 << 26) and libc.mallopt(m_trim_threshold, 1 << 30)
+    except (OSError, AttributeError):
+        return False
+    return bool(ok)
+
+
+def usable(*tensors: Tensor) -> bool:
+    """True when the kernels apply: float32, contiguous CPU tensors."""
+    return all(
+        t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in tensors
+    )

@@ -1,0 +1,161 @@
+"""The hand-written backward passes and the fused CPU edge kernels against autograd."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+from edopipe.model import Connectivity, EdoNet, ModelConfig, Variant, kernels
+from edopipe.model import edonet as E
+
+V = 64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def built() -> object:
+    module = kernels.edge_kernels()
+    if module is None:
+        pytest.skip("the edge kernels could not be built here (no g++ or ninja)")
+    return module
+
+
+def _edge_inputs(b: int, h: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    fm = EdoNet(ModelConfig(hidden=h)).dynamics
+    g = torch.Generator().manual_seed(seed)
+    k = fm.table("nbr").numel() // V
+    proj = torch.randn(V * b, 4 * h, generator=g)
+    e = torch.randn(k, V, b * h, generator=g)
+    e[:, ::7] = -torch.inf  # padding slots, as in the model
+    grad = torch.randn(V * b, 2 * h, generator=g)
+    return proj, e, fm.table("nbr"), fm.table("sender"), torch.tensor(fm.k1), grad
+
+
+@pytest.mark.parametrize(("b", "h"), [(8, 32), (3, 32), (2, 20), (1, 1)])
+def test_kernels_equal_the_torch_operations(built: object, b: int, h: int) -> None:
+    proj, e, nbr, sender, k1_t, grad = _edge_inputs(b, h)
+    k1 = int(k1_t)
+    act_t, sums_t = E._edge_sums_torch(proj, e, sender, k1, b)
+    mask, sums_k = built.edge_sums_forward(proj, e, nbr, k1, b)  # type: ignore[attr-defined]
+    assert mask.dtype == torch.uint8 and torch.equal(mask.bool(), act_t > 0)
+    torch.testing.assert_close(sums_k, sums_t, rtol=1e-5, atol=1e-5)
+
+    g_t, proj_t = E._edge_sums_backward_torch(grad, act_t, sender, k1, b)
+    d_e = torch.full_like(e, 0.5)
+    proj_k = built.edge_sums_backward(grad, mask, nbr, k1, b, d_e, True)  # type: ignore[attr-defined]
+    torch.testing.assert_close(d_e, g_t + 0.5, rtol=0, atol=1e-6)
+    torch.testing.assert_close(proj_k, proj_t, rtol=1e-5, atol=1e-5)
+    fresh = torch.empty_like(e)
+    built.edge_sums_backward(grad, mask, nbr, k1, b, fresh, False)  # type: ignore[attr-defined]
+    assert torch.equal(fresh, g_t)
+
+
+def _grads(module: torch.nn.Module, fn: object, *args: torch.Tensor) -> list[torch.Tensor]:
+    module.zero_grad(set_to_none=True)
+    out = fn(*args)  # type: ignore[operator]
+    (out * torch.linspace(-1, 1, out.numel()).view_as(out).to(out.dtype)).sum().backward()
+    return [out.detach()] + [p.grad.clone() for p in module.parameters() if p.grad is not None]
+
+
+CASES = list(
+    itertools.product(
+        [Variant.EDO, Variant.NC], [True, False], list(Connectivity), [torch.float32, torch.float64]
+    )
+)
+
+
+@pytest.mark.parametrize(("variant", "residual", "connectivity", "dtype"), CASES)
+def test_forward_module_backward_equals_autograd(
+    variant: Variant, residual: bool, connectivity: Connectivity, dtype: torch.dtype
+) -> None:
+    # float32 runs the fused kernels (where built), float64 the torch operations.
+    torch.manual_seed(0)
+    cfg = ModelConfig(variant=variant, residual=residual, connectivity=connectivity)
+    fm = EdoNet(cfg).to(dtype).dynamics
+    b = 3
+    pos = torch.randn(b, V, 3, dtype=dtype)
+    action = torch.randn(b, cfg.action_dim, dtype=dtype)
+    z = torch.randn(b, cfg.p, dtype=dtype, requires_grad=True) if variant is Variant.EDO else None
+    fused = _grads(fm, lambda: fm(pos, action, z))
+    z_fused = None if z is None else z.grad.clone()  # type: ignore[union-attr]
+    if z is not None:
+        z.grad = None
+    reference = _grads(fm, lambda: fm.forward_autograd(pos, action, z))
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for got, want in zip(fused, reference, strict=True):
+        torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    if z is not None:
+        torch.testing.assert_close(z_fused, z.grad, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("t", [1, 5])
+def test_adaptation_backward_equals_autograd(t: int) -> None:
+    torch.manual_seed(1)
+    model = EdoNet(ModelConfig()).double()
+    ad = model.adaptation
+    assert ad is not None
+    with torch.no_grad():
+        ad.z0.normal_()
+    graphs = torch.randn(4, t, V, 3, dtype=torch.float64)
+    forces = torch.randn(4, t, ad.force_dim, dtype=torch.float64)
+    fused = _grads(ad, lambda: ad(graphs, forces))
+    reference = _grads(ad, lambda: ad.forward_autograd(graphs, forces))
+    # The attention bias shifts every logit alike, so its true gradient is 0: both give noise.
+    for got, want in zip(fused, reference, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_inputs_that_need_gradients_go_through_autograd() -> None:
+    model = EdoNet(ModelConfig(variant=Variant.NC))
+    pos = torch.randn(2, V, 3, requires_grad=True)
+    out = model(pos, torch.randn(2, 1)).delta
+    assert out.grad_fn is not None and "Fn" not in type(out.grad_fn).__name__
+    out.sum().backward()
+    assert pos.grad is not None and pos.grad.abs().sum() > 0
+
+
+def test_training_step_is_the_same_with_and_without_kernels() -> None:
+    def step() -> list[torch.Tensor]:
+        torch.manual_seed(2)
+        model = EdoNet(ModelConfig())
+        graphs = torch.randn(8, 5, V, 3)
+        forces = torch.randn(8, 5, model.config.force_dim)
+        out = model(torch.randn(8, V, 3), torch.randn(8, 1), obs_graphs=graphs, obs_forces=forces)
+        out.delta.square().mean().backward()
+        return [p.grad for p in model.parameters() if p.grad is not None]
+
+    with_kernels = step()
+    with kernels.disabled():
+        assert kernels.edge_kernels() is None
+        without = step()
+    for a, b in zip(with_kernels, without, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_kernels_are_off_when_the_environment_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    saved = dict(kernels._state)
+    monkeypatch.setenv(kernels.ENV, "0")
+    kernels._state.clear()
+    try:
+        assert kernels.edge_kernels() is None
+    finally:
+        kernels._state.clear()
+        kernels._state.update(saved)
+
+
+def test_allocator_tuning_takes_on_glibc() -> None:
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    assert kernels.tune_cpu_allocator() is True
