@@ -500,7 +500,7 @@ def _qualitative(
             )
         # Name only the parameters that vary across the split (mass, size... are constant).
         allp = st.params.cpu()
-        vary = [j for j in range(allp.shape[1]) if float(allp[:, j].std()) > 0]
+        vary = [j for j in range(allp.shape[1]) if float(allp[:, j].std(correction=0)) > 0]
         p = [float(st.params[s, j]) for j in vary]
         known = all(math.isfinite(v) for v in p)
         shown = [names[j] for j in vary if j < len(names)]
