@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,9 +38,22 @@ def _build() -> ModuleType | None:
     # a build cached in a home folder shared with other machines is reused only where it runs.
     capability = torch.backends.cpu.get_cpu_capability().lower()
     flags = ["-O3", "-mavx2", "-mfma"] if capability in ("avx2", "avx512") else ["-O3"]
+    name = f"edopipe_edge_kernels_{digest}_{capability}"
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        if not any(Path(_get_build_directory(name, verbose=False)).glob("*.so")):
+            # The one long pause of a first run on a machine: say what it is.
+            print(
+                "edopipe: building the CPU edge kernels (once per machine, about a minute)...",
+                file=sys.stderr,
+                flush=True,
+            )
+    except Exception:  # a private torch helper: the notice is optional
+        pass
     try:
         return load(
-            name=f"edopipe_edge_kernels_{digest}_{capability}",
+            name=name,
             sources=[str(_SOURCE)],
             extra_cflags=flags,
             verbose=False,
