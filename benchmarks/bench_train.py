@@ -5,9 +5,9 @@ in one environment, 80 % of the samples (115, so 3450 datapoints) in the train s
 exploratory observations of an 8 x 8 graph, batch 8. "ours" is one epoch of
 :meth:`edopipe.train.Trainer.train_epoch` (seeded permutation, on-device gathers, loss
 accumulated on the device, one host sync per epoch); "reference" is the same number of raw model
-steps on batches gathered beforehand (forward, MSE, backward, a default ``torch.optim.Adam``
-step), so the ratio is the trainer's overhead (~1x means none). Timed with one intra-op thread
-on the CPU, or on CUDA when present.
+steps on batches gathered beforehand (forward, MSE, backward, a step of the trainer's Adam,
+``edopipe.train.adam``), so the ratio is the trainer's overhead (~1x means none). Timed with
+one intra-op thread on the CPU, or on CUDA when present.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from benchmarks.common import Row, interleaved
 from edopipe.datasets.split import split_counts
 from edopipe.model import EdoNet, ModelConfig, Variant
-from edopipe.train import DeviceData, TrainConfig, Trainer, resolve_device
+from edopipe.train import DeviceData, TrainConfig, Trainer, adam, resolve_device
 
 SAMPLES = 143
 DATAPOINTS = 30  # per sample and environment
@@ -68,7 +68,7 @@ def run() -> list[Row]:
         trainer = Trainer(EdoNet(cfg.model), cfg, d, None, device)
         torch.manual_seed(0)
         raw = EdoNet(ModelConfig(variant=Variant.EDO)).to(device)
-        opt = torch.optim.Adam(raw.parameters(), lr=1e-3, weight_decay=1e-5)
+        opt = adam(list(raw.parameters()), lr=1e-3, weight_decay=1e-5)  # the trainer's
         order = torch.randperm(d.n, generator=torch.Generator().manual_seed(1)).to(device)
         assert d.obs_graphs is not None and d.obs_forces is not None
         batches = []

@@ -64,10 +64,6 @@ class Payloads:
         """Payload size of each message."""
         return np.diff(self.offsets)
 
-    def payload(self, i: int) -> bytes:
-        """The payload of message ``i``."""
-        return self.data[self.offsets[i] : self.offsets[i + 1]].tobytes()
-
     def __iter__(self) -> Iterator[tuple[int, bytes]]:
         """(log time, payload) per message; slow, for callers that want objects."""
         buf = self.data.tobytes()

@@ -32,7 +32,7 @@ def test_payloads_round_trip_pairs(payloads: list[bytes]) -> None:
     batch = Payloads.from_pairs(pairs)
     assert list(batch) == pairs
     assert len(batch) == len(pairs)
-    assert [batch.payload(i) for i in range(len(batch))] == payloads
+    assert [p for _, p in batch] == payloads
     assert batch.strictly_increasing()
 
 

@@ -512,21 +512,16 @@ class ForwardModule(nn.Module):
         # their ReLU message is exactly 0 (value and gradient) without a mask pass per step.
         idx, senders, pads = [], [], []
         for order in (1, 2):
-            k = nb.max_degree(order)
-            lists = nb.hop(order)
-            table = torch.tensor([list(n) + [n[0]] * (k - len(n)) for n in lists]).T  # (K, V)
-            idx.append(table)
-            senders.append(table + (order - 1) * nb.nodes)  # its sender row in (4V, B * H)
-            pads.append(
-                torch.tensor([[0.0] * len(n) + [-math.inf] * (k - len(n)) for n in lists]).T
-            )
+            padded, valid = nb.padded(order)  # (V, K) each
+            idx.append(padded.T)
+            senders.append(padded.T + (order - 1) * nb.nodes)  # its sender row in (4V, B * H)
+            pads.append(torch.zeros(valid.T.shape).masked_fill_(~valid.T, -math.inf))
         self.k1 = int(idx[0].shape[0])
         self.register_buffer("nbr", torch.cat(idx).reshape(-1), persistent=False)
         self.register_buffer("sender", torch.cat(senders).reshape(-1), persistent=False)
         self.register_buffer("pad_bias", torch.cat(pads).unsqueeze(-1), persistent=False)
-        degree = torch.tensor([[len(a), len(b)] for a, b in zip(nb.hop1, nb.hop2, strict=True)])
-        self.register_buffer("degree", degree.float(), persistent=False)  # (V, 2)
         # (V, 2H): each node's degree of order 1, then of order 2, repeated over the H features.
+        degree = torch.tensor([[len(a), len(b)] for a, b in zip(nb.hop1, nb.hop2, strict=True)])
         rep = degree.float().repeat_interleave(self.hidden, dim=1)
         self.register_buffer("degree_rep", rep, persistent=False)
 
