@@ -13,7 +13,7 @@ import torch
 
 from edopipe import episodes
 from edopipe.data import dataset_version, load_split
-from edopipe.datasets.export import export
+from edopipe.datasets.export import export, read_card
 from edopipe.datasets.split import split
 from edopipe.errors import CorruptFileError, InputError, OutputExistsError, UsageError
 from edopipe.records import ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
@@ -26,6 +26,7 @@ from edopipe.train import (
     exploration_indices,
     load_checkpoint,
     load_run,
+    param_statistics,
     prepare_data,
     read_run_card,
     run_lineage,
@@ -401,3 +402,60 @@ def test_other_bad_inputs(clean: Path, short_run: Path, tmp_path: Path) -> None:
         train(clean, tmp_path / "r", init_from=tmp_path / "nothing", epochs=1, progress=False)
     assert not (tmp_path / "r").exists()
     assert torch.are_deterministic_algorithms_enabled() is False
+
+
+_SYNCS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__")
+
+
+@pytest.mark.parametrize("variant", ["EDO", "OS"])
+def test_an_epoch_asks_the_device_for_nothing_until_it_ends(
+    clean: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, variant: str
+) -> None:
+    # On a GPU each of these waits for the device to finish its queue; a training or an
+    # evaluation epoch calls none of them, so it runs without a per-step host sync.
+    out = tmp_path / "r"
+    train(clean, out, variant=variant, env="bandage", T=4, epochs=1, progress=False)
+    run = load_run(out)
+    st = load_split(clean, "train", "bandage", normalised=True)
+    d = prepare_data(
+        st,
+        indices=exploration_indices(8, 4),
+        params_norm=param_statistics(read_card(clean)) if variant == "OS" else None,
+        device=torch.device("cpu"),
+    )
+    t = Trainer(run.model, run.config, d, d, torch.device("cpu"))
+    calls: list[str] = []
+
+    def refuse(name: str) -> object:
+        def call(*_: object, **__: object) -> object:
+            calls.append(name)
+            raise AssertionError(f"Tensor.{name} called inside an epoch")
+
+        return call
+
+    with monkeypatch.context() as m:
+        for name in _SYNCS:
+            m.setattr(torch.Tensor, name, refuse(name))
+        sums = torch.cat([t.train_epoch(1), t.evaluate(d)])
+    assert calls == []
+    assert torch.isfinite(sums).all()
+    assert (sums[1] > 0) == (variant == "OS")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cuda_epoch_makes_no_host_sync(clean: Path, tmp_path: Path) -> None:
+    dev = torch.device("cuda")
+    out = tmp_path / "r"
+    train(clean, out, variant="EDO", env="bandage", T=4, epochs=1, device=dev, progress=False)
+    run = load_run(out, device=dev)
+    st = load_split(clean, "train", "bandage", normalised=True)
+    d = prepare_data(st, indices=exploration_indices(8, 4), params_norm=None, device=dev)
+    t = Trainer(run.model, run.config, d, d, dev)
+    t.train_epoch(1)  # lazy CUDA initialisation happens outside the checked epoch
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        sums = torch.cat([t.train_epoch(2), t.evaluate(d)])
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert torch.isfinite(sums.cpu()).all()
