@@ -392,8 +392,19 @@ class Episode:
         if not missing:
             return {t: self._cache[t] for t in wanted}
         clouds = {c.id for c in by_topic.values() if c.schema_name == PointCloud.SCHEMA}
-        # Every light message in the chunks we read is kept: they are decompressed anyway.
-        keep = set(missing) if set(missing) & clouds else set(self._f.channels) - clouds
+        # The light messages of other topics in the chunks we read are kept too (they are
+        # decompressed anyway), but only for topics that have no message in a chunk we skip:
+        # light chunks hold one topic after another, so a topic can begin in a chunk we read
+        # and go on in one we do not, and a partial topic must never enter the cache.
+        keep = set(missing)
+        if not keep & clouds:
+            unread: set[int] = set()
+            for ci in self._f.chunk_indexes:
+                present = set(ci.message_index_offsets)
+                if not present & keep:
+                    unread |= present
+            cached = {by_topic[t].id for t in self._cache if t in by_topic}
+            keep |= set(self._f.channels) - clouds - unread - cached
         fresh: dict[int, list[RawMessage]] = {cid: [] for cid in keep | set(missing)}
         for m in self._f.iter_messages(set(missing), keep_channels=keep):
             fresh[m.channel_id].append(m)

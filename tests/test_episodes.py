@@ -199,3 +199,31 @@ def test_writer_knows_the_content_hash(tmp_path: Path) -> None:
         w.add_wrench(WrenchSeries("a", "f", [1, 2], np.zeros((2, 3)), np.ones((2, 3))))
     with episodes.open(p) as ep:
         assert w.content_hash == ep.content_hash()
+
+
+@pytest.mark.parametrize("first", ["/wrench/a", "/wrench/b", "/graph", "/tf"])
+def test_reading_one_topic_never_leaves_another_half_read(tmp_path: Path, first: str) -> None:
+    # Small chunks: the light topics, written one after another, share chunks at their edges,
+    # so reading one topic decompresses the start or the end of the next.
+    p = tmp_path / "small-chunks.mcap"
+    with episodes.open(write_episode(tmp_path / "src.mcap")) as src:
+        w, g, act, tf = src.wrenches(), src.graphs(), src.actions(), src.transforms()
+    with episodes.EpisodeWriter(p, make_meta(), chunk_size=4096) as wr:
+        for s in w.values():
+            wr.add_wrench(s)
+        wr.add_graphs(g, "/graph")
+        assert act is not None
+        wr.add_actions(act)
+        wr.add_transforms(tf)
+    with episodes.open(p) as fresh:
+        want = fresh.content_hash()
+    with episodes.open(p) as ep:
+        chunks = [set(ci.message_index_offsets) for ci in ep._f.chunk_indexes]
+        assert len(chunks) > 3 and any(len(c) > 1 for c in chunks)
+        ep.raw([first])
+        counts = ep.message_counts()
+        assert {t: len(m) for t, m in ep.raw(list(counts)).items()} == counts
+        got = ep.wrenches()
+        assert ep.content_hash() == want
+    for s in ("a", "b"):
+        np.testing.assert_array_equal(got[s].force, w[s].force)
