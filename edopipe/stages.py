@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.resources
 import importlib.util
 from pathlib import Path
 from typing import Any
@@ -19,13 +20,23 @@ from edopipe.pipeline import check_params, register_stage
 STAGE_CODE_VERSION = "1"
 _EXECUTION = ("workers", "executor")
 _SHARED = ("edopipe.records", "edopipe.episodes", "edopipe.io.mcapwriter", "edopipe.io.mcapfile")
+# Everything a trained model's numbers depend on: the model code and the kernels it compiles.
+_MODEL = (
+    "edopipe.model",
+    "edopipe.model.config",
+    "edopipe.model.edonet",
+    "edopipe.model.grid",
+    "edopipe.model.kernels",
+)
+_KERNELS = (("edopipe.model", "edge_kernels.cpp"),)
 
 
-def code_version(*modules: str) -> str:
+def code_version(*modules: str, resources: tuple[tuple[str, str], ...] = ()) -> str:
     """A stage's code version: its manual version plus a hash of the modules that implement it.
 
-    Editing any of them changes the version, so a cached output is never reused across a code
-    change by mistake.
+    Editing any of them, or any of the ``(package, file name)`` resources they load (such as
+    C++ sources compiled at run time), changes the version, so a cached output is never
+    reused across a code change by mistake.
     """
     h = hashlib.sha256(STAGE_CODE_VERSION.encode())
     for name in sorted({*modules, *_SHARED}):
@@ -33,6 +44,12 @@ def code_version(*modules: str) -> str:
         if spec is None or spec.origin is None:
             raise ConfigError(f"Cannot find the module {name} to version a stage.")
         h.update(name.encode() + b"\0" + Path(spec.origin).read_bytes())
+    for package, file_name in sorted(resources):
+        try:
+            data = importlib.resources.files(package).joinpath(file_name).read_bytes()
+        except (ModuleNotFoundError, OSError) as err:
+            raise ConfigError(f"Cannot find {file_name} of {package} to version a stage.") from err
+        h.update(f"{package}/{file_name}".encode() + b"\0" + data)
     return f"{STAGE_CODE_VERSION}+{h.hexdigest()[:12]}"
 
 
@@ -256,9 +273,7 @@ def _register() -> None:
     register_stage(
         "train",
         train_stage,
-        code_version(
-            "edopipe.train", "edopipe.model.edonet", "edopipe.model.config", "edopipe.data"
-        ),
+        code_version("edopipe.train", "edopipe.data", *_MODEL, resources=_KERNELS),
         consumes=("dataset",),
         produces="runs",
         execution_params=("threads", "device"),
@@ -267,7 +282,14 @@ def _register() -> None:
     register_stage(
         "evaluate",
         evaluate_stage,
-        code_version("edopipe.evaluate", "edopipe.report", "edopipe.train", "edopipe.model.edonet"),
+        code_version(
+            "edopipe.evaluate",
+            "edopipe.report",
+            "edopipe.train",
+            "edopipe.data",
+            *_MODEL,
+            resources=_KERNELS,
+        ),
         consumes=("runs", "dataset"),
         produces="report",
         execution_params=("threads", "device"),
