@@ -4,7 +4,8 @@ Both train the same EDO-Net (8 x 8 grid, T = 5 observations, paper sizes) with t
 Adam (edopipe.train.adam) and allocator setting on random normalised data; each timed call runs
 several full training steps (forward, backward, Adam step), and the two models are timed
 alternately. The dense model runs as the trainer runs it: hand-written backward passes and,
-on the CPU, the fused edge kernels; one more CPU row runs it with the kernels disabled.
+on the CPU, run from C++ with the fused edge kernels; one more CPU row runs it with the kernels
+disabled (the same passes as torch operations from Python).
 """
 
 from __future__ import annotations
@@ -104,7 +105,9 @@ def run() -> list[Row]:
         load = os.getloadavg()[0]
         label = f"CPU, {threads} thread{'s' if threads > 1 else ''}, load {load:.1f}"
         kernels = (
-            "fused edge kernels" if edge_kernels() is not None else "no kernels (build failed)"
+            "C++ passes and edge kernels"
+            if edge_kernels() is not None
+            else "no kernels (build failed)"
         )
         rows = _rows(torch.device("cpu"), f"{label}, {kernels}", {8: (20, 5), 256: (2, 3)})
         with disabled():

@@ -112,7 +112,232 @@ torch::Tensor edge_sums_backward(torch::Tensor grad, torch::Tensor act, torch::T
   return grad_proj;
 }
 
+// g_theta's whole forward and backward (edopipe/model/edonet.py: _fm_forward, _fm_backward)
+// as ATen calls, the same operations in the same order as the Python functions. At batch 8 a
+// step is mostly per-operation overhead, and a call from C++ costs a fraction of one from
+// Python. Weights w are the 24 tensors of _ForwardFn in its order. fm_forward returns δG and
+// then the tensors fm_backward takes as ``saved``: [x, cond, geo, a_e, me1, me2, w_nodes_t,
+// w_agg_t, dm, a_n, h_last, a_d] and, per message-passing step, [h, act, sums, q].
+using torch::indexing::Slice;
+static constexpr int64_t kNodeDim = 3, kGeoDim = 4, kFixed = 12;
+
+std::vector<torch::Tensor> fm_forward(torch::Tensor pos, torch::Tensor action, c10::optional<torch::Tensor> z,
+                                      std::vector<torch::Tensor> w, torch::Tensor nbr,
+                                      torch::Tensor pad_bias, torch::Tensor degree_rep, int64_t k1,
+                                      int64_t steps, bool residual) {
+  TORCH_CHECK(w.size() == 24, "fm_forward: 24 weights expected");
+  const auto &ne1w = w[0], &ne1b = w[1], &ne2w = w[2], &ne2b = w[3], &ee1w = w[4], &ee1b = w[5],
+             &ee2w = w[6], &ee2b = w[7];
+  const auto &p1w1 = w[8], &p1b1 = w[9], &p1w2 = w[10], &p1b2 = w[11], &p2w1 = w[12],
+             &p2b1 = w[13], &p2w2 = w[14], &p2b2 = w[15];
+  const auto &u1w = w[16], &u1b = w[17], &u2w = w[18], &u2b = w[19], &d1w = w[20], &d1b = w[21],
+             &d2w = w[22], &d2b = w[23];
+  const int64_t b = pos.size(0), v = pos.size(1), H = ne1w.size(0), vb = v * b;
+  auto x = pos.transpose(0, 1).reshape({vb, kNodeDim});
+  auto cond = z.has_value() ? torch::cat({*z, action}, -1) : action;
+  auto geo_w = ee1w.index({Slice(), Slice(0, kGeoDim)});
+  auto cond_w = ee1w.index({Slice(), Slice(kGeoDim)});
+  auto x3 = x.view({v, b, kNodeDim});
+  auto rel = (x3.index_select(0, nbr).view({-1, v, b, kNodeDim}) - x3).view({-1, kNodeDim});
+  auto geo = torch::cat({rel, at::linalg_vector_norm(rel, 2, {-1}, true)}, -1);
+  auto a_e = torch::mm(geo, geo_w.t()).view({-1, b, H});
+  a_e = a_e.add_(torch::addmm(ee1b, cond, cond_w.t())).relu_().view({-1, H});
+  auto r1 = p1w1.index({Slice(), Slice(0, H)}), s1 = p1w1.index({Slice(), Slice(H, 2 * H)}),
+       c1 = p1w1.index({Slice(), Slice(2 * H)});
+  auto r2 = p2w1.index({Slice(), Slice(0, H)}), s2 = p2w1.index({Slice(), Slice(H, 2 * H)}),
+       c2 = p2w1.index({Slice(), Slice(2 * H)});
+  auto me1 = c1.mm(ee2w), me2 = c2.mm(ee2w);
+  const int64_t n1 = k1 * vb;
+  auto e = torch::empty_like(a_e);
+  auto e_1 = e.narrow(0, 0, n1), e_2 = e.narrow(0, n1, e.size(0) - n1);
+  at::addmm_out(e_1, torch::addmv(p1b1, c1, ee2b), a_e.narrow(0, 0, n1), me1.t());
+  at::addmm_out(e_2, torch::addmv(p2b1, c2, ee2b), a_e.narrow(0, n1, e.size(0) - n1), me2.t());
+  auto e3 = e.view({-1, v, b * H}).add_(pad_bias);
+  auto w_nodes_t = torch::cat({s1, s2, r1, r2}).t();
+  auto w_agg_t = torch::cat({u1w.index({Slice(), Slice(0, H)}).mm(p1w2),
+                             u1w.index({Slice(), Slice(H)}).mm(p2w2)},
+                            1)
+                     .t();
+  auto dm = degree_rep * torch::cat({p1b2, p2b2});
+  auto b_node = torch::addmm(u1b, dm, u1w.t());
+  auto b_rows = b_node.unsqueeze(1).expand({v, b, H}).reshape({vb, H});
+  auto u2w_t = u2w.t();
+  auto a_n = torch::addmm(ne1b, x, ne1w.t()).relu_();
+  auto h = torch::addmm(ne2b, a_n, ne2w.t());
+  std::vector<torch::Tensor> per_step;
+  for (int64_t m = 0; m < steps; ++m) {
+    auto es = edge_sums_forward(torch::mm(h, w_nodes_t), e3, nbr, k1, b);
+    auto q = torch::addmm(b_rows, es[1], w_agg_t).relu_();
+    auto update = torch::addmm(u2b, q, u2w_t);
+    per_step.insert(per_step.end(), {h, es[0], es[1], q});
+    h = residual ? h + update : update;
+  }
+  auto a_d = torch::addmm(d1b, h, d1w.t()).relu_();
+  auto out = torch::addmm(d2b, a_d, d2w.t()).view({v, b, kNodeDim}).transpose(0, 1);
+  std::vector<torch::Tensor> saved = {out, x, cond, geo, a_e, me1, me2, w_nodes_t, w_agg_t,
+                                      dm, a_n, h, a_d};
+  saved.insert(saved.end(), per_step.begin(), per_step.end());
+  return saved;
+}
+
+// Gradients [g_z (undefined unless z_dim > 0), the 24 weight gradients in _ForwardFn's order].
+std::vector<torch::Tensor> fm_backward(torch::Tensor grad_out, std::vector<torch::Tensor> saved,
+                                       std::vector<torch::Tensor> w, torch::Tensor nbr,
+                                       torch::Tensor degree_rep, int64_t k1, int64_t steps,
+                                       bool residual, int64_t z_dim) {
+  TORCH_CHECK(w.size() == 24 && (int64_t)saved.size() == kFixed + 4 * steps,
+              "fm_backward: saved tensors do not match");
+  const auto &x = saved[0], &cond = saved[1], &geo = saved[2], &a_e = saved[3], &me1 = saved[4],
+             &me2 = saved[5], &w_nodes_t = saved[6], &w_agg_t = saved[7], &dm = saved[8],
+             &a_n = saved[9], &h_last = saved[10], &a_d = saved[11];
+  auto w_nodes = w_nodes_t.t(), w_agg = w_agg_t.t();
+  const auto &ne2w = w[2], &ee1w = w[4], &ee2w = w[6], &ee2b = w[7];
+  const auto &p1w1 = w[8], &p1w2 = w[10], &p2w1 = w[12], &p2w2 = w[14];
+  const auto &u1w = w[16], &u2w = w[18], &d1w = w[20], &d2w = w[22];
+  const int64_t b = grad_out.size(0), v = grad_out.size(1), H = ne2w.size(0), vb = v * b;
+  auto d_out = grad_out.transpose(0, 1).reshape({vb, kNodeDim});
+
+  auto g_d2w = d_out.t().mm(a_d), g_d2b = d_out.sum(0);
+  auto d_pre = at::threshold_backward(d_out.mm(d2w), a_d, 0.0);
+  auto g_d1w = d_pre.t().mm(h_last), g_d1b = d_pre.sum(0);
+  auto dh = d_pre.mm(d1w);
+  auto g_u2w = torch::zeros_like(u2w);
+  auto g_wagg = torch::zeros(w_agg.sizes(), w_agg.options());
+  auto g_wnodes = torch::zeros(w_nodes.sizes(), w_nodes.options());
+  auto g_brows = torch::zeros_like(dh);
+  auto g_u2b = torch::zeros({H}, dh.options());
+  torch::Tensor d_e;
+  for (int64_t m = steps - 1; m >= 0; --m) {
+    const auto &hs = saved[kFixed + 4 * m], &act = saved[kFixed + 4 * m + 1],
+               &sums = saved[kFixed + 4 * m + 2], &qs = saved[kFixed + 4 * m + 3];
+    g_u2w.addmm_(dh.t(), qs);
+    g_u2b += dh.sum(0);
+    auto dq = at::threshold_backward(dh.mm(u2w), qs, 0.0);
+    g_wagg.addmm_(dq.t(), sums);
+    g_brows += dq;
+    const bool accumulate = d_e.defined();
+    if (!accumulate) d_e = torch::empty(act.sizes(), dq.options());
+    auto d_proj = edge_sums_backward(dq.mm(w_agg), act, nbr, k1, b, d_e, accumulate);
+    g_wnodes.addmm_(d_proj.t(), hs);
+    auto dh_prev = d_proj.mm(w_nodes);
+    dh = residual ? dh.add_(dh_prev) : dh_prev;
+  }
+  auto g_ne2w = dh.t().mm(a_n), g_ne2b = dh.sum(0);
+  auto d_an = at::threshold_backward(dh.mm(ne2w), a_n, 0.0);
+  auto g_ne1w = d_an.t().mm(x), g_ne1b = d_an.sum(0);
+
+  // The edge terms: e_j = a_e W_j^T + c_j with W_j = C_j ee2w and c_j = b_j + C_j ee2b.
+  auto de = d_e.view({-1, H});
+  const int64_t n1 = k1 * vb, n2 = de.size(0) - n1;
+  auto de1 = de.narrow(0, 0, n1), de2 = de.narrow(0, n1, n2);
+  auto g_me1 = de1.t().mm(a_e.narrow(0, 0, n1)), g_me2 = de2.t().mm(a_e.narrow(0, n1, n2));
+  auto g_ce1 = de1.sum(0), g_ce2 = de2.sum(0);
+  auto da_e = torch::empty_like(a_e);
+  auto da_e1 = da_e.narrow(0, 0, n1), da_e2 = da_e.narrow(0, n1, n2);
+  at::mm_out(da_e1, de1, me1);
+  at::mm_out(da_e2, de2, me2);
+  auto d_pre_e = at::threshold_backward(da_e, a_e, 0.0);
+  auto cond_w = ee1w.index({Slice(), Slice(kGeoDim)});
+  auto d_ct = d_pre_e.view({-1, b, H}).sum(0);
+  auto g_ee1w = torch::cat({geo.t().mm(d_pre_e).t(), d_ct.t().mm(cond)}, 1);
+  auto g_ee1b = d_ct.sum(0);
+  auto c1 = p1w1.index({Slice(), Slice(2 * H)}), c2 = p2w1.index({Slice(), Slice(2 * H)});
+  auto g_c1 = torch::addr(g_me1.mm(ee2w.t()), g_ce1, ee2b);
+  auto g_c2 = torch::addr(g_me2.mm(ee2w.t()), g_ce2, ee2b);
+  auto g_ee2w = c1.t().mm(g_me1) + c2.t().mm(g_me2);
+  auto g_ee2b = c1.t().mv(g_ce1) + c2.t().mv(g_ce2);
+  auto g_nodes = g_wnodes.split(H);  // [s1, s2, r1, r2]
+  auto g_p1w1 = torch::cat({g_nodes[2], g_nodes[0], g_c1}, 1);
+  auto g_p2w1 = torch::cat({g_nodes[3], g_nodes[1], g_c2}, 1);
+
+  // w_agg = [U_1 W2_1, U_2 W2_2] and b_node = u1b + dm u1w^T with dm = deg * [b2_1, b2_2].
+  auto u_1 = u1w.index({Slice(), Slice(0, H)}), u_2 = u1w.index({Slice(), Slice(H)});
+  auto g_wa1 = g_wagg.index({Slice(), Slice(0, H)}), g_wa2 = g_wagg.index({Slice(), Slice(H)});
+  auto g_bnode = g_brows.view({v, b, H}).sum(1);
+  auto g_u1w = torch::cat({g_wa1.mm(p1w2.t()), g_wa2.mm(p2w2.t())}, 1).addmm_(g_bnode.t(), dm);
+  auto g_u1b = g_bnode.sum(0);
+  auto g_bm = (g_bnode.mm(u1w) * degree_rep).sum(0);
+  auto g_z = z_dim > 0 ? d_ct.mm(cond_w.index({Slice(), Slice(0, z_dim)})) : torch::Tensor();
+  return {g_z,
+          g_ne1w, g_ne1b, g_ne2w, g_ne2b, g_ee1w, g_ee1b, g_ee2w, g_ee2b,
+          g_p1w1, g_ce1, u_1.t().mm(g_wa1), g_bm.narrow(0, 0, H),
+          g_p2w1, g_ce2, u_2.t().mm(g_wa2), g_bm.narrow(0, H, H),
+          g_u1w, g_u1b, g_u2w, g_u2b, g_d1w, g_d1b, g_d2w, g_d2b};
+}
+
+// f_phi's forward and backward (edonet.py: _adapt_forward, _adapt_backward) as ATen calls, the
+// same operations in the same order. w: [w1, b1, w2, b2, wa, ba, w_ih, b_ih, w_hh, b_hh, z0].
+// adapt_forward returns z and then ``saved``: [act, alpha, pooled, z_hat, hs].
+std::vector<torch::Tensor> adapt_forward(torch::Tensor graphs, torch::Tensor forces,
+                                         std::vector<torch::Tensor> w) {
+  TORCH_CHECK(w.size() == 11, "adapt_forward: 11 weights expected");
+  const auto &w1 = w[0], &b1 = w[1], &w2 = w[2], &b2 = w[3], &wa = w[4], &ba = w[5],
+             &w_ih = w[6], &b_ih = w[7], &w_hh = w[8], &b_hh = w[9], &z0 = w[10];
+  const int64_t b = graphs.size(0), t = graphs.size(1), v = graphs.size(2), H = w1.size(0);
+  auto pre = torch::matmul(graphs, w1.index({Slice(), Slice(0, kNodeDim)}).t());
+  auto force_term = torch::addmm(b1, forces.reshape({b * t, -1}),
+                                 w1.index({Slice(), Slice(kNodeDim)}).t());
+  auto act = pre.add_(force_term.view({b, t, 1, -1})).relu_().view({b * t, v, H});
+  auto w_att = wa.mm(w2);
+  auto logits = torch::matmul(act, w_att.t()).view({b * t, v}) + (wa.mv(b2) + ba);
+  auto alpha = torch::softmax(logits, -1);
+  auto pooled = torch::bmm(alpha.unsqueeze(1), act).view({b * t, H});
+  auto z_hat = torch::addmm(b2, pooled, w2.t());
+  auto x_in = torch::addmm(b_ih + b_hh, z_hat, w_ih.t()).view({b, t, -1}).transpose(0, 1).contiguous();
+  std::vector<torch::Tensor> hs = {z0.expand({b, -1})};
+  for (int64_t i = 0; i < t; ++i) hs.push_back(torch::addmm(x_in[i], hs.back(), w_hh.t()).tanh_());
+  return {hs.back(), act, alpha, pooled, z_hat, torch::stack(hs)};
+}
+
+// The 11 weight gradients, in adapt_forward's order.
+std::vector<torch::Tensor> adapt_backward(torch::Tensor grad_z, torch::Tensor graphs,
+                                          torch::Tensor forces, std::vector<torch::Tensor> saved,
+                                          std::vector<torch::Tensor> w) {
+  TORCH_CHECK(w.size() == 11 && saved.size() == 5, "adapt_backward: saved tensors do not match");
+  const auto &w2 = w[2], &b2 = w[3], &wa = w[4], &w_ih = w[6], &w_hh = w[8];
+  const auto &act = saved[0], &alpha = saved[1], &pooled = saved[2], &z_hat = saved[3],
+             &hs = saved[4];  // hs (T + 1, B, p), hs[0] = z0
+  const int64_t b = graphs.size(0), t = graphs.size(1), H = act.size(2);
+  auto d_pre = torch::empty({t, b, hs.size(2)}, grad_z.options());
+  auto tanh_grad = 1 - hs.narrow(0, 1, t).square();
+  auto dh = grad_z;
+  for (int64_t i = t - 1; i >= 0; --i) {
+    auto d_i = d_pre[i];
+    at::mul_out(d_i, dh, tanh_grad[i]);
+    dh = d_i.mm(w_hh);
+  }
+  auto g_w_hh = d_pre.view({t * b, -1}).t().mm(hs.narrow(0, 0, t).reshape({t * b, -1}));
+  auto d_pre2 = d_pre.transpose(0, 1).reshape({b * t, -1});
+  auto g_b = d_pre2.sum(0);
+  auto g_w_ih = d_pre2.t().mm(z_hat);
+  auto d_zhat = d_pre2.mm(w_ih);
+  auto g_w2 = d_zhat.t().mm(pooled);
+  auto g_b2 = d_zhat.sum(0);
+  auto d_pooled = d_zhat.mm(w2);
+  auto d_alpha = torch::bmm(act, d_pooled.unsqueeze(2)).squeeze(2);
+  auto d_logits = alpha * (d_alpha - (alpha * d_alpha).sum(1, true));
+  auto w_att = wa.mm(w2);
+  auto d_act = torch::baddbmm(d_logits.unsqueeze(2) * w_att, alpha.unsqueeze(2),
+                              d_pooled.unsqueeze(1));
+  auto g_watt = d_logits.view({1, -1}).mm(act.view({-1, H}));
+  auto g_c = d_logits.sum();
+  auto g_wa = g_watt.mm(w2.t()) + g_c * b2.unsqueeze(0);
+  g_w2 = g_w2 + wa.t().mm(g_watt);
+  g_b2 = g_b2 + g_c * wa.squeeze(0);
+  d_act = at::threshold_backward(d_act, act, 0.0).view({b, t, act.size(1), -1});
+  auto d_force = d_act.sum(2).view({b * t, -1});
+  auto g_w1 = torch::cat({graphs.reshape({-1, kNodeDim}).t().mm(d_act.reshape({-1, H})).t(),
+                          d_force.t().mm(forces.reshape({b * t, -1}))},
+                         1);
+  return {g_w1, d_force.sum(0), g_w2, g_b2, g_wa, g_c.reshape({1}),
+          g_w_ih, g_b, g_w_hh, g_b.clone(), dh.sum(0)};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("edge_sums_forward", &edge_sums_forward, "EDO-Net edge block, forward");
   m.def("edge_sums_backward", &edge_sums_backward, "EDO-Net edge block, backward");
+  m.def("fm_forward", &fm_forward, "EDO-Net forward module g_theta, forward");
+  m.def("fm_backward", &fm_backward, "EDO-Net forward module g_theta, backward");
+  m.def("adapt_forward", &adapt_forward, "EDO-Net adaptation module f_phi, forward");
+  m.def("adapt_backward", &adapt_backward, "EDO-Net adaptation module f_phi, backward");
 }

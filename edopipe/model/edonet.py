@@ -182,13 +182,26 @@ class _AdaptationFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, graphs: Tensor, forces: Tensor, *w: Tensor) -> Tensor:  # type: ignore[override]
         """Same result as :meth:`AdaptationModule.forward_autograd`."""
-        z, saved = _adapt_forward(graphs, forces, w)
-        ctx.saved, ctx.weights = saved, w
+        ctx.weights = w
+        kernels = edge_kernels()
+        ctx.native = kernels is not None and usable(graphs, forces, w[0])
+        # The same operations from C++ (edge_kernels.cpp: adapt_forward) where they apply.
+        if kernels is not None and ctx.native:
+            z, *native = kernels.adapt_forward(graphs, forces, list(w))
+            ctx.saved = (graphs, forces, native)
+            return z  # type: ignore[no-any-return]
+        z, ctx.saved = _adapt_forward(graphs, forces, w)
         return z
 
     @staticmethod
     def backward(ctx: Any, grad_z: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         """Gradients for every parameter (none for the observations)."""
+        if ctx.native:
+            kernels = edge_kernels()
+            assert kernels is not None
+            graphs, forces, native = ctx.saved
+            grads = kernels.adapt_backward(grad_z, graphs, forces, native, list(ctx.weights))
+            return (None, None, *grads)
         return (None, None, *_adapt_backward(grad_z, ctx.saved, ctx.weights))
 
 
@@ -427,7 +440,9 @@ class _ForwardFn(torch.autograd.Function):
     recorded by autograd, g_θ is about 150 graph nodes and 1,200 kernel calls per step. Here
     the forward runs without recording and the backward is the chain rule written out, about a
     fifth of the calls; the gradients equal autograd's through
-    :meth:`ForwardModule.forward_autograd` (tested to float32 rounding).
+    :meth:`ForwardModule.forward_autograd` (tested to float32 rounding). For float32 CPU tensors
+    both passes run as the same calls from C++ (:mod:`edopipe.model.kernels`), where each call
+    costs a fraction of its Python overhead.
     """
 
     @staticmethod
@@ -435,7 +450,25 @@ class _ForwardFn(torch.autograd.Function):
         ctx: Any, fm: ForwardModule, pos: Tensor, action: Tensor, z: Tensor | None, *w: Tensor
     ) -> Tensor:
         """Same result as :meth:`ForwardModule.forward_autograd`; ``w`` are g_θ's parameters."""
-        out, saved = _fm_forward(
+        ctx.fm, ctx.weights, ctx.has_z = fm, w, z is not None
+        kernels = edge_kernels()
+        ctx.native = kernels is not None and usable(pos, action, w[0], *(() if z is None else (z,)))
+        # The same operations from C++ (edge_kernels.cpp: fm_forward) where they apply.
+        if kernels is not None and ctx.native:
+            out, *ctx.saved = kernels.fm_forward(
+                pos,
+                action,
+                z,
+                list(w),
+                fm.table("nbr"),
+                fm.table("pad_bias"),
+                fm.table("degree_rep"),
+                fm.k1,
+                fm.steps,
+                fm.residual,
+            )
+            return out  # type: ignore[no-any-return]
+        out, ctx.saved = _fm_forward(
             pos,
             action,
             z,
@@ -448,7 +481,6 @@ class _ForwardFn(torch.autograd.Function):
             fm.steps,
             fm.residual,
         )
-        ctx.fm, ctx.saved, ctx.weights, ctx.has_z = fm, saved, w, z is not None
         return out
 
     @staticmethod
@@ -456,6 +488,21 @@ class _ForwardFn(torch.autograd.Function):
         """The chain rule through :meth:`forward`, for z and every parameter."""
         fm: ForwardModule = ctx.fm
         z_dim = fm.cond_dim if ctx.has_z and ctx.needs_input_grad[3] else 0
+        if ctx.native:
+            kernels = edge_kernels()
+            assert kernels is not None
+            g_z, *native = kernels.fm_backward(
+                grad_out,
+                ctx.saved,
+                list(ctx.weights),
+                fm.table("nbr"),
+                fm.table("degree_rep"),
+                fm.k1,
+                fm.steps,
+                fm.residual,
+                z_dim,
+            )
+            return (None, None, None, g_z, *native)
         g_z, grads = _fm_backward(
             grad_out,
             ctx.saved,

@@ -1,13 +1,17 @@
-"""Fused CPU kernels for the message-passing edge block, built on first use.
+"""CPU kernels for EDO-Net's training step, built on first use.
 
-The edge block of a training step (gather, three additions, ReLU and per-order sums, then the
-masked gradient, scatter and sums of the backward) is about a quarter of a CPU step at batch 8
-when written as torch operations, because each of them makes a pass over the (K, V, B * H)
-edge tensors. ``edge_kernels.cpp`` does each direction in one pass. It is compiled with
-``torch.utils.cpp_extension`` (g++ and ninja) into torch's extension cache the first time a
-float32 CPU model runs, which takes about half a minute once per machine. Without a compiler,
-or with ``EDOPIPE_KERNELS=0``, the torch operations in :mod:`edopipe.model.edonet` run instead
-and give the same result to float32 rounding.
+``edge_kernels.cpp`` holds two things. First, fused kernels for the message-passing edge block:
+gather, three additions, ReLU and per-order sums, then the masked gradient, scatter and sums of
+the backward. As torch operations, each of these makes a pass over the (K, V, B * H) edge
+tensors; the kernels do each direction in one pass. Second, the forward and backward passes of
+both modules (g_θ and f_φ), written as the same ATen calls as :mod:`edopipe.model.edonet`'s
+Python functions. At batch 8 a step is mostly per-operation overhead, which is several times
+lower from C++ than from Python.
+
+The file is compiled with ``torch.utils.cpp_extension`` (g++ and ninja) into torch's extension
+cache the first time a float32 CPU model runs, which takes about a minute once per machine.
+Without a compiler, or with ``EDOPIPE_KERNELS=0``, the torch operations in
+:mod:`edopipe.model.edonet` run instead and give the same result to float32 rounding.
 """
 
 from __future__ import annotations
@@ -108,7 +112,7 @@ def tune_cpu_allocator() -> bool:
 
 
 def usable(*tensors: Tensor) -> bool:
-    """True when the kernels apply: float32, contiguous CPU tensors."""
+    """True when the kernels and C++ passes apply: float32, contiguous CPU tensors."""
     return all(
         t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in tensors
     )

@@ -78,7 +78,7 @@ CASES = list(
 def test_forward_module_backward_equals_autograd(
     variant: Variant, residual: bool, connectivity: Connectivity, dtype: torch.dtype
 ) -> None:
-    # float32 runs the fused kernels (where built), float64 the torch operations.
+    # float32 runs the C++ passes and kernels (where built), float64 the torch operations.
     torch.manual_seed(0)
     cfg = ModelConfig(variant=variant, residual=residual, connectivity=connectivity)
     fm = EdoNet(cfg).to(dtype).dynamics
@@ -98,21 +98,42 @@ def test_forward_module_backward_equals_autograd(
         torch.testing.assert_close(z_fused, z.grad, rtol=tol, atol=tol)
 
 
-@pytest.mark.parametrize("t", [1, 5])
-def test_adaptation_backward_equals_autograd(t: int) -> None:
+@pytest.mark.parametrize(
+    ("t", "dtype"), list(itertools.product([1, 5], [torch.float32, torch.float64]))
+)
+def test_adaptation_backward_equals_autograd(t: int, dtype: torch.dtype) -> None:
+    # float32 runs the C++ passes (where built), float64 the torch operations.
     torch.manual_seed(1)
-    model = EdoNet(ModelConfig()).double()
+    model = EdoNet(ModelConfig()).to(dtype)
     ad = model.adaptation
     assert ad is not None
     with torch.no_grad():
         ad.z0.normal_()
-    graphs = torch.randn(4, t, V, 3, dtype=torch.float64)
-    forces = torch.randn(4, t, ad.force_dim, dtype=torch.float64)
+    graphs = torch.randn(4, t, V, 3, dtype=dtype)
+    forces = torch.randn(4, t, ad.force_dim, dtype=dtype)
     fused = _grads(ad, lambda: ad(graphs, forces))
     reference = _grads(ad, lambda: ad.forward_autograd(graphs, forces))
     # The attention bias shifts every logit alike, so its true gradient is 0: both give noise.
+    rtol, atol = (1e-5, 1e-5) if dtype == torch.float32 else (1e-10, 1e-12)
     for got, want in zip(fused, reference, strict=True):
-        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(got, want, rtol=rtol, atol=atol)
+
+
+def test_float32_on_the_cpu_runs_both_modules_from_cpp(built: object) -> None:
+    model = EdoNet(ModelConfig())
+    graphs, forces = torch.randn(2, 5, V, 3), torch.randn(2, 5, model.config.force_dim)
+    out = model(torch.randn(2, V, 3), torch.randn(2, 1), obs_graphs=graphs, obs_forces=forces)
+    assert out.z is not None and out.delta.grad_fn is not None and out.z.grad_fn is not None
+    assert out.delta.grad_fn.native and out.z.grad_fn.native  # type: ignore[attr-defined]
+    model = model.double()
+    out = model(
+        torch.randn(2, V, 3).double(),
+        torch.randn(2, 1).double(),
+        obs_graphs=graphs.double(),
+        obs_forces=forces.double(),
+    )
+    assert out.z is not None and out.delta.grad_fn is not None and out.z.grad_fn is not None
+    assert not out.delta.grad_fn.native and not out.z.grad_fn.native  # type: ignore[attr-defined]
 
 
 def test_inputs_that_need_gradients_go_through_autograd() -> None:
