@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,7 +209,9 @@ def plot_graphs(
             ax.scatter(*p.positions.reshape(-1, 3).T, s=4, color=colour)
             for k, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
                 setter(mid[k] - half[k], mid[k] + half[k])
-            ax.set_title(f"{p.title}\n{row_title}" if j == 0 else p.title, fontsize=8)
+            # The row title (sample and parameters) is wrapped to the panel's width.
+            head = f"{p.title}\n{textwrap.fill(row_title, 40)}" if j == 0 else p.title
+            ax.set_title(head, fontsize=8)
             ax.tick_params(labelsize=5)
             ax.view_init(elev=12, azim=-60)
     fig.suptitle(title)
