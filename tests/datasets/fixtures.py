@@ -64,6 +64,7 @@ def write_processed(
     sensors: Sequence[str] = ("a", "b"),
     chain: Sequence[Mapping[str, Any]] | None = None,
     name: str | None = None,
+    chunk_size: int = 1 << 20,
 ) -> Path:
     """Write one processed episode ``<sample_id>.<environment>.mcap`` into ``directory``."""
     rng = np.random.default_rng([seed, sum(map(ord, sample_id)), ENVS.index(environment)])
@@ -106,7 +107,9 @@ def write_processed(
         lineage=tuple(chain if chain is not None else lineage(sample_id, environment)),
     )
     path = Path(directory) / (name or f"{sample_id}.{environment}.mcap")
-    w = episodes.EpisodeWriter(path, meta, overwrite=True, compression="none")
+    w = episodes.EpisodeWriter(
+        path, meta, overwrite=True, compression="none", chunk_size=chunk_size
+    )
     with w:
         w.add_graphs(graphs)
         w.add_actions(actions)
@@ -133,6 +136,7 @@ def write_samples(
     prefix: str = "s",
     rows: int = 8,
     cols: int = 8,
+    chunk_size: int = 1 << 20,
 ) -> list[Path]:
     """Write ``n`` samples (one episode per environment each) over the parameter grid."""
     directory = Path(directory)
@@ -155,6 +159,7 @@ def write_samples(
                     rows=rows,
                     cols=cols,
                     seed=i,
+                    chunk_size=chunk_size,
                 )
             )
     return out

@@ -17,7 +17,7 @@ from edopipe.datasets.export import read_card
 from edopipe.datasets.split import split
 from edopipe.datasets.versioning import version_id
 from edopipe.errors import DuplicateSampleError, InputError, OutputExistsError
-from tests.datasets.fixtures import make_export, write_processed
+from tests.datasets.fixtures import make_export, write_processed, write_samples
 
 
 def _files(d: Path) -> dict[str, bytes]:
@@ -72,6 +72,27 @@ def test_rerun_is_byte_identical(sim_episodes: Path, tmp_path: Path) -> None:
     assert _files(tmp_path / "a") == _files(tmp_path / "b")
     c = export(files, tmp_path / "split.json", tmp_path / "c", explore_length=10)
     assert c.version_id != a.version_id
+
+
+def test_episodes_in_small_chunks_give_the_same_dataset(tmp_path: Path) -> None:
+    # With 2 KiB chunks every light topic spans several chunks, and chunks hold the end of one
+    # topic and the start of the next: reading one topic must not leave another half read.
+    from edopipe.datasets.export import export
+
+    versions, contents = [], []
+    for name, chunk in (("big", 1 << 20), ("small", 2048)):
+        eps = write_samples(tmp_path / name, 6, chunk_size=chunk)
+        with episodes.open(eps[0]) as ep:
+            chunks = [set(ci.message_index_offsets) for ci in ep._f.chunk_indexes]
+        assert len(chunks) == 1 if chunk > 2048 else len(chunks) > 3
+        split([tmp_path / name], tmp_path / f"{name}.json", seed=0)
+        card = export([tmp_path / name], tmp_path / f"{name}.json", tmp_path / f"{name}-export")
+        versions.append(card.version_id)
+        files = _files(tmp_path / f"{name}-export")
+        files.pop("dataset.json")  # the card also names the input files' bytes, which differ
+        contents.append(files)
+    assert versions[0] == versions[1]
+    assert contents[0] == contents[1] and len(contents[0]) > 3
 
 
 def test_datapoints_and_exploration_content(sim_export: Path, sim_episodes: Path) -> None:
