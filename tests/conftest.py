@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,22 @@ from edopipe.records import (
     TransformSeries,
     WrenchSeries,
 )
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """One intra-op torch thread for a test module (``pytestmark = usefixtures(...)``).
+
+    Their tensors are tiny: one thread is as fast, gives the same numbers every run, and is
+    immune to a busy machine, where OpenMP threads of small ops wait for each other (10-100x
+    slowdowns seen).
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def make_meta(sample_id: str = "s001", environment: str = "bandage") -> EpisodeMeta:

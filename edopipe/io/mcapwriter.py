@@ -61,21 +61,13 @@ class _Chunk:
         elif t > self.end:
             self.end = t
         self.index[channel_id].append((t, self.size))
+        head = _MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t)
         if len(data) > 65536:
             # A large payload (a cloud) stays its own part: never copied into a record.
-            head = _MSG_HEAD.pack(
-                Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t
-            )
-            self.parts.append(head)
-            self.parts.append(data)
-            self.size += len(head) + len(data)
+            self.parts += (head, data)
         else:
-            rec = (
-                _MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence, t, t)
-                + data
-            )
-            self.parts.append(rec)
-            self.size += len(rec)
+            self.parts.append(head + data)
+        self.size += len(head) + len(data)
         self.count += 1
 
 

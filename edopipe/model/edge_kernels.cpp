@@ -1,6 +1,7 @@
-// Fused CPU kernels for EDO-Net's message-passing edge block; edopipe/model/kernels.py builds
-// them on first use and edopipe/model/edonet.py (_edge_sums_torch, _edge_sums_backward_torch)
-// holds the same computation in torch operations, which the tests compare against.
+// CPU kernels for EDO-Net's training step; edopipe/model/kernels.py builds them on first use.
+// First the fused edge block, whose torch form is edonet.py's _edge_sums_torch and
+// _edge_sums_backward_torch (the tests compare them); then both modules' forward and backward
+// passes, which call it.
 //
 // Layouts (float32, contiguous): proj (V*B, 4H) node rows [sender 1 | sender 2 | receiver 1 |
 // receiver 2]; e and act (K, V, B*H), slot-major, the K1 order-1 slots first; sums and their
@@ -9,6 +10,26 @@
 #include <algorithm>
 #include <vector>
 
+// Calls row(o, edge, send, recv, sum) for every slot k, node v and batch row b, in that order,
+// with the offsets of its H-wide rows: o the order of slot k, edge into (K, V, B*H), send and
+// recv into the (V*B, 4H) projections (sender of order o at nbr[k, v], receiver of order o at
+// v) and sum into the (V*B, 2H) per-order sums of v. Sequential, so every sum keeps one order
+// (deterministic).
+template <class Row>
+static inline void each_edge_row(const int64_t* N, int64_t K, int64_t V, int64_t B, int64_t H,
+                                 int64_t k1, Row&& row) {
+  for (int64_t k = 0; k < K; ++k) {
+    const int64_t o = k < k1 ? 0 : 1;
+    for (int64_t v = 0; v < V; ++v) {
+      const int64_t s = N[k * V + v];
+      for (int64_t b = 0; b < B; ++b) {
+        row((k * V + v) * B * H + b * H, (s * B + b) * 4 * H + o * H,
+            (v * B + b) * 4 * H + (2 + o) * H, (v * B + b) * 2 * H + o * H);
+      }
+    }
+  }
+}
+
 // act[k, v] = relu(sender_{order(k)}[nbr[k, v]] + receiver_{order(k)}[v] + e[k, v]);
 // sums[v, order] = the sum of act over the slots of that order. One pass over e instead of
 // one pass per elementwise operation; only act > 0 is kept (uint8), all the backward needs.
@@ -16,30 +37,29 @@
 template <int64_t HW>
 static void forward_loops(const float* P, const float* E, const int64_t* N, uint8_t* A, float* O,
                           int64_t K, int64_t V, int64_t B, int64_t H_, int64_t k1) {
-  const int64_t H = HW > 0 ? HW : H_, BH = B * H;
-  for (int64_t k = 0; k < K; ++k) {
-    const int64_t o = k < k1 ? 0 : 1;
-    for (int64_t v = 0; v < V; ++v) {
-      const int64_t s = N[k * V + v];
-      for (int64_t b = 0; b < B; ++b) {
-        const float* __restrict__ src = P + (s * B + b) * 4 * H + o * H;
-        const float* __restrict__ rcv = P + (v * B + b) * 4 * H + (2 + o) * H;
-        const float* __restrict__ ev = E + (k * V + v) * BH + b * H;
-        uint8_t* __restrict__ av = A + (k * V + v) * BH + b * H;
-        float* __restrict__ out = O + (v * B + b) * 2 * H + o * H;
-        float a[HW > 0 ? HW : 1024];  // two simple loops vectorise; one mixed loop does not
-        for (int64_t i = 0; i < H; ++i) {
-          a[i] = std::max(src[i] + rcv[i] + ev[i], 0.0f);
-          out[i] += a[i];
-        }
-        for (int64_t i = 0; i < H; ++i) av[i] = a[i] > 0.0f;
-      }
+  const int64_t H = HW > 0 ? HW : H_;
+  each_edge_row(N, K, V, B, H, k1, [&](int64_t edge, int64_t send, int64_t recv, int64_t sum) {
+    const float* __restrict__ src = P + send;
+    const float* __restrict__ rcv = P + recv;
+    const float* __restrict__ ev = E + edge;
+    uint8_t* __restrict__ av = A + edge;
+    float* __restrict__ out = O + sum;
+    float a[HW > 0 ? HW : 1024];  // two simple loops vectorise; one mixed loop does not
+    for (int64_t i = 0; i < H; ++i) {
+      a[i] = std::max(src[i] + rcv[i] + ev[i], 0.0f);
+      out[i] += a[i];
     }
-  }
+    for (int64_t i = 0; i < H; ++i) av[i] = a[i] > 0.0f;
+  });
+}
+
+static void check_contiguous(std::initializer_list<torch::Tensor> tensors) {
+  for (const auto& t : tensors) TORCH_CHECK(t.is_contiguous(), "edge kernels: contiguous tensors only");
 }
 
 std::vector<torch::Tensor> edge_sums_forward(torch::Tensor proj, torch::Tensor e,
                                              torch::Tensor nbr, int64_t k1, int64_t B) {
+  check_contiguous({proj, e, nbr});
   const int64_t K = e.size(0), V = e.size(1), H = e.size(2) / B;
   auto act = torch::empty(e.sizes(), e.options().dtype(torch::kUInt8));
   auto sums = torch::zeros({V * B, 2 * H}, e.options());
@@ -57,46 +77,42 @@ std::vector<torch::Tensor> edge_sums_forward(torch::Tensor proj, torch::Tensor e
   return {act, sums};
 }
 
-// g = grad_sums[v, order(k)] where act > 0 (the forward's mask); de = g, or de += g when accumulating over the
-// message-passing steps; g is added to the sender projection of nbr[k, v] and to the
-// receiver projection of v. Sequential, so every sum keeps one order (deterministic).
-template <int64_t HW>
+// g = grad_sums[v, order(k)] where act > 0 (the forward's mask); de = g, or de += g with ACC
+// (accumulating over the message-passing steps); g is added to the sender projection of
+// nbr[k, v] and to the receiver projection of v.
+template <int64_t HW, bool ACC>
 static void backward_loops(const float* G, const uint8_t* A, const int64_t* N, float* D, float* GP,
-                           int64_t K, int64_t V, int64_t B, int64_t H_, int64_t k1,
-                           bool accumulate) {
-  const int64_t H = HW > 0 ? HW : H_, BH = B * H;
-  for (int64_t k = 0; k < K; ++k) {
-    const int64_t o = k < k1 ? 0 : 1;
-    for (int64_t v = 0; v < V; ++v) {
-      const int64_t s = N[k * V + v];
-      for (int64_t b = 0; b < B; ++b) {
-        const float* __restrict__ gv = G + (v * B + b) * 2 * H + o * H;
-        const uint8_t* __restrict__ av = A + (k * V + v) * BH + b * H;
-        float* __restrict__ dv = D + (k * V + v) * BH + b * H;
-        float* __restrict__ send = GP + (s * B + b) * 4 * H + o * H;
-        float* __restrict__ recv = GP + (v * B + b) * 4 * H + (2 + o) * H;
-        if (accumulate) {
-          for (int64_t i = 0; i < H; ++i) {
-            const float g = av[i] ? gv[i] : 0.0f;  // a blend, not a branch
-            dv[i] += g;
-            send[i] += g;
-            recv[i] += g;
-          }
-        } else {
-          for (int64_t i = 0; i < H; ++i) {
-            const float g = av[i] ? gv[i] : 0.0f;
-            dv[i] = g;
-            send[i] += g;
-            recv[i] += g;
-          }
-        }
-      }
+                           int64_t K, int64_t V, int64_t B, int64_t H_, int64_t k1) {
+  const int64_t H = HW > 0 ? HW : H_;
+  each_edge_row(N, K, V, B, H, k1, [&](int64_t edge, int64_t send, int64_t recv, int64_t sum) {
+    const float* __restrict__ gv = G + sum;
+    const uint8_t* __restrict__ av = A + edge;
+    float* __restrict__ dv = D + edge;
+    float* __restrict__ sp = GP + send;
+    float* __restrict__ rp = GP + recv;
+    for (int64_t i = 0; i < H; ++i) {
+      const float g = av[i] ? gv[i] : 0.0f;  // a blend, not a branch
+      dv[i] = ACC ? dv[i] + g : g;
+      sp[i] += g;
+      rp[i] += g;
     }
+  });
+}
+
+template <int64_t HW>
+static void backward_dispatch(bool accumulate, const float* G, const uint8_t* A, const int64_t* N,
+                              float* D, float* GP, int64_t K, int64_t V, int64_t B, int64_t H,
+                              int64_t k1) {
+  if (accumulate) {
+    backward_loops<HW, true>(G, A, N, D, GP, K, V, B, H, k1);
+  } else {
+    backward_loops<HW, false>(G, A, N, D, GP, K, V, B, H, k1);
   }
 }
 
 torch::Tensor edge_sums_backward(torch::Tensor grad, torch::Tensor act, torch::Tensor nbr,
                                  int64_t k1, int64_t B, torch::Tensor de, bool accumulate) {
+  check_contiguous({grad, act, nbr, de});
   const int64_t K = act.size(0), V = act.size(1), H = act.size(2) / B;
   auto grad_proj = torch::zeros({V * B, 4 * H}, grad.options());
   const float* G = grad.data_ptr<float>();
@@ -105,9 +121,9 @@ torch::Tensor edge_sums_backward(torch::Tensor grad, torch::Tensor act, torch::T
   float* D = de.data_ptr<float>();
   float* GP = grad_proj.data_ptr<float>();
   if (H == 32) {
-    backward_loops<32>(G, A, N, D, GP, K, V, B, H, k1, accumulate);
+    backward_dispatch<32>(accumulate, G, A, N, D, GP, K, V, B, H, k1);
   } else {
-    backward_loops<0>(G, A, N, D, GP, K, V, B, H, k1, accumulate);
+    backward_dispatch<0>(accumulate, G, A, N, D, GP, K, V, B, H, k1);
   }
   return grad_proj;
 }

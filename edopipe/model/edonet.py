@@ -205,29 +205,18 @@ class _AdaptationFn(torch.autograd.Function):
         return (None, None, *_adapt_backward(grad_z, ctx.saved, ctx.weights))
 
 
-def _edge_sums(
-    proj: Tensor, e: Tensor, nbr: Tensor, sender: Tensor, k1: int, b: int
+def _edge_sums_torch(
+    proj: Tensor, e: Tensor, sender: Tensor, k1: int, b: int
 ) -> tuple[Tensor, Tensor]:
     """Per-order Σ_s ReLU(sender_s + receiver_v + e_vs) over slot-major edge tensors.
 
     ``proj`` (V * B, 4H) holds each node's projections [sender 1 | sender 2 | receiver 1 |
     receiver 2]; ``e`` (K, V, B * H) the edge terms of the K = K1 + K2 slots, order-1 slots
-    first; ``nbr`` (K * V,) the sender node of each slot and ``sender`` its row in the
-    (4V, B * H) re-layout that the torch path uses. Returns what the backward keeps, the
-    activations (K, V, B * H) (the kernel keeps only act > 0, as uint8), and the sums
-    (V * B, 2H) [order 1 | order 2]. Runs the fused kernel when it can.
+    first; ``sender`` the row of each slot's sender in the (4V, B * H) re-layout of ``proj``.
+    Returns the activations (K, V, B * H), which the backward keeps, and the sums (V * B, 2H)
+    [order 1 | order 2]. The reference of the fused kernel ``edge_sums_forward``, which keeps
+    only act > 0 (as uint8).
     """
-    kernels = edge_kernels()
-    if kernels is not None and usable(proj, e):
-        act, sums = kernels.edge_sums_forward(proj, e, nbr, k1, b)
-        return act, sums
-    return _edge_sums_torch(proj, e, sender, k1, b)
-
-
-def _edge_sums_torch(
-    proj: Tensor, e: Tensor, sender: Tensor, k1: int, b: int
-) -> tuple[Tensor, Tensor]:
-    """:func:`_edge_sums` in torch operations (the fallback and the kernels' reference)."""
     vb, h4 = proj.shape
     v, h = vb // b, h4 // 4
     rows = proj.view(v, b, 4, h).permute(2, 0, 1, 3).contiguous().view(4, v, b * h)
@@ -241,33 +230,10 @@ def _edge_sums_torch(
     return act, out.view(2, v, b, h).permute(1, 2, 0, 3).reshape(vb, 2 * h)
 
 
-def _edge_sums_backward(
-    grad: Tensor,
-    act: Tensor,
-    nbr: Tensor,
-    sender: Tensor,
-    k1: int,
-    b: int,
-    d_e: Tensor | None,
-) -> tuple[Tensor, Tensor]:
-    """Gradients of :func:`_edge_sums`: ``d_e`` + the one for ``e``, and the one for ``proj``.
-
-    ``d_e`` accumulates the edge-term gradient over the message-passing steps (None at the
-    first step); it is updated in place and returned.
-    """
-    kernels = edge_kernels()
-    if kernels is not None and act.dtype == torch.uint8 and usable(grad):
-        out = torch.empty(act.shape, dtype=grad.dtype, device=grad.device) if d_e is None else d_e
-        grad_proj = kernels.edge_sums_backward(grad, act, nbr, k1, b, out, d_e is not None)
-        return out, grad_proj
-    g, grad_proj = _edge_sums_backward_torch(grad, act, sender, k1, b)
-    return (g if d_e is None else d_e.add_(g)), grad_proj
-
-
 def _edge_sums_backward_torch(
     grad: Tensor, act: Tensor, sender: Tensor, k1: int, b: int
 ) -> tuple[Tensor, Tensor]:
-    """The gradients for ``e`` and ``proj`` of :func:`_edge_sums_torch`."""
+    """The gradients for ``e`` and ``proj`` of :func:`_edge_sums_torch` (and of the kernel)."""
     k, v, bh = act.shape
     h = bh // b
     per_order = grad.view(v, b, 2, h).permute(2, 0, 1, 3).reshape(2, v, bh)
@@ -332,7 +298,7 @@ def _fm_forward(
     h = torch.addmm(ne2b, a_n, ne2w.T)
     hs, acts, sums, qs = [], [], [], []
     for _ in range(steps):
-        act, s = _edge_sums(torch.mm(h, w_nodes_t), e3, nbr, sender, k1, b)
+        act, s = _edge_sums_torch(torch.mm(h, w_nodes_t), e3, sender, k1, b)
         q = torch.addmm(b_rows, s, w_agg_t).relu_()
         update = torch.addmm(u2b, q, u2w_t)
         hs.append(h)
@@ -350,7 +316,6 @@ def _fm_backward(
     grad_out: Tensor,
     saved: tuple[Any, ...],
     w: tuple[Tensor, ...],
-    nbr: Tensor,
     sender: Tensor,
     degree_rep: Tensor,
     k1: int,
@@ -384,7 +349,8 @@ def _fm_backward(
         dq = _relu_backward(dh @ u2w, qs[m])
         g_wagg.addmm_(dq.T, sums[m])
         g_brows += dq
-        d_e, d_proj = _edge_sums_backward(dq @ w_agg, acts[m], nbr, sender, k1, b, d_e)
+        g_e, d_proj = _edge_sums_backward_torch(dq @ w_agg, acts[m], sender, k1, b)
+        d_e = g_e if d_e is None else d_e.add_(g_e)  # summed over the message-passing steps
         g_wnodes.addmm_(d_proj.T, hs[m])
         dh_prev = d_proj @ w_nodes
         dh = dh.add_(dh_prev) if residual else dh_prev
@@ -507,7 +473,6 @@ class _ForwardFn(torch.autograd.Function):
             grad_out,
             ctx.saved,
             ctx.weights,
-            fm.table("nbr"),
             fm.table("sender"),
             fm.table("degree_rep"),
             fm.k1,

@@ -112,7 +112,5 @@ def tune_cpu_allocator() -> bool:
 
 
 def usable(*tensors: Tensor) -> bool:
-    """True when the kernels and C++ passes apply: float32, contiguous CPU tensors."""
-    return all(
-        t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in tensors
-    )
+    """True when the C++ passes apply: float32 CPU tensors (of any layout)."""
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -27,14 +26,7 @@ from edopipe.model import (
 B, T, V = 3, 4, 64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    # These tensors are tiny: one thread is as fast, and immune to a busy machine, where
-    # OpenMP threads of small ops wait for each other (10-100x slowdowns seen).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _inputs(cfg: ModelConfig, b: int = B, t: int = T, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -14,12 +13,7 @@ from edopipe.model import edonet as E
 V = 64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +52,24 @@ def test_kernels_equal_the_torch_operations(built: object, b: int, h: int) -> No
     fresh = torch.empty_like(e)
     built.edge_sums_backward(grad, mask, nbr, k1, b, fresh, False)  # type: ignore[attr-defined]
     assert torch.equal(fresh, g_t)
+
+
+def test_kernels_refuse_tensors_they_cannot_index(built: object) -> None:
+    proj, e, nbr, _, k1, _ = _edge_inputs(2, 8)
+    strided = e.transpose(1, 2).contiguous().transpose(1, 2)
+    with pytest.raises(RuntimeError, match="contiguous tensors only"):
+        built.edge_sums_forward(proj, strided, nbr, int(k1), 2)  # type: ignore[attr-defined]
+
+
+def test_strided_float32_inputs_take_the_cpp_passes_with_the_same_result(built: object) -> None:
+    model = EdoNet(ModelConfig())
+    pos = torch.randn(V, 2, 3).transpose(0, 1)
+    graphs = torch.randn(2, V, 5, 3).transpose(1, 2)
+    forces, action = torch.randn(2, 5, model.config.force_dim), torch.randn(2, 1)
+    out = model(pos, action, obs_graphs=graphs, obs_forces=forces)
+    assert out.delta.grad_fn.native and out.z.grad_fn.native  # type: ignore[union-attr]
+    dense = model(pos.contiguous(), action, obs_graphs=graphs.contiguous(), obs_forces=forces)
+    assert torch.equal(out.delta, dense.delta)
 
 
 def _grads(module: torch.nn.Module, fn: object, *args: torch.Tensor) -> list[torch.Tensor]:
