@@ -22,6 +22,7 @@ from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
 from edopipe.payloads import Payloads
+from edopipe.wire import decode_wrenches, varint_field_rows, vector3_rows
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -214,7 +215,7 @@ class WrenchSeries:
         if n == 0 or int(self.t_ns.min()) < 0:
             return Payloads.from_pairs(self.encode_protobuf())
         sec, nanos = np.divmod(self.t_ns, 1_000_000_000)
-        ts_rows, ts_keep = _varint_field_rows([(1, sec), (2, nanos)])
+        ts_rows, ts_keep = varint_field_rows([(1, sec), (2, nanos)])
         ts_len = ts_keep.sum(axis=1)
         ts_head = np.stack([np.full(n, 0x0A), ts_len], axis=1).astype(np.uint8)
         names = b""
@@ -229,7 +230,7 @@ class WrenchSeries:
         ]
         parts_keep = [np.ones((n, 2), bool), ts_keep, np.ones((n, len(names)), bool)]
         for field_no, vec in ((4, self.force), (5, self.torque)):
-            rows, keep = _vector3_rows(vec)
+            rows, keep = vector3_rows(vec)
             head = np.stack([np.full(n, field_no << 3 | 2), keep.sum(axis=1)], axis=1)
             parts_rows += [head.astype(np.uint8), rows]
             parts_keep += [np.ones((n, 2), bool), keep]
@@ -250,7 +251,16 @@ class WrenchSeries:
 
     @classmethod
     def decode(cls, payloads: Sequence[bytes]) -> WrenchSeries:
-        """Decode protobuf payloads of one sensor into a series."""
+        """Decode protobuf payloads of one sensor into a series, as arrays where it can."""
+        rows = decode_wrenches(payloads)
+        if rows is None:
+            return cls.decode_protobuf(payloads)
+        fq = rows.force_torque
+        return cls(rows.sensor_id, rows.frame_id, rows.t_ns, fq[:, :3], fq[:, 3:])
+
+    @classmethod
+    def decode_protobuf(cls, payloads: Sequence[bytes]) -> WrenchSeries:
+        """Decode payloads one by one through the protobuf library (the reference)."""
         parse = Wrench_pb2.Wrench.FromString
         times: list[int] = []
         values: list[tuple[float, ...]] = []
@@ -265,37 +275,6 @@ class WrenchSeries:
         t = np.array(times, np.int64)
         fq = np.array(values, np.float64).reshape(-1, 6)
         return cls(sensor, frame, t, fq[:, :3], fq[:, 3:])
-
-
-def _varint_field_rows(
-    fields: Sequence[tuple[int, NDArray[np.int64]]],
-) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 6 per field) of tag + varint for non-negative values < 2**35; zeros omitted."""
-    rows, keep = [], []
-    shifts = np.arange(5) * 7
-    for field_no, values in fields:
-        v = values.astype(np.uint64)[:, None]
-        groups = (v >> shifts.astype(np.uint64)) & np.uint64(0x7F)
-        more = (v >> (shifts + 7).astype(np.uint64)) != 0
-        body = (groups | (more.astype(np.uint64) << np.uint64(7))).astype(np.uint8)
-        present = values != 0
-        used = np.concatenate([np.ones((len(v), 1), bool), more[:, :-1]], axis=1)
-        rows.append(np.concatenate([np.full((len(v), 1), field_no << 3, np.uint8), body], axis=1))
-        keep.append(np.concatenate([present[:, None], used & present[:, None]], axis=1))
-    return np.concatenate(rows, axis=1), np.concatenate(keep, axis=1)
-
-
-def _vector3_rows(vec: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 27) of the x, y, z double fields of a foxglove.Vector3; all-zero bits omitted."""
-    n = len(vec)
-    values = np.ascontiguousarray(vec, "<f8")
-    present = values.view(np.uint64) != 0  # (N, 3)
-    tags = np.broadcast_to(np.array([0x09, 0x11, 0x19], np.uint8)[:, None], (3, 1))
-    rows = np.concatenate(
-        [np.broadcast_to(tags, (n, 3, 1)), values.view(np.uint8).reshape(n, 3, 8)], axis=2
-    )
-    keep = np.repeat(present, 9, axis=1)
-    return rows.reshape(n, 27), keep
 
 
 _NUMERIC = {

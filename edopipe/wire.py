@@ -1,0 +1,234 @@
+"""The protobuf wire format of light records, read and written as numpy arrays.
+
+A 1 kHz wrench stream is thousands of tiny messages; the protobuf library spends microseconds
+on each. These functions handle all messages of a topic at once, field by field in lockstep.
+The decoder covers exactly the layouts it understands and returns None for anything else
+(unknown fields, long tags, truncation, differing names), so the caller can fall back to the
+protobuf library, which then decides, or raises, as it always has.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+_MAX_FIELDS = 64  # more fields than this in one message is not a layout we take on
+_SHIFTS = (np.arange(10) * 7).astype(np.uint64)
+_XYZ_AT = np.array([0, 9, 18])
+_XYZ_TAGS = np.array([0x09, 0x11, 0x19], np.uint8)
+_F8 = np.arange(1, 9)  # the 8 bytes of a double after its tag
+_NS = 1_000_000_000
+_MAX_SECONDS = (2**63 - 1) // _NS - 1  # sec * 1e9 + nanos stays inside int64
+
+
+def varint_field_rows(
+    fields: Sequence[tuple[int, NDArray[np.int64]]],
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 6 per field) of tag + varint for non-negative values < 2**35; zeros omitted."""
+    rows, keep = [], []
+    shifts = np.arange(5) * 7
+    for field_no, values in fields:
+        v = values.astype(np.uint64)[:, None]
+        groups = (v >> shifts.astype(np.uint64)) & np.uint64(0x7F)
+        more = (v >> (shifts + 7).astype(np.uint64)) != 0
+        body = (groups | (more.astype(np.uint64) << np.uint64(7))).astype(np.uint8)
+        present = values != 0
+        used = np.concatenate([np.ones((len(v), 1), bool), more[:, :-1]], axis=1)
+        rows.append(np.concatenate([np.full((len(v), 1), field_no << 3, np.uint8), body], axis=1))
+        keep.append(np.concatenate([present[:, None], used & present[:, None]], axis=1))
+    return np.concatenate(rows, axis=1), np.concatenate(keep, axis=1)
+
+
+def vector3_rows(vec: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 27) of the x, y, z double fields of a foxglove.Vector3; all-zero bits omitted."""
+    n = len(vec)
+    values = np.ascontiguousarray(vec, "<f8")
+    present = values.view(np.uint64) != 0  # (N, 3)
+    tags = np.broadcast_to(np.array([0x09, 0x11, 0x19], np.uint8)[:, None], (3, 1))
+    rows = np.concatenate(
+        [np.broadcast_to(tags, (n, 3, 1)), values.view(np.uint8).reshape(n, 3, 8)], axis=2
+    )
+    keep = np.repeat(present, 9, axis=1)
+    return rows.reshape(n, 27), keep
+
+
+class WrenchRows(NamedTuple):
+    """Decoded edopipe.Wrench messages: times (N,), force and torque (N, 6), shared names."""
+
+    t_ns: NDArray[np.int64]
+    force_torque: NDArray[np.float64]
+    frame_id: str
+    sensor_id: str
+
+
+def _varints(
+    data: NDArray[np.uint8], at: NDArray[np.int64]
+) -> tuple[NDArray[np.uint64], NDArray[np.int64]] | None:
+    """Values and byte sizes of the varints starting at ``at``; None when one is malformed."""
+    value = np.zeros(len(at), np.uint64)
+    size = np.ones(len(at), np.int64)
+    reading = np.arange(len(at))
+    for j in range(10):  # byte j of the varints still being read; most stop after one or two
+        b = data[at[reading] + j]
+        value[reading] |= (b & 0x7F).astype(np.uint64) << _SHIFTS[j]
+        more = b >= 0x80
+        if not more.any():
+            return value, size
+        reading = reading[more]
+        size[reading] += 1
+    return None
+
+
+def _timestamps(
+    data: NDArray[np.uint8],
+    start: NDArray[np.int64],
+    stop: NDArray[np.int64],
+    sec: NDArray[np.int64],
+    nanos: NDArray[np.int64],
+) -> bool:
+    """Merge google.protobuf.Timestamp bodies [start, stop) into sec and nanos (rows alike)."""
+    p = start.copy()
+    for _ in range(_MAX_FIELDS):
+        live = np.flatnonzero(p < stop)
+        if not len(live):
+            return True
+        q = p[live]
+        tag = data[q]
+        is_sec = tag == 0x08
+        if not (is_sec | (tag == 0x10)).all():
+            return False
+        got = _varints(data, q + 1)
+        if got is None:
+            return False
+        value, size = got
+        sec[live[is_sec]] = value[is_sec].view(np.int64)
+        is_ns = ~is_sec
+        nanos[live[is_ns]] = (value[is_ns] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
+        p[live] = q + 1 + size
+        if (p[live] > stop[live]).any():
+            return False
+    return False
+
+
+def _vector3s(
+    data: NDArray[np.uint8],
+    start: NDArray[np.int64],
+    stop: NDArray[np.int64],
+    out: NDArray[np.float64],
+) -> bool:
+    """Merge foxglove.Vector3 bodies [start, stop) into the (k, 3) rows of ``out``."""
+    at = start[:, None] + _XYZ_AT
+    if (stop - start == 27).all() and (data[at] == _XYZ_TAGS).all():
+        # x, y and z all present in order, as every writer emits non-zero vectors: one gather
+        out[:] = np.ascontiguousarray(data[at[:, :, None] + _F8]).view("<f8")[:, :, 0]
+        return True
+    p = start.copy()
+    for _ in range(_MAX_FIELDS):
+        live = np.flatnonzero(p < stop)
+        if not len(live):
+            return True
+        q = p[live]
+        tag = data[q]
+        axis = (tag >> 3).astype(np.int64) - 1
+        if not (((tag & 7) == 1) & (axis >= 0) & (axis < 3)).all():
+            return False
+        if (q + 9 > stop[live]).any():
+            return False
+        raw = np.ascontiguousarray(data[q[:, None] + _F8])
+        out[live, axis] = raw.view("<f8")[:, 0]
+        p[live] = q + 9
+    return False
+
+
+def _same_text(
+    data: NDArray[np.uint8], start: NDArray[np.int64], size: NDArray[np.int64]
+) -> str | None:
+    """The one UTF-8 string that every message holds at (start, size); None when they differ."""
+    width = int(size[0])
+    if (size != width).any():
+        return None
+    if width == 0:
+        return ""
+    rows = data[start[:, None] + np.arange(width)]
+    if (rows != rows[0]).any():
+        return None
+    try:
+        return rows[0].tobytes().decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+
+
+def decode_wrenches(payloads: Sequence[bytes]) -> WrenchRows | None:
+    """Decode edopipe.Wrench messages as arrays; None when the protobuf library must decide."""
+    n = len(payloads)
+    if n == 0:
+        return None
+    lengths = np.fromiter(map(len, payloads), np.int64, n)
+    data = np.frombuffer(b"".join(payloads) + bytes(16), np.uint8)  # gathers may run past
+    ends = np.cumsum(lengths)
+    pos = ends - lengths
+    sec = np.zeros(n, np.int64)
+    nanos = np.zeros(n, np.int64)
+    fq = np.zeros((n, 6))
+    text_at = np.zeros((2, n), np.int64)
+    text_len = np.zeros((2, n), np.int64)
+    text_seen = np.zeros((2, n), bool)
+    everyone = np.arange(n)
+    for _ in range(_MAX_FIELDS):
+        going = pos < ends
+        live = everyone if going.all() else np.flatnonzero(going)
+        if not len(live):
+            break
+        p = pos[live]
+        tag = data[p]
+        field = (tag >> 3).astype(np.int64)
+        if not (((tag & 7) == 2) & (field >= 1) & (field <= 5)).all():
+            return None
+        got = _varints(data, p + 1)
+        if got is None:
+            return None
+        size, head = got[0].astype(np.int64), got[1]
+        body = p + 1 + head
+        stop = body + size
+        if ((size < 0) | (stop > ends[live])).any():
+            return None
+        # Messages of one writer share a field order, so each round is usually one field.
+        first = int(field[0])
+        if (field == first).all():
+            groups: list[tuple[int, Any]] = [(first, slice(None))]
+        else:
+            groups = [(no, field == no) for no in range(1, 6)]
+        for no, sel in groups:
+            rows, b, e = live[sel], body[sel], stop[sel]
+            if not len(rows):
+                continue
+            if no == 1:
+                s, ns = sec[rows], nanos[rows]
+                if not _timestamps(data, b, e, s, ns):
+                    return None
+                sec[rows], nanos[rows] = s, ns
+            elif no in (4, 5):
+                col = 0 if no == 4 else 3
+                part = fq[rows, col : col + 3]
+                if not _vector3s(data, b, e, part):
+                    return None
+                fq[rows, col : col + 3] = part
+            else:
+                if text_seen[no - 2, rows].any():
+                    return None  # a repeated string: protobuf checks every copy, so let it
+                text_seen[no - 2, rows] = True
+                text_at[no - 2, rows] = b
+                text_len[no - 2, rows] = e - b
+        pos[live] = stop
+    else:
+        return None
+    if ((sec > _MAX_SECONDS) | (sec < -_MAX_SECONDS)).any():  # np.abs(-2**63) < 0
+        return None
+    frame = _same_text(data, text_at[0], text_len[0])
+    sensor = _same_text(data, text_at[1], text_len[1])
+    if frame is None or sensor is None:
+        return None
+    return WrenchRows(sec * _NS + nanos, fq, frame, sensor)
