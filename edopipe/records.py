@@ -22,7 +22,16 @@ from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
 from edopipe.payloads import Payloads
-from edopipe.wire import decode_wrenches, varint_field_rows, vector3_rows
+from edopipe.wire import (
+    decode_wrenches,
+    double_rows,
+    join_rows,
+    message_rows,
+    text_rows,
+    timestamp_rows,
+    varint,
+    vector3_rows,
+)
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -214,29 +223,16 @@ class WrenchSeries:
         n = len(self.t_ns)
         if n == 0 or int(self.t_ns.min()) < 0:
             return Payloads.from_pairs(self.encode_protobuf())
-        sec, nanos = np.divmod(self.t_ns, 1_000_000_000)
-        ts_rows, ts_keep = varint_field_rows([(1, sec), (2, nanos)])
-        ts_len = ts_keep.sum(axis=1)
-        ts_head = np.stack([np.full(n, 0x0A), ts_len], axis=1).astype(np.uint8)
-        names = b""
-        for field_no, text in ((2, self.frame_id), (3, self.sensor_id)):
-            raw = text.encode()
-            if raw:
-                names += bytes([field_no << 3 | 2]) + _varint(len(raw)) + raw
-        parts_rows = [
-            ts_head,
-            ts_rows,
-            np.broadcast_to(np.frombuffer(names, np.uint8), (n, len(names))),
-        ]
-        parts_keep = [np.ones((n, 2), bool), ts_keep, np.ones((n, len(names)), bool)]
-        for field_no, vec in ((4, self.force), (5, self.torque)):
-            rows, keep = vector3_rows(vec)
-            head = np.stack([np.full(n, field_no << 3 | 2), keep.sum(axis=1)], axis=1)
-            parts_rows += [head.astype(np.uint8), rows]
-            parts_keep += [np.ones((n, 2), bool), keep]
-        return Payloads.from_rows(
-            self.t_ns, np.concatenate(parts_rows, axis=1), np.concatenate(parts_keep, axis=1)
+        rows, keep = join_rows(
+            [
+                message_rows(1, *timestamp_rows(self.t_ns)),
+                text_rows(2, self.frame_id, n),
+                text_rows(3, self.sensor_id, n),
+                message_rows(4, *vector3_rows(self.force)),
+                message_rows(5, *vector3_rows(self.torque)),
+            ]
         )
+        return Payloads.from_rows(self.t_ns, rows, keep)
 
     def encode_protobuf(self) -> Iterator[tuple[int, bytes]]:
         """Yield (t_ns, protobuf bytes) per sample through the protobuf library (the reference)."""
@@ -290,15 +286,6 @@ _NUMERIC = {
 
 
 _DATA_TAG = bytes([6 << 3 | 2])  # field 6, length-delimited
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, n = n & 0x7F, n >> 7
-        out.append(byte | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -371,7 +358,7 @@ class PointCloud:
         # instead of into the message and again out of it. Protobuf parsers accept fields in
         # any order, and the bytes equal what SerializeToString gives for the same message.
         body = memoryview(packed).cast("B")  # type: ignore[arg-type]
-        return b"".join((msg.SerializeToString(), _DATA_TAG, _varint(body.nbytes), body))
+        return b"".join((msg.SerializeToString(), _DATA_TAG, varint(body.nbytes), body))
 
     @classmethod
     def decode(cls, data: bytes, *, where: str = "point cloud") -> PointCloud:
@@ -637,8 +624,43 @@ class TransformSeries:
         return out
 
 
-def encode_transforms(series: Sequence[TransformSeries]) -> Iterator[tuple[int, bytes]]:
-    """Yield one foxglove.FrameTransforms message per distinct timestamp, in time order."""
+def encode_transforms(series: Sequence[TransformSeries]) -> Payloads:
+    """One foxglove.FrameTransforms message per distinct timestamp, in time order.
+
+    Built with numpy, byte-identical to :func:`encode_transforms_protobuf`; negative times,
+    which the row layout does not cover, go through protobuf.
+    """
+    t_all = np.concatenate([s.t_ns for s in series]) if series else np.zeros(0, np.int64)
+    if not len(t_all) or int(t_all.min()) < 0:
+        return Payloads.from_pairs(encode_transforms_protobuf(series))
+    per = []
+    for s in series:
+        n = len(s)
+        entry = join_rows(
+            [
+                message_rows(1, *timestamp_rows(s.t_ns)),
+                text_rows(2, s.parent, n),
+                text_rows(3, s.child, n),
+                message_rows(4, *double_rows(s.translation)),
+                message_rows(5, *double_rows(s.rotation)),
+            ]
+        )
+        per.append(message_rows(1, *entry))  # FrameTransforms.transforms, repeated
+    width = max(r.shape[1] for r, _ in per)
+    rows = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]))) for r, _ in per])
+    keep = np.concatenate([np.pad(k, ((0, 0), (0, width - k.shape[1]))) for _, k in per])
+    which = np.repeat(np.arange(len(series)), [len(s) for s in series])
+    within = np.concatenate([np.arange(len(s)) for s in series])
+    order = np.lexsort((within, which, t_all))
+    rows, keep, t = rows[order], keep[order], t_all[order]
+    first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
+    offsets = np.zeros(len(first) + 1, np.int64)
+    np.cumsum(np.add.reduceat(keep.sum(axis=1), first), out=offsets[1:])
+    return Payloads(t[first], rows[keep], offsets)
+
+
+def encode_transforms_protobuf(series: Sequence[TransformSeries]) -> Iterator[tuple[int, bytes]]:
+    """Yield (t_ns, FrameTransforms bytes) through the protobuf library (the reference)."""
     rows: list[tuple[int, int, int]] = []
     for s_i, s in enumerate(series):
         rows.extend((t, s_i, j) for j, t in enumerate(s.t_ns.tolist()))

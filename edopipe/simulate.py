@@ -252,12 +252,12 @@ def episode_seed(seed: int, sample_id: str, env: Environment) -> np.random.SeedS
     return np.random.SeedSequence([int(seed), int.from_bytes(digest[:8], "little")])
 
 
-def encode_episode(task: EpisodeTask, result: EnvResult, path: Path) -> None:
-    """Write an environment result as a canonical episode at ``path``."""
+def encode_episode(task: EpisodeTask, result: EnvResult, path: Path) -> str:
+    """Write an environment result as a canonical episode at ``path``; return its content hash."""
     c = result.config
     obs_t = result.t_ns(result.obs_steps)
     steps_t = result.t_ns(result.steps)
-    with EpisodeWriter(path, task.meta, overwrite=True) as w:
+    with EpisodeWriter(path, task.meta, overwrite=True, compute_hash=True) as w:
         if task.cloud:
             rng = np.random.default_rng(
                 episode_seed(task.seed, task.sample.sample_id, task.environment)
@@ -306,6 +306,8 @@ def encode_episode(task: EpisodeTask, result: EnvResult, path: Path) -> None:
                 max_value=result.action_max,
             )
         )
+    assert w.content_hash is not None
+    return w.content_hash
 
 
 def simulate_episode(task: EpisodeTask) -> EncodedEpisode:
@@ -313,9 +315,7 @@ def simulate_episode(task: EpisodeTask) -> EncodedEpisode:
     result = run_env(task.environment, task.config, task.sample)
     with tempfile.TemporaryDirectory(prefix="edopipe-sim-") as tmp:
         path = Path(tmp) / task.filename
-        encode_episode(task, result, path)
-        with episodes.open(path) as ep:
-            digest = ep.content_hash()
+        digest = encode_episode(task, result, path)
         return EncodedEpisode(path.read_bytes(), digest)
 
 

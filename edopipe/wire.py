@@ -42,17 +42,73 @@ def varint_field_rows(
     return np.concatenate(rows, axis=1), np.concatenate(keep, axis=1)
 
 
+def double_rows(values: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 9 k) of the double fields 1..k (k columns); fields whose bits are all zero omitted.
+
+    proto3 leaves out +0.0 but writes -0.0, whose sign bit is set: the test is on the bits.
+    """
+    n, k = values.shape
+    v = np.ascontiguousarray(values, "<f8")
+    present = v.view(np.uint64) != 0  # (N, k)
+    tags = (np.arange(1, k + 1, dtype=np.uint8) << 3 | 1)[:, None]
+    rows = np.concatenate(
+        [np.broadcast_to(tags, (n, k, 1)), v.view(np.uint8).reshape(n, k, 8)], axis=2
+    )
+    return rows.reshape(n, 9 * k), np.repeat(present, 9, axis=1)
+
+
 def vector3_rows(vec: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
     """Rows (N, 27) of the x, y, z double fields of a foxglove.Vector3; all-zero bits omitted."""
-    n = len(vec)
-    values = np.ascontiguousarray(vec, "<f8")
-    present = values.view(np.uint64) != 0  # (N, 3)
-    tags = np.broadcast_to(np.array([0x09, 0x11, 0x19], np.uint8)[:, None], (3, 1))
-    rows = np.concatenate(
-        [np.broadcast_to(tags, (n, 3, 1)), values.view(np.uint8).reshape(n, 3, 8)], axis=2
+    return double_rows(vec)
+
+
+def timestamp_rows(t_ns: NDArray[np.int64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, 12) of a google.protobuf.Timestamp body for t_ns >= 0 (zero fields omitted)."""
+    sec, nanos = np.divmod(t_ns, 1_000_000_000)
+    return varint_field_rows([(1, sec), (2, nanos)])
+
+
+def message_rows(
+    field_no: int, rows: NDArray[np.uint8], keep: NDArray[np.bool_]
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows of a length-delimited field (tag, length, body) holding each row's kept bytes."""
+    size = keep.sum(axis=1)
+    if len(size) and int(size.max()) >= 1 << 14:
+        raise ValueError("a row is too long for a two-byte length")
+    long = size >= 0x80
+    head = np.stack(
+        [np.full(len(size), field_no << 3 | 2), (size & 0x7F) | (long << 7), size >> 7], axis=1
+    ).astype(np.uint8)
+    head_keep = np.stack([np.ones(len(size), bool), np.ones(len(size), bool), long], axis=1)
+    return np.concatenate([head, rows], axis=1), np.concatenate([head_keep, keep], axis=1)
+
+
+def text_rows(field_no: int, text: str, n: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Rows (N, L) of one string field repeated in every message (omitted when empty)."""
+    raw = text.encode()
+    one = np.frombuffer(bytes([field_no << 3 | 2]) + varint(len(raw)) + raw, np.uint8)
+    if not raw:
+        one = one[:0]
+    return np.broadcast_to(one, (n, len(one))), np.ones((n, len(one)), bool)
+
+
+def varint(n: int) -> bytes:
+    """The varint encoding of a non-negative integer."""
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def join_rows(
+    parts: Sequence[tuple[NDArray[np.uint8], NDArray[np.bool_]]],
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """The fields of ``parts`` side by side, in order: one message per row."""
+    return np.concatenate([r for r, _ in parts], axis=1), np.concatenate(
+        [k for _, k in parts], axis=1
     )
-    keep = np.repeat(present, 9, axis=1)
-    return rows.reshape(n, 27), keep
 
 
 class WrenchRows(NamedTuple):

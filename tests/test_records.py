@@ -7,7 +7,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from edopipe.records import WrenchSeries
+from edopipe.records import (
+    TransformSeries,
+    WrenchSeries,
+    decode_transforms,
+    encode_transforms,
+    encode_transforms_protobuf,
+)
 
 specials = st.sampled_from([0.0, -0.0, float("nan"), float("inf"), float("-inf"), 5e-324])
 values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), specials)
@@ -43,3 +49,34 @@ def test_encoded_wrenches_decode_to_the_same_series() -> None:
     back = WrenchSeries.decode([p for _, p in series.encode()])
     assert np.array_equal(back.t_ns, t)
     assert np.array_equal(back.force, series.force) and np.array_equal(back.torque, series.torque)
+
+
+@st.composite
+def transform_series(draw: st.DrawFn, name: str) -> TransformSeries:
+    """A series with shared or own times, any values, and names up to the longest allowed."""
+    times = draw(st.lists(st.integers(0, 40), min_size=0, max_size=8, unique=True))
+    t = np.array(sorted(times), np.int64) * draw(st.sampled_from([1, 10**9, 10**9 + 7]))
+    n = len(t)
+    trans = draw(hnp.arrays(np.float64, (n, 3), elements=values))
+    rot = draw(hnp.arrays(np.float64, (n, 4), elements=values))
+    parent = draw(st.sampled_from(["world", "w" * 128, "a"]))
+    return TransformSeries(parent, name, t, trans, rot)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    data=st.data(),
+    names=st.lists(st.sampled_from(["a", "gripper_b", "c" * 120, "sphere"]), max_size=4),
+)
+def test_transform_encoding_is_byte_identical_to_protobuf(
+    data: st.DataObject, names: list[str]
+) -> None:
+    series = [data.draw(transform_series(name)) for name in names]
+    assert list(encode_transforms(series)) == list(encode_transforms_protobuf(series))
+
+
+def test_transforms_at_negative_times_fall_back_to_protobuf() -> None:
+    s = TransformSeries("w", "c", np.array([-5, 3]), np.ones((2, 3)), np.zeros((2, 4)))
+    assert list(encode_transforms([s])) == list(encode_transforms_protobuf([s]))
+    back = decode_transforms([p for _, p in encode_transforms([s])])
+    assert back[0].t_ns.tolist() == [-5, 3]

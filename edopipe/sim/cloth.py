@@ -175,6 +175,11 @@ class Gantry:
             p.setJointMotorControl2(self.body, 2, p.VELOCITY_CONTROL, force=0, physicsClientId=cid)
         self._z_force = float(force)
 
+    @property
+    def force_controlled(self) -> bool:
+        """True once :meth:`pull_down` put the z joint under force control."""
+        return self._z_force is not None
+
     def before_step(self) -> None:
         """Apply the z force for the coming step (pybullet clears joint torques every step)."""
         if self._z_force is None:
@@ -365,13 +370,18 @@ class Scene:
             gantry.hold([0.0, 0.0, 0.0])
 
     # stepping and reading ---------------------------------------------------------------
-    def step(self) -> None:
-        """Advance the world by one time step."""
+    def step(self, *, read: bool = True) -> None:
+        """Advance the world by one time step; ``read=False`` skips reading the joints.
+
+        A skipped read is only safe when the next two steps read again (the acceleration is a
+        velocity difference) and no gripper is force-controlled (its damping needs the velocity).
+        """
         for g in self.grippers:
             g.before_step()
         self.p.stepSimulation(physicsClientId=self.client)
-        for g in self.grippers:
-            g.update()
+        if read or any(g.force_controlled for g in self.grippers):
+            for g in self.grippers:
+                g.update()
 
     def read_nodes(self) -> NDArray[np.float64]:
         """Positions of the simulation-mesh nodes [m], shape (rows * cols, 3)."""

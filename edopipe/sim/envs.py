@@ -104,8 +104,10 @@ class _Recorder:
 
     def settle(self, n: int) -> None:
         """Step ``n`` times without recording, then check the cloth."""
-        for _ in range(n):
-            self.advance(False)
+        for i in range(n):
+            # The joints are read on the last two steps only: enough for the next sample.
+            self.scene.step(read=i >= n - 2)
+            self.step_no += 1
         self.scene.check(self.scene.read_nodes(), f"while settling (step {self.step_no})")
 
     def sample(self) -> None:

@@ -10,6 +10,7 @@ import pytest
 
 from edopipe.errors import SimulationError
 from edopipe.records import ActionKind, Environment
+from edopipe.sim.cloth import Scene
 from edopipe.sim.envs import EnvResult, levels, run_env, run_pull
 from edopipe.sim.grid import Sample, SimConfig, load_grid
 
@@ -123,6 +124,21 @@ def test_runs_are_deterministic() -> None:
     a, b = run_pull(cfg, Sample(20.0, 1.0)), run_pull(cfg, Sample(20.0, 1.0))
     for name in ("nodes", "force", "torque", "gripper_position", "steps"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@pytest.mark.parametrize("env", ["pull", "bandage"])
+def test_skipping_joint_reads_while_settling_changes_nothing(
+    env: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = SimConfig(
+        rows=5, cols=5, settle_steps=20, pull_steps=30, pull_observations=31, bandage_levels=3
+    )
+    fast = run_env(env, cfg, Sample(20.0, 1.0))
+    step = Scene.step
+    monkeypatch.setattr(Scene, "step", lambda self, read=True: step(self, read=True))
+    every = run_env(env, cfg, Sample(20.0, 1.0))
+    for name in ("nodes", "force", "torque", "gripper_position", "steps"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(every, name))
 
 
 def test_an_unstable_sample_raises_with_its_parameters() -> None:
