@@ -9,7 +9,7 @@ protobuf library, which then decides, or raises, as it always has.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -138,6 +138,29 @@ def _varints(
     return None
 
 
+Visit = Callable[[NDArray[np.int64], NDArray[np.int64]], "NDArray[np.int64] | None"]
+
+
+def _scan(start: NDArray[np.int64], stop: NDArray[np.int64], visit: Visit) -> bool:
+    """Walk the fields of the bodies [start, stop) in lockstep, one field of each per round.
+
+    ``visit(rows, at)`` handles the field starting at ``at`` in each of ``rows`` and returns
+    where the next one starts, or None to give up. False when a body is not walked cleanly.
+    """
+    p = start.copy()
+    everyone = np.arange(len(p))
+    for _ in range(_MAX_FIELDS):
+        going = p < stop
+        rows = everyone if going.all() else np.flatnonzero(going)
+        if not len(rows):
+            return True
+        after = visit(rows, p[rows])
+        if after is None or (after > stop[rows]).any():
+            return False
+        p[rows] = after
+    return False
+
+
 def _timestamps(
     data: NDArray[np.uint8],
     start: NDArray[np.int64],
@@ -146,27 +169,22 @@ def _timestamps(
     nanos: NDArray[np.int64],
 ) -> bool:
     """Merge google.protobuf.Timestamp bodies [start, stop) into sec and nanos (rows alike)."""
-    p = start.copy()
-    for _ in range(_MAX_FIELDS):
-        live = np.flatnonzero(p < stop)
-        if not len(live):
-            return True
-        q = p[live]
-        tag = data[q]
+
+    def visit(rows: NDArray[np.int64], at: NDArray[np.int64]) -> NDArray[np.int64] | None:
+        tag = data[at]
         is_sec = tag == 0x08
         if not (is_sec | (tag == 0x10)).all():
-            return False
-        got = _varints(data, q + 1)
+            return None
+        got = _varints(data, at + 1)
         if got is None:
-            return False
+            return None
         value, size = got
-        sec[live[is_sec]] = value[is_sec].view(np.int64)
+        sec[rows[is_sec]] = value[is_sec].view(np.int64)
         is_ns = ~is_sec
-        nanos[live[is_ns]] = (value[is_ns] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
-        p[live] = q + 1 + size
-        if (p[live] > stop[live]).any():
-            return False
-    return False
+        nanos[rows[is_ns]] = (value[is_ns] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
+        return at + 1 + size
+
+    return _scan(start, stop, visit)
 
 
 def _vector3s(
@@ -181,22 +199,16 @@ def _vector3s(
         # x, y and z all present in order, as every writer emits non-zero vectors: one gather
         out[:] = np.ascontiguousarray(data[at[:, :, None] + _F8]).view("<f8")[:, :, 0]
         return True
-    p = start.copy()
-    for _ in range(_MAX_FIELDS):
-        live = np.flatnonzero(p < stop)
-        if not len(live):
-            return True
-        q = p[live]
-        tag = data[q]
+
+    def visit(rows: NDArray[np.int64], at: NDArray[np.int64]) -> NDArray[np.int64] | None:
+        tag = data[at]
         axis = (tag >> 3).astype(np.int64) - 1
         if not (((tag & 7) == 1) & (axis >= 0) & (axis < 3)).all():
-            return False
-        if (q + 9 > stop[live]).any():
-            return False
-        raw = np.ascontiguousarray(data[q[:, None] + _F8])
-        out[live, axis] = raw.view("<f8")[:, 0]
-        p[live] = q + 9
-    return False
+            return None
+        out[rows, axis] = np.ascontiguousarray(data[at[:, None] + _F8]).view("<f8")[:, 0]
+        return at + 9
+
+    return _scan(start, stop, visit)
 
 
 def _same_text(
@@ -225,29 +237,23 @@ def decode_wrenches(payloads: Sequence[bytes]) -> WrenchRows | None:
     lengths = np.fromiter(map(len, payloads), np.int64, n)
     data = np.frombuffer(b"".join(payloads) + bytes(16), np.uint8)  # gathers may run past
     ends = np.cumsum(lengths)
-    pos = ends - lengths
     sec = np.zeros(n, np.int64)
     nanos = np.zeros(n, np.int64)
     fq = np.zeros((n, 6))
     text_at = np.zeros((2, n), np.int64)
     text_len = np.zeros((2, n), np.int64)
     text_seen = np.zeros((2, n), bool)
-    everyone = np.arange(n)
-    for _ in range(_MAX_FIELDS):
-        going = pos < ends
-        live = everyone if going.all() else np.flatnonzero(going)
-        if not len(live):
-            break
-        p = pos[live]
-        tag = data[p]
+
+    def visit(live: NDArray[np.int64], at: NDArray[np.int64]) -> NDArray[np.int64] | None:
+        tag = data[at]
         field = (tag >> 3).astype(np.int64)
         if not (((tag & 7) == 2) & (field >= 1) & (field <= 5)).all():
             return None
-        got = _varints(data, p + 1)
+        got = _varints(data, at + 1)
         if got is None:
             return None
-        size, head = got[0].astype(np.int64), got[1]
-        body = p + 1 + head
+        size = got[0].astype(np.int64)
+        body = at + 1 + got[1]
         stop = body + size
         if ((size < 0) | (stop > ends[live])).any():
             return None
@@ -278,8 +284,9 @@ def decode_wrenches(payloads: Sequence[bytes]) -> WrenchRows | None:
                 text_seen[no - 2, rows] = True
                 text_at[no - 2, rows] = b
                 text_len[no - 2, rows] = e - b
-        pos[live] = stop
-    else:
+        return stop
+
+    if not _scan(ends - lengths, ends, visit):
         return None
     if ((sec > _MAX_SECONDS) | (sec < -_MAX_SECONDS)).any():  # np.abs(-2**63) < 0
         return None

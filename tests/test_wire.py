@@ -10,17 +10,11 @@ from hypothesis import strategies as st
 
 from edopipe._proto.edopipe import Wrench_pb2
 from edopipe.records import WrenchSeries
-from edopipe.wire import decode_wrenches
+from edopipe.wire import decode_wrenches, varint
 
 
 def _varint(n: int) -> bytes:
-    n &= (1 << 64) - 1
-    out = bytearray()
-    while True:
-        byte, n = n & 0x7F, n >> 7
-        out.append(byte | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
+    return varint(n & ((1 << 64) - 1))  # negative ints go on the wire as 64-bit two's complement
 
 
 def _field(no: int, body: bytes) -> bytes:
