@@ -333,9 +333,8 @@ class Episode:
 
     def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = Path(path)
-        self._cache: dict[str, list[RawMessage]] = {}
+        self._cache: dict[str, Payloads] = {}
         self._digests: dict[str, bytes] | None = None
-        self._payloads_cache: dict[str, Payloads] = {}
         self._f = McapFile(self.path, limits)
         try:
             if not self._f.has_summary:
@@ -381,8 +380,8 @@ class Episode:
         counts = dict(stats.channel_message_counts) if stats else {}
         return {c.topic: int(counts.get(cid, 0)) for cid, c in self._f.channels.items()}
 
-    def raw(self, topics: Iterable[str]) -> dict[str, list[RawMessage]]:
-        """Raw messages of the given topics, in time order, reading only the chunks they are in.
+    def payloads(self, topics: Iterable[str]) -> dict[str, Payloads]:
+        """Messages of the given topics, in time order, reading only the chunks they are in.
 
         Light topics are read once and kept, so decoding, hashing and copying share one read.
         """
@@ -405,9 +404,7 @@ class Episode:
                     unread |= present
             cached = {by_topic[t].id for t in self._cache if t in by_topic}
             keep |= set(self._f.channels) - clouds - unread - cached
-        fresh: dict[int, list[RawMessage]] = {cid: [] for cid in keep | set(missing)}
-        for m in self._f.iter_messages(set(missing), keep_channels=keep):
-            fresh[m.channel_id].append(m)
+        fresh = self._f.read_payloads(set(missing), keep_channels=keep)
         result = {}
         for cid, msgs in fresh.items():
             topic = self._f.channels[cid].topic
@@ -423,7 +420,7 @@ class Episode:
                 f"{self.path} (sample {self.meta.sample_id}) has no topic {topic}; "
                 f"it has: {', '.join(sorted(self.topics)) or 'none'}."
             )
-        return [m.data for m in self.raw([topic])[topic]]
+        return self.payloads([topic])[topic].blobs()
 
     def _decode(self, topic: str, decoder: Any) -> Any:
         try:
@@ -438,11 +435,11 @@ class Episode:
     def wrenches(self, prefix: str = WRENCH_PREFIX) -> dict[str, WrenchSeries]:
         """Wrench series by sensor id, for topics under ``prefix``."""
         topics = self.wrench_topics(prefix)
-        raw = self.raw(topics)
+        batches = self.payloads(topics)
         out = {}
         for t in topics:
             try:
-                out[t[len(prefix) :]] = WrenchSeries.decode([m.data for m in raw[t]])
+                out[t[len(prefix) :]] = WrenchSeries.decode(batches[t])
             except Exception as err:  # protobuf DecodeError and numpy shape errors
                 raise CorruptFileError(f"{self.path}: {t} does not decode ({err}).") from err
         return out
@@ -490,15 +487,6 @@ class Episode:
     def content_hash(self) -> str:
         """SHA-256 over the decoded records and metadata, independent of MCAP framing."""
         return content_hash(self)
-
-    def payloads(self, topics: Iterable[str]) -> dict[str, Payloads]:
-        """Raw messages of light topics as :class:`Payloads`, built once per topic."""
-        wanted = list(topics)
-        todo = [t for t in wanted if t not in self._payloads_cache]
-        if todo:
-            for topic, msgs in self.raw(todo).items():
-                self._payloads_cache[topic] = payloads_of(msgs)
-        return {t: self._payloads_cache[t] for t in wanted if t in self._payloads_cache}
 
     def topic_digests(self) -> dict[str, bytes]:
         """:func:`topic_digest` of every topic, computed once per open episode."""
@@ -565,8 +553,3 @@ def combine_digests(meta: EpisodeMeta, digests: dict[str, bytes]) -> str:
 def content_hash(ep: Episode) -> str:
     """Hash of an episode's metadata and every message it holds, independent of MCAP framing."""
     return combine_digests(ep.meta, ep.topic_digests())
-
-
-def payloads_of(msgs: Sequence[RawMessage]) -> Payloads:
-    """Raw messages of one topic as :class:`Payloads`."""
-    return Payloads.from_lists([m.log_time for m in msgs], [m.data for m in msgs])

@@ -9,6 +9,7 @@ numpy operations (MCAP message records, hash input).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
@@ -70,6 +71,12 @@ class Payloads:
         off = self.offsets.tolist()
         for i, t in enumerate(self.t_ns.tolist()):
             yield t, buf[off[i] : off[i + 1]]
+
+    def blobs(self) -> list[bytes]:
+        """The payloads as one bytes object each, for decoders that take a sequence."""
+        buf = self.data.tobytes()
+        off = self.offsets.tolist()
+        return [buf[a:b] for a, b in itertools.pairwise(off)]
 
     def strictly_increasing(self) -> bool:
         """True when the log times strictly increase."""

@@ -246,11 +246,12 @@ class WrenchSeries:
             yield t, msg.SerializeToString()
 
     @classmethod
-    def decode(cls, payloads: Sequence[bytes]) -> WrenchSeries:
+    def decode(cls, payloads: Sequence[bytes] | Payloads) -> WrenchSeries:
         """Decode protobuf payloads of one sensor into a series, as arrays where it can."""
         rows = decode_wrenches(payloads)
         if rows is None:
-            return cls.decode_protobuf(payloads)
+            blobs = payloads.blobs() if isinstance(payloads, Payloads) else payloads
+            return cls.decode_protobuf(blobs)
         fq = rows.force_torque
         return cls(rows.sensor_id, rows.frame_id, rows.t_ns, fq[:, :3], fq[:, 3:])
 

@@ -15,6 +15,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.payloads import Payloads
+
 _MAX_FIELDS = 64  # more fields than this in one message is not a layout we take on
 _SHIFTS = (np.arange(10) * 7).astype(np.uint64)
 _XYZ_AT = np.array([0, 9, 18])
@@ -229,13 +231,18 @@ def _same_text(
         return None
 
 
-def decode_wrenches(payloads: Sequence[bytes]) -> WrenchRows | None:
+def decode_wrenches(payloads: Sequence[bytes] | Payloads) -> WrenchRows | None:
     """Decode edopipe.Wrench messages as arrays; None when the protobuf library must decide."""
     n = len(payloads)
     if n == 0:
         return None
-    lengths = np.fromiter(map(len, payloads), np.int64, n)
-    data = np.frombuffer(b"".join(payloads) + bytes(16), np.uint8)  # gathers may run past
+    if isinstance(payloads, Payloads):
+        lengths = payloads.lengths
+        data = np.concatenate([payloads.data, np.zeros(16, np.uint8)])
+    else:
+        lengths = np.fromiter(map(len, payloads), np.int64, n)
+        data = np.frombuffer(b"".join(payloads) + bytes(16), np.uint8)
+    # (16 bytes of padding: a field read may run past the last message before it is refused)
     ends = np.cumsum(lengths)
     sec = np.zeros(n, np.int64)
     nanos = np.zeros(n, np.int64)

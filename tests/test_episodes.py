@@ -93,8 +93,8 @@ def test_light_channels_do_not_read_cloud_chunks(
 ) -> None:
     read = []
     with episodes.open(episode) as ep:
-        orig = ep._f.read_chunk
-        monkeypatch.setattr(ep._f, "read_chunk", lambda ci: read.append(ci) or orig(ci))
+        orig = ep._f._chunk_data
+        monkeypatch.setattr(ep._f, "_chunk_data", lambda ci: read.append(ci) or orig(ci))
         ep.wrenches()
         ep.graphs()
         cloud_id = ep.topics["/cloud"].id
@@ -220,9 +220,9 @@ def test_reading_one_topic_never_leaves_another_half_read(tmp_path: Path, first:
     with episodes.open(p) as ep:
         chunks = [set(ci.message_index_offsets) for ci in ep._f.chunk_indexes]
         assert len(chunks) > 3 and any(len(c) > 1 for c in chunks)
-        ep.raw([first])
+        ep.payloads([first])
         counts = ep.message_counts()
-        assert {t: len(m) for t, m in ep.raw(list(counts)).items()} == counts
+        assert {t: len(m) for t, m in ep.payloads(list(counts)).items()} == counts
         got = ep.wrenches()
         assert ep.content_hash() == want
     for s in ("a", "b"):

@@ -50,3 +50,9 @@ def test_rows_and_mask_give_the_kept_bytes() -> None:
 def test_inconsistent_offsets_are_refused(offsets: list[int], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         Payloads(np.array([1]), np.zeros(2, np.uint8), np.array(offsets))
+
+
+def test_blobs_split_the_buffer_at_the_offsets() -> None:
+    p = Payloads.from_lists([1, 2, 3], [b"ab", b"", b"cde"])
+    assert p.blobs() == [b"ab", b"", b"cde"]
+    assert Payloads.from_lists([], []).blobs() == []

@@ -20,12 +20,15 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap import records as mr
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from numpy.typing import NDArray
 
 from edopipe.errors import CorruptFileError, InputError
+from edopipe.payloads import Payloads
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -177,6 +180,107 @@ def messages_in(data: bytes) -> list[RawMessage]:
             out.append(RawMessage(ch, seq, log_t, pub_t, data[pos + _MSG_REC.size : end]))
         pos = end
     return out
+
+
+_INDEX_HEAD = struct.Struct("<HI")  # message index: channel id, byte length of its entries
+_MSG_HEAD = np.dtype(
+    [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")]
+)  # a message record up to its payload: 31 bytes
+
+
+class _Part(NamedTuple):
+    """One channel's messages from one chunk: log times, sequences and payloads."""
+
+    log: NDArray[np.int64]
+    seq: NDArray[np.int64]
+    payloads: Payloads
+
+
+def _gather(
+    buf: NDArray[np.uint8], starts: NDArray[np.int64], lengths: NDArray[np.int64]
+) -> Payloads:
+    """Payloads (without times) of the byte ranges buf[starts[i]:+lengths[i]], in order."""
+    offsets = np.zeros(len(starts) + 1, np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    src = np.arange(int(offsets[-1]), dtype=np.int64) + np.repeat(starts - offsets[:-1], lengths)
+    return Payloads(np.zeros(len(starts), np.int64), buf[src], offsets)
+
+
+def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[int, _Part] | None:
+    """Messages of decompressed chunk bytes, located by the chunk's message indexes.
+
+    None unless the indexed records are messages of the channels and times the index says
+    and account for every byte of the chunk (so no message can be missed): then the caller
+    parses the chunk record by record instead.
+    """
+    buf = np.frombuffer(data, np.uint8)
+    if not index:
+        return None
+    labels = np.concatenate([np.full(len(e), cid, np.int64) for cid, e in index.items()])
+    entries = np.concatenate(list(index.values()))
+    if (entries[:, 1] > len(buf)).any():
+        return None
+    order = np.argsort(entries[:, 1], kind="stable")
+    at = entries[order, 1].astype(np.int64)
+    if len(at) == 0 or at[0] != 0 or (at > len(buf) - _MSG_HEAD.itemsize).any():
+        return None
+    head = np.ascontiguousarray(buf[at[:, None] + np.arange(_MSG_HEAD.itemsize)]).view(_MSG_HEAD)
+    head = head[:, 0]
+    length = head["len"]
+    if (
+        (head["op"] != OP_MESSAGE).any()
+        or (length < _MSG.size).any()
+        or (length > len(buf)).any()
+        or (head["ch"] != labels[order]).any()
+        or (head["log"] != entries[order, 0]).any()
+    ):
+        return None
+    end = at + _REC.size + length.astype(np.int64)
+    if (at[1:] != end[:-1]).any() or end[-1] != len(buf):
+        return None
+    out = {}
+    for cid in index:
+        rows = labels[order] == cid
+        payloads = _gather(
+            buf, at[rows] + _MSG_HEAD.itemsize, length[rows].astype(np.int64) - _MSG.size
+        )
+        out[cid] = _Part(
+            head["log"][rows].view(np.int64), head["seq"][rows].astype(np.int64), payloads
+        )
+    return out
+
+
+def _linear_parts(data: bytes) -> dict[int, _Part]:
+    """Messages of decompressed chunk bytes, record by record, grouped by channel."""
+    by_channel: dict[int, list[RawMessage]] = {}
+    for m in messages_in(data):
+        by_channel.setdefault(m.channel_id, []).append(m)
+    return {
+        cid: _Part(
+            np.array([m.log_time for m in msgs], np.uint64).view(np.int64),
+            np.array([m.sequence for m in msgs], np.int64),
+            Payloads.from_lists([0] * len(msgs), [m.data for m in msgs]),
+        )
+        for cid, msgs in by_channel.items()
+    }
+
+
+def merge_parts(parts: list[_Part]) -> Payloads:
+    """One channel's parts from several chunks as Payloads in (log time, sequence) order."""
+    if not parts:
+        return Payloads(np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(1, np.int64))
+    log = np.concatenate([p.log for p in parts])
+    seq = np.concatenate([p.seq for p in parts])
+    data = np.concatenate([p.payloads.data for p in parts])
+    lengths = np.concatenate([p.payloads.lengths for p in parts])
+    offsets = np.zeros(len(log) + 1, np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    ordered = np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1])))
+    if ordered:
+        return Payloads(log, data, offsets)
+    order = np.lexsort((seq, log.view(np.uint64)))  # stable: ties keep file order
+    moved = _gather(data, offsets[:-1][order], lengths[order])
+    return Payloads(log[order], moved.data, moved.offsets)
 
 
 def iter_records(
@@ -390,17 +494,73 @@ class McapFile:
 
     def read_chunk(self, ci: Any) -> Iterator[RawMessage]:
         """Yield the messages of the chunk an index points at, verifying its CRC."""
+        data = self._chunk_data(ci)
+        try:
+            msgs = messages_in(data)
+        except PARSE_ERRORS as err:
+            raise self._corrupt(ci.chunk_start_offset, f"bad chunk ({err})") from err
+        yield from msgs
+
+    def _chunk_data(self, ci: Any) -> bytes:
+        """The decompressed, CRC-checked records of the chunk an index points at."""
         start = ci.chunk_start_offset
         try:
             _off, op, body = next(iter_records(self._mm, start, start + ci.chunk_length))
             if op != OP_CHUNK:
                 raise ValueError("the chunk index does not point at a chunk")
-            chunk = parse_chunk(body)
-            data = decompress_chunk(chunk, self.limits)
-            msgs = messages_in(data)
+            return decompress_chunk(parse_chunk(body), self.limits)
         except (StopIteration, *PARSE_ERRORS) as err:
             raise self._corrupt(start, f"bad chunk ({err})") from err
-        yield from msgs
+
+    def _message_index(self, ci: Any) -> dict[int, NDArray[np.uint64]] | None:
+        """(log time, offset) entries per channel of a chunk's message indexes; None if damaged."""
+        out = {}
+        for cid, off in ci.message_index_offsets.items():
+            body = off + _REC.size
+            if body + _INDEX_HEAD.size > self.size:
+                return None
+            op, length = _REC.unpack_from(self._mm, off)
+            ch, size = _INDEX_HEAD.unpack_from(self._mm, body)
+            if (
+                op != OP_MESSAGE_INDEX
+                or ch != cid
+                or size != length - _INDEX_HEAD.size
+                or size % 16
+                or body + length > self.size
+            ):
+                return None
+            first = body + _INDEX_HEAD.size
+            out[cid] = np.frombuffer(self._mm[first : first + size], "<u8").reshape(-1, 2)
+        return out
+
+    def read_payloads(
+        self, channel_ids: Iterable[int], *, keep_channels: Iterable[int] = ()
+    ) -> dict[int, Payloads]:
+        """Messages of the given channels as :class:`Payloads`, in log-time order per channel.
+
+        Only the chunks whose index lists one of the channels are read; ``keep_channels`` are
+        returned too from those chunks. A chunk is parsed through its message indexes when they
+        account for all of it (files edopipe writes), else record by record.
+        """
+        wanted = set(channel_ids)
+        keep = wanted | set(keep_channels)
+        if not self.has_summary:
+            raise InputError(f"{self.path} has no summary; read it with walk() instead.")
+        parts: dict[int, list[_Part]] = {cid: [] for cid in keep}
+        for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if not wanted & set(ci.message_index_offsets):
+                continue
+            data = self._chunk_data(ci)
+            index = self._message_index(ci)
+            got = None if index is None else indexed_messages(data, index)
+            if got is None:
+                try:
+                    got = _linear_parts(data)
+                except PARSE_ERRORS as err:
+                    raise self._corrupt(ci.chunk_start_offset, f"bad chunk ({err})") from err
+            for cid in keep & got.keys():
+                parts[cid].append(got[cid])
+        return {cid: merge_parts(p) for cid, p in parts.items()}
 
     def iter_messages(
         self,

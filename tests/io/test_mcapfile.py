@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import io
 import struct
+import tempfile
 from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from mcap.writer import Writer
 
 from edopipe import episodes
 from edopipe.errors import CorruptFileError, EdopipeError
 from edopipe.inspect import validate
-from edopipe.io.mcapfile import MAGIC, Limits, McapFile
+from edopipe.io import mcapfile
+from edopipe.io.mcapfile import MAGIC, Limits, McapFile, indexed_messages
+from edopipe.io.mcapwriter import McapWriter
 from tests.conftest import write_episode
 
 
@@ -146,3 +151,101 @@ def test_salvage_reports_the_cut_offset_and_never_duplicates(good: bytes, tmp_pa
             assert sorted(got) == sorted(full) and not losses
             continue
         assert losses and light_start <= losses[0].offset <= cut_at
+
+
+def _grouped(f: McapFile) -> dict[int, list[tuple[int, bytes]]]:
+    """The reference: every message record by record, grouped by channel, in time order."""
+    out: dict[int, list[tuple[int, bytes]]] = {cid: [] for cid in f.channels}
+    for m in f.iter_messages():
+        out[m.channel_id].append((m.log_time, m.data))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    msgs=st.lists(
+        st.tuples(st.integers(0, 2), st.integers(0, 50), st.binary(max_size=40)), max_size=60
+    ),
+    chunk_size=st.sampled_from([1, 64, 1 << 20]),
+)
+def test_indexed_reads_equal_record_by_record_reads(
+    msgs: list[tuple[int, int, bytes]], chunk_size: int
+) -> None:
+    # times out of order and repeated, empty payloads, chunks of one message or of all
+    buf = io.BytesIO()
+    w = McapWriter(buf, library="test", chunk_size=chunk_size)
+    sid = w.register_schema("s", "", b"")
+    for topic in ("/a", "/b", "/c"):
+        w.register_channel(topic, "raw", sid)
+    w.add_messages(msgs, group="light")
+    w.finish()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "x.mcap"
+        path.write_bytes(buf.getvalue())
+        with McapFile(path) as f:
+            want = _grouped(f)
+            for ci in f.chunk_indexes:  # our writer's indexes are always usable
+                index = f._message_index(ci)
+                assert index is not None
+                assert indexed_messages(f._chunk_data(ci), index) is not None
+            got = f.read_payloads(set(f.channels))
+    assert {cid: list(p) for cid, p in got.items()} == want
+
+
+def _corrupt_index(good: bytes, tmp_path: Path, change: str) -> Path:
+    """A copy of ``good`` whose light chunk's message index lies in one way."""
+    with McapFile(_write(tmp_path / "g.mcap", good)) as f:
+        ci = max(f.chunk_indexes, key=lambda c: len(c.message_index_offsets))
+        _, off = sorted(ci.message_index_offsets.items())[0]
+    data = bytearray(good)
+    first = off + 9 + 6  # the first (log time, offset) entry
+    if change == "time":
+        data[first] ^= 1
+    elif change == "offset":
+        data[first + 8] ^= 4
+    elif change == "channel":
+        data[off + 9] ^= 0x40
+    else:  # drop the last entry: the index no longer covers the chunk
+        (size,) = struct.unpack_from("<I", data, off + 9 + 2)
+        struct.pack_into("<I", data, off + 9 + 2, size - 16)
+        struct.pack_into("<Q", data, off + 1, 6 + size - 16)
+        data[first + size - 16 : first + size] = bytes([0x0F]) + bytes(15)  # no longer parsed
+    return _write(tmp_path / f"{change}.mcap", bytes(data))
+
+
+@pytest.mark.parametrize("change", ["time", "offset", "channel", "count"])
+def test_a_lying_message_index_falls_back_to_the_records(
+    good: bytes, tmp_path: Path, change: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    linear = []
+    parse = mcapfile._linear_parts
+    monkeypatch.setattr(mcapfile, "_linear_parts", lambda data: linear.append(1) or parse(data))
+    with episodes.open(_write(tmp_path / "ok.mcap", good)) as ep:
+        want = {t: list(p) for t, p in ep.payloads(ep.topics).items() if t != "/cloud"}
+    assert not linear
+    path = _corrupt_index(good, tmp_path, change)
+    with episodes.open(path) as ep:
+        got = {t: list(p) for t, p in ep.payloads(ep.topics).items() if t != "/cloud"}
+    assert linear, "the damaged index was used"
+    assert got == want
+
+
+def test_chunks_of_the_stock_writer_are_read_record_by_record(tmp_path: Path) -> None:
+    # The stock writer puts schema and channel records into chunks, so its message indexes
+    # do not account for every byte of them.
+    path = tmp_path / "stock.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=200)
+        w.start()
+        sid = w.register_schema("s", "", b"")
+        a, b = w.register_channel("/a", "raw", sid), w.register_channel("/b", "raw", sid)
+        for i in range(50):
+            w.add_message(a if i % 3 else b, 100 - i, bytes([i]) * (i % 7), 100 - i)
+        w.finish()
+    with McapFile(path) as f:
+        ci = f.chunk_indexes[0]
+        assert indexed_messages(f._chunk_data(ci), f._message_index(ci) or {}) is None
+        want = _grouped(f)
+        got = f.read_payloads(set(f.channels))
+    assert {cid: list(p) for cid, p in got.items()} == want
+    assert len(got[a]) + len(got[b]) == 50
