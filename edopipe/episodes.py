@@ -31,7 +31,7 @@ import numpy as np
 
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
-from edopipe.io.atomic import atomic_output
+from edopipe.io.atomic import Sync, atomic_output
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
 from edopipe.io.mcapwriter import McapWriter
@@ -105,13 +105,14 @@ class EpisodeWriter:
         compression: str = "lz4",
         chunk_size: int = 1 << 20,
         compute_hash: bool = False,
+        sync: Sync = Sync.FULL,
     ) -> None:
         self.path = Path(path)
         self.meta = meta
         self._compute_hash = compute_hash
         if compression not in _COMPRESSION:
             raise InputError(f"Unknown compression {compression!r}; use none, lz4 or zstd.")
-        self._ctx = atomic_output(self.path, overwrite=overwrite)
+        self._ctx = atomic_output(self.path, overwrite=overwrite, sync=sync)
         self._file = self._ctx.__enter__()
         self._w = McapWriter(
             self._file,

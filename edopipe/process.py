@@ -33,7 +33,7 @@ from edopipe.episodes import (
     read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
-from edopipe.io.atomic import store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, store_lock, write_bytes_atomic
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
 
 PAIRED_PREFIX = "/wrench_paired/"
@@ -126,7 +126,8 @@ def _write_stage_output(
     add: Callable[[EpisodeWriter], dict[str, Any]],
     replaces: set[str],
 ) -> None:
-    with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True) as w:
+    # The hash record written next syncs the directory for both renames.
+    with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True, sync=Sync.FILE) as w:
         _copy_channels(src, w, replaces)
         notes = add(w)
         entry = {

@@ -22,16 +22,7 @@ from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
 from edopipe.payloads import Payloads
-from edopipe.wire import (
-    decode_wrenches,
-    double_rows,
-    join_rows,
-    message_rows,
-    text_rows,
-    timestamp_rows,
-    varint,
-    vector3_rows,
-)
+from edopipe.wire import Rows, decode_wrenches, varint
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -223,16 +214,14 @@ class WrenchSeries:
         n = len(self.t_ns)
         if n == 0 or int(self.t_ns.min()) < 0:
             return Payloads.from_pairs(self.encode_protobuf())
-        rows, keep = join_rows(
-            [
-                message_rows(1, *timestamp_rows(self.t_ns)),
-                text_rows(2, self.frame_id, n),
-                text_rows(3, self.sensor_id, n),
-                message_rows(4, *vector3_rows(self.force)),
-                message_rows(5, *vector3_rows(self.torque)),
-            ]
-        )
-        return Payloads.from_rows(self.t_ns, rows, keep)
+        names = len(self.frame_id.encode()) + len(self.sensor_id.encode())
+        r = Rows(n, 15 + names + 10 + 2 * 30)
+        r.timestamp(1, self.t_ns)
+        r.text(2, self.frame_id)
+        r.text(3, self.sensor_id)
+        r.message(4, lambda m: m.doubles(self.force))
+        r.message(5, lambda m: m.doubles(self.torque))
+        return r.payloads(self.t_ns)
 
     def encode_protobuf(self) -> Iterator[tuple[int, bytes]]:
         """Yield (t_ns, protobuf bytes) per sample through the protobuf library (the reference)."""
@@ -636,27 +625,29 @@ def encode_transforms(series: Sequence[TransformSeries]) -> Payloads:
         return Payloads.from_pairs(encode_transforms_protobuf(series))
     per = []
     for s in series:
-        n = len(s)
-        entry = join_rows(
-            [
-                message_rows(1, *timestamp_rows(s.t_ns)),
-                text_rows(2, s.parent, n),
-                text_rows(3, s.child, n),
-                message_rows(4, *double_rows(s.translation)),
-                message_rows(5, *double_rows(s.rotation)),
-            ]
-        )
-        per.append(message_rows(1, *entry))  # FrameTransforms.transforms, repeated
-    width = max(r.shape[1] for r, _ in per)
-    rows = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]))) for r, _ in per])
-    keep = np.concatenate([np.pad(k, ((0, 0), (0, width - k.shape[1]))) for _, k in per])
+        names = len(s.parent.encode()) + len(s.child.encode())
+        r = Rows(len(s), 3 + 15 + names + 10 + 30 + 39)
+
+        def entry(m: Rows, s: TransformSeries = s) -> None:
+            m.timestamp(1, s.t_ns)
+            m.text(2, s.parent)
+            m.text(3, s.child)
+            m.message(4, lambda v: v.doubles(s.translation))
+            m.message(5, lambda v: v.doubles(s.rotation))
+
+        r.message(1, entry)  # FrameTransforms.transforms, repeated
+        per.append(r)
+    width = max(r.col for r in per)
+    rows = np.concatenate([np.pad(r.rows[:, : r.col], ((0, 0), (0, width - r.col))) for r in per])
+    keep = np.concatenate([np.pad(r.keep[:, : r.col], ((0, 0), (0, width - r.col))) for r in per])
+    size = np.concatenate([r.size for r in per])
     which = np.repeat(np.arange(len(series)), [len(s) for s in series])
     within = np.concatenate([np.arange(len(s)) for s in series])
     order = np.lexsort((within, which, t_all))
     rows, keep, t = rows[order], keep[order], t_all[order]
     first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
     offsets = np.zeros(len(first) + 1, np.int64)
-    np.cumsum(np.add.reduceat(keep.sum(axis=1), first), out=offsets[1:])
+    np.cumsum(np.add.reduceat(size[order], first), out=offsets[1:])
     return Payloads(t[first], rows[keep], offsets)
 
 

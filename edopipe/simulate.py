@@ -58,7 +58,7 @@ from edopipe.errors import (
     UsageError,
 )
 from edopipe.executors import ExecutorKind, executor_kind, run_tasks
-from edopipe.io.atomic import store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, store_lock, write_bytes_atomic
 from edopipe.records import (
     ActionSeries,
     Environment,
@@ -252,12 +252,12 @@ def episode_seed(seed: int, sample_id: str, env: Environment) -> np.random.SeedS
     return np.random.SeedSequence([int(seed), int.from_bytes(digest[:8], "little")])
 
 
-def encode_episode(task: EpisodeTask, result: EnvResult, path: Path) -> str:
+def encode_episode(task: EpisodeTask, result: EnvResult, path: Path, sync: Sync = Sync.FULL) -> str:
     """Write an environment result as a canonical episode at ``path``; return its content hash."""
     c = result.config
     obs_t = result.t_ns(result.obs_steps)
     steps_t = result.t_ns(result.steps)
-    with EpisodeWriter(path, task.meta, overwrite=True, compute_hash=True) as w:
+    with EpisodeWriter(path, task.meta, overwrite=True, compute_hash=True, sync=sync) as w:
         if task.cloud:
             rng = np.random.default_rng(
                 episode_seed(task.seed, task.sample.sample_id, task.environment)
@@ -315,7 +315,7 @@ def simulate_episode(task: EpisodeTask) -> EncodedEpisode:
     result = run_env(task.environment, task.config, task.sample)
     with tempfile.TemporaryDirectory(prefix="edopipe-sim-") as tmp:
         path = Path(tmp) / task.filename
-        digest = encode_episode(task, result, path)
+        digest = encode_episode(task, result, path, Sync.NONE)  # scratch: read back, deleted
         return EncodedEpisode(path.read_bytes(), digest)
 
 
@@ -451,7 +451,8 @@ def simulate(
             try:
                 with contextlib.suppress(FileNotFoundError):
                     record.unlink()  # never leave an old record next to a new episode
-                write_bytes_atomic(path, res.data, overwrite=True)
+                # the record's rename syncs the directory for both
+                write_bytes_atomic(path, res.data, overwrite=True, sync=Sync.FILE)
                 write_bytes_atomic(
                     record, hash_record_bytes(path, res.content_hash), overwrite=True
                 )

@@ -26,74 +26,6 @@ _NS = 1_000_000_000
 _MAX_SECONDS = (2**63 - 1) // _NS - 1  # sec * 1e9 + nanos stays inside int64
 
 
-def varint_field_rows(
-    fields: Sequence[tuple[int, NDArray[np.int64]]],
-) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 6 per field) of tag + varint for non-negative values < 2**35; zeros omitted."""
-    rows, keep = [], []
-    shifts = np.arange(5) * 7
-    for field_no, values in fields:
-        v = values.astype(np.uint64)[:, None]
-        groups = (v >> shifts.astype(np.uint64)) & np.uint64(0x7F)
-        more = (v >> (shifts + 7).astype(np.uint64)) != 0
-        body = (groups | (more.astype(np.uint64) << np.uint64(7))).astype(np.uint8)
-        present = values != 0
-        used = np.concatenate([np.ones((len(v), 1), bool), more[:, :-1]], axis=1)
-        rows.append(np.concatenate([np.full((len(v), 1), field_no << 3, np.uint8), body], axis=1))
-        keep.append(np.concatenate([present[:, None], used & present[:, None]], axis=1))
-    return np.concatenate(rows, axis=1), np.concatenate(keep, axis=1)
-
-
-def double_rows(values: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 9 k) of the double fields 1..k (k columns); fields whose bits are all zero omitted.
-
-    proto3 leaves out +0.0 but writes -0.0, whose sign bit is set: the test is on the bits.
-    """
-    n, k = values.shape
-    v = np.ascontiguousarray(values, "<f8")
-    present = v.view(np.uint64) != 0  # (N, k)
-    tags = (np.arange(1, k + 1, dtype=np.uint8) << 3 | 1)[:, None]
-    rows = np.concatenate(
-        [np.broadcast_to(tags, (n, k, 1)), v.view(np.uint8).reshape(n, k, 8)], axis=2
-    )
-    return rows.reshape(n, 9 * k), np.repeat(present, 9, axis=1)
-
-
-def vector3_rows(vec: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 27) of the x, y, z double fields of a foxglove.Vector3; all-zero bits omitted."""
-    return double_rows(vec)
-
-
-def timestamp_rows(t_ns: NDArray[np.int64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, 12) of a google.protobuf.Timestamp body for t_ns >= 0 (zero fields omitted)."""
-    sec, nanos = np.divmod(t_ns, 1_000_000_000)
-    return varint_field_rows([(1, sec), (2, nanos)])
-
-
-def message_rows(
-    field_no: int, rows: NDArray[np.uint8], keep: NDArray[np.bool_]
-) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows of a length-delimited field (tag, length, body) holding each row's kept bytes."""
-    size = keep.sum(axis=1)
-    if len(size) and int(size.max()) >= 1 << 14:
-        raise ValueError("a row is too long for a two-byte length")
-    long = size >= 0x80
-    head = np.stack(
-        [np.full(len(size), field_no << 3 | 2), (size & 0x7F) | (long << 7), size >> 7], axis=1
-    ).astype(np.uint8)
-    head_keep = np.stack([np.ones(len(size), bool), np.ones(len(size), bool), long], axis=1)
-    return np.concatenate([head, rows], axis=1), np.concatenate([head_keep, keep], axis=1)
-
-
-def text_rows(field_no: int, text: str, n: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """Rows (N, L) of one string field repeated in every message (omitted when empty)."""
-    raw = text.encode()
-    one = np.frombuffer(bytes([field_no << 3 | 2]) + varint(len(raw)) + raw, np.uint8)
-    if not raw:
-        one = one[:0]
-    return np.broadcast_to(one, (n, len(one))), np.ones((n, len(one)), bool)
-
-
 def varint(n: int) -> bytes:
     """The varint encoding of a non-negative integer."""
     out = bytearray()
@@ -104,13 +36,104 @@ def varint(n: int) -> bytes:
             return bytes(out)
 
 
-def join_rows(
-    parts: Sequence[tuple[NDArray[np.uint8], NDArray[np.bool_]]],
-) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """The fields of ``parts`` side by side, in order: one message per row."""
-    return np.concatenate([r for r, _ in parts], axis=1), np.concatenate(
-        [k for _, k in parts], axis=1
-    )
+class Rows:
+    """N messages being laid out side by side: fixed-width byte rows and the bytes each keeps.
+
+    Fields are appended left to right, each in a fixed number of columns; bytes a message does
+    not have (proto3 leaves out zeros, short varints) are masked away at the end. Each message's
+    size is counted as fields are added, so nested lengths cost no pass over the rows.
+    """
+
+    def __init__(self, n: int, width: int) -> None:
+        self.rows = np.zeros((n, width), np.uint8)
+        self.keep = np.zeros((n, width), bool)
+        self.size = np.zeros(n, np.int64)
+        self.col = 0
+
+    def _cols(self, width: int) -> slice:
+        at = slice(self.col, self.col + width)
+        if at.stop > self.rows.shape[1]:
+            raise ValueError("the rows are narrower than the fields added")
+        self.col = at.stop
+        return at
+
+    def text(self, field_no: int, text: str) -> None:
+        """A string field, the same in every message (left out when empty)."""
+        raw = text.encode()
+        if raw:
+            field = bytes([field_no << 3 | 2]) + varint(len(raw)) + raw
+            at = self._cols(len(field))
+            self.rows[:, at] = np.frombuffer(field, np.uint8)
+            self.keep[:, at] = True
+            self.size += len(field)
+
+    def varints(self, field_no: int, values: NDArray[np.int64]) -> None:
+        """A varint field of non-negative values below 2**35 (zeros left out)."""
+        at = self._cols(6)
+        v = values.astype(np.uint64)
+        present = values != 0
+        self.rows[:, at.start] = field_no << 3
+        self.keep[:, at.start] = present
+        more = present
+        for j in range(5):
+            rest = v >> np.uint64(7 * j + 7)
+            self.rows[:, at.start + 1 + j] = ((v >> np.uint64(7 * j)) & np.uint64(0x7F)) | (
+                (rest != 0).astype(np.uint64) << np.uint64(7)
+            )
+            self.keep[:, at.start + 1 + j] = more
+            self.size += more
+            more = more & (rest != 0)
+        self.size += present
+
+    def doubles(self, values: NDArray[np.float64]) -> None:
+        """Double fields 1..k from the k columns of ``values``; fields of all-zero bits left out.
+
+        proto3 leaves out +0.0 but writes -0.0, whose sign bit is set: the test is on the bits.
+        """
+        n, k = values.shape
+        v = np.ascontiguousarray(values, "<f8")
+        present = v.view(np.uint64) != 0
+        at = self._cols(9 * k)
+        block = self.rows[:, at].reshape(n, k, 9)
+        block[:, :, 0] = np.arange(1, k + 1, dtype=np.uint8) << 3 | 1
+        block[:, :, 1:] = v.view(np.uint8).reshape(n, k, 8)
+        self.keep[:, at].reshape(n, k, 9)[:] = present[:, :, None]
+        self.size += 9 * present.sum(axis=1)
+
+    def timestamp(self, field_no: int, t_ns: NDArray[np.int64]) -> None:
+        """A google.protobuf.Timestamp field for t_ns >= 0, always present."""
+        sec, nanos = np.divmod(t_ns, _NS)
+
+        def body(r: Rows) -> None:
+            r.varints(1, sec)
+            r.varints(2, nanos)
+
+        self.message(field_no, body)
+
+    def message(self, field_no: int, body: Callable[[Rows], object]) -> None:
+        """A length-delimited field whose body ``body(self)`` adds (below 2**14 bytes)."""
+        head = self._cols(3)
+        before = self.size.copy()
+        body(self)
+        inner = self.size - before
+        if len(inner) and int(inner.max()) >= 1 << 14:
+            raise ValueError("a message body is too long for a two-byte length")
+        long = inner >= 0x80
+        self.rows[:, head.start] = field_no << 3 | 2
+        self.rows[:, head.start + 1] = (inner & 0x7F) | (long << 7)
+        self.rows[:, head.start + 2] = inner >> 7
+        self.keep[:, head.start : head.start + 2] = True
+        self.keep[:, head.start + 2] = long
+        self.size += 2 + long
+
+    def payloads(self, t_ns: NDArray[np.int64]) -> Payloads:
+        """One payload per message, stamped ``t_ns``."""
+        used = slice(0, self.col)
+        offsets = np.zeros(len(self.size) + 1, np.int64)
+        np.cumsum(self.size, out=offsets[1:])
+        return Payloads(
+            np.ascontiguousarray(t_ns, np.int64), self.rows[:, used][self.keep[:, used]], offsets
+        )
 
 
 class WrenchRows(NamedTuple):

@@ -6,6 +6,7 @@ import contextlib
 import errno
 import os
 from collections.abc import Iterator
+from enum import Enum
 from pathlib import Path
 from typing import BinaryIO
 
@@ -26,8 +27,18 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+class Sync(Enum):
+    """How much of an atomic write is flushed to disk."""
+
+    FULL = "full"  # the file before its rename, then the directory entry
+    FILE = "file"  # the file only: the caller syncs the directory after a later rename in it
+    NONE = "none"  # nothing: scratch files that are read back and deleted
+
+
 @contextlib.contextmanager
-def atomic_output(final: Path, *, overwrite: bool = False) -> Iterator[BinaryIO]:
+def atomic_output(
+    final: Path, *, overwrite: bool = False, sync: Sync = Sync.FULL
+) -> Iterator[BinaryIO]:
     """Open a temporary file that replaces ``final`` only when the block finishes cleanly."""
     final = Path(final)
     if final.exists() and not overwrite:
@@ -40,10 +51,12 @@ def atomic_output(final: Path, *, overwrite: bool = False) -> Iterator[BinaryIO]
     try:
         yield f
         f.flush()
-        os.fsync(f.fileno())
+        if sync is not Sync.NONE:
+            os.fsync(f.fileno())
         f.close()
         os.replace(tmp, final)
-        fsync_dir(final.parent)
+        if sync is Sync.FULL:
+            fsync_dir(final.parent)
     except BaseException:
         f.close()
         with contextlib.suppress(FileNotFoundError):
@@ -51,9 +64,11 @@ def atomic_output(final: Path, *, overwrite: bool = False) -> Iterator[BinaryIO]
         raise
 
 
-def write_bytes_atomic(final: Path, data: bytes, *, overwrite: bool = False) -> None:
+def write_bytes_atomic(
+    final: Path, data: bytes, *, overwrite: bool = False, sync: Sync = Sync.FULL
+) -> None:
     """Write ``data`` to ``final`` atomically."""
-    with atomic_output(final, overwrite=overwrite) as f:
+    with atomic_output(final, overwrite=overwrite, sync=sync) as f:
         f.write(data)
 
 
