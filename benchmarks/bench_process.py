@@ -1,12 +1,21 @@
-"""Issue-4 benchmarks: stage throughput over a folder of episodes vs reading them."""
+"""Issue-4 benchmarks: stage throughput over a folder of episodes vs reading them.
+
+The reference is reading with the episode store, as the issue words it; reading the same
+channels with the stock mcap reader and protobuf decoding is reported beside it.
+"""
 
 from __future__ import annotations
 
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
-from benchmarks.common import Row, interleaved
+import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from benchmarks.common import Row, interleaved_all
 from edopipe import episodes
 from edopipe.process import ExtractParams, SmoothParams, run_stage
 from tests.test_process import sim_episode
@@ -24,6 +33,24 @@ def _read_all(folder: Path) -> None:
                 if topic in ep.topics:
                     ep.graphs(topic)
             ep.actions()
+
+
+def _read_all_stock(folder: Path) -> None:
+    """The same channels with the raw libraries: the mcap reader and protobuf decoding."""
+    for p in sorted(folder.glob("*.mcap")):
+        with p.open("rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            rows: dict[str, list[Any]] = {}
+            for _, channel, message, m in reader.iter_decoded_messages():
+                t, out = message.log_time, rows.setdefault(channel.topic, [])
+                if channel.topic.startswith(("/wrench/", "/wrench_smoothed/")):
+                    f_, q = m.force, m.torque
+                    out.append((t, f_.x, f_.y, f_.z, q.x, q.y, q.z))
+                elif channel.topic.startswith("/graph"):
+                    out.append(np.frombuffer(m.positions, "<f4").reshape(m.rows, m.cols, 3))
+                elif channel.topic == "/action":
+                    out.append((t, m.value, m.index))
+            {topic: np.array(v) for topic, v in rows.items()}
 
 
 def run() -> list[Row]:
@@ -49,26 +76,22 @@ def run() -> list[Row]:
                 "smooth-forces", [root / "graphs"], root / "s2", SmoothParams(), executor="serial"
             )
 
-        t_e, t_re = interleaved(extract, lambda: _read_all(root / "in"), repeat=3)
-        t_s, t_rs = interleaved(smooth, lambda: _read_all(root / "graphs"), repeat=3)
-        rows.append(
-            Row(
-                "extract-graphs (sim mesh), 1 worker",
-                N_EPISODES / t_e,
-                N_EPISODES / t_re,
-                "episodes/s",
-                "reported",
-                note="vs reading the same episodes",
-            )
+        t_e, t_re, t_re_stock = interleaved_all(
+            [extract, lambda: _read_all(root / "in"), lambda: _read_all_stock(root / "in")], 3
         )
-        rows.append(
-            Row(
-                "smooth-forces, 1 worker",
-                N_EPISODES / t_s,
-                N_EPISODES / t_rs,
-                "episodes/s",
-                ">= 0.5x reading",
-                note="vs reading the same episodes",
-            )
+        t_s, t_rs, t_rs_stock = interleaved_all(
+            [smooth, lambda: _read_all(root / "graphs"), lambda: _read_all_stock(root / "graphs")],
+            3,
         )
+        store = "vs reading the same episodes with the episode store"
+        stock = "vs reading the same channels with the stock mcap reader and protobuf"
+        for name, t, ref, target, note in (
+            ("extract-graphs (sim mesh), 1 worker", t_e, t_re, "reported", store),
+            ("extract-graphs (sim mesh), 1 worker", t_e, t_re_stock, "reported", stock),
+            ("smooth-forces, 1 worker", t_s, t_rs, ">= 0.5x reading", store),
+            ("smooth-forces, 1 worker", t_s, t_rs_stock, "reported", stock),
+        ):
+            rows.append(
+                Row(name, N_EPISODES / t, N_EPISODES / ref, "episodes/s", target, note=note)
+            )
     return rows

@@ -41,12 +41,16 @@ def interleaved(
     ours: Callable[[], object], reference: Callable[[], object], repeat: int = 5
 ) -> tuple[float, float]:
     """Best times of two functions run alternately, so machine noise hits both alike."""
-    a = b = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        ours()
-        a = min(a, time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        reference()
-        b = min(b, time.perf_counter() - t0)
+    a, b = interleaved_all([ours, reference], repeat)
     return a, b
+
+
+def interleaved_all(fns: list[Callable[[], object]], repeat: int = 5) -> list[float]:
+    """Best times of several functions run in turn, ``repeat`` rounds."""
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best

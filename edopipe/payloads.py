@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +24,8 @@ class Payloads:
     t_ns: NDArray[np.int64]
     data: NDArray[np.uint8]
     offsets: NDArray[np.int64]
+    known: tuple[bytes, ...] | None = field(default=None, repr=False)
+    """The payloads as bytes objects, when they were built from them (saves splitting again)."""
 
     def __post_init__(self) -> None:
         n = len(self.t_ns)
@@ -33,14 +35,16 @@ class Payloads:
             raise ValueError("the last offset must equal the payload size")
 
     @classmethod
-    def from_lists(cls, t_ns: Sequence[int], payloads: Sequence[bytes]) -> Payloads:
+    def from_lists(
+        cls, t_ns: Sequence[int] | NDArray[np.int64], payloads: Sequence[bytes]
+    ) -> Payloads:
         """Payloads from parallel lists of log times and payload bytes."""
         if len(t_ns) != len(payloads):
             raise ValueError("t_ns and payloads must have the same length")
         offsets = np.zeros(len(payloads) + 1, np.int64)
         np.cumsum(np.fromiter(map(len, payloads), np.int64, len(payloads)), out=offsets[1:])
         data = np.frombuffer(b"".join(payloads), np.uint8)
-        return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets)
+        return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets, tuple(payloads))
 
     @classmethod
     def from_pairs(cls, items: Iterable[tuple[int, bytes]]) -> Payloads:
@@ -74,6 +78,8 @@ class Payloads:
 
     def blobs(self) -> list[bytes]:
         """The payloads as one bytes object each, for decoders that take a sequence."""
+        if self.known is not None:
+            return list(self.known)
         buf = self.data.tobytes()
         off = self.offsets.tolist()
         return [buf[a:b] for a, b in itertools.pairwise(off)]

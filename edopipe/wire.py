@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from edopipe.payloads import Payloads
 
+ARRAY_MIN = 128  # messages; measured crossover with protobuf decoding is about 100
 _MAX_FIELDS = 64  # more fields than this in one message is not a layout we take on
 _SHIFTS = (np.arange(10) * 7).astype(np.uint64)
 _XYZ_AT = np.array([0, 9, 18])
@@ -254,10 +255,16 @@ def _same_text(
         return None
 
 
-def decode_wrenches(payloads: Sequence[bytes] | Payloads) -> WrenchRows | None:
-    """Decode edopipe.Wrench messages as arrays; None when the protobuf library must decide."""
+def decode_wrenches(
+    payloads: Sequence[bytes] | Payloads, *, at_least: int = ARRAY_MIN
+) -> WrenchRows | None:
+    """Decode edopipe.Wrench messages as arrays; None when the protobuf library must decide.
+
+    Fewer than ``at_least`` messages are left to protobuf too: below that its per-message cost
+    is less than the fixed cost of the array passes.
+    """
     n = len(payloads)
-    if n == 0:
+    if n == 0 or n < at_least:
         return None
     if isinstance(payloads, Payloads):
         lengths = payloads.lengths

@@ -82,7 +82,7 @@ def test_any_layout_decodes_bit_for_bit_as_protobuf_does(
     data: st.DataObject, names: tuple[str, str]
 ) -> None:
     payloads = data.draw(st.lists(wrench(names), min_size=1, max_size=12))
-    rows = decode_wrenches(payloads)
+    rows = decode_wrenches(payloads, at_least=1)
     ref = _reference(payloads)
     if rows is None:
         return  # the caller falls back to protobuf
@@ -105,7 +105,7 @@ def test_damaged_messages_are_never_decoded_where_protobuf_refuses(
     damaged = list(good)
     i = where % len(damaged)
     damaged[i] = damaged[i][: max(0, len(damaged[i]) - cut)] + noise
-    rows = decode_wrenches(damaged)
+    rows = decode_wrenches(damaged, at_least=1)
     ref = _reference(damaged)
     if rows is not None:
         assert ref is not None, "decoded what protobuf refuses"
@@ -122,7 +122,7 @@ def test_our_encoding_takes_the_array_path() -> None:
     force[::7] = 0.0  # proto3 leaves these out
     series = WrenchSeries("left", "tool0", t, force, rng.normal(size=(300, 3)))
     payloads = [p for _, p in series.encode()]
-    rows = decode_wrenches(payloads)
+    rows = decode_wrenches(payloads, at_least=1)
     assert rows is not None
     assert _same(WrenchSeries.decode(payloads), WrenchSeries.decode_protobuf(payloads))
     assert _same(WrenchSeries.decode(payloads), series)
@@ -141,9 +141,17 @@ def test_our_encoding_takes_the_array_path() -> None:
     ],
 )
 def test_unusual_input_is_left_to_protobuf(why: str, payloads: list[bytes]) -> None:
-    assert decode_wrenches(payloads) is None, why
+    assert decode_wrenches(payloads, at_least=1) is None, why
 
 
 def test_differing_names_keep_the_last_as_before() -> None:
     msgs = [Wrench_pb2.Wrench(sensor_id=s).SerializeToString() for s in ("a", "b")]
     assert WrenchSeries.decode(msgs).sensor_id == "b"
+
+
+def test_few_messages_are_left_to_protobuf() -> None:
+    series = WrenchSeries("a", "f", np.arange(1, 11), np.ones((10, 3)), np.ones((10, 3)))
+    payloads = [p for _, p in series.encode()]
+    assert decode_wrenches(payloads) is None  # below ARRAY_MIN
+    assert decode_wrenches(payloads, at_least=1) is not None
+    assert _same(WrenchSeries.decode(payloads), series)

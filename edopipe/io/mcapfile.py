@@ -182,6 +182,7 @@ def messages_in(data: bytes) -> list[RawMessage]:
     return out
 
 
+INDEXED_MIN = 256  # messages in a chunk below which parsing record by record is faster
 _INDEX_HEAD = struct.Struct("<HI")  # message index: channel id, byte length of its entries
 _MSG_HEAD = np.dtype(
     [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")]
@@ -194,6 +195,7 @@ class _Part(NamedTuple):
     log: NDArray[np.int64]
     seq: NDArray[np.int64]
     payloads: Payloads
+    ordered: bool = False  # already in (log time, sequence) order
 
 
 def _gather(
@@ -255,29 +257,35 @@ def _linear_parts(data: bytes) -> dict[int, _Part]:
     by_channel: dict[int, list[RawMessage]] = {}
     for m in messages_in(data):
         by_channel.setdefault(m.channel_id, []).append(m)
-    return {
-        cid: _Part(
-            np.array([m.log_time for m in msgs], np.uint64).view(np.int64),
-            np.array([m.sequence for m in msgs], np.int64),
-            Payloads.from_lists([0] * len(msgs), [m.data for m in msgs]),
-        )
-        for cid, msgs in by_channel.items()
-    }
+    out = {}
+    for cid, msgs in by_channel.items():
+        msgs.sort(key=lambda m: (m.log_time, m.sequence))  # stable, like the indexed path
+        log = np.array([m.log_time for m in msgs], np.uint64).view(np.int64)
+        payloads = Payloads.from_lists(log, [m.data for m in msgs])
+        out[cid] = _Part(log, np.array([m.sequence for m in msgs], np.int64), payloads, True)
+    return out
 
 
 def merge_parts(parts: list[_Part]) -> Payloads:
     """One channel's parts from several chunks as Payloads in (log time, sequence) order."""
     if not parts:
         return Payloads(np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(1, np.int64))
-    log = np.concatenate([p.log for p in parts])
-    seq = np.concatenate([p.seq for p in parts])
-    data = np.concatenate([p.payloads.data for p in parts])
-    lengths = np.concatenate([p.payloads.lengths for p in parts])
-    offsets = np.zeros(len(log) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
+    if len(parts) == 1 and parts[0].ordered:
+        return parts[0].payloads
+    if len(parts) == 1:
+        log, seq = parts[0].log, parts[0].seq
+        data, offsets = parts[0].payloads.data, parts[0].payloads.offsets
+        lengths = np.diff(offsets)
+    else:
+        log = np.concatenate([p.log for p in parts])
+        seq = np.concatenate([p.seq for p in parts])
+        data = np.concatenate([p.payloads.data for p in parts])
+        lengths = np.concatenate([p.payloads.lengths for p in parts])
+        offsets = np.zeros(len(log) + 1, np.int64)
+        np.cumsum(lengths, out=offsets[1:])
     ordered = np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1])))
     if ordered:
-        return Payloads(log, data, offsets)
+        return Payloads(log, data, offsets, parts[0].payloads.known if len(parts) == 1 else None)
     order = np.lexsort((seq, log.view(np.uint64)))  # stable: ties keep file order
     moved = _gather(data, offsets[:-1][order], lengths[order])
     return Payloads(log[order], moved.data, moved.offsets)
@@ -534,13 +542,18 @@ class McapFile:
         return out
 
     def read_payloads(
-        self, channel_ids: Iterable[int], *, keep_channels: Iterable[int] = ()
+        self,
+        channel_ids: Iterable[int],
+        *,
+        keep_channels: Iterable[int] = (),
+        indexed_min: int | None = None,
     ) -> dict[int, Payloads]:
         """Messages of the given channels as :class:`Payloads`, in log-time order per channel.
 
         Only the chunks whose index lists one of the channels are read; ``keep_channels`` are
         returned too from those chunks. A chunk is parsed through its message indexes when they
-        account for all of it (files edopipe writes), else record by record.
+        account for all of it (files edopipe writes) and hold at least ``indexed_min`` messages
+        (default :data:`INDEXED_MIN`), else record by record.
         """
         wanted = set(channel_ids)
         keep = wanted | set(keep_channels)
@@ -551,7 +564,11 @@ class McapFile:
             if not wanted & set(ci.message_index_offsets):
                 continue
             data = self._chunk_data(ci)
-            index = self._message_index(ci)
+            # (a message index holds 15 bytes of headers per channel and 16 per message)
+            few = ci.message_index_length < 16 * (
+                INDEXED_MIN if indexed_min is None else indexed_min
+            )
+            index = None if few else self._message_index(ci)
             got = None if index is None else indexed_messages(data, index)
             if got is None:
                 try:

@@ -188,8 +188,10 @@ def test_indexed_reads_equal_record_by_record_reads(
                 index = f._message_index(ci)
                 assert index is not None
                 assert indexed_messages(f._chunk_data(ci), index) is not None
-            got = f.read_payloads(set(f.channels))
+            got = f.read_payloads(set(f.channels), indexed_min=0)
+            small = f.read_payloads(set(f.channels))  # record by record below the minimum
     assert {cid: list(p) for cid, p in got.items()} == want
+    assert {cid: list(p) for cid, p in small.items()} == want
 
 
 def _corrupt_index(good: bytes, tmp_path: Path, change: str) -> Path:
@@ -217,6 +219,7 @@ def _corrupt_index(good: bytes, tmp_path: Path, change: str) -> Path:
 def test_a_lying_message_index_falls_back_to_the_records(
     good: bytes, tmp_path: Path, change: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr(mcapfile, "INDEXED_MIN", 0)  # the fixture's chunks are small
     linear = []
     parse = mcapfile._linear_parts
     monkeypatch.setattr(mcapfile, "_linear_parts", lambda data: linear.append(1) or parse(data))
