@@ -125,6 +125,7 @@ class EpisodeWriter:
         self._channels: dict[str, tuple[int, str]] = {}
         self._light: dict[str, tuple[str, Payloads]] = {}
         self._known_digests: dict[str, bytes] = {}
+        self._copied: set[str] = set()
         self._last_cloud_t: dict[str, int] = {}
         self._cloud_hash: dict[str, Any] = {}
         self._closed = False
@@ -184,7 +185,7 @@ class EpisodeWriter:
         self, topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]
     ) -> None:
         self._check_topic(topic)
-        if topic in self._light:
+        if topic in self._light or topic in self._copied:
             raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
         items = msgs if isinstance(msgs, Payloads) else Payloads.from_pairs(msgs)
         if not items.strictly_increasing():
@@ -243,6 +244,35 @@ class EpisodeWriter:
             if digest is not None:
                 self._known_digests[topic] = digest
 
+    def copy_chunks(self, src: Episode, digests: dict[str, bytes]) -> bool:
+        """Copy every topic of ``src`` by copying its chunks byte for byte; False if it cannot.
+
+        Nothing is decompressed or recompressed. It works on a fresh writer, for a source whose
+        channel ids are 0, 1, ... (as edopipe writes them), whose chunks can all be copied
+        whole; ``digests`` are the source's topic digests (:meth:`Episode.topic_digests`).
+        """
+        channels = src._f.channels
+        if self._channels or self._light or self._last_cloud_t:
+            return False
+        if sorted(channels) != list(range(len(channels))):
+            return False
+        chunks = []
+        for ci in sorted(src._f.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            raw = src._f.raw_chunk(ci)
+            if raw is None:
+                return False
+            chunks.append((ci, raw))
+        for cid in sorted(channels):
+            c = channels[cid]
+            if self._channel(c.topic, c.schema_name) != cid:
+                raise AssertionError("channel ids of a fresh writer follow registration order")
+        for ci, (record, indexes, counts) in chunks:
+            self._w.copy_chunk(ci, record, indexes, counts)
+        topics = {c.topic for c in channels.values()}
+        self._copied |= topics
+        self._known_digests.update({t: digests[t] for t in topics})
+        return True
+
     def close(self) -> Path:
         """Write the light channels, the summary, fsync and rename into place."""
         if self._closed:
@@ -253,6 +283,7 @@ class EpisodeWriter:
         self._w.finish()
         if self._compute_hash:
             digests = {t: h.digest() for t, h in self._cloud_hash.items()}
+            digests.update({t: self._known_digests[t] for t in self._copied})
             for topic, (schema, items) in self._light.items():
                 known = self._known_digests.get(topic)
                 digests[topic] = known if known is not None else topic_digest(topic, schema, items)

@@ -108,8 +108,10 @@ def _copy_channels(src: Episode, w: EpisodeWriter, skip: set[str]) -> None:
     light = [
         t for t, c in src.topics.items() if t not in skip and c.schema_name != PointCloud.SCHEMA
     ]
-    batches = src.payloads(light)
     digests = src.topic_digests()  # already computed for the input hash: reused for the copy
+    if not skip & set(src.topics) and w.copy_chunks(src, digests):
+        return  # every topic is kept: the chunks are copied as they are
+    batches = src.payloads(light)
     for topic in sorted(batches):
         w.add_raw(topic, src.topics[topic].schema_name, batches[topic], digest=digests[topic])
     for topic, c in sorted(src.topics.items()):

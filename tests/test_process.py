@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from edopipe import episodes
 from edopipe.episodes import hash_record_path
 from edopipe.errors import InputError
 from edopipe.forces import PairingError
+from edopipe.inspect import validate
+from edopipe.io.mcapfile import McapFile
 from edopipe.process import (
     PAIRED_PREFIX,
     ExtractParams,
@@ -166,3 +171,53 @@ def test_extract_without_gripper_frames_is_an_error(tmp_path: Path) -> None:
     src = _flat_cloud_episode(tmp_path / "in" / "t01.bandage.mcap")
     with pytest.raises(InputError, match="no transform world -> left"):
         extract_episode(src, tmp_path / "o.mcap", ExtractParams(gripper_a_frame="left"))
+
+
+@pytest.mark.parametrize("make", [sim_episode, _flat_cloud_episode])
+def test_outputs_copy_the_input_chunks_byte_for_byte(tmp_path: Path, make: Any) -> None:
+    src = make(tmp_path / "in" / "x.bandage.mcap")
+    dst = tmp_path / "out" / src.name
+    extract_episode(src, dst, ExtractParams())
+    with McapFile(src) as f:
+        raws = [f.raw_chunk(ci) for ci in f.chunk_indexes]
+    data = dst.read_bytes()
+    assert all(r is not None and r[0] + r[1] in data for r in raws), "a chunk was not copied"
+    assert validate(dst) == []
+    with episodes.open(src) as a, episodes.open(dst) as b:
+        assert set(a.topics) < set(b.topics)
+        for topic in a.topics:
+            assert list(b.payloads([topic])[topic]) == list(a.payloads([topic])[topic])
+        assert b.content_hash() in hash_record_path(dst).read_text()
+        counts = b.message_counts()
+    stock = list(make_reader(io.BytesIO(data)).iter_messages())
+    assert len(stock) == sum(counts.values())
+
+
+def test_replacing_a_topic_repacks_instead_of_copying(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    g, s1, s2 = (tmp_path / d / src.name for d in ("g", "s1", "s2"))
+    extract_episode(src, g, ExtractParams())
+    smooth_episode(g, s1, SmoothParams())
+    copies = []
+    copy = episodes.EpisodeWriter.copy_chunks
+    monkeypatch.setattr(
+        episodes.EpisodeWriter, "copy_chunks", lambda w, *a: copies.append(1) or copy(w, *a)
+    )
+    smooth_episode(s1, s2, SmoothParams(window=41))  # replaces the smoothed and paired topics
+    assert not copies
+    assert validate(s2) == []
+    with episodes.open(s1) as a, episodes.open(s2) as b:
+        assert a.topics.keys() == b.topics.keys()
+        assert np.array_equal(a.wrenches()["a"].force, b.wrenches()["a"].force)
+        assert not np.array_equal(
+            a.wrenches("/wrench_smoothed/")["a"].force, b.wrenches("/wrench_smoothed/")["a"].force
+        )
+
+
+def test_only_a_fresh_writer_copies_chunks(tmp_path: Path) -> None:
+    src = sim_episode(tmp_path / "k.lift.mcap")
+    with episodes.open(src) as ep, episodes.EpisodeWriter(tmp_path / "o.mcap", ep.meta) as w:
+        w.add_actions(ActionSeries("force", [1], [0.0], [0], 2, 1.0), "/other")
+        assert not w.copy_chunks(ep, ep.topic_digests())

@@ -541,6 +541,32 @@ class McapFile:
             out[cid] = np.frombuffer(self._mm[first : first + size], "<u8").reshape(-1, 2)
         return out
 
+    def raw_chunk(self, ci: Any) -> tuple[bytes, bytes, dict[int, int]] | None:
+        """A chunk record, the message index records right after it, and its message counts.
+
+        None unless the indexes follow the chunk directly and are exactly those its chunk
+        index lists (as edopipe writes them), so the bytes can be copied as they are.
+        """
+        start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+        stop = end + ci.message_index_length
+        if stop > self.size:
+            return None
+        counts, seen = {}, {}
+        try:
+            for off, op, body in iter_records(self._mm, end, stop):
+                if op != OP_MESSAGE_INDEX:
+                    return None
+                ch, size = _INDEX_HEAD.unpack_from(body, 0)
+                if size != len(body) - _INDEX_HEAD.size or size % 16:
+                    return None
+                seen[ch] = off
+                counts[ch] = size // 16
+        except PARSE_ERRORS:
+            return None
+        if seen != dict(ci.message_index_offsets):
+            return None
+        return bytes(self._mm[start:end]), bytes(self._mm[end:stop]), counts
+
     def read_payloads(
         self,
         channel_ids: Iterable[int],

@@ -287,6 +287,41 @@ class McapWriter:
             )
         )
 
+    def copy_chunk(self, chunk: Any, record: bytes, indexes: bytes, counts: dict[int, int]) -> None:
+        """Write a chunk record and its message indexes from another file, byte for byte.
+
+        ``chunk`` is the source's ChunkIndex, ``record`` the chunk record, ``indexes`` the
+        message index records that follow it and ``counts`` its messages per channel. The
+        channel ids inside must be this file's ids for the same topics.
+        """
+        start = self._pos
+        self._emit(record)
+        index_start = self._pos
+        self._emit(indexes)
+        old_index_start = chunk.chunk_start_offset + chunk.chunk_length
+        self._chunk_indexes.append(
+            mr.ChunkIndex(
+                message_start_time=chunk.message_start_time,
+                message_end_time=chunk.message_end_time,
+                chunk_start_offset=start,
+                chunk_length=len(record),
+                message_index_offsets={
+                    cid: off - old_index_start + index_start
+                    for cid, off in chunk.message_index_offsets.items()
+                },
+                message_index_length=len(indexes),
+                compression=chunk.compression,
+                compressed_size=chunk.compressed_size,
+                uncompressed_size=chunk.uncompressed_size,
+            )
+        )
+        for cid, n in counts.items():
+            self._counts[cid] += n
+        if sum(counts.values()):
+            lo, hi = int(chunk.message_start_time), int(chunk.message_end_time)
+            self._start = lo if self._start is None else min(self._start, lo)
+            self._end = max(self._end, hi)
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record (indexed in the summary)."""
         b = RecordBuilder()
