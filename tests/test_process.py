@@ -189,6 +189,10 @@ def test_outputs_copy_the_input_chunks_byte_for_byte(tmp_path: Path, make: Any) 
             assert list(b.payloads([topic])[topic]) == list(a.payloads([topic])[topic])
         assert b.content_hash() in hash_record_path(dst).read_text()
         counts = b.message_counts()
+        clouds = {c.id for c in b.topics.values() if c.schema_name == PointCloud.SCHEMA}
+        for ci in b._f.chunk_indexes:  # clouds and light channels still never share a chunk
+            ids = set(ci.message_index_offsets)
+            assert ids <= clouds or not ids & clouds
     stock = list(make_reader(io.BytesIO(data)).iter_messages())
     assert len(stock) == sum(counts.values())
 
