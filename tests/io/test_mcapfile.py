@@ -69,6 +69,32 @@ def test_bit_flips_only_raise_edopipe_errors(
     _try_everything(p)
 
 
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(pos=st.integers(0, 10**9), bit=st.integers(0, 7))
+def test_bit_flips_on_the_indexed_path_never_change_what_is_read(
+    good: bytes, tmp_path: Path, pos: int, bit: int
+) -> None:
+    # Every chunk goes through its message indexes here, however few messages it holds.
+    data = bytearray(good)
+    data[pos % len(data)] ^= 1 << bit
+    p = tmp_path / "f.mcap"
+    p.write_bytes(bytes(data))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(mcapfile, "INDEXED_MIN", 0)
+        _try_everything(p)
+        try:
+            with episodes.open(p) as ep:
+                got = {t: list(b) for t, b in ep.payloads(ep.topics).items()}
+        except EdopipeError:
+            return
+    with episodes.open(_write(tmp_path / "ok.mcap", good)) as ep:
+        want = {t: list(b) for t, b in ep.payloads(ep.topics).items()}
+    if got.keys() == want.keys():  # a flip in a topic name reads as another topic
+        assert got == want or validate(p), "a flip changed messages and nothing noticed"
+
+
 def test_every_payload_bit_flip_is_detected(good: bytes, tmp_path: Path) -> None:
     """With chunk and data CRCs on, a flip anywhere in the data section is reported."""
     with McapFile(_write(tmp_path / "g.mcap", good)) as f:
