@@ -16,6 +16,7 @@ from edopipe.errors import (
     SchemaVersionError,
     UnsafeNameError,
 )
+from edopipe.io import mcapfile
 from edopipe.records import (
     METADATA_NAME,
     EpisodeMeta,
@@ -201,10 +202,15 @@ def test_writer_knows_the_content_hash(tmp_path: Path) -> None:
         assert w.content_hash == ep.content_hash()
 
 
+@pytest.mark.parametrize("indexed", [False, True])
 @pytest.mark.parametrize("first", ["/wrench/a", "/wrench/b", "/graph", "/tf"])
-def test_reading_one_topic_never_leaves_another_half_read(tmp_path: Path, first: str) -> None:
+def test_reading_one_topic_never_leaves_another_half_read(
+    tmp_path: Path, first: str, indexed: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Small chunks: the light topics, written one after another, share chunks at their edges,
     # so reading one topic decompresses the start or the end of the next.
+    if indexed:  # every chunk through its message indexes, however few messages it holds
+        monkeypatch.setattr(mcapfile, "INDEXED_MIN", 0)
     p = tmp_path / "small-chunks.mcap"
     with episodes.open(write_episode(tmp_path / "src.mcap")) as src:
         w, g, act, tf = src.wrenches(), src.graphs(), src.actions(), src.transforms()
