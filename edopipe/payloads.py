@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,8 +24,6 @@ class Payloads:
     t_ns: NDArray[np.int64]
     data: NDArray[np.uint8]
     offsets: NDArray[np.int64]
-    known: tuple[bytes, ...] | None = field(default=None, repr=False)
-    """The payloads as bytes objects, when they were built from them (saves splitting again)."""
 
     def __post_init__(self) -> None:
         n = len(self.t_ns)
@@ -44,22 +42,13 @@ class Payloads:
         offsets = np.zeros(len(payloads) + 1, np.int64)
         np.cumsum(np.fromiter(map(len, payloads), np.int64, len(payloads)), out=offsets[1:])
         data = np.frombuffer(b"".join(payloads), np.uint8)
-        return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets, tuple(payloads))
+        return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets)
 
     @classmethod
     def from_pairs(cls, items: Iterable[tuple[int, bytes]]) -> Payloads:
         """Payloads from (log time, payload) pairs."""
         pairs = list(items)
         return cls.from_lists([t for t, _ in pairs], [d for _, d in pairs])
-
-    @classmethod
-    def from_rows(
-        cls, t_ns: NDArray[np.int64], rows: NDArray[np.uint8], keep: NDArray[np.bool_]
-    ) -> Payloads:
-        """Payloads from fixed-width byte rows (N, L) and the mask (N, L) of bytes each keeps."""
-        offsets = np.zeros(len(rows) + 1, np.int64)
-        np.cumsum(keep.sum(axis=1), out=offsets[1:])
-        return cls(np.ascontiguousarray(t_ns, np.int64), rows[keep], offsets)
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -78,8 +67,6 @@ class Payloads:
 
     def blobs(self) -> list[bytes]:
         """The payloads as one bytes object each, for decoders that take a sequence."""
-        if self.known is not None:
-            return list(self.known)
         buf = self.data.tobytes()
         off = self.offsets.tolist()
         return [buf[a:b] for a, b in itertools.pairwise(off)]

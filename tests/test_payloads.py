@@ -36,13 +36,6 @@ def test_payloads_round_trip_pairs(payloads: list[bytes]) -> None:
     assert batch.strictly_increasing()
 
 
-def test_rows_and_mask_give_the_kept_bytes() -> None:
-    rows = np.array([[1, 2, 3], [4, 5, 6]], np.uint8)
-    keep = np.array([[True, False, True], [False, False, True]])
-    batch = Payloads.from_rows(np.array([5, 7]), rows, keep)
-    assert list(batch) == [(5, b"\x01\x03"), (7, b"\x06")]
-
-
 @pytest.mark.parametrize(
     ("offsets", "match"),
     [([1, 2], r"offsets must have shape \(N \+ 1,\) and start at 0"), ([0, 5], "payload size")],

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from edopipe._proto.edopipe import Wrench_pb2
 from edopipe.records import WrenchSeries
-from edopipe.wire import decode_wrenches, varint
+from edopipe.wire import Rows, decode_wrenches, varint
 
 
 def _varint(n: int) -> bytes:
@@ -155,3 +155,11 @@ def test_few_messages_are_left_to_protobuf() -> None:
     assert decode_wrenches(payloads) is None  # below ARRAY_MIN
     assert decode_wrenches(payloads, at_least=1) is not None
     assert _same(WrenchSeries.decode(payloads), series)
+
+
+def test_rows_keep_only_the_bytes_a_message_has() -> None:
+    r = Rows(2, 30)
+    r.varints(1, np.array([0, 300]))  # a zero is left out, 300 takes two bytes
+    r.doubles(np.array([[0.0], [-0.0]]))  # +0.0 is left out, -0.0 is kept
+    got = list(r.payloads(np.array([5, 7])))
+    assert got == [(5, b""), (7, b"\x08\xac\x02" + b"\x09" + np.float64(-0.0).tobytes())]

@@ -184,28 +184,37 @@ def messages_in(data: bytes) -> list[RawMessage]:
 
 INDEXED_MIN = 256  # messages in a chunk below which parsing record by record is faster
 _INDEX_HEAD = struct.Struct("<HI")  # message index: channel id, byte length of its entries
-_MSG_HEAD = np.dtype(
-    [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")]
-)  # a message record up to its payload: 31 bytes
+MESSAGE_HEAD = np.dtype(
+    [
+        ("opcode", "u1"),
+        ("length", "<u8"),
+        ("channel", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+    ]
+)  # a Message record up to its payload, packed: 31 bytes
 
 
 class _Part(NamedTuple):
-    """One channel's messages from one chunk: log times, sequences and payloads."""
+    """One channel's messages from one chunk, with their sequence numbers."""
 
-    log: NDArray[np.int64]
-    seq: NDArray[np.int64]
     payloads: Payloads
-    ordered: bool = False  # already in (log time, sequence) order
+    seq: NDArray[np.int64]
+    ordered: bool  # already in (log time, sequence) order
 
 
 def _gather(
-    buf: NDArray[np.uint8], starts: NDArray[np.int64], lengths: NDArray[np.int64]
+    buf: NDArray[np.uint8],
+    t_ns: NDArray[np.int64],
+    starts: NDArray[np.int64],
+    lengths: NDArray[np.int64],
 ) -> Payloads:
-    """Payloads (without times) of the byte ranges buf[starts[i]:+lengths[i]], in order."""
+    """Payloads stamped ``t_ns`` of the byte ranges buf[starts[i]:+lengths[i]], in order."""
     offsets = np.zeros(len(starts) + 1, np.int64)
     np.cumsum(lengths, out=offsets[1:])
     src = np.arange(int(offsets[-1]), dtype=np.int64) + np.repeat(starts - offsets[:-1], lengths)
-    return Payloads(np.zeros(len(starts), np.int64), buf[src], offsets)
+    return Payloads(t_ns, buf[src], offsets)
 
 
 def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[int, _Part] | None:
@@ -224,17 +233,17 @@ def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[
         return None
     order = np.argsort(entries[:, 1], kind="stable")
     at = entries[order, 1].astype(np.int64)
-    if len(at) == 0 or at[0] != 0 or (at > len(buf) - _MSG_HEAD.itemsize).any():
+    width = MESSAGE_HEAD.itemsize
+    if len(at) == 0 or at[0] != 0 or (at > len(buf) - width).any():
         return None
-    head = np.ascontiguousarray(buf[at[:, None] + np.arange(_MSG_HEAD.itemsize)]).view(_MSG_HEAD)
-    head = head[:, 0]
-    length = head["len"]
+    head = np.ascontiguousarray(buf[at[:, None] + np.arange(width)]).view(MESSAGE_HEAD)[:, 0]
+    length = head["length"]
     if (
-        (head["op"] != OP_MESSAGE).any()
+        (head["opcode"] != OP_MESSAGE).any()
         or (length < _MSG.size).any()
         or (length > len(buf)).any()
-        or (head["ch"] != labels[order]).any()
-        or (head["log"] != entries[order, 0]).any()
+        or (head["channel"] != labels[order]).any()
+        or (head["log_time"] != entries[order, 0]).any()
     ):
         return None
     end = at + _REC.size + length.astype(np.int64)
@@ -243,17 +252,15 @@ def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[
     out = {}
     for cid in index:
         rows = labels[order] == cid
-        payloads = _gather(
-            buf, at[rows] + _MSG_HEAD.itemsize, length[rows].astype(np.int64) - _MSG.size
-        )
-        out[cid] = _Part(
-            head["log"][rows].view(np.int64), head["seq"][rows].astype(np.int64), payloads
-        )
+        t_ns = head["log_time"][rows].view(np.int64)
+        size = length[rows].astype(np.int64) - _MSG.size
+        payloads = _gather(buf, t_ns, at[rows] + width, size)
+        out[cid] = _Part(payloads, head["sequence"][rows].astype(np.int64), False)
     return out
 
 
 def _linear_parts(data: bytes) -> dict[int, _Part]:
-    """Messages of decompressed chunk bytes, record by record, grouped by channel."""
+    """Messages of decompressed chunk bytes, record by record, grouped by channel and sorted."""
     by_channel: dict[int, list[RawMessage]] = {}
     for m in messages_in(data):
         by_channel.setdefault(m.channel_id, []).append(m)
@@ -262,7 +269,7 @@ def _linear_parts(data: bytes) -> dict[int, _Part]:
         msgs.sort(key=lambda m: (m.log_time, m.sequence))  # stable, like the indexed path
         log = np.array([m.log_time for m in msgs], np.uint64).view(np.int64)
         payloads = Payloads.from_lists(log, [m.data for m in msgs])
-        out[cid] = _Part(log, np.array([m.sequence for m in msgs], np.int64), payloads, True)
+        out[cid] = _Part(payloads, np.array([m.sequence for m in msgs], np.int64), True)
     return out
 
 
@@ -272,23 +279,26 @@ def merge_parts(parts: list[_Part]) -> Payloads:
         return Payloads(np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(1, np.int64))
     if len(parts) == 1 and parts[0].ordered:
         return parts[0].payloads
-    if len(parts) == 1:
-        log, seq = parts[0].log, parts[0].seq
-        data, offsets = parts[0].payloads.data, parts[0].payloads.offsets
-        lengths = np.diff(offsets)
-    else:
-        log = np.concatenate([p.log for p in parts])
-        seq = np.concatenate([p.seq for p in parts])
-        data = np.concatenate([p.payloads.data for p in parts])
-        lengths = np.concatenate([p.payloads.lengths for p in parts])
-        offsets = np.zeros(len(log) + 1, np.int64)
-        np.cumsum(lengths, out=offsets[1:])
-    ordered = np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1])))
-    if ordered:
-        return Payloads(log, data, offsets, parts[0].payloads.known if len(parts) == 1 else None)
+    batch = parts[0].payloads if len(parts) == 1 else _concat([p.payloads for p in parts])
+    log = batch.t_ns
+    seq = np.concatenate([p.seq for p in parts])
+    if np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1]))):
+        return batch
     order = np.lexsort((seq, log.view(np.uint64)))  # stable: ties keep file order
-    moved = _gather(data, offsets[:-1][order], lengths[order])
-    return Payloads(log[order], moved.data, moved.offsets)
+    lengths = batch.lengths
+    return _gather(batch.data, log[order], batch.offsets[:-1][order], lengths[order])
+
+
+def _concat(batches: list[Payloads]) -> Payloads:
+    """Several Payloads one after another."""
+    lengths = np.concatenate([b.lengths for b in batches])
+    offsets = np.zeros(len(lengths) + 1, np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    return Payloads(
+        np.concatenate([b.t_ns for b in batches]),
+        np.concatenate([b.data for b in batches]),
+        offsets,
+    )
 
 
 def iter_records(
@@ -521,37 +531,16 @@ class McapFile:
             raise self._corrupt(start, f"bad chunk ({err})") from err
 
     def _message_index(self, ci: Any) -> dict[int, NDArray[np.uint64]] | None:
-        """(log time, offset) entries per channel of a chunk's message indexes; None if damaged."""
-        out = {}
-        for cid, off in ci.message_index_offsets.items():
-            body = off + _REC.size
-            if body + _INDEX_HEAD.size > self.size:
-                return None
-            op, length = _REC.unpack_from(self._mm, off)
-            ch, size = _INDEX_HEAD.unpack_from(self._mm, body)
-            if (
-                op != OP_MESSAGE_INDEX
-                or ch != cid
-                or size != length - _INDEX_HEAD.size
-                or size % 16
-                or body + length > self.size
-            ):
-                return None
-            first = body + _INDEX_HEAD.size
-            out[cid] = np.frombuffer(self._mm[first : first + size], "<u8").reshape(-1, 2)
-        return out
+        """(log time, offset) entries per channel of a chunk's message indexes.
 
-    def raw_chunk(self, ci: Any) -> tuple[bytes, bytes, dict[int, int]] | None:
-        """A chunk record, the message index records right after it, and its message counts.
-
-        None unless the indexes follow the chunk directly and are exactly those its chunk
-        index lists (as edopipe writes them), so the bytes can be copied as they are.
+        None unless the index records follow the chunk directly and are exactly those its
+        chunk index lists (as edopipe writes them).
         """
-        start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+        end = ci.chunk_start_offset + ci.chunk_length
         stop = end + ci.message_index_length
         if stop > self.size:
             return None
-        counts, seen = {}, {}
+        out, seen = {}, {}
         try:
             for off, op, body in iter_records(self._mm, end, stop):
                 if op != OP_MESSAGE_INDEX:
@@ -560,11 +549,23 @@ class McapFile:
                 if size != len(body) - _INDEX_HEAD.size or size % 16:
                     return None
                 seen[ch] = off
-                counts[ch] = size // 16
+                out[ch] = np.frombuffer(body[_INDEX_HEAD.size :], "<u8").reshape(-1, 2).copy()
         except PARSE_ERRORS:
             return None
-        if seen != dict(ci.message_index_offsets):
+        return out if seen == dict(ci.message_index_offsets) else None
+
+    def raw_chunk(self, ci: Any) -> tuple[bytes, bytes, dict[int, int]] | None:
+        """A chunk record, the message index records right after it, and its message counts.
+
+        None when the indexes are not laid out as :meth:`_message_index` requires, so the bytes
+        cannot be copied as they are.
+        """
+        index = self._message_index(ci)
+        if index is None:
             return None
+        start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+        stop = end + ci.message_index_length
+        counts = {cid: len(e) for cid, e in index.items()}
         return bytes(self._mm[start:end]), bytes(self._mm[end:stop]), counts
 
     def read_payloads(
@@ -583,6 +584,7 @@ class McapFile:
         """
         wanted = set(channel_ids)
         keep = wanted | set(keep_channels)
+        minimum = INDEXED_MIN if indexed_min is None else indexed_min
         if not self.has_summary:
             raise InputError(f"{self.path} has no summary; read it with walk() instead.")
         parts: dict[int, list[_Part]] = {cid: [] for cid in keep}
@@ -591,10 +593,7 @@ class McapFile:
                 continue
             data = self._chunk_data(ci)
             # (a message index holds 15 bytes of headers per channel and 16 per message)
-            few = ci.message_index_length < 16 * (
-                INDEXED_MIN if indexed_min is None else indexed_min
-            )
-            index = None if few else self._message_index(ci)
+            index = None if ci.message_index_length < 16 * minimum else self._message_index(ci)
             got = None if index is None else indexed_messages(data, index)
             if got is None:
                 try:

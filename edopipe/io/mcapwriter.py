@@ -25,21 +25,11 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from numpy.typing import NDArray
 
+from edopipe.io.mcapfile import MAGIC, MESSAGE_HEAD
 from edopipe.payloads import interleave
 
-MAGIC = b"\x89MCAP0\r\n"
-_MSG_HEAD = struct.Struct("<BQHIQQ")
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # the same 31 bytes as MESSAGE_HEAD
 _MSG_FIXED = 22  # channel id, sequence, log time, publish time
-_MSG_DTYPE = np.dtype(
-    [
-        ("opcode", "u1"),
-        ("length", "<u8"),
-        ("channel", "<u2"),
-        ("sequence", "<u4"),
-        ("log_time", "<u8"),
-        ("publish_time", "<u8"),
-    ]
-)  # the Message record header, packed: the same 31 bytes as _MSG_HEAD
 
 
 class _Chunk:
@@ -178,14 +168,14 @@ class McapWriter:
         lo, hi = int(times.min()), int(times.max())
         self._start = lo if self._start is None else min(self._start, lo)
         self._end = max(self._end, hi)
-        heads = np.empty(n, _MSG_DTYPE)
+        heads = np.empty(n, MESSAGE_HEAD)
         heads["opcode"] = Opcode.MESSAGE
         heads["length"] = _MSG_FIXED + lengths
         heads["channel"] = cids
         heads["sequence"] = seq
         heads["log_time"] = times
         heads["publish_time"] = times
-        sizes = _MSG_DTYPE.itemsize + lengths
+        sizes = MESSAGE_HEAD.itemsize + lengths
         ends = np.cumsum(sizes)
         begin = 0
         while begin < n:

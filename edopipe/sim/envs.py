@@ -95,9 +95,9 @@ class _Recorder:
         self.indices: list[int] = []
         self.speeds: list[float] = []
 
-    def advance(self, record: bool) -> None:
-        """Step once; record the grippers when ``record``."""
-        self.scene.step()
+    def advance(self, record: bool, *, read: bool = True) -> None:
+        """Step once; record the grippers when ``record`` (``read``: see :meth:`Scene.step`)."""
+        self.scene.step(read=read or record)
         self.step_no += 1
         if record:
             self.sample()
@@ -106,8 +106,7 @@ class _Recorder:
         """Step ``n`` times without recording, then check the cloth."""
         for i in range(n):
             # The joints are read on the last two steps only: enough for the next sample.
-            self.scene.step(read=i >= n - 2)
-            self.step_no += 1
+            self.advance(False, read=i >= n - 2)
         self.scene.check(self.scene.read_nodes(), f"while settling (step {self.step_no})")
 
     def sample(self) -> None:

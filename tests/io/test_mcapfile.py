@@ -56,33 +56,19 @@ def test_truncated_files_only_raise_edopipe_errors(good: bytes, tmp_path: Path, 
 
 
 @settings(
-    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
-@given(pos=st.integers(0, 10**9), bit=st.integers(0, 7))
-def test_bit_flips_only_raise_edopipe_errors(
-    good: bytes, tmp_path: Path, pos: int, bit: int
+@given(pos=st.integers(0, 10**9), bit=st.integers(0, 7), indexed=st.booleans())
+def test_bit_flips_only_raise_edopipe_errors_and_never_change_what_is_read(
+    good: bytes, tmp_path: Path, pos: int, bit: int, indexed: bool
 ) -> None:
-    data = bytearray(good)
-    data[pos % len(data)] ^= 1 << bit
-    p = tmp_path / "f.mcap"
-    p.write_bytes(bytes(data))
-    _try_everything(p)
-
-
-@settings(
-    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
-@given(pos=st.integers(0, 10**9), bit=st.integers(0, 7))
-def test_bit_flips_on_the_indexed_path_never_change_what_is_read(
-    good: bytes, tmp_path: Path, pos: int, bit: int
-) -> None:
-    # Every chunk goes through its message indexes here, however few messages it holds.
     data = bytearray(good)
     data[pos % len(data)] ^= 1 << bit
     p = tmp_path / "f.mcap"
     p.write_bytes(bytes(data))
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(mcapfile, "INDEXED_MIN", 0)
+        if indexed:  # every chunk through its message indexes, however few messages it holds
+            mp.setattr(mcapfile, "INDEXED_MIN", 0)
         _try_everything(p)
         try:
             with episodes.open(p) as ep:
