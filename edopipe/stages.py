@@ -19,7 +19,16 @@ from edopipe.pipeline import check_params, register_stage
 
 STAGE_CODE_VERSION = "1"
 _EXECUTION = ("workers", "executor")
-_SHARED = ("edopipe.records", "edopipe.episodes", "edopipe.io.mcapwriter", "edopipe.io.mcapfile")
+# The episode store: everything that decides the bytes of an episode a stage reads or writes.
+_SHARED = (
+    "edopipe.records",
+    "edopipe.episodes",
+    "edopipe.wire",
+    "edopipe.payloads",
+    "edopipe.io.mcapwriter",
+    "edopipe.io.mcapfile",
+    "edopipe.io.descriptors",
+)
 # Everything a trained model's numbers depend on: the model code and the kernels it compiles.
 _MODEL = (
     "edopipe.model",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -9,7 +11,7 @@ import pytest
 
 from edopipe.errors import ConfigError
 from edopipe.pipeline import STAGES
-from edopipe.stages import code_version  # registers the built-in stages
+from edopipe.stages import _SHARED, code_version  # registers the built-in stages
 
 
 def test_a_resource_edit_changes_the_code_version(
@@ -46,3 +48,24 @@ def test_model_stages_are_versioned_by_the_model_code_and_the_kernels(stage: str
     if stage == "evaluate":
         modules += ["edopipe.evaluate", "edopipe.report"]
     assert STAGES[stage].code_version == code_version(*modules, resources=kernels)
+
+
+def test_every_module_the_episode_store_imports_is_versioned() -> None:
+    # The package root (its version is left out of content hashes), error messages and atomic
+    # file handling do not change what an episode holds.
+    neutral = {"edopipe", "edopipe.errors", "edopipe.io.atomic"}
+    for name in _SHARED:
+        spec = importlib.util.find_spec(name)
+        assert spec is not None and spec.origin is not None
+        tree = ast.parse(Path(spec.origin).read_text())
+        imported = {
+            node.module
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom)
+            and node.module
+            and node.module.startswith("edopipe")
+        }
+        missing = (
+            {m for m in imported if not m.startswith("edopipe._proto")} - neutral - set(_SHARED)
+        )
+        assert not missing, f"{name} imports {missing}, which no stage code version covers"
