@@ -65,23 +65,25 @@ def run() -> list[Row]:
         )
 
         def extract() -> None:
-            shutil.rmtree(root / "g2", ignore_errors=True)
             run_stage(
                 "extract-graphs", [root / "in"], root / "g2", ExtractParams(), executor="serial"
             )
 
         def smooth() -> None:
-            shutil.rmtree(root / "s2", ignore_errors=True)
             run_stage(
                 "smooth-forces", [root / "graphs"], root / "s2", SmoothParams(), executor="serial"
             )
 
+        # Each stage run writes a fresh folder; removing the last one is not timed.
         t_e, t_re, t_re_stock = interleaved_all(
-            [extract, lambda: _read_all(root / "in"), lambda: _read_all_stock(root / "in")], 3
+            [extract, lambda: _read_all(root / "in"), lambda: _read_all_stock(root / "in")],
+            5,
+            setup=[lambda: shutil.rmtree(root / "g2", ignore_errors=True), None, None],
         )
         t_s, t_rs, t_rs_stock = interleaved_all(
             [smooth, lambda: _read_all(root / "graphs"), lambda: _read_all_stock(root / "graphs")],
-            3,
+            5,
+            setup=[lambda: shutil.rmtree(root / "s2", ignore_errors=True), None, None],
         )
         store = "vs reading the same episodes with the episode store"
         stock = "vs reading the same channels with the stock mcap reader and protobuf"

@@ -45,11 +45,22 @@ def interleaved(
     return a, b
 
 
-def interleaved_all(fns: list[Callable[[], object]], repeat: int = 5) -> list[float]:
-    """Best times of several functions run in turn, ``repeat`` rounds."""
+def interleaved_all(
+    fns: list[Callable[[], object]],
+    repeat: int = 5,
+    setup: list[Callable[[], object] | None] | None = None,
+) -> list[float]:
+    """Best times of several functions run in turn, ``repeat`` rounds.
+
+    ``setup[i]``, when given, runs untimed before each call of ``fns[i]`` (clearing the
+    previous call's output, say).
+    """
     best = [float("inf")] * len(fns)
     for _ in range(repeat):
         for i, fn in enumerate(fns):
+            prepare = setup[i] if setup else None
+            if prepare is not None:
+                prepare()
             t0 = time.perf_counter()
             fn()
             best[i] = min(best[i], time.perf_counter() - t0)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+_RUN_MIN = 32  # records per run, on average, for the block copies to beat the byte mask (measured)
+
 
 @dataclass(frozen=True, eq=False)
 class Payloads:
@@ -85,7 +87,9 @@ def interleave(
     """head[0] + data[starts[0]:+lengths[0]] + head[1] + ... as one byte array.
 
     ``heads`` is (N, H): one fixed-size header per record. Payloads may be taken from ``data``
-    in any order; when they are already consecutive the copy is a single masked assignment.
+    in any order. Runs of records whose payloads have one length and follow each other in
+    ``data`` are copied as 2-D blocks; a 1 kHz stream has few runs (a varint changes width a
+    few times a second), so that is a handful of block copies instead of a per-byte mask.
     """
     n, width = heads.shape
     ends = np.cumsum(width + lengths)
@@ -93,13 +97,22 @@ def interleave(
     if n == 0:
         return out
     first = ends - width - lengths  # where each record starts
+    adjacent = starts[1:] == starts[:-1] + lengths[:-1]
+    cut = np.flatnonzero((lengths[1:] != lengths[:-1]) | ~adjacent)
+    if len(cut) * _RUN_MIN < n:
+        bounds = [0, *(cut + 1).tolist(), n]
+        for a, b in itertools.pairwise(bounds):
+            size, at = int(lengths[a]), int(starts[a])
+            block = out[int(first[a]) : int(ends[b - 1])].reshape(b - a, width + size)
+            block[:, :width] = heads[a:b]
+            block[:, width:] = data[at : at + (b - a) * size].reshape(b - a, size)
+        return out
     head_at = (first[:, None] + np.arange(width)).ravel()
     is_payload = np.ones(len(out), bool)
     is_payload[head_at] = False
     out[head_at] = heads.ravel()
     total = int(lengths.sum())
-    consecutive = n == 1 or bool(np.all(starts[1:] == starts[:-1] + lengths[:-1]))
-    if consecutive:
+    if adjacent.all():
         out[is_payload] = data[int(starts[0]) : int(starts[0]) + total]
     else:
         before = np.cumsum(lengths) - lengths

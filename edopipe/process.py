@@ -6,6 +6,10 @@ a lineage entry (stage, parameters, the input's content hash, edopipe version) t
 Outputs are atomic and byte-deterministic; a rerun skips outputs whose recorded input hash and
 parameters match and whose own content hash still verifies (``<file>.sha256``, written after the
 episode), and redoes the rest. A broken input is reported and skipped.
+
+Each output and its hash record are fsynced before their renames; the folder is fsynced once
+at the end of a run. A crash can lose the last renames, never leave a partial file: a rerun
+finds those outputs missing or their records stale, and redoes them.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from edopipe.episodes import (
     read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
-from edopipe.io.atomic import Sync, store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, fsync_dir, store_lock, write_bytes_atomic
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
 
 PAIRED_PREFIX = "/wrench_paired/"
@@ -76,12 +80,13 @@ class StageReport:
     failed: list[tuple[Path, str]] = field(default_factory=list)
 
 
-def finish_record(path: Path, digest: str | None = None) -> str:
+def finish_record(path: Path, digest: str | None = None, *, sync: Sync = Sync.FULL) -> str:
     """Record the content hash of a just-written episode (computed if not given)."""
     if digest is None:
         with Episode(path) as ep:
             digest = ep.content_hash()
-    write_bytes_atomic(hash_record_path(path), hash_record_bytes(path, digest), overwrite=True)
+    record = hash_record_bytes(path, digest)
+    write_bytes_atomic(hash_record_path(path), record, overwrite=True, sync=sync)
     return digest
 
 
@@ -127,8 +132,10 @@ def _write_stage_output(
     input_hash: str,
     add: Callable[[EpisodeWriter], dict[str, Any]],
     replaces: set[str],
+    sync_dir: bool,
 ) -> None:
-    # The hash record written next syncs the directory for both renames.
+    # The hash record written next syncs the directory for both renames, or run_stage syncs
+    # it once for the whole run.
     with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True, sync=Sync.FILE) as w:
         _copy_channels(src, w, replaces)
         notes = add(w)
@@ -141,7 +148,7 @@ def _write_stage_output(
             **({"notes": notes} if notes else {}),
         }
         w.set_meta(replace(src.meta, lineage=(*src.meta.lineage, entry)))
-    finish_record(dst, w.content_hash)
+    finish_record(dst, w.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
 
 
 # -- extract-graphs -------------------------------------------------------------------------------
@@ -225,8 +232,13 @@ def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dic
     return series, {"jaw_width_estimated_from_points": estimated}
 
 
-def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
-    """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'."""
+def extract_episode(
+    src_path: Path, dst: Path, params: ExtractParams, *, sync_dir: bool = True
+) -> str:
+    """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'.
+
+    ``sync_dir=False`` leaves the fsync of ``dst``'s folder to the caller (one per run).
+    """
     p = asdict(params)
     with Episode(src_path) as src:
         h = src.content_hash()
@@ -244,15 +256,20 @@ def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
             w.add_graphs(graphs, TOPIC_GRAPH)
             return notes
 
-        _write_stage_output(src, dst, "extract-graphs", p, h, add, {TOPIC_GRAPH})
+        _write_stage_output(src, dst, "extract-graphs", p, h, add, {TOPIC_GRAPH}, sync_dir)
     return "written"
 
 
 # -- smooth-forces --------------------------------------------------------------------------------
 
 
-def smooth_episode(src_path: Path, dst: Path, params: SmoothParams) -> str:
-    """Smooth every wrench of one episode and pair it with the graphs; 'written' or 'skipped'."""
+def smooth_episode(
+    src_path: Path, dst: Path, params: SmoothParams, *, sync_dir: bool = True
+) -> str:
+    """Smooth every wrench of one episode and pair it with the graphs; 'written' or 'skipped'.
+
+    ``sync_dir=False`` leaves the fsync of ``dst``'s folder to the caller (one per run).
+    """
     from edopipe.forces import pair, smooth
 
     if params.short not in ("error", "shrink"):
@@ -297,7 +314,7 @@ def smooth_episode(src_path: Path, dst: Path, params: SmoothParams) -> str:
             return {"smoothing": used, "paired": bool(paired)}
 
         replaced = {SMOOTHED_PREFIX + s for s in raw} | {PAIRED_PREFIX + s for s in raw}
-        _write_stage_output(src, dst, "smooth-forces", p, h, add, replaced)
+        _write_stage_output(src, dst, "smooth-forces", p, h, add, replaced, sync_dir)
     return "written"
 
 
@@ -307,7 +324,7 @@ def smooth_episode(src_path: Path, dst: Path, params: SmoothParams) -> str:
 def _task(args: tuple[str, str, str, Any]) -> str:
     stage, src, dst, params = args
     fn = extract_episode if stage == "extract-graphs" else smooth_episode
-    return fn(Path(src), Path(dst), params)
+    return fn(Path(src), Path(dst), params, sync_dir=False)  # run_stage syncs the folder
 
 
 def episode_inputs(inputs: Sequence[Path]) -> list[Path]:
@@ -363,4 +380,6 @@ def run_stage(
                 report.skipped.append(Path(task[2]))
             else:
                 report.written.append(Path(task[2]))
+        if report.written:
+            fsync_dir(out_dir)  # the renames of every output and hash record, at once
     return report

@@ -42,12 +42,15 @@ class Rows:
 
     Fields are appended left to right, each in a fixed number of columns; bytes a message does
     not have (proto3 leaves out zeros, short varints) are masked away at the end. Each message's
-    size is counted as fields are added, so nested lengths cost no pass over the rows.
+    size is counted as fields are added, so nested lengths cost no pass over the rows. Fields
+    are written through strided views of the row buffer, one numpy operation per field and not
+    per byte column.
     """
 
     def __init__(self, n: int, width: int) -> None:
-        self.rows = np.zeros((n, width), np.uint8)
-        self.keep = np.zeros((n, width), bool)
+        # Every column a field claims is written, rows and mask alike, so neither is zeroed.
+        self.rows = np.empty((n, width), np.uint8)
+        self.keep = np.empty((n, width), bool)
         self.size = np.zeros(n, np.int64)
         self.col = 0
 
@@ -57,6 +60,13 @@ class Rows:
             raise ValueError("the rows are narrower than the fields added")
         self.col = at.stop
         return at
+
+    def _strided(self, buf: NDArray[Any], start: int, count: int, dtype: Any) -> NDArray[Any]:
+        """``count`` values of ``dtype`` per row, 9 bytes apart, from column ``start``."""
+        n, width = self.rows.shape
+        if n == 0:
+            return np.empty((0, count), dtype)
+        return np.ndarray((n, count), dtype, buffer=buf, offset=start, strides=(width, 9))
 
     def text(self, field_no: int, text: str) -> None:
         """A string field, the same in every message (left out when empty)."""
@@ -71,20 +81,15 @@ class Rows:
     def varints(self, field_no: int, values: NDArray[np.int64]) -> None:
         """A varint field of non-negative values below 2**35 (zeros left out)."""
         at = self._cols(6)
-        v = values.astype(np.uint64)
-        present = values != 0
+        groups = values.astype(np.uint64)[None, :] >> _SHIFTS[:5, None]  # (5, N): value >> 7j
+        used = groups != 0  # byte j is written; byte 0 only for a non-zero value
+        body = (groups & np.uint64(0x7F)).astype(np.uint8)
+        body[:4] |= used[1:].view(np.uint8) << 7  # continuation bit: another byte follows
         self.rows[:, at.start] = field_no << 3
-        self.keep[:, at.start] = present
-        more = present
-        for j in range(5):
-            rest = v >> np.uint64(7 * j + 7)
-            self.rows[:, at.start + 1 + j] = ((v >> np.uint64(7 * j)) & np.uint64(0x7F)) | (
-                (rest != 0).astype(np.uint64) << np.uint64(7)
-            )
-            self.keep[:, at.start + 1 + j] = more
-            self.size += more
-            more = more & (rest != 0)
-        self.size += present
+        self.rows[:, at.start + 1 : at.stop] = body.T
+        self.keep[:, at.start] = used[0]
+        self.keep[:, at.start + 1 : at.stop] = used.T
+        self.size += used.sum(axis=0) + used[0]
 
     def doubles(self, values: NDArray[np.float64]) -> None:
         """Double fields 1..k from the k columns of ``values``; fields of all-zero bits left out.
@@ -95,11 +100,16 @@ class Rows:
         v = np.ascontiguousarray(values, "<f8")
         present = v.view(np.uint64) != 0
         at = self._cols(9 * k)
-        block = self.rows[:, at].reshape(n, k, 9)
-        block[:, :, 0] = np.arange(1, k + 1, dtype=np.uint8) << 3 | 1
-        block[:, :, 1:] = v.view(np.uint8).reshape(n, k, 8)
-        self.keep[:, at].reshape(n, k, 9)[:] = present[:, :, None]
-        self.size += 9 * present.sum(axis=1)
+        self._strided(self.rows, at.start, k, np.uint8)[:] = (
+            np.arange(1, k + 1, dtype=np.uint8) << 3 | 1
+        )
+        self._strided(self.rows, at.start + 1, k, "<f8")[:] = v
+        if present.all():
+            self.keep[:, at] = True
+            self.size += 9 * k
+        else:
+            self.keep[:, at].reshape(n, k, 9)[:] = present[:, :, None]
+            self.size += 9 * present.sum(axis=1)
 
     def timestamp(self, field_no: int, t_ns: NDArray[np.int64]) -> None:
         """A google.protobuf.Timestamp field for t_ns >= 0, always present."""
@@ -117,13 +127,19 @@ class Rows:
         before = self.size.copy()
         body(self)
         inner = self.size - before
-        if len(inner) and int(inner.max()) >= 1 << 14:
+        top = int(inner.max()) if len(inner) else 0
+        if top >= 1 << 14:
             raise ValueError("a message body is too long for a two-byte length")
-        long = inner >= 0x80
         self.rows[:, head.start] = field_no << 3 | 2
+        self.keep[:, head.start : head.start + 2] = True
+        if top < 0x80:  # one length byte for every message
+            self.rows[:, head.start + 1] = inner
+            self.keep[:, head.start + 2] = False
+            self.size += 2
+            return
+        long = inner >= 0x80
         self.rows[:, head.start + 1] = (inner & 0x7F) | (long << 7)
         self.rows[:, head.start + 2] = inner >> 7
-        self.keep[:, head.start : head.start + 2] = True
         self.keep[:, head.start + 2] = long
         self.size += 2 + long
 

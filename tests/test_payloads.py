@@ -2,26 +2,46 @@
 
 from __future__ import annotations
 
+from unittest import mock
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from edopipe import payloads as payloads_module
 from edopipe.payloads import Payloads, interleave
 
 messages = st.lists(st.binary(max_size=40), max_size=30)
 
 
-@given(payloads=messages, width=st.integers(0, 5), data=st.data())
+# Runs of equal sizes, as a 1 kHz stream has them, so the block-copy path is drawn too.
+runs = st.lists(st.tuples(st.integers(0, 6), st.integers(1, 40)), max_size=6).flatmap(
+    lambda spec: st.tuples(
+        *(st.lists(st.binary(min_size=k, max_size=k), min_size=r, max_size=r) for k, r in spec)
+    ).map(lambda parts: [p for part in parts for p in part])
+)
+
+
+@given(
+    payloads=st.one_of(messages, runs),
+    width=st.integers(0, 5),
+    data=st.data(),
+    blocks=st.booleans(),
+)
 def test_interleave_equals_joining_headers_and_payloads(
-    payloads: list[bytes], width: int, data: st.DataObject
+    payloads: list[bytes], width: int, data: st.DataObject, blocks: bool
 ) -> None:
     batch = Payloads.from_lists(list(range(len(payloads))), payloads)
     heads = np.arange(len(payloads) * width, dtype=np.uint8).reshape(len(payloads), width)
-    order = data.draw(st.permutations(range(len(payloads))))
+    order = data.draw(
+        st.one_of(st.just(list(range(len(payloads)))), st.permutations(range(len(payloads))))
+    )
     starts = batch.offsets[:-1][list(order)] if payloads else batch.offsets[:0]
     lengths = batch.lengths[list(order)] if payloads else batch.lengths
-    got = interleave(heads, batch.data, starts, lengths).tobytes()
+    # blocks: every run is copied as a block; otherwise always the byte mask
+    with mock.patch.object(payloads_module, "_RUN_MIN", 0 if blocks else 10**9):
+        got = interleave(heads, batch.data, starts, lengths).tobytes()
     want = b"".join(heads[i].tobytes() + payloads[j] for i, j in enumerate(order))
     assert got == want
 

@@ -225,3 +225,36 @@ def test_only_a_fresh_writer_copies_chunks(tmp_path: Path) -> None:
     with episodes.open(src) as ep, episodes.EpisodeWriter(tmp_path / "o.mcap", ep.meta) as w:
         w.add_actions(ActionSeries("force", [1], [0.0], [0], 2, 1.0), "/other")
         assert not w.copy_chunks(ep, ep.topic_digests())
+
+
+def test_run_stage_syncs_every_file_before_its_rename_and_the_folder_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    for i in range(3):
+        sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src: Any, dst: Any) -> None:
+        events.append(("replace", os.path.realpath(src)))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    out = tmp_path / "out"
+    run_stage("extract-graphs", [tmp_path / "in"], out, ExtractParams(), executor="serial")
+    renamed = [path for kind, path in events if kind == "replace"]
+    assert len(renamed) == 6  # three episodes, three hash records
+    for path in renamed:
+        synced = events.index(("fsync", path))
+        assert synced < events.index(("replace", path)), f"{path} was renamed before its fsync"
+    folder = [
+        i for i, (kind, path) in enumerate(events) if kind == "fsync" and path == str(out.resolve())
+    ]
+    assert folder == [len(events) - 1], "the output folder is synced once, after every rename"
