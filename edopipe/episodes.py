@@ -28,14 +28,15 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
-from edopipe.io.atomic import Sync, atomic_output
+from edopipe.io.atomic import Sync, atomic_output, temp_path
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
 from edopipe.io.mcapwriter import McapWriter
-from edopipe.payloads import Payloads, interleave
+from edopipe.payloads import Payloads
 from edopipe.records import (
     METADATA_NAME,
     ActionSeries,
@@ -112,6 +113,8 @@ class EpisodeWriter:
         self._compute_hash = compute_hash
         if compression not in _COMPRESSION:
             raise InputError(f"Unknown compression {compression!r}; use none, lz4 or zstd.")
+        # where the bytes are once closed: the temporary file when its commit is deferred
+        self.written_to = temp_path(self.path) if sync is Sync.DEFER else self.path
         self._ctx = atomic_output(self.path, overwrite=overwrite, sync=sync)
         self._file = self._ctx.__enter__()
         self._w = McapWriter(
@@ -127,7 +130,7 @@ class EpisodeWriter:
         self._known_digests: dict[str, bytes] = {}
         self._copied: set[str] = set()
         self._last_cloud_t: dict[str, int] = {}
-        self._cloud_hash: dict[str, Any] = {}
+        self._cloud_hash: dict[str, TopicHasher] = {}
         self._closed = False
         self.content_hash: str | None = None
 
@@ -173,12 +176,8 @@ class EpisodeWriter:
             self._w.add_messages([(cid, t, data)], group=_CLOUDS)
             return
         if topic not in self._cloud_hash:
-            self._cloud_hash[topic] = hashlib.sha256(
-                b"topic\0" + topic.encode() + b"\0" + PointCloud.SCHEMA.encode() + b"\0"
-            )
-        h = self._cloud_hash[topic]
-        h.update(struct.pack("<QQ", t, len(data)))
-        h.update(data)
+            self._cloud_hash[topic] = TopicHasher(topic, PointCloud.SCHEMA)
+        self._cloud_hash[topic].add(t, data)
         self._w.add_messages([(cid, t, data)], group=_CLOUDS)
 
     def _add_light(
@@ -542,38 +541,65 @@ def open(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Episode:  # noqa:
     return Episode(path, limits)
 
 
-def topic_digest(topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]) -> bytes:
-    """SHA-256 of one topic's messages (log time, length, payload), in time order."""
-    h = hashlib.sha256(b"topic\0" + topic.encode() + b"\0" + schema.encode() + b"\0")
-    if isinstance(msgs, Payloads):
-        if len(msgs):
-            heads = np.empty((len(msgs), 2), "<u8")
-            heads[:, 0], heads[:, 1] = msgs.t_ns, msgs.lengths
-            flat = heads.view(np.uint8).reshape(len(msgs), 16)
-            h.update(interleave(flat, msgs.data, msgs.offsets[:-1], msgs.lengths).data)
-        return h.digest()
-    pack = struct.Struct("<QQ").pack
-    batch: list[bytes] = []
-    size = 0
-    for t, data in msgs:
-        batch.append(pack(t, len(data)))
-        if len(data) > 1 << 16:
-            h.update(b"".join(batch))
-            h.update(data)
-            batch, size = [], 0
-            continue
-        batch.append(data)
-        size += len(data)
-        if size > 1 << 20:  # hash in batches: one update per MiB, not two per message
-            h.update(b"".join(batch))
-            batch, size = [], 0
-    h.update(b"".join(batch))
+class TopicHasher:
+    """:func:`topic_digest` built message by message: payloads stream into one hash."""
+
+    def __init__(self, topic: str, schema: str) -> None:
+        self._head = _topic_head(topic, schema)
+        self._payloads = hashlib.sha256()
+        self._times: list[int] = []
+        self._sizes: list[int] = []
+
+    def add(self, t_ns: int, data: bytes) -> None:
+        """Add the next message, in time order."""
+        self._times.append(t_ns)
+        self._sizes.append(len(data))
+        self._payloads.update(data)
+
+    def digest(self) -> bytes:
+        """The digest of the messages added so far."""
+        return _topic_hash(
+            self._head,
+            np.array(self._times, np.int64),
+            np.array(self._sizes, np.int64),
+            self._payloads.digest(),
+        )
+
+
+def _topic_head(topic: str, schema: str) -> bytes:
+    return b"topic\0" + topic.encode() + b"\0" + schema.encode() + b"\0"
+
+
+def _topic_hash(
+    head: bytes, t_ns: NDArray[np.int64], sizes: NDArray[np.int64], payloads: bytes
+) -> bytes:
+    h = hashlib.sha256(head)
+    h.update(struct.pack("<Q", len(t_ns)))
+    h.update(t_ns.astype("<i8").tobytes())
+    h.update(sizes.astype("<u8").tobytes())
+    h.update(payloads)
     return h.digest()
+
+
+def topic_digest(topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]) -> bytes:
+    """SHA-256 of one topic's messages, in time order.
+
+    It covers the topic and schema names, the message count, every log time and payload size,
+    and the SHA-256 of the payloads one after another, so the payloads are hashed as they lie,
+    with no copy to lay sizes between them.
+    """
+    if isinstance(msgs, Payloads):
+        inner = hashlib.sha256(np.ascontiguousarray(msgs.data).data).digest()
+        return _topic_hash(_topic_head(topic, schema), msgs.t_ns, msgs.lengths, inner)
+    hasher = TopicHasher(topic, schema)
+    for t, data in msgs:
+        hasher.add(t, data)
+    return hasher.digest()
 
 
 def combine_digests(meta: EpisodeMeta, digests: dict[str, bytes]) -> str:
     """The content hash from the metadata (minus the writer's version) and per-topic digests."""
-    h = hashlib.sha256(b"edopipe-episode-content-v1\0")
+    h = hashlib.sha256(b"edopipe-episode-content-v2\0")
     fields = meta.to_mcap()
     fields.pop("edopipe_version")
     h.update(canonical_json(fields).encode())

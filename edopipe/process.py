@@ -7,9 +7,11 @@ Outputs are atomic and byte-deterministic; a rerun skips outputs whose recorded 
 parameters match and whose own content hash still verifies (``<file>.sha256``, written after the
 episode), and redoes the rest. A broken input is reported and skipped.
 
-Each output and its hash record are fsynced before their renames; the folder is fsynced once
-at the end of a run. A crash can lose the last renames, never leave a partial file: a rerun
-finds those outputs missing or their records stale, and redoes them.
+Workers write each output to a temporary file; `run_stage` commits it (fsync, rename, then
+the hash record, fsynced and renamed too) in a background thread while the next episodes are
+worked on, and fsyncs the folder once at the end. A crash can lose the last renames but never
+leave a partial file under an output's name: a rerun finds those outputs missing or their
+records stale, and redoes them.
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -37,7 +40,7 @@ from edopipe.episodes import (
     read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
-from edopipe.io.atomic import Sync, fsync_dir, store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, commit, fsync_dir, store_lock, write_bytes_atomic
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
 
 PAIRED_PREFIX = "/wrench_paired/"
@@ -78,6 +81,19 @@ class StageReport:
     written: list[Path] = field(default_factory=list)
     skipped: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
+
+
+class Staged(NamedTuple):
+    """A stage output written to its temporary file, waiting for :meth:`commit`."""
+
+    temp: Path
+    final: Path
+    content_hash: str
+
+    def commit(self, *, sync_dir: bool = True) -> None:
+        """fsync the episode and rename it into place, then write its hash record."""
+        commit(self.temp, self.final, sync_dir=False)
+        finish_record(self.final, self.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
 
 
 def finish_record(path: Path, digest: str | None = None, *, sync: Sync = Sync.FULL) -> str:
@@ -132,11 +148,9 @@ def _write_stage_output(
     input_hash: str,
     add: Callable[[EpisodeWriter], dict[str, Any]],
     replaces: set[str],
-    sync_dir: bool,
-) -> None:
-    # The hash record written next syncs the directory for both renames, or run_stage syncs
-    # it once for the whole run.
-    with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True, sync=Sync.FILE) as w:
+) -> Staged:
+    # Synced and renamed by Staged.commit, which a run does in the background.
+    with EpisodeWriter(dst, src.meta, overwrite=True, compute_hash=True, sync=Sync.DEFER) as w:
         _copy_channels(src, w, replaces)
         notes = add(w)
         entry = {
@@ -148,7 +162,8 @@ def _write_stage_output(
             **({"notes": notes} if notes else {}),
         }
         w.set_meta(replace(src.meta, lineage=(*src.meta.lineage, entry)))
-    finish_record(dst, w.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
+    assert w.content_hash is not None  # compute_hash=True
+    return Staged(w.written_to, dst, w.content_hash)
 
 
 # -- extract-graphs -------------------------------------------------------------------------------
@@ -232,13 +247,19 @@ def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dic
     return series, {"jaw_width_estimated_from_points": estimated}
 
 
-def extract_episode(
-    src_path: Path, dst: Path, params: ExtractParams, *, sync_dir: bool = True
-) -> str:
-    """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'.
+def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
+    """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'."""
+    return _committed(_extract(src_path, dst, params))
 
-    ``sync_dir=False`` leaves the fsync of ``dst``'s folder to the caller (one per run).
-    """
+
+def _committed(result: Staged | str) -> str:
+    if isinstance(result, Staged):
+        result.commit()
+        return "written"
+    return result
+
+
+def _extract(src_path: Path, dst: Path, params: ExtractParams) -> Staged | str:
     p = asdict(params)
     with Episode(src_path) as src:
         h = src.content_hash()
@@ -256,20 +277,18 @@ def extract_episode(
             w.add_graphs(graphs, TOPIC_GRAPH)
             return notes
 
-        _write_stage_output(src, dst, "extract-graphs", p, h, add, {TOPIC_GRAPH}, sync_dir)
-    return "written"
+        return _write_stage_output(src, dst, "extract-graphs", p, h, add, {TOPIC_GRAPH})
 
 
 # -- smooth-forces --------------------------------------------------------------------------------
 
 
-def smooth_episode(
-    src_path: Path, dst: Path, params: SmoothParams, *, sync_dir: bool = True
-) -> str:
-    """Smooth every wrench of one episode and pair it with the graphs; 'written' or 'skipped'.
+def smooth_episode(src_path: Path, dst: Path, params: SmoothParams) -> str:
+    """Smooth every wrench of one episode and pair it with the graphs; 'written' or 'skipped'."""
+    return _committed(_smooth(src_path, dst, params))
 
-    ``sync_dir=False`` leaves the fsync of ``dst``'s folder to the caller (one per run).
-    """
+
+def _smooth(src_path: Path, dst: Path, params: SmoothParams) -> Staged | str:
     from edopipe.forces import pair, smooth
 
     if params.short not in ("error", "shrink"):
@@ -314,17 +333,16 @@ def smooth_episode(
             return {"smoothing": used, "paired": bool(paired)}
 
         replaced = {SMOOTHED_PREFIX + s for s in raw} | {PAIRED_PREFIX + s for s in raw}
-        _write_stage_output(src, dst, "smooth-forces", p, h, add, replaced, sync_dir)
-    return "written"
+        return _write_stage_output(src, dst, "smooth-forces", p, h, add, replaced)
 
 
 # -- running a stage over many episodes -----------------------------------------------------------
 
 
-def _task(args: tuple[str, str, str, Any]) -> str:
+def _task(args: tuple[str, str, str, Any]) -> Staged | str:
     stage, src, dst, params = args
-    fn = extract_episode if stage == "extract-graphs" else smooth_episode
-    return fn(Path(src), Path(dst), params, sync_dir=False)  # run_stage syncs the folder
+    fn = _extract if stage == "extract-graphs" else _smooth
+    return fn(Path(src), Path(dst), params)  # run_stage commits what is written
 
 
 def episode_inputs(inputs: Sequence[Path]) -> list[Path]:
@@ -358,10 +376,13 @@ def run_stage(
     files = episode_inputs(inputs)
     out_dir = Path(out_dir)
     report = StageReport(stage)
-    with store_lock(out_dir):
+    # Outputs are committed (fsync, rename, hash record) by one background thread, in order,
+    # while the next episodes are worked on: the fsyncs leave the critical path.
+    with store_lock(out_dir), ThreadPoolExecutor(1, "edopipe-commit") as committer:
         if any(f.resolve().parent == out_dir.resolve() for f in files):
             raise UsageError(f"--out {out_dir} must differ from the input folder.")
         tasks = [(stage, str(f), str(out_dir / f.name), params) for f in files]
+        pending: list[tuple[Path, Staged, Future[None]]] = []
         for task, result in run_tasks(
             _task,
             tasks,
@@ -376,10 +397,19 @@ def run_stage(
                 report.failed.append((src, str(result)))
                 with contextlib.suppress(FileNotFoundError):
                     hash_record_path(Path(task[2])).unlink()
-            elif result == "skipped":
-                report.skipped.append(Path(task[2]))
+            elif isinstance(result, Staged):
+                pending.append((src, result, committer.submit(result.commit, sync_dir=False)))
             else:
-                report.written.append(Path(task[2]))
+                report.skipped.append(Path(task[2]))
+        for src, staged, done in pending:
+            try:
+                done.result()
+            except (OSError, EdopipeError) as err:
+                report.failed.append(
+                    (src, f"{staged.final} could not be put in place ({err}); run the stage again.")
+                )
+            else:
+                report.written.append(staged.final)
         if report.written:
             fsync_dir(out_dir)  # the renames of every output and hash record, at once
     return report

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from edopipe import episodes
@@ -233,3 +235,24 @@ def test_reading_one_topic_never_leaves_another_half_read(
         assert ep.content_hash() == want
     for s in ("a", "b"):
         np.testing.assert_array_equal(got[s].force, w[s].force)
+
+
+@given(msgs=st.lists(st.tuples(st.integers(-(2**62), 2**62), st.binary(max_size=50)), max_size=20))
+def test_topic_digest_is_the_same_from_arrays_pairs_and_streaming(
+    msgs: list[tuple[int, bytes]],
+) -> None:
+    from edopipe.episodes import TopicHasher, topic_digest
+    from edopipe.payloads import Payloads
+
+    hasher = TopicHasher("/wrench/a", "edopipe.Wrench")
+    for t, data in msgs:
+        hasher.add(t, data)
+    want = hasher.digest()
+    assert topic_digest("/wrench/a", "edopipe.Wrench", Payloads.from_pairs(msgs)) == want
+    assert topic_digest("/wrench/a", "edopipe.Wrench", iter(msgs)) == want
+    # moving a byte from one payload to the next changes the digest
+    if len(msgs) >= 2 and msgs[0][1]:
+        (t0, a), (t1, b) = msgs[0], msgs[1]
+        moved = [(t0, a[:-1]), (t1, a[-1:] + b), *msgs[2:]]
+        assert topic_digest("/wrench/a", "edopipe.Wrench", iter(moved)) != want
+    assert topic_digest("/wrench/b", "edopipe.Wrench", iter(msgs)) != want

@@ -33,13 +33,17 @@ class Sync(Enum):
     FULL = "full"  # the file before its rename, then the directory entry
     FILE = "file"  # the file only: the caller syncs the directory after a later rename in it
     NONE = "none"  # nothing: scratch files that are read back and deleted
+    DEFER = "defer"  # neither synced nor renamed: the finished temporary file awaits commit()
 
 
 @contextlib.contextmanager
 def atomic_output(
     final: Path, *, overwrite: bool = False, sync: Sync = Sync.FULL
 ) -> Iterator[BinaryIO]:
-    """Open a temporary file that replaces ``final`` only when the block finishes cleanly."""
+    """Open a temporary file that replaces ``final`` only when the block finishes cleanly.
+
+    With ``Sync.DEFER`` the finished file stays at :func:`temp_path` for :func:`commit`.
+    """
     final = Path(final)
     if final.exists() and not overwrite:
         raise OutputExistsError(
@@ -51,9 +55,11 @@ def atomic_output(
     try:
         yield f
         f.flush()
-        if sync is not Sync.NONE:
+        if sync in (Sync.FULL, Sync.FILE):
             os.fsync(f.fileno())
         f.close()
+        if sync is Sync.DEFER:
+            return
         os.replace(tmp, final)
         if sync is Sync.FULL:
             fsync_dir(final.parent)
@@ -62,6 +68,26 @@ def atomic_output(
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
+
+
+def commit(tmp: Path, final: Path, *, sync_dir: bool = True) -> None:
+    """Finish a deferred atomic write: fsync ``tmp``, rename it onto ``final``, sync the folder.
+
+    Any process may commit a file another one wrote. On failure the temporary file is removed.
+    """
+    try:
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            Path(tmp).unlink()
+        raise
+    if sync_dir:
+        fsync_dir(Path(final).parent)
 
 
 def write_bytes_atomic(
