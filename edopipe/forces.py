@@ -119,7 +119,8 @@ def smooth(
     resampled = False
     rate = float(rate_hz) if rate_hz is not None else 0.0
     if len(t) > 1:
-        median = float(np.median(dt))
+        lo, hi = int(dt.min()), int(dt.max())
+        median = float(lo) if lo == hi else float(np.median(dt))  # a clock-driven stream: exact
         rate = rate or 1e9 / median
         if rate_hz is not None or float(np.max(np.abs(dt - median))) > jitter * median:
             t, data = _resample(t, data, 1e9 / rate)

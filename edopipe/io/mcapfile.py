@@ -369,6 +369,7 @@ class McapFile:
         self.header: Any = None
         self.has_summary = False
         self.summary_problem: str | None = None
+        self._indexes: dict[int, dict[int, NDArray[np.uint64]] | None] = {}
         try:
             self._file = open(self.path, "rb")
         except OSError as err:
@@ -534,8 +535,15 @@ class McapFile:
         """(log time, offset) entries per channel of a chunk's message indexes.
 
         None unless the index records follow the chunk directly and are exactly those its
-        chunk index lists (as edopipe writes them).
+        chunk index lists (as edopipe writes them). Parsed once per chunk: a stage that reads a
+        chunk and then copies it asks twice.
         """
+        key = ci.chunk_start_offset
+        if key not in self._indexes:
+            self._indexes[key] = self._parse_message_index(ci)
+        return self._indexes[key]
+
+    def _parse_message_index(self, ci: Any) -> dict[int, NDArray[np.uint64]] | None:
         end = ci.chunk_start_offset + ci.chunk_length
         stop = end + ci.message_index_length
         if stop > self.size:

@@ -11,10 +11,11 @@ Message and MessageIndex, which are packed here (see the MCAP specification, ver
 
 from __future__ import annotations
 
+import itertools
 import struct
 import zlib
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any, BinaryIO
 
 import lz4.frame
@@ -160,11 +161,15 @@ class McapWriter:
         self.flush_group(group)
         cids = np.asarray(channel_ids, np.int64)
         times = np.asarray(log_times, np.int64)
+        # Runs of one channel (a writer passing topic after topic has one run per channel):
+        # sequence numbers and message indexes are built run by run, from slices.
+        cut = np.flatnonzero(cids[1:] != cids[:-1]) + 1
+        runs = list(itertools.pairwise([0, *cut.tolist(), n]))
+        run_cid = cids[[a for a, _ in runs]].tolist()
         seq = np.empty(n, np.int64)
-        for cid in np.unique(cids).tolist():
-            at = np.flatnonzero(cids == cid)
-            seq[at] = self._counts[cid] + np.arange(len(at))
-            self._counts[cid] += len(at)
+        for (a, b), cid in zip(runs, run_cid, strict=True):
+            seq[a:b] = np.arange(self._counts[cid], self._counts[cid] + b - a)
+            self._counts[cid] += b - a
         lo, hi = int(times.min()), int(times.max())
         self._start = lo if self._start is None else min(self._start, lo)
         self._end = max(self._end, hi)
@@ -183,22 +188,26 @@ class McapWriter:
             # the first message whose record brings the chunk to the chunk size closes it
             stop = int(np.searchsorted(ends, base + self._chunk_size, side="left")) + 1
             stop = min(max(stop, begin + 1), n)
-            sl = slice(begin, stop)
             body = interleave(
-                heads[sl].view(np.uint8).reshape(stop - begin, -1),
+                heads[begin:stop].view(np.uint8).reshape(stop - begin, -1),
                 data,
-                starts[sl],
-                lengths[sl],
+                starts[begin:stop],
+                lengths[begin:stop],
             )
-            offsets = ends[sl] - sizes[sl] - base
-            index = {}
-            for cid in np.unique(cids[sl]).tolist():
-                at = np.flatnonzero(cids[sl] == cid)
-                pairs = np.stack([times[sl][at], offsets[at]], axis=1).astype("<u8")
-                index[cid] = (len(at), pairs.tobytes())
-            self._write_chunk(
-                [body.tobytes()], len(body), int(times[sl].min()), int(times[sl].max()), index
-            )
+            parts: dict[int, list[NDArray[np.uint64]]] = {}
+            for (a, b), cid in zip(runs, run_cid, strict=True):
+                a, b = max(a, begin), min(b, stop)
+                if a < b:
+                    pairs = np.empty((b - a, 2), "<u8")
+                    pairs[:, 0] = times[a:b]
+                    pairs[:, 1] = ends[a:b] - sizes[a:b] - base
+                    parts.setdefault(cid, []).append(pairs)
+            index = {
+                cid: (sum(len(p) for p in ps), b"".join(p.tobytes() for p in ps))
+                for cid, ps in parts.items()
+            }
+            lo, hi = int(times[begin:stop].min()), int(times[begin:stop].max())
+            self._write_chunk([body.data], len(body), lo, hi, index)  # no copy into bytes
             begin = stop
 
     def flush_group(self, group: str) -> None:
@@ -217,7 +226,7 @@ class McapWriter:
 
     def _write_chunk(
         self,
-        parts: list[bytes],
+        parts: Sequence[bytes | memoryview],
         size: int,
         start_time: int,
         end_time: int,
@@ -227,7 +236,7 @@ class McapWriter:
         raw_crc = 0
         for part in parts:
             raw_crc = zlib.crc32(part, raw_crc)
-        pieces: list[bytes]
+        pieces: Sequence[bytes | memoryview]
         if self._compression == "lz4":
             # independent blocks: about a quarter faster here and no larger on our chunks
             comp_lz4 = lz4.frame.LZ4FrameCompressor(block_linked=False)

@@ -14,7 +14,7 @@ from edopipe.io.mcapwriter import McapWriter
 from edopipe.payloads import Payloads
 
 
-def _write(path: Path, batch: bool, chunk_size: int) -> None:
+def _write(path: Path, batch: bool, chunk_size: int, by_time: bool = False) -> None:
     rng = np.random.default_rng(1)
     topics = {"/a": 300, "/b": 200}
     with path.open("wb") as f:
@@ -27,6 +27,11 @@ def _write(path: Path, batch: bool, chunk_size: int) -> None:
                 cids.append(cid)
                 times.append(1000 + 7 * i + cid)
                 payloads.append(rng.bytes(int(rng.integers(0, 90))))
+        if by_time:  # channels interleaved message by message
+            order = np.argsort(times, kind="stable")
+            cids = [cids[i] for i in order]
+            times = [times[i] for i in order]
+            payloads = [payloads[i] for i in order]
         if batch:
             p = Payloads.from_lists(times, payloads)
             w.add_batch(np.array(cids), p.t_ns, p.data, p.offsets[:-1], p.lengths, group="light")
@@ -35,11 +40,14 @@ def _write(path: Path, batch: bool, chunk_size: int) -> None:
         w.finish()
 
 
+@pytest.mark.parametrize("by_time", [False, True])
 @pytest.mark.parametrize("chunk_size", [1 << 20, 4096, 1])
-def test_batch_writes_the_same_file_as_single_messages(tmp_path: Path, chunk_size: int) -> None:
+def test_batch_writes_the_same_file_as_single_messages(
+    tmp_path: Path, chunk_size: int, by_time: bool
+) -> None:
     one, many = tmp_path / "one.mcap", tmp_path / "many.mcap"
-    _write(one, batch=False, chunk_size=chunk_size)
-    _write(many, batch=True, chunk_size=chunk_size)
+    _write(one, batch=False, chunk_size=chunk_size, by_time=by_time)
+    _write(many, batch=True, chunk_size=chunk_size, by_time=by_time)
     assert one.read_bytes() == many.read_bytes()
 
 
