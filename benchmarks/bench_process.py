@@ -20,7 +20,7 @@ from edopipe import episodes
 from edopipe.process import ExtractParams, SmoothParams, run_stage
 from tests.test_process import sim_episode
 
-N_EPISODES = 8
+N_EPISODES = 32  # enough that the fixed cost of a run (lock, progress bar, final fsyncs) is ~1%
 
 
 def _read_all(folder: Path) -> None:

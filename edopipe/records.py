@@ -22,7 +22,7 @@ from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
 from edopipe.payloads import Payloads
-from edopipe.wire import Rows, decode_wrenches, varint
+from edopipe.wire import ROWS_MIN, Rows, decode_wrenches, varint
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -209,10 +209,11 @@ class WrenchSeries:
 
         The wire format is laid out in fixed-width rows and the bytes proto3 leaves out are
         masked away: zero varints of the timestamp, and doubles whose bits are all zero (+0.0;
-        -0.0 is kept). Negative times, which the row layout does not cover, go through protobuf.
+        -0.0 is kept). Negative times, which the row layout does not cover, and series shorter
+        than ``ROWS_MIN`` (faster that way) go through protobuf.
         """
         n = len(self.t_ns)
-        if n == 0 or int(self.t_ns.min()) < 0:
+        if n == 0 or n < ROWS_MIN or int(self.t_ns.min()) < 0:
             return Payloads.from_pairs(self.encode_protobuf())
         names = len(self.frame_id.encode()) + len(self.sensor_id.encode())
         r = Rows(n, 15 + names + 10 + 2 * 30)
@@ -618,10 +619,11 @@ def encode_transforms(series: Sequence[TransformSeries]) -> Payloads:
     """One foxglove.FrameTransforms message per distinct timestamp, in time order.
 
     Built with numpy, byte-identical to :func:`encode_transforms_protobuf`; negative times,
-    which the row layout does not cover, go through protobuf.
+    which the row layout does not cover, and fewer than ``ROWS_MIN`` samples go through
+    protobuf.
     """
     t_all = np.concatenate([s.t_ns for s in series]) if series else np.zeros(0, np.int64)
-    if not len(t_all) or int(t_all.min()) < 0:
+    if not len(t_all) or len(t_all) < ROWS_MIN or int(t_all.min()) < 0:
         return Payloads.from_pairs(encode_transforms_protobuf(series))
     per = []
     for s in series:

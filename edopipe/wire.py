@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from edopipe.payloads import Payloads
 
 ARRAY_MIN = 128  # messages; measured crossover with protobuf decoding is about 100
+ROWS_MIN = 40  # messages; below this protobuf encodes faster than Rows (measured crossover ~40)
 _MAX_FIELDS = 64  # more fields than this in one message is not a layout we take on
 _SHIFTS = (np.arange(10) * 7).astype(np.uint64)
 _XYZ_AT = np.array([0, 9, 18])

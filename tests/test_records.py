@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from unittest import mock
+
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from edopipe import records
 from edopipe.records import (
     TransformSeries,
     WrenchSeries,
@@ -14,6 +19,14 @@ from edopipe.records import (
     encode_transforms,
     encode_transforms_protobuf,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _rows_for_every_size() -> Iterator[None]:
+    """Short series go through protobuf for speed; here the row encoders take every size."""
+    with mock.patch.object(records, "ROWS_MIN", 0):
+        yield
+
 
 specials = st.sampled_from([0.0, -0.0, float("nan"), float("inf"), float("-inf"), 5e-324])
 values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), specials)
@@ -80,3 +93,13 @@ def test_transforms_at_negative_times_fall_back_to_protobuf() -> None:
     assert list(encode_transforms([s])) == list(encode_transforms_protobuf([s]))
     back = decode_transforms([p for _, p in encode_transforms([s])])
     assert back[0].t_ns.tolist() == [-5, 3]
+
+
+def test_short_series_are_encoded_by_protobuf() -> None:
+    t = np.arange(3, dtype=np.int64)
+    series = WrenchSeries("a", "f", t, np.ones((3, 3)), np.zeros((3, 3)))
+    with mock.patch.object(records, "Rows", side_effect=AssertionError("Rows used")):
+        with mock.patch.object(records, "ROWS_MIN", 4):
+            assert list(series.encode()) == list(series.encode_protobuf())
+        with mock.patch.object(records, "ROWS_MIN", 3), pytest.raises(AssertionError):
+            series.encode()
