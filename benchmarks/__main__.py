@@ -9,12 +9,14 @@ import sys
 from pathlib import Path
 
 from benchmarks.common import Row
+from edopipe.runtime import tune_allocator
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("only", nargs="*", help="module names to run, e.g. bench_episodes")
     args = parser.parse_args()
+    tune_allocator()  # as the edopipe CLI and its workers do; ours and the references alike
     here = Path(__file__).parent
     names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if m.name.startswith("bench_"))
     if args.only:

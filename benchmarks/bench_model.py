@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from benchmarks.common import Row, interleaved
 from benchmarks.reference_edgelist import EdgeListEdoNet
 from edopipe.model import EdoNet, ModelConfig
-from edopipe.model.kernels import disabled, edge_kernels, tune_cpu_allocator
+from edopipe.model.kernels import disabled, edge_kernels
 from edopipe.train import adam
 
 T_OBS = 5
@@ -100,7 +100,6 @@ def run() -> list[Row]:
     """Training throughput of EDO-Net, dense against edge-list, on the CPU and on CUDA if any."""
     threads, before = _threads(), torch.get_num_threads()
     torch.set_num_threads(threads)
-    tune_cpu_allocator()  # as the trainer does on the CPU
     try:
         load = os.getloadavg()[0]
         label = f"CPU, {threads} thread{'s' if threads > 1 else ''}, load {load:.1f}"

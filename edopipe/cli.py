@@ -15,6 +15,7 @@ from rich.table import Table
 
 from edopipe import __version__
 from edopipe.errors import EdopipeError, ExitCode, LossyResult, PartialFailure, UsageError
+from edopipe.runtime import tune_allocator
 
 app = typer.Typer(
     name="edopipe",
@@ -703,6 +704,7 @@ def demo(
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map exceptions to exit codes (0 ok, 1 error, 2 usage, 3 lossy)."""
+    tune_allocator()
     command = typer.main.get_command(app)
     try:
         rc = command.main(args=argv, prog_name="edopipe", standalone_mode=False)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from edopipe.errors import EdopipeError, UsageError
+from edopipe.runtime import tune_allocator
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -143,6 +144,12 @@ def _mp_context(preload: str) -> Any:
     return multiprocessing.get_context("spawn")
 
 
+def _call_tuned(fn: Callable[[T], R], task: T) -> R:
+    """Run one task in a Ray worker, with the allocator tuned as in every edopipe process."""
+    tune_allocator()
+    return fn(task)
+
+
 def _call_marked(fn: Callable[[T], R], marks: str, index: int, task: T) -> R:
     """Run one task in a pool worker, leaving a mark that it started."""
     Path(marks, str(index)).touch()
@@ -155,7 +162,9 @@ def _pool_round(
     """Run ``batch`` in one pool; yield results; return the tasks lost to a broken pool."""
     lost: list[int] = []
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=_mp_context(getattr(fn, "__module__", ""))
+        max_workers=workers,
+        mp_context=_mp_context(getattr(fn, "__module__", "")),
+        initializer=tune_allocator,
     )
     futures: dict[Future[R], int] = {}
     try:
@@ -252,8 +261,8 @@ def _run_ray(
                 "RAY_ADDRESS, or use --executor process."
             ) from err
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(fn)
-        refs = {remote.remote(task): i for i, task in enumerate(tasks)}
+        remote: Any = ray.remote(num_cpus=1, max_retries=0)(_call_tuned)
+        refs = {remote.remote(fn, task): i for i, task in enumerate(tasks)}
         todo = list(refs)
         while todo:
             done, todo = ray.wait(todo, num_returns=1)

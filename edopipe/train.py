@@ -70,7 +70,7 @@ from edopipe.errors import (
 )
 from edopipe.io.atomic import atomic_output, write_bytes_atomic
 from edopipe.model import EdoNet, InverseModel, ModelConfig, Variant, count_parameters
-from edopipe.model.kernels import tune_cpu_allocator
+from edopipe.runtime import tune_allocator
 
 __all__ = [
     "BEST_CHECKPOINT",
@@ -360,7 +360,7 @@ class Trainer:
         trainable = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = adam(trainable, lr=config.lr, weight_decay=config.weight_decay)
         if device.type == "cpu":
-            tune_cpu_allocator()
+            tune_allocator()
 
     def _losses(self, d: DeviceData, idx: Tensor) -> tuple[Tensor, Tensor]:
         pred, target, pp, pt = _forward(self.model, self.config.inverse, d, idx)

@@ -89,3 +89,12 @@ def test_simulate_dry_run_shows_the_paper_grid(capsys: pytest.CaptureFixture[str
     text = capsys.readouterr().out
     assert "143 samples" in text and "k46.0-b5.01" in text and "k10.0-b0.01" in text
     assert main(["simulate", "--grid", "quick"]) == 2
+
+
+def test_the_cli_tunes_the_allocator(monkeypatch: pytest.MonkeyPatch) -> None:
+    import edopipe.cli
+
+    calls: list[int] = []
+    monkeypatch.setattr(edopipe.cli, "tune_allocator", lambda: calls.append(1) or True)
+    assert main(["--version"]) == 0
+    assert calls == [1]

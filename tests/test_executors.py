@@ -95,3 +95,15 @@ def test_a_crashing_worker_fails_only_its_task() -> None:
 def test_ray_matches_process() -> None:
     pytest.importorskip("ray")
     check_squares(collect("ray", 2, list(range(6))))
+
+
+def allocator_tuned(_: int) -> int:
+    """How many times this process has tuned its allocator (module level, for pool workers)."""
+    from edopipe.runtime import tune_allocator
+
+    return tune_allocator.cache_info().misses
+
+
+def test_pool_workers_tune_their_allocator() -> None:
+    results = collect("process", 2, [0, 1], fn=allocator_tuned)
+    assert results == {0: 1, 1: 1}

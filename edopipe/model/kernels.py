@@ -93,24 +93,6 @@ def disabled() -> Iterator[None]:
         _state.update(saved)
 
 
-def tune_cpu_allocator() -> bool:
-    """Keep memory that tensors free inside the process, for the next tensors (glibc only).
-
-    By default glibc returns large freed blocks to the system, so the next tensor of that size
-    takes page faults on first touch: about a thousand per CPU training step, some 10% of it.
-    Returns whether the setting took (False on other C libraries).
-    """
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        m_trim_threshold, m_mmap_threshold = -1, -3
-        ok = libc.mallopt(m_mmap_threshold, 1 << 26) and libc.mallopt(m_trim_threshold, 1 << 30)
-    except (OSError, AttributeError):
-        return False
-    return bool(ok)
-
-
 def usable(*tensors: Tensor) -> bool:
     """True when the C++ passes apply: float32 CPU tensors (of any layout)."""
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)

@@ -184,11 +184,3 @@ def test_kernels_are_off_when_the_environment_says_so(monkeypatch: pytest.Monkey
     finally:
         kernels._state.clear()
         kernels._state.update(saved)
-
-
-def test_allocator_tuning_takes_on_glibc() -> None:
-    import platform
-
-    if platform.libc_ver()[0] != "glibc":
-        pytest.skip("mallopt is glibc's")
-    assert kernels.tune_cpu_allocator() is True
