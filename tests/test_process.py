@@ -258,3 +258,47 @@ def test_run_stage_syncs_every_file_before_its_rename_and_the_folder_once(
         i for i, (kind, path) in enumerate(events) if kind == "fsync" and path == str(out.resolve())
     ]
     assert folder == [len(events) - 1], "the output folder is synced once, after every rename"
+
+
+def test_a_failed_commit_is_reported_for_its_episode_and_leaves_no_partial_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import edopipe.process
+
+    for i in range(3):
+        sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
+    real = edopipe.process.commit
+
+    def commit(tmp: Path, final: Path, *, sync_dir: bool = True) -> None:
+        if final.name.startswith("s1."):
+            Path(tmp).unlink()  # as commit() leaves it when fsync or rename fails
+            raise OSError(28, "No space left on device")
+        real(tmp, final, sync_dir=sync_dir)
+
+    monkeypatch.setattr(edopipe.process, "commit", commit)
+    out = tmp_path / "out"
+    report = run_stage("extract-graphs", [tmp_path / "in"], out, ExtractParams(), executor="serial")
+    assert sorted(p.name for p in report.written) == ["s0.lift.mcap", "s2.lift.mcap"]
+    [(src, why)] = report.failed
+    assert src.name == "s1.lift.mcap"
+    assert "s1.lift.mcap could not be put in place" in why and "No space left" in why
+    assert sorted(p.name for p in out.iterdir()) == [
+        "s0.lift.mcap",
+        "s0.lift.mcap.sha256",
+        "s2.lift.mcap",
+        "s2.lift.mcap.sha256",
+    ]
+
+
+def test_pool_workers_write_and_the_run_commits_the_same_bytes_as_serial(tmp_path: Path) -> None:
+    for i in range(3):
+        sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
+    serial, pool = tmp_path / "serial", tmp_path / "pool"
+    run_stage("extract-graphs", [tmp_path / "in"], serial, ExtractParams(), executor="serial")
+    report = run_stage(
+        "extract-graphs", [tmp_path / "in"], pool, ExtractParams(), executor="process", workers=2
+    )
+    assert len(report.written) == 3
+    assert sorted(p.name for p in pool.iterdir()) == sorted(p.name for p in serial.iterdir())
+    for p in serial.iterdir():
+        assert (pool / p.name).read_bytes() == p.read_bytes(), p.name
