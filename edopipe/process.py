@@ -40,7 +40,14 @@ from edopipe.episodes import (
     read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
-from edopipe.io.atomic import Sync, commit, fsync_dir, store_lock, write_bytes_atomic
+from edopipe.io.atomic import (
+    Sync,
+    clear_stale_temps,
+    commit,
+    fsync_dir,
+    store_lock,
+    write_bytes_atomic,
+)
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
 
 PAIRED_PREFIX = "/wrench_paired/"
@@ -382,6 +389,9 @@ def run_stage(
         if any(f.resolve().parent == out_dir.resolve() for f in files):
             raise UsageError(f"--out {out_dir} must differ from the input folder.")
         tasks = [(stage, str(f), str(out_dir / f.name), params) for f in files]
+        for f in files:  # what a killed run left behind
+            clear_stale_temps(out_dir / f.name)
+            clear_stale_temps(hash_record_path(out_dir / f.name))
         pending: list[tuple[Path, Staged, Future[None]]] = []
         for task, result in run_tasks(
             _task,

@@ -32,7 +32,6 @@ import contextlib
 import hashlib
 import importlib.metadata
 import json
-import os
 import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -43,7 +42,6 @@ import numpy as np
 
 from edopipe import episodes
 from edopipe.episodes import (
-    HASH_SUFFIX,
     TOPIC_MESH,
     EpisodeWriter,
     episode_filename,
@@ -58,7 +56,7 @@ from edopipe.errors import (
     UsageError,
 )
 from edopipe.executors import ExecutorKind, executor_kind, run_tasks
-from edopipe.io.atomic import Sync, store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, clear_stale_temps, store_lock, write_bytes_atomic
 from edopipe.records import (
     ActionSeries,
     Environment,
@@ -352,17 +350,8 @@ def verify_episode(path: Path, meta: EpisodeMeta) -> str | None:
 
 def _clear_partials(out_dir: Path, name: str) -> None:
     """Remove temporary files a killed run left for this episode (their pid is gone)."""
-    temps = [*out_dir.glob(f".{name}.partial-*"), *out_dir.glob(f".{name}{HASH_SUFFIX}.partial-*")]
-    for tmp in temps:
-        pid = tmp.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and int(pid) != os.getpid():
-            try:
-                os.kill(int(pid), 0)
-            except ProcessLookupError:
-                with contextlib.suppress(FileNotFoundError):
-                    tmp.unlink()
-            except PermissionError:
-                pass
+    clear_stale_temps(out_dir / name)
+    clear_stale_temps(hash_record_path(out_dir / name))
 
 
 def _reason(err: BaseException) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import os
 from collections.abc import Iterator
 from enum import Enum
@@ -96,6 +97,16 @@ def write_bytes_atomic(
     """Write ``data`` to ``final`` atomically."""
     with atomic_output(final, overwrite=overwrite, sync=sync) as f:
         f.write(data)
+
+
+def clear_stale_temps(final: Path) -> None:
+    """Remove temporary files of ``final`` left by processes that are gone (a killed run)."""
+    final = Path(final)
+    for tmp in final.parent.glob(f".{glob.escape(final.name)}.partial-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
 
 
 def _pid_alive(pid: int) -> bool:

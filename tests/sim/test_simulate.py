@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from edopipe import episodes
-from edopipe.episodes import TOPIC_CLOUD, TOPIC_MESH
+from edopipe.episodes import HASH_SUFFIX, TOPIC_CLOUD, TOPIC_MESH
 from edopipe.errors import ConfigError, PartialFailure, UnsafeNameError, UsageError
 from edopipe.records import ActionKind, Environment, NodeOrder, Source
 from edopipe.sim.grid import Grid, Sample, SimConfig, grid_from_values, load_grid
 from edopipe.simulate import (
-    HASH_SUFFIX,
     SimulateReport,
     Status,
     episode_paths,
