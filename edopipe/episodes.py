@@ -66,6 +66,9 @@ _CLOUDS, _LIGHT = "clouds", "light"  # chunk groups: clouds never share a chunk 
 
 
 HASH_SUFFIX = ".sha256"
+# What content hashes mean; hash records name it, so one written under another definition is
+# recognised as such, not taken for a damaged file.
+CONTENT_HASH = "edopipe-episode-content-v2"
 
 
 def hash_record_path(path: Path) -> Path:
@@ -75,18 +78,20 @@ def hash_record_path(path: Path) -> Path:
 
 def hash_record_bytes(path: Path, digest: str) -> bytes:
     """The content of the hash record of episode ``path``."""
-    return (canonical_json({"content_sha256": digest, "episode": path.name}) + "\n").encode()
+    record = {"content_sha256": digest, "definition": CONTENT_HASH, "episode": path.name}
+    return (canonical_json(record) + "\n").encode()
 
 
 def read_hash_record(path: Path) -> str | None:
-    """The content hash recorded for episode ``path``, or None when absent or unreadable."""
+    """The content hash recorded for ``path``; None if absent, unreadable or not CONTENT_HASH."""
     import json
 
     try:
-        value = json.loads(hash_record_path(path).read_text(encoding="utf-8"))["content_sha256"]
-    except (OSError, ValueError, KeyError, TypeError):
+        record = json.loads(hash_record_path(path).read_text(encoding="utf-8"))
+        value, definition = record["content_sha256"], record.get("definition")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
-    return value if isinstance(value, str) else None
+    return value if isinstance(value, str) and definition == CONTENT_HASH else None
 
 
 def episode_filename(meta: EpisodeMeta) -> str:
@@ -599,7 +604,7 @@ def topic_digest(topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, b
 
 def combine_digests(meta: EpisodeMeta, digests: dict[str, bytes]) -> str:
     """The content hash from the metadata (minus the writer's version) and per-topic digests."""
-    h = hashlib.sha256(b"edopipe-episode-content-v2\0")
+    h = hashlib.sha256(CONTENT_HASH.encode() + b"\0")
     fields = meta.to_mcap()
     fields.pop("edopipe_version")
     h.update(canonical_json(fields).encode())

@@ -42,6 +42,7 @@ import numpy as np
 
 from edopipe import episodes
 from edopipe.episodes import (
+    CONTENT_HASH,
     TOPIC_MESH,
     EpisodeWriter,
     episode_filename,
@@ -329,11 +330,17 @@ def verify_episode(path: Path, meta: EpisodeMeta) -> str | None:
         return "missing"
     record = hash_record_path(path)
     try:
-        stored = json.loads(record.read_text(encoding="utf-8"))["content_sha256"]
+        data = json.loads(record.read_text(encoding="utf-8"))
+        stored, definition = data["content_sha256"], data.get("definition")
     except FileNotFoundError:
         return f"no {record.name} record (the run that wrote it was interrupted)"
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         return f"unreadable {record.name} record ({err})"
+    if definition != CONTENT_HASH:
+        return (
+            f"its {record.name} record was made by an older edopipe, under another definition "
+            f"of the content hash than {CONTENT_HASH}"
+        )
     try:
         with episodes.open(path) as ep:
             if _comparable(ep.meta) != _comparable(meta):

@@ -302,3 +302,19 @@ def test_pool_workers_write_and_the_run_commits_the_same_bytes_as_serial(tmp_pat
     assert sorted(p.name for p in pool.iterdir()) == sorted(p.name for p in serial.iterdir())
     for p in serial.iterdir():
         assert (pool / p.name).read_bytes() == p.read_bytes(), p.name
+
+
+def test_an_output_recorded_under_an_older_content_hash_is_redone(tmp_path: Path) -> None:
+    import json
+
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    dst = tmp_path / "out" / src.name
+    assert extract_episode(src, dst, ExtractParams()) == "written"
+    assert extract_episode(src, dst, ExtractParams()) == "skipped"
+    record = hash_record_path(dst)
+    old = json.loads(record.read_text())
+    del old["definition"]
+    record.write_text(json.dumps(old))
+    assert episodes.read_hash_record(dst) is None
+    assert extract_episode(src, dst, ExtractParams()) == "written"
+    assert json.loads(record.read_text())["definition"] == episodes.CONTENT_HASH

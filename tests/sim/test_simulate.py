@@ -302,3 +302,21 @@ def test_bad_arguments_are_usage_errors(tmp_path: Path) -> None:
         run(tmp_path / "file")
     with pytest.raises(UsageError, match=r"Unknown executor 'gpu'"):
         run(tmp_path / "x", executor="gpu")
+
+
+def test_a_record_of_an_older_content_hash_is_named_as_such_and_redone(tmp_path: Path) -> None:
+    import json
+
+    grid = tiny_grid((20.0,))
+    run(tmp_path, grid)
+    path = tmp_path / "k20.0-b1.0.pull.mcap"
+    record = hash_record_path(path)
+    old = json.loads(record.read_text())
+    del old["definition"]  # as edopipe wrote records before the hash had a named definition
+    record.write_text(json.dumps(old))
+    why = verify_episode(path, episodes.open(path).meta)
+    assert why is not None and "made by an older edopipe" in why
+    assert "edopipe-episode-content-v2" in why
+    report = run(tmp_path, grid)
+    assert [o.status for o in report.outcomes] == [Status.WRITTEN]
+    assert "older edopipe" in report.outcomes[0].reason
