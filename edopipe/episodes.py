@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from edopipe import __version__
 from edopipe.errors import CorruptFileError, InputError
-from edopipe.io.atomic import Sync, atomic_output, temp_path
+from edopipe.io.atomic import Sync, atomic_output, clear_stale_temps, temp_path
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
 from edopipe.io.mcapwriter import McapWriter
@@ -74,6 +74,12 @@ CONTENT_HASH = "edopipe-episode-content-v2"
 def hash_record_path(path: Path) -> Path:
     """Where a finished episode's content hash is recorded: ``<file>.sha256``, written after it."""
     return path.with_name(path.name + HASH_SUFFIX)
+
+
+def clear_episode_temps(folder: Path, names: Iterable[str]) -> None:
+    """Remove what killed runs left in ``folder`` for these episodes and their hash records."""
+    names = list(names)
+    clear_stale_temps(folder, [*names, *(n + HASH_SUFFIX for n in names)])
 
 
 def hash_record_bytes(path: Path, digest: str) -> bytes:
@@ -310,11 +316,9 @@ class EpisodeWriter:
                 for t, b in zip(topics, batches, strict=True)
             ]
         )
-        data = np.concatenate([b.data for b in batches])
-        lengths = np.concatenate([b.lengths for b in batches])
-        starts = np.cumsum(lengths) - lengths
-        times = np.concatenate([b.t_ns for b in batches])
-        self._w.add_batch(cids, times, data, starts, lengths, group=_LIGHT)
+        joined = Payloads.concat(batches)
+        starts, lengths = joined.offsets[:-1], joined.lengths
+        self._w.add_batch(cids, joined.t_ns, joined.data, starts, lengths, group=_LIGHT)
 
     def abort(self, exc: BaseException) -> None:
         """Discard the partial file."""

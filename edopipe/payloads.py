@@ -47,6 +47,31 @@ class Payloads:
         return cls(np.array(t_ns, np.int64).reshape(-1), data, offsets)
 
     @classmethod
+    def from_ranges(
+        cls,
+        t_ns: NDArray[np.int64],
+        data: NDArray[np.uint8],
+        starts: NDArray[np.int64],
+        lengths: NDArray[np.int64],
+    ) -> Payloads:
+        """Payloads stamped ``t_ns`` of the byte ranges data[starts[i]:+lengths[i]], in order."""
+        offsets = np.zeros(len(lengths) + 1, np.int64)
+        np.cumsum(lengths, out=offsets[1:])
+        return cls(t_ns, take(data, starts, lengths), offsets)
+
+    @classmethod
+    def concat(cls, batches: Sequence[Payloads]) -> Payloads:
+        """Several Payloads one after another."""
+        lengths = np.concatenate([b.lengths for b in batches])
+        offsets = np.zeros(len(lengths) + 1, np.int64)
+        np.cumsum(lengths, out=offsets[1:])
+        return cls(
+            np.concatenate([b.t_ns for b in batches]),
+            np.concatenate([b.data for b in batches]),
+            offsets,
+        )
+
+    @classmethod
     def from_pairs(cls, items: Iterable[tuple[int, bytes]]) -> Payloads:
         """Payloads from (log time, payload) pairs."""
         pairs = list(items)
@@ -115,7 +140,14 @@ def interleave(
     if adjacent.all():
         out[is_payload] = data[int(starts[0]) : int(starts[0]) + total]
     else:
-        before = np.cumsum(lengths) - lengths
-        src = np.arange(total, dtype=np.int64) + np.repeat(starts - before, lengths)
-        out[is_payload] = data[src]
+        out[is_payload] = take(data, starts, lengths)
     return out
+
+
+def take(
+    data: NDArray[np.uint8], starts: NDArray[np.int64], lengths: NDArray[np.int64]
+) -> NDArray[np.uint8]:
+    """data[starts[0]:+lengths[0]] + data[starts[1]:+lengths[1]] + ... as one new array."""
+    before = np.cumsum(lengths) - lengths
+    src = np.arange(int(lengths.sum()), dtype=np.int64) + np.repeat(starts - before, lengths)
+    return data[src]

@@ -35,6 +35,7 @@ from edopipe.episodes import (
     WRENCH_PREFIX,
     Episode,
     EpisodeWriter,
+    clear_episode_temps,
     hash_record_bytes,
     hash_record_path,
     read_hash_record,
@@ -42,7 +43,6 @@ from edopipe.episodes import (
 from edopipe.errors import EdopipeError, InputError, UsageError
 from edopipe.io.atomic import (
     Sync,
-    clear_stale_temps,
     commit,
     fsync_dir,
     store_lock,
@@ -389,9 +389,7 @@ def run_stage(
         if any(f.resolve().parent == out_dir.resolve() for f in files):
             raise UsageError(f"--out {out_dir} must differ from the input folder.")
         tasks = [(stage, str(f), str(out_dir / f.name), params) for f in files]
-        for f in files:  # what a killed run left behind
-            clear_stale_temps(out_dir / f.name)
-            clear_stale_temps(hash_record_path(out_dir / f.name))
+        clear_episode_temps(out_dir, [f.name for f in files])
         pending: list[tuple[Path, Staged, Future[None]]] = []
         for task, result in run_tasks(
             _task,

@@ -45,6 +45,7 @@ from edopipe.episodes import (
     CONTENT_HASH,
     TOPIC_MESH,
     EpisodeWriter,
+    clear_episode_temps,
     episode_filename,
     hash_record_bytes,
     hash_record_path,
@@ -57,7 +58,7 @@ from edopipe.errors import (
     UsageError,
 )
 from edopipe.executors import ExecutorKind, executor_kind, run_tasks
-from edopipe.io.atomic import Sync, clear_stale_temps, store_lock, write_bytes_atomic
+from edopipe.io.atomic import Sync, store_lock, write_bytes_atomic
 from edopipe.records import (
     ActionSeries,
     Environment,
@@ -355,12 +356,6 @@ def verify_episode(path: Path, meta: EpisodeMeta) -> str | None:
     return None
 
 
-def _clear_partials(out_dir: Path, name: str) -> None:
-    """Remove temporary files a killed run left for this episode (their pid is gone)."""
-    clear_stale_temps(out_dir / name)
-    clear_stale_temps(hash_record_path(out_dir / name))
-
-
 def _reason(err: BaseException) -> str:
     if isinstance(err, EdopipeError):
         return str(err)
@@ -421,9 +416,9 @@ def simulate(
     with store_lock(out):
         todo: list[EpisodeTask] = []
         redo: dict[str, str] = {}
+        clear_episode_temps(out, [t.filename for t in tasks])
         for t in tasks:
             path = out / t.filename
-            _clear_partials(out, t.filename)
             why = "overwrite requested" if overwrite else verify_episode(path, t.meta)
             if why is None:
                 outcomes[t.filename] = _outcome(

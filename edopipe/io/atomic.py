@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import glob
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from enum import Enum
 from pathlib import Path
 from typing import BinaryIO
@@ -99,14 +98,28 @@ def write_bytes_atomic(
         f.write(data)
 
 
-def clear_stale_temps(final: Path) -> None:
-    """Remove temporary files of ``final`` left by processes that are gone (a killed run)."""
-    final = Path(final)
-    for tmp in final.parent.glob(f".{glob.escape(final.name)}.partial-*"):
-        pid = tmp.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+def clear_stale_temps(folder: Path, names: Iterable[str]) -> None:
+    """Remove the temporary files of ``folder/NAME`` left by processes that are gone.
+
+    One listing of the folder, however many names: a killed run leaves them behind.
+    """
+    wanted = set(names)
+    try:
+        entries = list(os.scandir(folder))
+    except FileNotFoundError:
+        return
+    for entry in entries:
+        if not entry.name.startswith(".") or ".partial-" not in entry.name:
+            continue
+        name, pid = entry.name[1:].rsplit(".partial-", 1)
+        if (
+            name in wanted
+            and pid.isdigit()
+            and int(pid) != os.getpid()
+            and not _pid_alive(int(pid))
+        ):
             with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+                os.unlink(entry.path)
 
 
 def _pid_alive(pid: int) -> bool:

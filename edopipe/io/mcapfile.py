@@ -204,19 +204,6 @@ class _Part(NamedTuple):
     ordered: bool  # already in (log time, sequence) order
 
 
-def _gather(
-    buf: NDArray[np.uint8],
-    t_ns: NDArray[np.int64],
-    starts: NDArray[np.int64],
-    lengths: NDArray[np.int64],
-) -> Payloads:
-    """Payloads stamped ``t_ns`` of the byte ranges buf[starts[i]:+lengths[i]], in order."""
-    offsets = np.zeros(len(starts) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
-    src = np.arange(int(offsets[-1]), dtype=np.int64) + np.repeat(starts - offsets[:-1], lengths)
-    return Payloads(t_ns, buf[src], offsets)
-
-
 def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[int, _Part] | None:
     """Messages of decompressed chunk bytes, located by the chunk's message indexes.
 
@@ -254,7 +241,7 @@ def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[
         rows = labels[order] == cid
         t_ns = head["log_time"][rows].view(np.int64)
         size = length[rows].astype(np.int64) - _MSG.size
-        payloads = _gather(buf, t_ns, at[rows] + width, size)
+        payloads = Payloads.from_ranges(t_ns, buf, at[rows] + width, size)
         out[cid] = _Part(payloads, head["sequence"][rows].astype(np.int64), False)
     return out
 
@@ -279,26 +266,14 @@ def merge_parts(parts: list[_Part]) -> Payloads:
         return Payloads(np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(1, np.int64))
     if len(parts) == 1 and parts[0].ordered:
         return parts[0].payloads
-    batch = parts[0].payloads if len(parts) == 1 else _concat([p.payloads for p in parts])
+    batch = parts[0].payloads if len(parts) == 1 else Payloads.concat([p.payloads for p in parts])
     log = batch.t_ns
     seq = np.concatenate([p.seq for p in parts])
     if np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1]))):
         return batch
     order = np.lexsort((seq, log.view(np.uint64)))  # stable: ties keep file order
     lengths = batch.lengths
-    return _gather(batch.data, log[order], batch.offsets[:-1][order], lengths[order])
-
-
-def _concat(batches: list[Payloads]) -> Payloads:
-    """Several Payloads one after another."""
-    lengths = np.concatenate([b.lengths for b in batches])
-    offsets = np.zeros(len(lengths) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
-    return Payloads(
-        np.concatenate([b.t_ns for b in batches]),
-        np.concatenate([b.data for b in batches]),
-        offsets,
-    )
+    return Payloads.from_ranges(log[order], batch.data, batch.offsets[:-1][order], lengths[order])
 
 
 def iter_records(

@@ -80,3 +80,18 @@ def test_a_stale_lock_is_cleared_and_the_lock_released(tmp_path: Path) -> None:
     with store_lock(tmp_path) as lock:
         assert lock.read_text() == str(os.getpid())
     assert not lock.exists()
+
+
+def test_stale_temps_of_gone_processes_are_cleared_and_the_rest_kept(tmp_path: Path) -> None:
+    import os
+
+    from edopipe.io.atomic import clear_stale_temps
+
+    gone = tmp_path / ".a.mcap.partial-999999999"
+    alive = tmp_path / f".a.mcap.partial-{os.getppid()}"  # a running process
+    other = tmp_path / ".b.mcap.partial-999999999"  # not asked for
+    for p in (gone, alive, other):
+        p.write_bytes(b"half")
+    clear_stale_temps(tmp_path, ["a.mcap"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([alive.name, other.name])
+    clear_stale_temps(tmp_path / "missing", ["a.mcap"])  # no folder: nothing to do
