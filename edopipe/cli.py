@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 import typer._click as click  # typer 0.29 vendors its own click
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -158,6 +159,28 @@ def ingest(
         list[str], typer.Option(help="Textile descriptor KEY=VALUE (repeatable).")
     ] = [],  # noqa: B006
     jaw_width: Annotated[float | None, typer.Option(help="Gripper jaw width [m].")] = None,
+    sensor_key: Annotated[
+        list[str],
+        typer.Option(
+            "--sensor",
+            help="Sensor key KEY=VALUE (repeatable): jaw_width, jaw_axis, world_frame, "
+            "cloud_frame, gripper_a_frame, gripper_b_frame, camera, ft_sensor.",
+        ),
+    ] = [],  # noqa: B006
+    action_topic: Annotated[
+        str | None,
+        typer.Option(help="Command topic of the action, TOPIC[:FIELD] (field default: data)."),
+    ] = None,
+    action_from: Annotated[
+        str | None,
+        typer.Option(help="Derive the action: tf:separation, tf:height or wrench:SENSOR:FIELD."),
+    ] = None,
+    action_unit: Annotated[
+        str | None, typer.Option(help="Unit of the action, N or m (default: the environment's).")
+    ] = None,
+    action_tolerance_ms: Annotated[
+        float, typer.Option(help="Oldest command still in force at a cloud [ms].")
+    ] = 250.0,
     cloud_topic: Annotated[str | None, typer.Option(help="Point cloud topic.")] = None,
     wrench_topic: Annotated[
         list[str], typer.Option(help="Wrench topic TOPIC=SENSOR_ID (repeatable).")
@@ -178,23 +201,42 @@ def ingest(
     wrench CSV.
 
     Example: edopipe ingest bags/t01 bags/t02 --manifest textiles.toml --out data/episodes
+
+    Example: edopipe ingest bags/t01 --sample-id t01 --environment bandage
+    --action-topic /bandage/force_cmd:data --sensor world_frame=base_link --out data/episodes
     """
     from edopipe.ingest import IngestOptions, SampleInfo, SourceKind, detect, load_topic_map
     from edopipe.ingest import ingest as run_ingest
+    from edopipe.rig import SensorConfig, parse_action_from_option, parse_action_option
 
     if sample_id and len(sources) > 1:
         raise UsageError("--sample-id names one recording; use --manifest for several.")
+    if action_topic and action_from:
+        raise UsageError("Give --action-topic or --action-from, not both.")
+    if not action_tolerance_ms > 0:
+        raise UsageError(f"--action-tolerance-ms must be above 0, not {action_tolerance_ms}.")
+    sensor_raw: dict[str, object] = dict(_kv(sensor_key, "sensor"))
+    if jaw_width is not None:
+        sensor_raw["jaw_width"] = jaw_width
+    sensor = SensorConfig.parse(sensor_raw, "--sensor")
+    action = (
+        parse_action_option(action_topic, action_unit)
+        if action_topic
+        else parse_action_from_option(action_from, action_unit)
+        if action_from
+        else None
+    )
     options = IngestOptions(
         cloud_topic=cloud_topic,
         wrench_topics={k: str(v) for k, v in _kv(wrench_topic, "wrench-topic").items()},
         world_frame=world_frame,
         salvage=salvage,
+        action=action,
+        sensor=sensor,
+        action_tolerance_ms=action_tolerance_ms,
     )
     if topics is not None:
         options = load_topic_map(topics, options)
-    sensor: dict[str, object] = {}
-    if jaw_width is not None:
-        sensor["jaw_width"] = jaw_width
     physical = {k: float(v) for k, v in _kv(param, "param", float).items()}  # type: ignore[arg-type]
     textiles = {k: str(v) for k, v in _kv(textile, "textile").items()}
     table = None
@@ -209,7 +251,7 @@ def ingest(
 
             return lookup(table, source)
         if sample_id:
-            return SampleInfo(sample_id, environment, physical, textiles, sensor)
+            return SampleInfo(sample_id, environment, physical, textiles)
         if detect(source) is SourceKind.EPISODE:
             from edopipe.ingest.copy import read_meta
 
@@ -227,10 +269,12 @@ def ingest(
     )
     for p in report.written:
         out.print(f"wrote {p}")
+    for src, why in report.warnings:
+        console.print(f"[yellow]warning {escape(str(src))}:[/] {escape(why)}", highlight=False)
     for src, why in report.lossy:
-        console.print(f"[yellow]salvaged {src}: {why}[/]")
+        console.print(f"[yellow]salvaged {escape(str(src))}: {escape(why)}[/]")
     for src, why in report.failed:
-        console.print(f"[red]failed {src}:[/] {why}", highlight=False)
+        console.print(f"[red]failed {escape(str(src))}:[/] {escape(why)}", highlight=False)
     out.print(
         f"{len(report.written)} episode(s) written, {len(report.failed)} failed, "
         f"{len(report.lossy)} salvaged with losses."
@@ -268,10 +312,17 @@ def extract_graphs(
     jaw_width: Annotated[
         float | None, typer.Option(help="Jaw width [m]; default: the episode's sensor config.")
     ] = None,
-    world_frame: Annotated[str, typer.Option(help="The robot's world frame.")] = "world",
+    world_frame: Annotated[
+        str | None,
+        typer.Option(help="The world frame; default: the episode's sensor config, or world."),
+    ] = None,
     gripper_frames: Annotated[
-        str, typer.Option(help="Frames of gripper A and B, comma-separated.")
-    ] = "gripper_a,gripper_b",
+        str | None,
+        typer.Option(
+            help="Frames of gripper A and B, comma-separated; default: the episode's sensor "
+            "config, or gripper_a,gripper_b."
+        ),
+    ] = None,
     executor: ExecutorOpt = "process",
     workers: WorkersOpt = None,
 ) -> None:
@@ -281,9 +332,11 @@ def extract_graphs(
     """
     from edopipe.process import ExtractParams, run_stage
 
-    frames = [f.strip() for f in gripper_frames.split(",")]
-    if len(frames) != 2:
-        raise UsageError(f"--gripper-frames needs two frames, got {gripper_frames!r}.")
+    frames: list[str | None] = [None, None]
+    if gripper_frames is not None:
+        frames = [f.strip() for f in gripper_frames.split(",")]  # type: ignore[misc]
+        if len(frames) != 2 or not all(frames):
+            raise UsageError(f"--gripper-frames needs two frames, got {gripper_frames!r}.")
     params = ExtractParams(
         rows=rows,
         cols=cols,
@@ -458,6 +511,12 @@ def export_cmd(
     explore_length: Annotated[
         int, typer.Option(help="Observations kept per exploratory sequence.")
     ] = 30,
+    datapoints: Annotated[
+        int, typer.Option(help="Datapoints per interaction recording, evenly over its levels.")
+    ] = 30,
+    action_tolerance_ms: Annotated[
+        float, typer.Option(help="Oldest action still in force at a graph [ms].")
+    ] = 250.0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing export.")] = False,
 ) -> None:
     """Write Arrow IPC shards and the dataset card (dataset.json) for training.
@@ -474,6 +533,8 @@ def export_cmd(
         rows=rows,
         cols=cols,
         explore_length=explore_length,
+        datapoints=datapoints,
+        action_tolerance_ms=action_tolerance_ms,
         overwrite=overwrite,
     )
     for name, n in result.samples.items():
@@ -700,6 +761,61 @@ def demo(
                 info(episode)
             break
     _show_results(report)
+
+
+samples_app = typer.Typer(
+    help="Write sample recordings, to try edopipe without a robot.\n\n"
+    "Example: edopipe samples real data/recordings/try --textiles 4",
+    no_args_is_help=True,
+)
+app.add_typer(samples_app, name="samples")
+
+
+@samples_app.command("real")
+def samples_real(
+    out_dir: Annotated[Path, typer.Argument(help="A new (or empty) folder for the set.")],
+    textiles: Annotated[int, typer.Option(help="Textiles; each gets a pull and a bandage.")] = 4,
+    seed: Annotated[int, typer.Option(help="Seed of the textiles and the sensor noise.")] = 0,
+    small: Annotated[
+        bool, typer.Option(help="Fewer cloud points, 0.2 s levels, a 3.5 s pull (for tests).")
+    ] = False,
+) -> None:
+    """Write realistic rosbag2 recordings of textiles and the manifest that ingest reads.
+
+    Each textile gets a pull and a partial bandage (30 force levels).
+
+    Clouds from a tilted depth camera, two 500 Hz force/torque sensors, tf, a force command.
+
+    The manifest gives frames, actions and (but for the last textile) physical properties.
+
+    Example: edopipe samples real data/recordings/try --textiles 4
+    """
+    from edopipe.samples import write_real_samples
+
+    s = write_real_samples(out_dir, textiles=textiles, seed=seed, small=small)
+    out.print(
+        f"wrote {_shown(s.root)}: {len(s.recordings)} rosbag2 recordings, a pull and a bandage "
+        f"of each of {len(s.textiles)} textile(s), {s.bytes / 1e6:.1f} MB",
+        highlight=False,
+    )
+    for t in s.textiles:
+        props = (
+            f"elastic_stiffness {t.elastic_stiffness:g}, bending {t.bending:g}"
+            if t.labelled
+            else "no physical properties in the manifest"
+        )
+        out.print(f"  {t.sample_id}  {t.material:<14} {props}", highlight=False)
+    root = _shown(s.root)
+    out.print(f"manifest: {_shown(s.manifest)}", highlight=False)
+    out.print(
+        f"next: edopipe ingest {root}/t* --manifest {root}/manifest.toml "
+        "--wrench-topic /ft_a/wrench=a --wrench-topic /ft_b/wrench=b --out data/episodes\n"
+        "  (or write the set to data/recordings/real-bandage and run "
+        "edopipe run pipelines/real-bandage.toml)",
+        highlight=False,
+        markup=False,
+        soft_wrap=True,  # one line, to copy
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

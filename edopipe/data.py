@@ -33,11 +33,13 @@ __all__ = [
     "BatchIndices",
     "ExplorationDataset",
     "InteractionDataset",
+    "SampleParams",
     "SplitTensors",
     "collate",
     "dataset_version",
     "load_split",
     "loader",
+    "sample_params",
     "statistics",
 ]
 
@@ -654,6 +656,30 @@ def load_split(
         env=dev(c["env"].to(torch.long)),
         level=dev(c["level"].to(torch.long)),
     )
+
+
+class SampleParams(NamedTuple):
+    """The physical properties of a split's samples, without loading their datapoints."""
+
+    sample_ids: tuple[str, ...]  # (S,)
+    names: tuple[str, ...]  # (P,) the card's param_names
+    params: Tensor  # (S, P) float32, NaN where a sample lacks a property
+    present: Tensor  # (S,) bool: the sample has datapoints (of ``env`` when one is given)
+
+
+def sample_params(directory: Path, split: str, env: str | None = None) -> SampleParams:
+    """The ground-truth parameters of ``split`` and which of its samples have ``env`` datapoints.
+
+    Only the small index columns of the mapped shards are read.
+    """
+    ex = _Export(Path(directory), split, verify=False)
+    sample = ex.columns["sample"].whole()
+    code = _env_code(env)
+    if code is not None:
+        sample = sample[ex.columns["env"].whole() == code]
+    present = torch.zeros(len(ex.sample_ids), dtype=torch.bool)
+    present[sample] = True
+    return SampleParams(ex.sample_ids, ex.param_names, ex.params, present)
 
 
 def dataset_version(directory: Path) -> str:

@@ -13,13 +13,17 @@ and sorted by its card into the experiments of Section VI:
    run, f_φ is frozen and an MLP (3 hidden layers of 64, ReLU) is trained, full batch with Adam,
    from z to the normalised ground-truth parameters of the train samples; MSE against T on the
    train (seen) and test (unseen) samples. T observations are taken as in training (evenly
-   spaced, ending at the last recorded one); EDO1 only at T = 1.
+   spaced, ending at the last recorded one); EDO1 only at T = 1. Only the samples that have
+   every physical property are probed (the table gives how many); without any, it is skipped.
 3. **Bandage2Lifting** (Table I a): forward runs started from another environment's run
    (``init_from``), against the runs trained directly on the target environment: NC, OF and
    EDO as EDO(L)-Net.
 4. **Inverse dynamics** (Table I b): runs with ``inverse=True``; MSE of the normalised action.
 5. **Qualitative figure**: for two test cloths with the most different parameters, the initial,
    true and predicted graphs (at the largest action) of EDO-Net and NC side by side.
+
+Models that need physical properties (OF, OI, a forward OS, see :mod:`edopipe.groundtruth`)
+are scored on the test cloths that have them all; their cells then say ``(n = k of N)``.
 
 Outputs in ``out_dir``: ``<table>.md`` and ``<table>.csv`` per table, ``results.csv`` (every
 number), PNG figures and ``report.md`` linking them all.
@@ -41,16 +45,24 @@ from edopipe.data import SplitTensors, load_split, statistics
 from edopipe.datasets.export import DatasetCard, read_card
 from edopipe.datasets.versioning import CARD_NAME
 from edopipe.errors import InputError, UsageError
+from edopipe.groundtruth import (
+    complete,
+    needs_ground_truth,
+    no_cloths_error,
+    not_probed,
+    restrict,
+    used_in_run,
+)
 from edopipe.model import Variant
 from edopipe.report import (
     GraphPanel,
-    Line,
+    ProbeRow,
     csv_bytes,
     markdown_table,
     mean_std,
     plot_bars,
     plot_graphs,
-    plot_lines,
+    write_probe,
     write_text,
 )
 from edopipe.train import (
@@ -90,20 +102,7 @@ class ResultRow:
     mean: float
     std: float
     selection: str  # the split the run's best checkpoint was chosen on
-
-
-@dataclass(frozen=True)
-class ProbeRow:
-    """MSE of the parameters decoded from a frozen f_φ's z, at one T."""
-
-    label: str
-    variant: str
-    env: str
-    run: str
-    T: int
-    train_T: int
-    seen: float
-    unseen: float
+    samples_of: int | None = None  # the split's cloths, when only those with properties count
 
 
 @dataclass(frozen=True)
@@ -198,7 +197,13 @@ class _Data:
             self._cards[key] = read_card(d, check=True)
         return self._cards[key]
 
-    def split(self, d: Path, split: str, env: str | None) -> SplitTensors:
+    def split(self, d: Path, split: str, env: str | None, gt: bool = False) -> SplitTensors:
+        """One split; with ``gt`` only its samples that have every physical property."""
+        if gt:
+            key = (str(d), split + "\0gt", env)
+            if key not in self._splits:
+                self._splits[key] = restrict(self.split(d, split, env))
+            return self._splits[key]
         key = (str(d), split, env)
         if key not in self._splits:
             card = self.card(d)
@@ -221,6 +226,17 @@ class _Data:
                 f"The {split!r} split of {run.dataset_dir} has no {run.env} datapoints to "
                 f"evaluate {run.loaded.name} on."
             )
+        if needs_ground_truth(cfg.variant, cfg.inverse):
+            full, st = st, self.split(run.dataset_dir, split, cfg.env, gt=True)
+            if st.g0.shape[0] == 0:
+                raise no_cloths_error(
+                    run.dataset_dir,
+                    split,
+                    len(set(full.sample.tolist())),
+                    self.card(run.dataset_dir).data.get("param_names", []),
+                    f"run {run.loaded.name} ({display_name(cfg.variant)}) cannot be scored on it",
+                    ", or leave the run out",
+                )
         t = cfg.T if T is None else T
         idx = (
             exploration_indices(self.length(run.dataset_dir), t) if cfg.uses_observations else None
@@ -261,13 +277,18 @@ def _per_sample(err: Tensor, sample: Tensor) -> Tensor:
     return (sums[present] / counts[present]).cpu()
 
 
-def _score(run: _Run, data: _Data, split: str) -> tuple[float, float, int, Tensor]:
+def _score(run: _Run, data: _Data, split: str) -> tuple[float, float, int, int | None]:
+    """Mean and std across cloths, the cloths scored, and (when restricted) all the split's."""
     d = data.prepared(run, split)
     pred, target = _predict(run, d)
     err = (pred - target).pow(2).flatten(1).mean(1)
     per = _per_sample(err, d.sample)
     std = float(per.std(unbiased=False)) if per.numel() else math.nan
-    return float(per.mean()) if per.numel() else math.nan, std, int(per.numel()), pred
+    of = None
+    if needs_ground_truth(run.cfg.variant, run.cfg.inverse):
+        full = len(set(data.split(run.dataset_dir, split, run.cfg.env).sample.tolist()))
+        of = full if full != per.numel() else None
+    return float(per.mean()) if per.numel() else math.nan, std, int(per.numel()), of
 
 
 # --------------------------------------------------------------------------------------------
@@ -318,7 +339,10 @@ def _pivot(
         cells = [label]
         for c in cols:
             hit = [r for r in rows if r.label == label and (r.env, r.dataset_version) == c]
-            cells.append(mean_std(hit[0].mean, hit[0].std, scale) if hit else "-")
+            cell = mean_std(hit[0].mean, hit[0].std, scale) if hit else "-"
+            if hit and hit[0].samples_of is not None:
+                cell += f" (n = {hit[0].samples} of {hit[0].samples_of})"
+            cells.append(cell)
         body.append(cells)
     return markdown_table(headers, body), body
 
@@ -336,6 +360,7 @@ _CSV_HEADER = (
     "mean",
     "std",
     "selection",
+    "samples_of",
 )
 
 
@@ -407,6 +432,8 @@ def _probe_run(
     length = data.length(run.dataset_dir)
     rows = []
     Ts = [1] if run.cfg.variant is Variant.EDO1 else [t for t in T_values if 1 <= t <= length]
+    # Only the cloths with every physical property are fitted and scored.
+    keep = {n: _complete(data, run, n) for n in ("train", split)}
     for T in Ts:
         idx = exploration_indices(length, T)
         zs = {}
@@ -414,8 +441,10 @@ def _probe_run(
         for name in ("train", split):
             st = data.split(run.dataset_dir, name, run.cfg.env)
             d = prepare_data(st, indices=idx, params_norm=None, device=data.device)
-            zs[name] = _z(run, d)
-            ys[name] = (st.params.to(data.device, torch.float32) - mean) / std
+            rows_ = torch.nonzero(keep[name]).flatten()
+            zs[name] = _z(run, d).index_select(0, rows_)
+            y = st.params.to(data.device, torch.float32).index_select(0, rows_)
+            ys[name] = (y - mean) / std
         mlp = _fit_probe(zs["train"], ys["train"], epochs, seed)
         with torch.no_grad():
             seen = torch.nn.functional.mse_loss(mlp(zs["train"]), ys["train"])
@@ -430,19 +459,15 @@ def _probe_run(
                 train_T=run.cfg.T,
                 seen=float(seen),
                 unseen=float(unseen),
+                seen_n=(int(keep["train"].sum()), keep["train"].numel()),
+                unseen_n=(int(keep[split].sum()), keep[split].numel()),
             )
         )
     return rows
 
 
-def _has_params(data: _Data, run: _Run, split: str) -> bool:
-    if not data.card(run.dataset_dir).data.get("param_names"):
-        return False
-    for name in ("train", split):
-        p = data.split(run.dataset_dir, name, run.cfg.env).params
-        if p.numel() == 0 or bool(torch.isnan(p).any()):
-            return False
-    return True
+def _complete(data: _Data, run: _Run, split: str) -> Tensor:
+    return complete(data.split(run.dataset_dir, split, run.cfg.env).params)
 
 
 # --------------------------------------------------------------------------------------------
@@ -450,9 +475,15 @@ def _has_params(data: _Data, run: _Run, split: str) -> bool:
 
 
 def _pick_samples(params: Tensor, present: list[int]) -> list[int]:
-    """Two samples with the most different (normalised) parameters, or the first and last."""
+    """Two samples with the most different (normalised) parameters, or the first and last.
+
+    Only samples with every property are compared, when at least two have them all.
+    """
     if len(present) <= 2:
         return present
+    known = [s for s in present if params.shape[1] and bool(torch.isfinite(params[s]).all())]
+    if len(known) >= 2:
+        present = known
     p = params[present]
     if p.numel() and not bool(torch.isnan(p).any()):
         std = p.std(0, unbiased=False)
@@ -500,7 +531,7 @@ def _qualitative(
             )
         # Name only the parameters that vary across the split (mass, size... are constant).
         allp = st.params.cpu()
-        vary = [j for j in range(allp.shape[1]) if float(allp[:, j].std(correction=0)) > 0]
+        vary = [j for j in range(allp.shape[1]) if _varies(allp[:, j])]
         p = [float(st.params[s, j]) for j in vary]
         known = all(math.isfinite(v) for v in p)
         shown = [names[j] for j in vary if j < len(names)]
@@ -508,6 +539,12 @@ def _qualitative(
         figure_rows.append((f"{st.sample_ids[s]}" + (f" ({desc})" if desc else ""), panels))
     title = f"{first.env}: initial, true and predicted graphs on test cloths (grey: truth)"
     return plot_graphs(figure_rows, out, title=title)
+
+
+def _varies(column: Tensor) -> bool:
+    """Whether the known (finite) values of a parameter differ across the split."""
+    known = column[torch.isfinite(column)]
+    return known.numel() > 1 and float(known.std(correction=0)) > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -524,8 +561,13 @@ def evaluate(
     probe_T: Sequence[int] | None = None,
     dataset_dirs: Sequence[Path] = (),
     device: str | torch.device = "auto",
+    not_trained: Sequence[Mapping[str, Any]] = (),
 ) -> EvaluateReport:
-    """Evaluate finished runs on unseen samples; write Markdown/CSV tables and PNG figures."""
+    """Evaluate finished runs on unseen samples; write Markdown/CSV tables and PNG figures.
+
+    ``not_trained`` lists runs a pipeline's train stage skipped (``name``, ``label`` and
+    ``reason``, see :func:`edopipe.groundtruth.write_not_trained`); the report names them.
+    """
     if not runs:
         raise UsageError("Give at least one training run folder to evaluate.")
     if not isinstance(probe_epochs, int) or probe_epochs < 1:
@@ -549,7 +591,7 @@ def evaluate(
     # Scores of every run.
     scored: list[tuple[_Run, ResultRow]] = []
     for run in loaded_runs:
-        mean, std, n, _ = _score(run, data, split)
+        mean, std, n, of = _score(run, data, split)
         cfg = run.cfg
         label = display_name(cfg.variant)
         scored.append(
@@ -568,6 +610,7 @@ def evaluate(
                     mean=mean,
                     std=std,
                     selection=str(run.loaded.card["selection"]["split"]),
+                    samples_of=of,
                 ),
             )
         )
@@ -575,13 +618,20 @@ def evaluate(
     tables: dict[str, Path] = {}
     csvs: dict[str, Path] = {}
     figures: dict[str, Path] = {}
-    skipped: dict[str, str] = {}
+    skipped: dict[str, str] = {
+        f"run {r.get('name')} ({r.get('label')})": str(r.get("reason")) for r in not_trained
+    }
     sections: list[str] = []
     all_rows: list[ResultRow] = []
 
     def emit(name: str, title: str, rows: list[ResultRow], scale: float, unit: str) -> str:
         rows = _unique_labels(rows)
         md, _ = _pivot(rows, scale, unit, names)
+        if any(r.samples_of is not None for r in rows):
+            md += (
+                "\n(n = k of N): a model that needs physical properties, scored on the k of the "
+                f"N {split} cloths that have them all.\n"
+            )
         tables[name] = write_text(out_dir / f"{name}.md", f"## {title}\n\n{md}")
         csvs[name] = write_text(out_dir / f"{name}.csv", csv_bytes(_CSV_HEADER, _csv_rows(rows)))
         all_rows.extend(rows)
@@ -619,64 +669,27 @@ def evaluate(
     probe_runs = [
         r for r in loaded_runs if r.role == "generalisation" and r.cfg.variant.uses_observations
     ]
-    no_params = [r for r in probe_runs if not _has_params(data, r, split)]
+    why_not = {
+        r.loaded.name: not_probed(
+            data.card(r.dataset_dir),
+            {n: data.split(r.dataset_dir, n, r.cfg.env).params for n in ("train", split)},
+        )
+        for r in probe_runs
+    }
     for pr in probe_runs:
-        if pr in no_params:
-            continue
-        Ts = sorted(set(T_values) | {pr.cfg.T})
-        probe_rows.extend(_probe_run(pr, data, split, Ts, probe_epochs, seed))
+        if why_not[pr.loaded.name] is None:
+            Ts = sorted(set(T_values) | {pr.cfg.T})
+            probe_rows.extend(_probe_run(pr, data, split, Ts, probe_epochs, seed))
     if probe_rows:
-        head = ["Model", "env", "run", "T", "seen MSE", "unseen MSE"]
-        body = [
-            [p.label, p.env, p.run, str(p.T), f"{p.seen:.4f}", f"{p.unseen:.4f}"]
-            for p in probe_rows
-        ]
-        title = (
-            "Decoding physical properties from z (frozen f_φ, MLP 3 x 64): MSE of the "
-            "normalised parameters against T"
-        )
-        md = markdown_table(head, body)
-        tables["probe"] = write_text(out_dir / "probe.md", f"## {title}\n\n{md}")
-        csvs["probe"] = write_text(
-            out_dir / "probe.csv",
-            csv_bytes(
-                ["label", "variant", "env", "run", "T", "train_T", "seen", "unseen"],
-                [
-                    [p.label, p.variant, p.env, p.run, p.T, p.train_T, p.seen, p.unseen]
-                    for p in probe_rows
-                ],
-            ),
-        )
-        sections.append(f"## {title}\n\n{md}")
-        lines: dict[str, list[Line]] = {}
-        runs_seen = list(dict.fromkeys((p.env, p.run, p.label) for p in probe_rows))
-        colours = list(dict.fromkeys(label for _, _, label in runs_seen))
-        for env, run_name, label in runs_seen:
-            pts = [p for p in probe_rows if p.run == run_name]
-            many = sum(1 for e, _, lab in runs_seen if e == env and lab == label) > 1
-            name = f"{label} [{run_name}]" if many else label
-            x, c = [float(p.T) for p in pts], colours.index(label)
-            lines.setdefault(env, []).append(
-                Line(x, [p.unseen for p in pts], f"{name} unseen", False, c)
-            )
-            lines.setdefault(env, []).append(
-                Line(x, [p.seen for p in pts], f"{name} seen", True, c)
-            )
-        figures["probe"] = plot_lines(
-            lines,
-            out_dir / "probe_mse_vs_T.png",
-            xlabel="T (exploratory observations)",
-            ylabel="MSE of the parameters (normalised)",
-            title="Decoding physical properties from z",
-        )
+        section, tables["probe"], csvs["probe"], figures["probe"] = write_probe(probe_rows, out_dir)
+        sections.append(section)
     elif not probe_runs:
         skipped["probe"] = "no forward EDO, EDO1 or OS run"
     else:
-        skipped["probe"] = "the exports record no ground-truth parameters for these runs"
-    if no_params and probe_rows:
-        skipped["probe (some runs)"] = "no ground-truth parameters: " + ", ".join(
-            r.loaded.name for r in no_params
-        )
+        skipped["probe"] = "; ".join(sorted({str(v) for v in why_not.values()}))
+    left_out = {k: v for k, v in why_not.items() if v is not None}
+    if left_out and probe_rows:
+        skipped["probe (some runs)"] = "; ".join(f"{k}: {v}" for k, v in left_out.items())
 
     # 3. Bandage2Lifting (Table I a).
     transfer = [run for run, _ in scored if run.role == "transfer"]
@@ -733,7 +746,7 @@ def evaluate(
         out_dir / "results.csv", csv_bytes(_CSV_HEADER, _csv_rows(all_rows))
     )
     runs_md = markdown_table(
-        ["run", "model", "env", "T", "role", "dataset", "best epoch", "selection"],
+        ["run", "model", "env", "T", "role", "dataset", "best epoch", "selection", "cloths"],
         [
             [
                 r.loaded.name,
@@ -744,6 +757,7 @@ def evaluate(
                 r.loaded.dataset_version,
                 str(r.loaded.card["metrics"]["best_epoch"]),
                 str(r.loaded.card["selection"]["split"]),
+                used_in_run(r.loaded.card),
             ]
             for r in loaded_runs
         ],

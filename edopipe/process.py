@@ -41,6 +41,7 @@ from edopipe.episodes import (
     read_hash_record,
 )
 from edopipe.errors import EdopipeError, InputError, UsageError
+from edopipe.frames import TransformTree
 from edopipe.io.atomic import (
     Sync,
     commit,
@@ -49,6 +50,7 @@ from edopipe.io.atomic import (
     write_bytes_atomic,
 )
 from edopipe.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
+from edopipe.rig import SensorConfig
 
 PAIRED_PREFIX = "/wrench_paired/"
 
@@ -59,10 +61,11 @@ class ExtractParams:
 
     rows: int = 8
     cols: int = 8
-    # Real clouds: gripper frames in the world frame, and the jaw geometry when known.
-    world_frame: str = "world"
-    gripper_a_frame: str = "gripper_a"
-    gripper_b_frame: str = "gripper_b"
+    # Real clouds: gripper frames in the world frame, and the jaw geometry when known. None: the
+    # episode's sensor configuration (from ingest), else world, gripper_a and gripper_b.
+    world_frame: str | None = None
+    gripper_a_frame: str | None = None
+    gripper_b_frame: str | None = None
     jaw_width: float | None = None  # m; default: the episode's sensor configuration
     slab: float | None = None  # m, slab thickness; default half the column spacing
     min_points: int = 20  # points a slab needs for a valid curve
@@ -190,33 +193,43 @@ def _graphs_from_mesh(ep: Episode, p: ExtractParams) -> GraphSeries:
 def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dict[str, Any]]:
     from edopipe.graphs import GripperPose, graph_from_cloud, transform_points
 
-    tfs = {(s.parent, s.child): s for s in ep.transforms()}
-    sensor = ep.meta.config.get("sensor", {}) if isinstance(ep.meta.config, dict) else {}
-    jaw = p.jaw_width if p.jaw_width is not None else sensor.get("jaw_width")
-    jaw_axis = sensor.get("jaw_axis")
-    jaw_axis_local = sensor.get("jaw_axis_local")
-    for frame in (p.gripper_a_frame, p.gripper_b_frame):
-        if (p.world_frame, frame) not in tfs:
+    label = f"{ep.path} (sample {ep.meta.sample_id})"
+    tree = TransformTree(ep.transforms())
+    rig = SensorConfig.from_config(ep.meta.config.get("sensor"), label).merged(
+        SensorConfig(
+            jaw_width=p.jaw_width,
+            world_frame=p.world_frame,
+            gripper_a_frame=p.gripper_a_frame,
+            gripper_b_frame=p.gripper_b_frame,
+        )
+    )
+    world, grippers = rig.world, rig.grippers
+    jaw, jaw_axis, jaw_axis_local = rig.jaw_width, rig.jaw_axis, rig.jaw_axis_local
+    for frame in grippers:
+        if not tree.connected(world, frame):
             raise InputError(
-                f"{ep.path} (sample {ep.meta.sample_id}): no transform {p.world_frame} -> {frame}, "
-                "so the grippers cannot be located; pass --world-frame/--gripper-frames or "
-                "re-ingest with the gripper frames."
+                f"{label}: no chain of transforms links {world} to {frame}, so the grippers "
+                f"cannot be located; the episode's frames are: {tree.listing()}. Name the frames "
+                "with sensor.world_frame and sensor.gripper_a_frame/gripper_b_frame in the "
+                "manifest and re-ingest, or pass --world-frame/--gripper-frames."
             )
     times, positions, valid = [], [], []
     estimated = False
     for cloud in ep.clouds(TOPIC_CLOUD):
-        where = f"{ep.path} (sample {ep.meta.sample_id}) cloud at t = {cloud.t_ns} ns"
+        where = f"{label} cloud at t = {cloud.t_ns} ns"
         pts = cloud.points
-        if cloud.frame_id != p.world_frame:
-            key = (p.world_frame, cloud.frame_id)
-            if key not in tfs:
+        frame_id = rig.cloud_frame or cloud.frame_id
+        if frame_id != world:
+            if not tree.connected(world, frame_id):
                 raise InputError(
-                    f"{where}: the cloud is in frame {cloud.frame_id!r} and there is no transform "
-                    f"{p.world_frame} -> {cloud.frame_id} to move it into the world frame."
+                    f"{where}: the cloud is in frame {frame_id!r} and no chain of transforms "
+                    f"links {world} to it, so it cannot be moved into the world frame; the "
+                    f"frames are: {tree.listing()}. Set sensor.cloud_frame if the clouds' "
+                    "frame_id is wrong."
                 )
-            pts = transform_points(pts, tfs[key].matrix_at(cloud.t_ns))
-        a = GripperPose.at(tfs[(p.world_frame, p.gripper_a_frame)], cloud.t_ns)
-        b = GripperPose.at(tfs[(p.world_frame, p.gripper_b_frame)], cloud.t_ns)
+            pts = transform_points(pts, tree.matrix(world, frame_id, cloud.t_ns))
+        a = GripperPose(*tree.pose(world, grippers[0], cloud.t_ns))
+        b = GripperPose(*tree.pose(world, grippers[1], cloud.t_ns))
         g = graph_from_cloud(
             pts,
             a,
@@ -247,7 +260,7 @@ def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dic
         np.stack(positions),
         p.rows,
         p.cols,
-        p.world_frame,
+        world,
         NodeOrder.ROW_MAJOR_A_TO_B,
         valid=np.stack(valid),
     )

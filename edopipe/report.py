@@ -217,3 +217,110 @@ def plot_graphs(
     fig.suptitle(title)
     fig.tight_layout()
     return save_png(fig, path)
+
+
+# --------------------------------------------------------------------------------------------
+# The probe of z (the regression figure)
+
+
+@dataclass(frozen=True)
+class ProbeRow:
+    """MSE of the parameters decoded from a frozen f_φ's z, at one T."""
+
+    label: str
+    variant: str
+    env: str
+    run: str
+    T: int
+    train_T: int
+    seen: float
+    unseen: float
+    seen_n: tuple[int, int] = (0, 0)  # train cloths probed (with every property), of all
+    unseen_n: tuple[int, int] = (0, 0)  # the same on the evaluated split
+
+
+def _cloths(counts: tuple[int, int]) -> str:
+    """'4' when every cloth was probed, else '3 of 4'."""
+    k, n = counts
+    return str(n) if k == n else f"{k} of {n}"
+
+
+def _n_of(counts: tuple[int, int]) -> str:
+    """A legend's ' (n = 3 of 4)' when some cloths were left out, else nothing."""
+    k, n = counts
+    return "" if k == n else f" (n = {k} of {n})"
+
+
+def write_probe(rows: Sequence[ProbeRow], out_dir: Path) -> tuple[str, Path, Path, Path]:
+    """The probe's Markdown section, ``probe.md``, ``probe.csv`` and ``probe_mse_vs_T.png``.
+
+    Where only the cloths with every physical property were probed, the title says so and the
+    table, CSV and legend give how many (k of N).
+    """
+    out_dir = Path(out_dir)
+    head = ["Model", "env", "run", "T", "seen MSE", "unseen MSE", "cloths seen", "unseen"]
+    body = [
+        [
+            p.label,
+            p.env,
+            p.run,
+            str(p.T),
+            f"{p.seen:.4f}",
+            f"{p.unseen:.4f}",
+            _cloths(p.seen_n),
+            _cloths(p.unseen_n),
+        ]
+        for p in rows
+    ]
+    part = any(p.seen_n[0] < p.seen_n[1] or p.unseen_n[0] < p.unseen_n[1] for p in rows)
+    title = (
+        "Decoding physical properties from z (frozen f_φ, MLP 3 x 64): MSE of the normalised "
+        "parameters against T" + ("; only the cloths with every physical property" if part else "")
+    )
+    section = f"## {title}\n\n{markdown_table(head, body)}"
+    md = write_text(out_dir / "probe.md", section)
+    header = ["label", "variant", "env", "run", "T", "train_T", "seen", "unseen"]
+    csv_path = write_text(
+        out_dir / "probe.csv",
+        csv_bytes(
+            [*header, "seen_samples", "seen_of", "unseen_samples", "unseen_of"],
+            [
+                [
+                    p.label,
+                    p.variant,
+                    p.env,
+                    p.run,
+                    p.T,
+                    p.train_T,
+                    p.seen,
+                    p.unseen,
+                    *p.seen_n,
+                    *p.unseen_n,
+                ]
+                for p in rows
+            ],
+        ),
+    )
+    lines: dict[str, list[Line]] = {}
+    runs_seen = list(dict.fromkeys((p.env, p.run, p.label) for p in rows))
+    colours = list(dict.fromkeys(label for _, _, label in runs_seen))
+    for env, run_name, label in runs_seen:
+        pts = [p for p in rows if p.run == run_name]
+        many = sum(1 for e, _, lab in runs_seen if e == env and lab == label) > 1
+        name = f"{label} [{run_name}]" if many else label
+        x, c, p0 = [float(p.T) for p in pts], colours.index(label), pts[0]
+        lines.setdefault(env, []).append(
+            Line(x, [p.unseen for p in pts], f"{name} unseen{_n_of(p0.unseen_n)}", False, c)
+        )
+        lines.setdefault(env, []).append(
+            Line(x, [p.seen for p in pts], f"{name} seen{_n_of(p0.seen_n)}", True, c)
+        )
+    png = plot_lines(
+        lines,
+        out_dir / "probe_mse_vs_T.png",
+        xlabel="T (exploratory observations)",
+        ylabel="MSE of the parameters (normalised)",
+        title="Decoding physical properties from z"
+        + (" (cloths with every physical property only)" if part else ""),
+    )
+    return section, md, csv_path, png

@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import importlib.resources
 import importlib.util
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -91,10 +92,21 @@ def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> N
     """Pipeline stage `ingest`: recordings (a source folder) + a manifest -> episodes."""
     from edopipe.ingest import IngestOptions, ingest
     from edopipe.ingest.manifest import load_manifest, lookup
+    from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 
     p = check_params(
         params,
-        {"manifest", "world_frame", "wrench_topics", "cloud_topic", "salvage", "workers"},
+        {
+            "manifest",
+            "world_frame",
+            "wrench_topics",
+            "cloud_topic",
+            "salvage",
+            "workers",
+            "action",
+            "sensor",
+            "action_tolerance_ms",
+        },
         "ingest",
     )
     folders = [q for q in inputs if q.is_dir()]
@@ -109,6 +121,11 @@ def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> N
         wrench_topics=dict(p.get("wrench_topics", {})),
         world_frame=p.get("world_frame"),
         salvage=bool(p.get("salvage", False)),
+        action=ActionSpec.parse(p["action"], "the ingest stage's action")
+        if "action" in p
+        else None,
+        sensor=SensorConfig.parse(p.get("sensor", {}), "the ingest stage's sensor"),
+        action_tolerance_ms=float(p.get("action_tolerance_ms", DEFAULT_ACTION_TOLERANCE_MS)),
     )
     report = ingest(sources, out_dir, infos=lambda s: lookup(table, s), options=options)
     if report.failed:
@@ -178,9 +195,21 @@ def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
-    """Pipeline stage `train`: an export -> one run folder per declared model."""
+    """Pipeline stage `train`: an export -> one run folder per declared model.
+
+    A model that needs physical properties (OF, OI, a forward OS) on an export that records none
+    is skipped with a printed note and listed in ``not_trained.json``, which the evaluate stage
+    reports; a run started from a skipped one is skipped too. The other models still train.
+    """
     import torch
 
+    from edopipe.datasets.export import read_card
+    from edopipe.groundtruth import (
+        NOT_TRAINED,
+        needs_ground_truth,
+        records_properties,
+        write_not_trained,
+    )
     from edopipe.train import train
 
     p = check_params(params, _TRAIN_KEYS | {"variant", "variants", "env", "envs", "runs"}, "train")
@@ -190,7 +219,9 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     dataset = cards[0].parent
     torch.set_num_threads(int(p.pop("threads", 1)))
     common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
+    has_properties = records_properties(read_card(dataset, check=False))
     done: dict[str, Path] = {}
+    skipped: list[dict[str, Any]] = []
     for run in _runs_spec(p):
         unknown = sorted(
             set(run) - _TRAIN_KEYS - {"variant", "env", "name", "init_from", "freeze_adaptation"}
@@ -200,9 +231,35 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
         name = str(run.get("name") or f"{run['variant']}-{run['env']}".lower())
         kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}}
         init = run.get("init_from")
+        inverse = bool(kw.get("inverse", False))
+        label = _label(str(run["variant"]), inverse)
+        why = None
+        if not has_properties and needs_ground_truth(str(run["variant"]), inverse):
+            why = f"{label} needs physical properties, and the export records none"
+        elif init is not None and any(s["name"] == str(init) for s in skipped):
+            why = f"it starts from run {init}, which was not trained"
+        if why is not None:
+            print(
+                f"train: skipped run {name}: {why}; add `physical = {{...}}` to the recordings' "
+                "manifest entries and re-ingest to train it.",
+                file=sys.stderr,
+                flush=True,
+            )
+            skipped.append(
+                {
+                    "name": name,
+                    "variant": str(run["variant"]).upper(),
+                    "env": str(run["env"]),
+                    "inverse": inverse,
+                    "label": label,
+                    "reason": NOT_TRAINED,
+                    "why": why,
+                }
+            )
+            continue
         if init is not None and str(init) not in done:
             raise ConfigError(f"Run {name} starts from {init!r}, which is not an earlier run.")
-        train(
+        res = train(
             dataset,
             out_dir / name,
             variant=str(run["variant"]),
@@ -213,7 +270,21 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
             progress=False,
             **kw,
         )
+        if res.ground_truth is not None and res.ground_truth.partial:
+            print(f"train: run {name}: {res.ground_truth.line()}", file=sys.stderr, flush=True)
         done[name] = out_dir / name
+    if skipped:
+        write_not_trained(out_dir, skipped)
+
+
+def _label(variant: str, inverse: bool) -> str:
+    """The paper's name of a declared variant (the name as given when it is not one)."""
+    from edopipe.train import display_name
+
+    try:
+        return str(display_name(variant.upper())) + (" (inverse)" if inverse else "")
+    except ValueError:
+        return variant
 
 
 def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
@@ -221,16 +292,24 @@ def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
     import torch
 
     from edopipe.evaluate import evaluate
+    from edopipe.groundtruth import NOT_TRAINED_NAME, read_not_trained
 
     p = check_params(
         params, {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}, "evaluate"
     )
     torch.set_num_threads(int(p.pop("threads", 1)))
     runs = sorted({q.parent for q in inputs if q.name == "run.json"})
+    not_trained = [r for q in inputs if q.name == NOT_TRAINED_NAME for r in read_not_trained(q)]
+    if not runs and not_trained:
+        raise ConfigError(
+            "The evaluate stage has no run to evaluate: the train stage skipped every one ("
+            + "; ".join(f"{r.get('name')}: {r.get('why')}" for r in not_trained)
+            + ")."
+        )
     if not runs:
         raise ConfigError("The evaluate stage needs training runs (run.json) upstream.")
     datasets = sorted({q.parent for q in inputs if q.name == "dataset.json"})
-    evaluate(runs, out_dir, dataset_dirs=datasets, **p)
+    evaluate(runs, out_dir, dataset_dirs=datasets, not_trained=not_trained, **p)
 
 
 def _register() -> None:
@@ -257,6 +336,10 @@ def _register() -> None:
             "edopipe.ingest.folder",
             "edopipe.ingest.manifest",
             "edopipe.ingest.copy",
+            "edopipe.ingest.actions",
+            "edopipe.ingest.compression",
+            "edopipe.rig",
+            "edopipe.frames",
         ),
         consumes=(),
         produces="episodes",
@@ -268,7 +351,7 @@ def _register() -> None:
     register_stage(
         "extract-graphs",
         _episode_stage("extract-graphs", ExtractParams, extract_fields),
-        code_version("edopipe.process", "edopipe.graphs"),
+        code_version("edopipe.process", "edopipe.graphs", "edopipe.rig", "edopipe.frames"),
         execution_params=_EXECUTION,
         description="rows x cols graphs from meshes or clouds",
     )
@@ -282,7 +365,9 @@ def _register() -> None:
     register_stage(
         "train",
         train_stage,
-        code_version("edopipe.train", "edopipe.data", *_MODEL, resources=_KERNELS),
+        code_version(
+            "edopipe.train", "edopipe.groundtruth", "edopipe.data", *_MODEL, resources=_KERNELS
+        ),
         consumes=("dataset",),
         produces="runs",
         execution_params=("threads", "device"),
@@ -295,6 +380,7 @@ def _register() -> None:
             "edopipe.evaluate",
             "edopipe.report",
             "edopipe.train",
+            "edopipe.groundtruth",
             "edopipe.data",
             *_MODEL,
             resources=_KERNELS,

@@ -7,6 +7,11 @@ normalised with the train statistics of the card, MSE on the normalised displace
 (plus, for OS, ``os_weight`` times the MSE of the predicted against the normalised ground-truth
 parameters; for inverse models the MSE of the normalised action).
 
+Ground truth is optional (:mod:`edopipe.groundtruth`): NC, EDO-Net and EDO1 read no physical
+properties. OF, OI and a forward OS train, validate and are tested on the samples that have every
+property of the card's ``param_names``; the run says how many (train.log, the progress bar's
+console and ``ground_truth`` in run.json), and is refused on an export that records none.
+
 Exploratory observations: each datapoint uses the pull sequence of its own sample. Of the L
 recorded observations, T are taken **evenly spaced and ending at the last one** (indices
 ``ceil((k + 1) L / T) - 1``, k = 0..T-1, see :func:`exploration_indices`): T = L is the whole
@@ -68,6 +73,7 @@ from edopipe.errors import (
     SchemaVersionError,
     UsageError,
 )
+from edopipe.groundtruth import Coverage, needs_ground_truth, require, restrict
 from edopipe.io.atomic import atomic_output, write_bytes_atomic
 from edopipe.model import EdoNet, InverseModel, ModelConfig, Variant, count_parameters
 from edopipe.runtime import tune_allocator
@@ -99,7 +105,7 @@ __all__ = [
 
 TRAIN_CODE_VERSION = "1"
 RUN_SCHEMA = "edopipe.run"
-RUN_SCHEMA_VERSION = "1.0"
+RUN_SCHEMA_VERSION = "1.1"  # 1.1: ground_truth
 CHECKPOINT_FORMAT = "edopipe.checkpoint"
 CHECKPOINT_VERSION = "1.0"
 RUN_CARD_NAME = "run.json"
@@ -206,7 +212,7 @@ class TrainConfig:
     @property
     def uses_params(self) -> bool:
         """Whether the model or its loss reads the ground-truth parameters."""
-        return self.variant.uses_params or (self.variant is Variant.OS and not self.inverse)
+        return needs_ground_truth(self.variant, self.inverse)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready data."""
@@ -676,6 +682,7 @@ class TrainResult:
     last_checkpoint: Path
     metrics: Path
     run_card: Path
+    ground_truth: Coverage | None = None  # the samples used, for models that need properties
 
 
 def _open_export(dataset_dir: Path) -> DatasetCard:
@@ -847,6 +854,7 @@ class _Plan:
     init_ck: Checkpoint | None
     init_rel: str | None
     checkpoint_every: int = 1
+    ground_truth: Coverage | None = None  # the samples used, for models that need properties
 
     @property
     def has_val(self) -> bool:
@@ -953,11 +961,9 @@ def _plan(
         init_from=init_ref,
         model=model_cfg,
     )
-    if config.uses_params and not param_names:
-        raise InputError(
-            f"{dataset_dir} records no ground-truth physical parameters, which the "
-            f"{var.value} model needs; use edo, edo1 or nc on this export."
-        )
+    gt = None
+    if config.uses_params:
+        gt = require(dataset_dir, card, display_name(var), env, ["train", selection])
     return _Plan(
         dataset_dir=dataset_dir,
         out_dir=out_dir,
@@ -972,6 +978,7 @@ def _plan(
         init_dir=None if init_from is None else Path(init_from),
         init_ck=init_ck,
         init_rel=init_rel,
+        ground_truth=gt,
     )
 
 
@@ -1025,11 +1032,8 @@ def _load_data(plan: _Plan) -> dict[str, DeviceData]:
     out: dict[str, DeviceData] = {}
     for name in dict.fromkeys(["train", plan.selection]):
         st = load_split(plan.dataset_dir, name, cfg.env, normalised=True)
-        if pnorm is not None and bool(torch.isnan(st.params).any()):
-            raise InputError(
-                f"Some samples of the {name!r} split of {plan.dataset_dir} lack ground-truth "
-                f"parameters ({', '.join(plan.param_names)}), which {cfg.variant.value} needs."
-            )
+        if plan.ground_truth is not None:
+            st = restrict(st)  # only the samples with every physical property
         out[name] = prepare_data(st, indices=plan.indices, params_norm=pnorm, device=plan.device)
     return out
 
@@ -1136,6 +1140,10 @@ def _loop(
                 f"T={cfg.T} epochs={cfg.epochs} device={plan.device} train="
                 f"{data['train'].n} datapoints, selection on {plan.selection}\n"
             )
+            if plan.ground_truth is not None:
+                log.write(plan.ground_truth.line() + "\n")
+                if progress and plan.ground_truth.partial:
+                    prog.console.print(plan.ground_truth.line(), markup=False, highlight=False)
             for epoch in range(res.first, cfg.epochs + 1):
                 t0 = time.perf_counter()
                 parts = [trainer.train_epoch(epoch)]
@@ -1225,6 +1233,15 @@ def _write_run_card(
             "splits": {k: dict(v.get("counts", {})) for k, v in card.splits.items()},
             "lineage": _lineage_steps(plan.dataset_dir, card),
         },
+        "ground_truth": (
+            plan.ground_truth.to_dict()
+            if plan.ground_truth is not None
+            else {
+                "needed": False,
+                "note": f"{display_name(cfg.variant)} reads no physical "
+                "properties: it uses every sample",
+            }
+        ),
         "init_from": init,
         "init_from_path": plan.init_rel,
         "init_loaded": loaded,
@@ -1340,4 +1357,5 @@ def train(
         last_checkpoint=out / LAST_CHECKPOINT,
         metrics=out / METRICS_NAME,
         run_card=card_path,
+        ground_truth=plan.ground_truth,
     )

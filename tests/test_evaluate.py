@@ -153,6 +153,10 @@ def test_the_two_most_different_cloths_are_drawn() -> None:
     assert _pick_samples(params, [0, 1, 2, 3]) == [0, 2]
     assert _pick_samples(torch.full((3, 2), float("nan")), [0, 1, 2]) == [0, 2]
     assert _pick_samples(params, [3]) == [3]
+    # a cloth without (all) properties is not compared; the others still are
+    partial = torch.tensor([[float("nan"), 1.0], [10.0, 1.0], [46.0, 5.0], [11.0, 1.1]])
+    assert _pick_samples(partial, [0, 1, 2, 3]) == [1, 2]
+    assert _pick_samples(torch.zeros((4, 0)), [0, 1, 2, 3]) == [0, 3]  # no properties at all
 
 
 def test_bad_inputs_are_refused(runs: dict[str, Path], tmp_path: Path) -> None:

@@ -169,8 +169,61 @@ def test_extract_from_real_clouds_moves_them_into_the_world_frame(tmp_path: Path
 
 def test_extract_without_gripper_frames_is_an_error(tmp_path: Path) -> None:
     src = _flat_cloud_episode(tmp_path / "in" / "t01.bandage.mcap")
-    with pytest.raises(InputError, match="no transform world -> left"):
+    with pytest.raises(
+        InputError,
+        match=r"no chain of transforms links world to left, so the grippers cannot be located; "
+        r"the episode's frames are: camera, gripper_a, gripper_b, world\. Name the frames",
+    ):
         extract_episode(src, tmp_path / "o.mcap", ExtractParams(gripper_a_frame="left"))
+
+
+def _chained_cloud_episode(path: Path) -> Path:
+    """The flat cloth of a rig with its own frame names: the camera behind a chain of links,
+    tilted, the grippers named in the episode's sensor configuration (as ingest stores it)."""
+    rng = np.random.default_rng(1)
+    n = 6000
+    x, y = rng.random(n) * 0.2, (rng.random(n) - 0.5) * 0.2
+    world = np.stack([x, y, np.full(n, 0.5)], 1) + rng.normal(0, 0.001, (n, 3))
+    # base_link -> camera_link: 1 m above the cloth centre; camera_link -> optical: tilted 40°.
+    tilt = np.deg2rad(40.0)
+    q_tilt = np.array([np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2)])
+    link = np.array([0.1, -0.3, 1.0])
+    rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    optical = (world - link - np.array([0.0, 0.0, 0.05])) @ rot  # into the tilted frame
+    t = np.array([1_000_000, 2_000_000], np.int64)
+    clouds = [PointCloud(int(ti), "optical", optical) for ti in t]
+    q = np.tile([0, 0, 0, 1.0], (2, 1))
+    t0 = np.array([0], np.int64)
+    tfs = [
+        TransformSeries("base_link", "left_tool", t, np.tile([0.0, 0, 0.5], (2, 1)), q),
+        TransformSeries("base_link", "right_tool", t, np.tile([0.2, 0, 0.5], (2, 1)), q),
+        TransformSeries("base_link", "camera_link", t0, [link], [[0, 0, 0, 1.0]]),
+        TransformSeries("camera_link", "optical", t0, [[0.0, 0.0, 0.05]], [q_tilt]),
+    ]
+    sensor = {
+        "jaw_width": 0.2,
+        "jaw_axis": [0, 1, 0],
+        "world_frame": "base_link",
+        "gripper_a_frame": "left_tool",
+        "gripper_b_frame": "right_tool",
+    }
+    meta = EpisodeMeta("t02", "real", "bandage", config={"sensor": sensor})
+    return episodes.write(path, meta, clouds=clouds, transforms=tfs)
+
+
+def test_extract_uses_the_episode_sensor_frames_and_composes_tf_chains(tmp_path: Path) -> None:
+    src = _chained_cloud_episode(tmp_path / "in" / "t02.bandage.mcap")
+    dst = tmp_path / "out" / src.name
+    extract_episode(src, dst, ExtractParams())
+    with episodes.open(dst) as ep:
+        g = ep.graphs()
+    assert g.frame_id == "base_link"
+    assert np.abs(g.positions[..., 2] - 0.5).max() < 0.005
+    grid = g.grid[0]
+    assert abs(grid[0, 0, 0] - 0.0) < 0.01 and abs(grid[-1, 0, 0] - 0.2) < 0.01
+    # Flags still win over the episode's configuration.
+    with pytest.raises(InputError, match=r"no chain of transforms links world to left_tool"):
+        extract_episode(src, tmp_path / "o.mcap", ExtractParams(world_frame="world"))
 
 
 @pytest.mark.parametrize("make", [sim_episode, _flat_cloud_episode])

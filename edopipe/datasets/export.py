@@ -49,8 +49,9 @@ from edopipe.errors import (
 )
 from edopipe.io.atomic import atomic_output, write_bytes_atomic
 from edopipe.records import Environment, NodeOrder
+from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, DEFAULT_DATAPOINTS
 
-EXPORT_CODE_VERSION = "1"
+EXPORT_CODE_VERSION = "2"  # 2: graphs paired with the action in force, datapoints over levels
 CARD_SCHEMA = "edopipe.dataset"
 CARD_SCHEMA_VERSION = "1.0"
 SHARD_SCHEMA_VERSIONS = {"interactions": "1.0", "exploration": "1.0", "params": "1.0"}
@@ -129,9 +130,42 @@ class _Read:
     action: NDArray[np.float32]  # (N,)
     level: NDArray[np.int32]  # (N,)
     force: NDArray[np.float32]  # (N, F)
+    g0: NDArray[np.float32]  # (V, 3): the first graph of the first level
+    action_source: str
+    unpaired: int  # graphs left out: no action in force within the tolerance
 
 
-def _read_episode(path: Path, rows: int, cols: int, sensors: Sequence[str]) -> _Read:
+class _NoActions(InputError):
+    """An episode without an /action topic; export names all of them in one message."""
+
+
+def _pair_actions(
+    a_t: NDArray[np.int64], g_t: NDArray[np.int64], tolerance_ns: float
+) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """For each graph time, the last action at or before it, and whether it is in force."""
+    i = np.searchsorted(a_t, g_t, side="right") - 1
+    ok = i >= 0
+    ok[ok] = (g_t[ok] - a_t[i[ok]]) <= tolerance_ns
+    return np.maximum(i, 0), ok
+
+
+def _datapoints(level: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """Indices of ``n`` datapoints evenly spaced over the levels (both ends), the last graph
+    of each chosen level (the settled state); every level when there are at most ``n``."""
+    present, last = np.unique(level[::-1], return_index=True)
+    last = len(level) - 1 - last
+    pick = _explore_indices(len(present), n) if len(present) > n else np.arange(len(present))
+    return np.sort(last[np.unique(pick)])
+
+
+def _read_episode(
+    path: Path,
+    rows: int,
+    cols: int,
+    sensors: Sequence[str],
+    datapoints: int,
+    tolerance_ms: float,
+) -> _Read:
     with ep_mod.open(path) as ep:
         meta = ep.meta
         where = f"{path.name} (sample {meta.sample_id}, {meta.environment.value})"
@@ -148,11 +182,14 @@ def _read_episode(path: Path, rows: int, cols: int, sensors: Sequence[str]) -> _
             )
         a = ep.actions()
         if a is None:
-            raise InputError(f"{where} has no /action topic; it is not a processed episode.")
-        if not np.array_equal(a.t_ns, g.t_ns):
+            raise _NoActions(where)
+        idx, ok = _pair_actions(a.t_ns, g.t_ns, tolerance_ms * 1e6)
+        if not ok.any():
             raise InputError(
-                f"{where}: the actions are not stamped at the graph timestamps "
-                f"({len(a)} actions, {len(g)} graphs); re-run extract-graphs."
+                f"{where}: no graph has an action in force within {tolerance_ms:g} ms (actions "
+                f"from t = {int(a.t_ns[0])} to {int(a.t_ns[-1])} ns, graphs from "
+                f"t = {int(g.t_ns[0])} to {int(g.t_ns[-1])} ns); check the action source, or "
+                "raise action_tolerance_ms."
             )
         wrenches = ep.wrenches(PAIRED_PREFIX)
         missing = [s for s in sensors if s not in wrenches]
@@ -170,17 +207,35 @@ def _read_episode(path: Path, rows: int, cols: int, sensors: Sequence[str]) -> _
                     "graph timestamps; re-run smooth-forces."
                 )
             parts.extend([w.force, w.torque])
-        force = np.concatenate(parts, axis=1).astype(np.float32)
+        force = np.concatenate(parts, axis=1)[ok].astype(np.float32)
+        positions, action, level = g.positions[ok], a.value[idx[ok]], a.index[idx[ok]]
+        g0 = positions[int(np.flatnonzero(level == level.min())[0])]
+        if meta.environment.value != EXPLORATION_ENV:
+            keep = _datapoints(level, datapoints)
+            positions, action, level, force = (
+                positions[keep],
+                action[keep],
+                level[keep],
+                force[keep],
+            )
+        src = meta.config.get("action") if isinstance(meta.config, Mapping) else None
+        if isinstance(src, Mapping) and isinstance(src.get("describe"), str):
+            source = str(src["describe"])
+        else:
+            source = "simulation" if meta.source.value == "sim" else "unknown"
         return _Read(
             file=path.name,
             sample_id=meta.sample_id,
             environment=meta.environment.value,
             content_hash=ep.content_hash(),
             lineage=tuple(meta.lineage),
-            positions=g.positions,
-            action=a.value.astype(np.float32),
-            level=a.index.astype(np.int32),
+            positions=positions,
+            action=action.astype(np.float32),
+            level=level.astype(np.int32),
             force=force,
+            g0=g0,
+            action_source=source,
+            unpaired=int((~ok).sum()),
         )
 
 
@@ -270,6 +325,8 @@ def export(
     explore_length: int = 30,
     interaction_envs: Sequence[str] = INTERACTION_ENVS,
     param_names: Sequence[str] | None = None,
+    datapoints: int = DEFAULT_DATAPOINTS,
+    action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS,
     shard_rows: int = DEFAULT_SHARD_ROWS,
     check_hashes: bool = True,
     overwrite: bool = False,
@@ -278,6 +335,10 @@ def export(
 
     ``explore_length`` pull observations (evenly spaced over the recorded pull, both ends
     included) make each sample's exploration sequence; ``interaction_envs`` give datapoints.
+    Each graph is paired with the action in force at its time (the last action at or before
+    it, at most ``action_tolerance_ms`` older); ``datapoints`` per interaction episode are taken
+    evenly over its levels, both ends included, each the last graph of its level; G0 is the
+    first graph of the first level.
     """
     out_dir = Path(out_dir)
     split_file = Path(split_file)
@@ -292,6 +353,10 @@ def export(
             )
     if explore_length < 1:
         raise UsageError(f"explore_length must be at least 1, not {explore_length}.")
+    if datapoints < 1:
+        raise UsageError(f"datapoints must be at least 1, not {datapoints}.")
+    if not action_tolerance_ms >= 0:
+        raise UsageError(f"action_tolerance_ms must be 0 or more, not {action_tolerance_ms}.")
     if (out_dir / CARD_NAME).exists() and not overwrite:
         raise OutputExistsError(
             f"{out_dir} already holds an export ({CARD_NAME}); remove it or pass --overwrite."
@@ -305,8 +370,13 @@ def export(
     if not paths:
         raise InputError("No episodes were given to export; pass the processed episodes.")
     read: dict[tuple[str, str], _Read] = {}
+    no_actions: list[str] = []
     for p in paths:
-        r = _read_episode(p, rows, cols, tuple(sensors))
+        try:
+            r = _read_episode(p, rows, cols, tuple(sensors), datapoints, action_tolerance_ms)
+        except _NoActions as err:
+            no_actions.append(str(err))
+            continue
         key = (r.sample_id, r.environment)
         if key in read:
             raise DuplicateSampleError(
@@ -328,6 +398,16 @@ def export(
                     "export with check_hashes=False."
                 )
         read[key] = r
+    if no_actions:
+        shown = ", ".join(no_actions[:10]) + (
+            f" and {len(no_actions) - 10} more" if len(no_actions) > 10 else ""
+        )
+        raise InputError(
+            f"{len(no_actions)} episode(s) have no /action topic, so they give no datapoints: "
+            f"{shown}. Name each recording's action and re-ingest: action = {{ topic = "
+            '"/cmd", field = "data" } in its manifest entry (or --action-topic TOPIC[:FIELD]), '
+            'or action = { from = "tf", measure = "separation" } where no command was recorded.'
+        )
     have = {sid for sid, _ in read}
     lacking = sorted(set(membership) - have)
     if lacking:
@@ -382,6 +462,8 @@ def export(
         "sensors": list(sensors),
         "explore_length": int(explore_length),
         "explore_sampling": "even",
+        "datapoints": int(datapoints),
+        "action_tolerance_ms": float(action_tolerance_ms),
         "interaction_envs": list(envs),
         "param_names": list(keys),
         "shard_rows": shard_rows,
@@ -517,6 +599,8 @@ def export(
                     "sample_id": r.sample_id,
                     "environment": r.environment,
                     "content_hash": r.content_hash,
+                    "action_source": r.action_source,
+                    "unpaired_graphs": r.unpaired,
                 }
                 for r in eps
             ],
@@ -549,14 +633,8 @@ def _build_split(
             r = read.get((sid, env))
             if r is None:
                 continue
-            zero = np.flatnonzero(r.level == 0)
-            if not len(zero):
-                raise InputError(
-                    f"{r.file}: no graph is at action level 0, so there is no initial graph G0; "
-                    "re-run extract-graphs."
-                )
             n = len(r.positions)
-            g0s.append(np.broadcast_to(r.positions[zero[0]], r.positions.shape))
+            g0s.append(np.broadcast_to(r.g0, r.positions.shape))
             gts.append(r.positions)
             acts.append(r.action)
             forces.append(r.force)

@@ -5,8 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
-from edopipe.episodes import EpisodeWriter, episode_filename
+import numpy as np
+
+from edopipe.episodes import TOPIC_ACTION, TOPIC_CLOUD, TOPIC_TF, EpisodeWriter, episode_filename
 from edopipe.errors import (
     ConfigError,
     DuplicateSampleError,
@@ -14,10 +17,22 @@ from edopipe.errors import (
     InputError,
     UsageError,
 )
+from edopipe.frames import TransformTree
+from edopipe.ingest.actions import check_coverage, derive_action
 from edopipe.ingest.base import Converter, ConvertReport, IngestOptions, SampleInfo, SourceKind
 from edopipe.io.atomic import store_lock
 from edopipe.io.mcapfile import McapFile
-from edopipe.records import METADATA_NAME, EpisodeMeta, Source, check_name
+from edopipe.records import (
+    METADATA_NAME,
+    ActionSeries,
+    Environment,
+    EpisodeMeta,
+    Source,
+    TransformSeries,
+    WrenchSeries,
+    check_name,
+)
+from edopipe.rig import ActionFrom, ActionSpec, SensorConfig
 
 __all__ = [
     "IngestOptions",
@@ -141,6 +156,65 @@ class IngestReport:
     written: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
     lossy: list[tuple[Path, str]] = field(default_factory=list)
+    warnings: list[tuple[Path, str]] = field(default_factory=list)
+
+
+class _Tap:
+    """Forwards a converter's output to the episode writer, keeping what ingest checks after.
+
+    Derived actions, the coverage of the clouds by the action stream and the frame checks need
+    the light series and the cloud times, which the writer does not hand back.
+    """
+
+    def __init__(self, writer: EpisodeWriter) -> None:
+        self.writer = writer
+        self.cloud_t: list[int] = []
+        self.wrenches: dict[str, WrenchSeries] = {}
+        self.transforms: list[TransformSeries] = []
+        self.actions: ActionSeries | None = None
+
+    def add_cloud(self, cloud: Any, topic: str = TOPIC_CLOUD) -> None:
+        self.cloud_t.append(int(cloud.t_ns))
+        self.writer.add_cloud(cloud, topic)
+
+    def add_wrench(self, series: Any, topic: str | None = None) -> None:
+        self.wrenches[series.sensor_id] = series
+        self.writer.add_wrench(series, topic)
+
+    def add_transforms(self, series: Any, topic: str = TOPIC_TF) -> None:
+        self.transforms.extend(series)
+        self.writer.add_transforms(series, topic)
+
+    def add_actions(self, series: Any, topic: str = TOPIC_ACTION) -> None:
+        self.actions = series
+        self.writer.add_actions(series, topic)
+
+
+def frame_warnings(tree: TransformTree, sensor: SensorConfig) -> list[str]:
+    """Say which world or gripper frame the recording's tf tree lacks, listing what it has."""
+    world, grippers = sensor.world, sensor.grippers
+    named = {
+        world: "world_frame" if sensor.world_frame else "the default world frame",
+        grippers[0]: "gripper_a_frame" if sensor.gripper_a_frame else "the default gripper A frame",
+        grippers[1]: "gripper_b_frame" if sensor.gripper_b_frame else "the default gripper B frame",
+    }
+    out = []
+    for frame, what in named.items():
+        if frame not in tree.frames:
+            out.append(
+                f"the frame {frame!r} ({what}) is not in the recording's tf tree, so "
+                f"extract-graphs cannot locate the grippers; the frames are: {tree.listing()}. "
+                "Name them with sensor = { world_frame = ..., gripper_a_frame = ..., "
+                "gripper_b_frame = ... } in the manifest, or --sensor on the command line."
+            )
+    if not out:
+        for frame in grippers:
+            if not tree.connected(world, frame):
+                out.append(
+                    f"no chain of transforms links the world frame {world!r} to the "
+                    f"gripper frame {frame!r}; the frames are: {tree.listing()}."
+                )
+    return out
 
 
 def ingest_one(
@@ -154,25 +228,44 @@ def ingest_one(
     """Convert one recording into ``out_dir/<sample>.<environment>.mcap``; atomic."""
     check_name(info.sample_id, "sample id")
     kind = detect(source)
+    env = Environment(info.environment)
+    sensor = info.sensor.merged(options.sensor)
+    if options.world_frame:  # --world-frame, or world_frame in a topic mapping: wins too
+        sensor = replace(sensor, world_frame=options.world_frame)
+    spec = options.action or info.action
+    if spec is not None:
+        spec = replace(spec, unit=spec.unit_for(env))
+    config: dict[str, Any] = {"sensor": sensor.as_config()}
+    if spec is not None and kind is not SourceKind.EPISODE:
+        config["action"] = spec.as_config(env)
     meta = EpisodeMeta(
         sample_id=info.sample_id,
         source=Source.REAL,
-        environment=info.environment,  # type: ignore[arg-type]
+        environment=env,
         physical=dict(info.physical),
         textile=dict(info.textile),
-        config={"sensor": dict(info.sensor)},
+        config=config,
     )
     target = out_dir / episode_filename(meta)
-    opts = options
-    if info.sensor.get("world_frame") and not options.world_frame:
-        opts = replace(options, world_frame=str(info.sensor["world_frame"]))
+    opts = replace(options, action=spec)
+    if sensor.world_frame and not options.world_frame:
+        opts = replace(opts, world_frame=sensor.world_frame)
+    if spec is not None and spec.source is ActionFrom.TOPIC and kind in _NO_TOPICS:
+        raise InputError(
+            f"{source}: the action is named as the command topic {spec.topic}, but a "
+            f'{kind.value} has no topics; derive it with action = {{ from = "tf", ... }} or '
+            '{ from = "wrench", ... }, or ingest without an action.'
+        )
     with EpisodeWriter(target, meta, overwrite=overwrite) as writer:
-        report = _converter(kind)(source, writer, opts)
+        tap = _Tap(writer)
+        # A copied episode goes straight to the writer: it copies raw channels, not series.
+        report = _converter(kind)(source, writer if kind is SourceKind.EPISODE else tap, opts)
         if kind is SourceKind.EPISODE:
             # A copied episode keeps its own identity; the manifest only fills what it lacks.
             base = writer.meta
         else:
             base = meta
+            _check_actions(source, tap, spec, sensor, opts, report)
         config = dict(base.config)
         config["ingest"] = report.as_config()
         lineage = [
@@ -181,6 +274,42 @@ def ingest_one(
         ]
         writer.set_meta(replace(base, config=config, lineage=tuple(lineage)))
     return target, report
+
+
+_NO_TOPICS = (SourceKind.CLOUD_FOLDER, SourceKind.EPISODE)
+
+
+def _check_actions(
+    source: Path,
+    tap: _Tap,
+    spec: ActionSpec | None,
+    sensor: SensorConfig,
+    options: IngestOptions,
+    report: ConvertReport,
+) -> None:
+    """Derive the action where asked, check it covers the clouds, and check the frames."""
+    tree = TransformTree(tap.transforms)
+    report.warnings.extend(frame_warnings(tree, sensor))
+    if spec is None:
+        report.warnings.append(
+            "no action source is named, so the episode has no /action and cannot be "
+            "exported; name one with action = { topic = ... } in the manifest or "
+            "--action-topic TOPIC[:FIELD]."
+        )
+        return
+    if spec.source is not ActionFrom.TOPIC:
+        assert spec.unit is not None
+        tap.add_actions(
+            derive_action(spec, tap.transforms, tap.wrenches, sensor, spec.unit, str(source))
+        )
+    assert tap.actions is not None
+    what = spec.topic if spec.source is ActionFrom.TOPIC else spec.describe()
+    check_coverage(
+        tap.actions,
+        np.asarray(tap.cloud_t, np.int64),
+        options.action_tolerance_ms,
+        f"{source} {what}",
+    )
 
 
 def ingest(
@@ -214,6 +343,7 @@ def ingest(
                 claimed[key] = source
                 path, conv = ingest_one(source, out_dir, info, options, overwrite=overwrite)
                 report.written.append(path)
+                report.warnings.extend((source, w) for w in conv.warnings)
                 if conv.losses:
                     report.lossy.append(
                         (source, "; ".join(loss.describe() for loss in conv.losses))

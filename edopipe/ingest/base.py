@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from edopipe.errors import InputError
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits, Loss
+from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 
 
 class SourceKind(StrEnum):
@@ -37,6 +38,11 @@ class IngestOptions:
     world_frame: str | None = None
     salvage: bool = False
     limits: Limits = DEFAULT_LIMITS
+    # Where every recording's action comes from; wins over the manifest's ``action``.
+    action: ActionSpec | None = None
+    # Sensor keys given on the command line; each set field wins over the manifest's.
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS
 
 
 @dataclass
@@ -50,6 +56,8 @@ class ConvertReport:
     dropped_points: int = 0  # NaN/inf points removed from clouds (is_dense=false)
     losses: list[Loss] = field(default_factory=list)  # salvage only
     notes: list[str] = field(default_factory=list)
+    # What the user should act on (a missing frame, no action); printed, and kept in notes.
+    warnings: list[str] = field(default_factory=list)
 
     def as_config(self) -> dict[str, Any]:
         """The report as plain data for the episode metadata's config."""
@@ -61,6 +69,7 @@ class ConvertReport:
             "dropped_points": self.dropped_points,
             "salvaged_losses": [loss.describe() for loss in self.losses],
             "notes": list(self.notes),
+            "warnings": list(self.warnings),
         }
 
 
@@ -70,6 +79,7 @@ class Sink(Protocol):
     def add_cloud(self, cloud: Any, topic: str = ...) -> None: ...
     def add_wrench(self, series: Any, topic: str | None = ...) -> None: ...
     def add_transforms(self, series: Any, topic: str = ...) -> None: ...
+    def add_actions(self, series: Any, topic: str = ...) -> None: ...
 
 
 class Converter(Protocol):
@@ -112,5 +122,6 @@ class SampleInfo:
     environment: str = "bandage"
     physical: Mapping[str, float] = field(default_factory=dict)
     textile: Mapping[str, str] = field(default_factory=dict)
-    # Sensor configuration, e.g. jaw_width [m], jaw_axis, world_frame, gripper frame names.
-    sensor: Mapping[str, Any] = field(default_factory=dict)
+    # Sensor configuration: jaw width and axis, world, cloud and gripper frames.
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    action: ActionSpec | None = None  # where the action comes from; None: no action

@@ -18,10 +18,13 @@ TOML (``.toml``, parsed with the standard library's safe ``tomllib``)::
     environment = "pull"            # required here or in [defaults]
     physical = { elastic_stiffness = 12.5, bending = 0.1, mass = 0.031 }   # finite numbers
     textile = { material = "cotton", weave = "plain" }                     # free-form text
+    action = { from = "tf", measure = "separation" }   # the pull: gripper separation [m]
 
     [[recording]]
     recording = "run_002"
     sample_id = "cotton-02"
+    environment = "bandage"
+    action = { topic = "/bandage/force_cmd", field = "data", unit = "N" }
     [recording.physical]
     mass = 0.029
 
@@ -32,9 +35,9 @@ CSV (``.csv``, parsed with the ``csv`` module; a header line, then one recording
     run_002,cotton-02,lift,,cotton,0.02
 
 ``recording``, ``sample_id`` and ``environment`` are required columns; every other column is
-``physical.<name>``, ``textile.<name>`` or ``sensor.<name>``. An empty cell leaves that value
-out. Blank lines and lines starting with ``#`` are skipped; a line may hold at most
-:data:`MAX_CSV_LINE` characters.
+``physical.<name>``, ``textile.<name>``, ``sensor.<name>`` or ``action.<key>``. An empty cell
+leaves that value out. Blank lines and lines starting with ``#`` are skipped; a line may hold at
+most :data:`MAX_CSV_LINE` characters.
 
 Both formats share the rules:
 
@@ -45,6 +48,16 @@ Both formats share the rules:
   gripper's frame), each ``x``, ``-y``... or three numbers (a TOML array, or ``"0 1 0"`` in a
   CSV cell), kept as a unit vector; ``world_frame``, ``cloud_frame``, ``gripper_a_frame``,
   ``gripper_b_frame`` (frame names); ``camera`` and ``ft_sensor`` (model names, free text);
+- ``action`` says where the action of the recording comes from (see
+  :class:`edopipe.rig.ActionSpec`): a command topic, ``{ topic = "/bandage/force_cmd",
+  field = "data", unit = "N" }`` (``field`` a dotted path into the message, default ``data``),
+  or derived from what was recorded, ``{ from = "tf", measure = "separation" }`` (the change of
+  the grippers' distance [m], for the pull), ``{ from = "tf", measure = "height" }`` (their
+  rise [m], for lift) or ``{ from = "wrench", sensor = "a", field = "force.z" }`` (a measured
+  force [N]); ``unit`` (``N`` or ``m``) defaults to the environment's: bandage N, lift and pull
+  m. An entry's ``action`` replaces the one in ``[defaults]`` whole. In a CSV, the columns are
+  ``action.topic``, ``action.field``, ``action.from``, ``action.measure``, ``action.sensor`` and
+  ``action.unit``;
 - property names are 1-64 letters, digits, ``_`` or ``-``, starting with a letter;
 - any other key or column is an error naming the file and the line or entry;
 - a recording listed twice is an error, and two recordings claiming the same sample id in
@@ -55,7 +68,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import math
 import re
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -70,6 +82,7 @@ from edopipe.errors import (
 )
 from edopipe.ingest.base import SampleInfo
 from edopipe.records import Environment, check_name
+from edopipe.rig import ActionSpec, SensorConfig, number, text
 
 MAX_MANIFEST_BYTES = 16 << 20
 """Largest manifest file read [bytes]."""
@@ -79,23 +92,11 @@ MAX_CSV_LINE = 1 << 16
 
 ENVIRONMENTS = tuple(e.value for e in Environment)
 
-SENSOR_KEYS: Mapping[str, str] = {
-    "jaw_width": "length",
-    "jaw_axis": "axis",
-    "jaw_axis_local": "axis",
-    "world_frame": "frame",
-    "cloud_frame": "frame",
-    "gripper_a_frame": "frame",
-    "gripper_b_frame": "frame",
-    "camera": "text",
-    "ft_sensor": "text",
-}
-"""The sensor configuration keys a manifest may set, with the kind of value each takes."""
 
 _PROPERTY_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]{0,63}$")
-_ENTRY_KEYS = ("recording", "sample_id", "environment", "physical", "textile", "sensor")
-_DEFAULT_KEYS = ("environment", "physical", "textile", "sensor")
-_GROUPS = ("physical", "textile", "sensor")
+_ENTRY_KEYS = ("recording", "sample_id", "environment", "physical", "textile", "sensor", "action")
+_DEFAULT_KEYS = ("environment", "physical", "textile", "sensor", "action")
+_GROUPS = ("physical", "textile", "sensor", "action")
 
 
 class Manifest(dict[str, SampleInfo]):
@@ -177,75 +178,11 @@ def _property_name(name: Any, group: str, where: str) -> str:
     return name
 
 
-def _number(value: Any, what: str, where: str) -> float:
-    if isinstance(value, str):
-        try:
-            value = float(value)
-        except ValueError:
-            raise _fail(where, f"{what} is {value!r}, which is not a number.") from None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _fail(where, f"{what} is {value!r}; give a number.")
-    out = float(value)
-    if not math.isfinite(out):
-        raise _fail(where, f"{what} is {value}; give a finite number or leave it out.")
-    return out
-
-
-def _text(value: Any, what: str, where: str) -> str:
-    if isinstance(value, bool) or not isinstance(value, str | int | float):
-        raise _fail(where, f"{what} is {value!r}; give a text or a number.")
-    return str(value)
-
-
-def _frame(value: Any, what: str, where: str) -> str:
-    text = _text(value, what, where)
-    try:
-        return check_name(text, what)
-    except UnsafeNameError as err:
-        raise UnsafeNameError(f"{where}: {err}") from err
-
-
 def _group_value(group: str, name: str, value: Any, where: str) -> Any:
     what = f"{group}.{name}"
     if group == "physical":
-        return _number(value, what, where)
-    if group == "textile":
-        return _text(value, what, where)
-    kind = SENSOR_KEYS.get(name)
-    if kind is None:
-        raise _fail(
-            where,
-            f"unknown sensor key {name!r}; the known ones are {', '.join(SENSOR_KEYS)}.",
-        )
-    if kind == "length":
-        width = _number(value, what, where)
-        if width <= 0:
-            raise _fail(where, f"{what} is {width}; give a length in metres greater than 0.")
-        return width
-    if kind == "axis":
-        return _axis(value, what, where)
-    if kind == "frame":
-        return _frame(value, f"frame name {what}", where)
-    return _text(value, what, where)
-
-
-def _axis(value: Any, what: str, where: str) -> list[float]:
-    """A jaw direction as a unit 3-vector: ``x``, ``-y``..., or three numbers."""
-    if isinstance(value, str):
-        text = value.strip().lower().lstrip("+")
-        sign, name = (-1.0, text[1:]) if text.startswith("-") else (1.0, text)
-        if name in ("x", "y", "z"):
-            vec = [0.0, 0.0, 0.0]
-            vec["xyz".index(name)] = sign
-            return vec
-        value = [v for v in re.split(r"[\s,;]+", value.strip()) if v]
-    if not isinstance(value, list | tuple) or len(value) != 3:
-        raise _fail(where, f"{what} is {value!r}; give x, y, z (or -x, -y, -z) or three numbers.")
-    vec = [_number(v, what, where) for v in value]
-    norm = math.sqrt(sum(v * v for v in vec))
-    if norm < 1e-9:
-        raise _fail(where, f"{what} is the zero vector; give a direction.")
-    return [v / norm for v in vec]
+        return number(value, what, where)
+    return text(value, what, where)
 
 
 def _environment(value: Any, where: str) -> str:
@@ -288,7 +225,12 @@ def recording_key(value: Any, where: str = "recording") -> str:
 def _merge(defaults: Mapping[str, Any], entry: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(defaults)
     for key, value in entry.items():
-        if key in _GROUPS and isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+        # An entry's action replaces the default one whole: its keys depend on its source.
+        if (
+            key in ("physical", "textile", "sensor")
+            and isinstance(value, Mapping)
+            and isinstance(out.get(key), Mapping)
+        ):
             out[key] = {**out[key], **value}
         else:
             out[key] = value
@@ -302,7 +244,7 @@ def _sample(fields: Mapping[str, Any], where: str) -> tuple[str, SampleInfo]:
             raise _fail(where, f"the {name!r} is missing; every recording needs one.")
     key = recording_key(fields["recording"], where)
     groups: dict[str, dict[str, Any]] = {}
-    for group in _GROUPS:
+    for group in ("physical", "textile"):
         raw = fields.get(group, {})
         if not isinstance(raw, Mapping):
             raise _fail(where, f"{group} must be a table of name = value, not {raw!r}.")
@@ -315,7 +257,8 @@ def _sample(fields: Mapping[str, Any], where: str) -> tuple[str, SampleInfo]:
         environment=_environment(fields["environment"], where),
         physical=groups["physical"],
         textile=groups["textile"],
-        sensor=groups["sensor"],
+        sensor=SensorConfig.parse(fields.get("sensor", {}), where),
+        action=ActionSpec.parse(fields["action"], where) if fields.get("action") else None,
     )
     return key, info
 
@@ -368,7 +311,8 @@ def _read_csv(path: Path) -> list[tuple[str, dict[str, Any]]]:
         else:
             raise ConfigError(
                 f"{path}, line {line}: unknown column {col!r}; use recording, sample_id, "
-                "environment and physical.<name>, textile.<name> or sensor.<name> columns."
+                "environment and physical.<name>, textile.<name>, sensor.<name> or action.<key> "
+                "columns."
             )
     if len(set(header)) != len(header):
         dup = sorted({c for c in header if header.count(c) > 1})

@@ -19,8 +19,14 @@ What is bounded on untrusted input
   file's summary counts them).
 * **ROS 2 sqlite3**: read with ``rosbags.rosbag2.Reader``; SQLite bounds every blob (10^9 bytes by
   default) and checks its pages. Salvage does not apply: SQLite keeps every committed message.
-* **rosbag2 compression** (``file`` or ``message`` mode): refused, because rosbags would decompress
-  it without a bound; MCAP chunk compression (``storage`` mode) is read normally.
+* **rosbag2 compression** (zstd, see :mod:`edopipe.ingest.compression`): in ``file`` mode each
+  storage file is decompressed, streaming, into a private temporary folder (removed afterwards,
+  also on error) and read as above; it stops at ``options.limits.max_bag_file_bytes`` (64 GiB by
+  default, on disk) and before a frame that declares more. In ``message`` mode each payload of a
+  topic that is read is decompressed just before deserialisation, at most
+  ``options.limits.max_message_bytes``; a frame that declares more is refused before allocation,
+  one that does not is stopped at the limit. Truncated frames are errors. Formats other than zstd
+  are refused. MCAP chunk compression (``storage`` mode) is read normally.
 * **ROS 1 bags**: before ``rosbags.rosbag1.Reader`` reads a byte, :func:`check_ros1_layout` walks
   the bag header, the index section, every chunk header and every index-data record, checking each
   declared length against the bytes that remain and each chunk's declared uncompressed size against
@@ -54,6 +60,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.msg import normalize_msgtype
 
 from edopipe.errors import CorruptFileError, EdopipeError, InputError, UnsafeNameError
+from edopipe.ingest.actions import ACTION_TYPES, action_series, field_value
 from edopipe.ingest.base import (
     ConvertReport,
     IngestOptions,
@@ -62,8 +69,10 @@ from edopipe.ingest.base import (
     check_finite,
     check_times,
 )
+from edopipe.ingest.compression import message_unpacker, plain_bag
 from edopipe.io.mcapfile import Limits, Loss, McapFile
 from edopipe.records import PointCloud, TransformSeries, WrenchSeries, check_name
+from edopipe.rig import ActionFrom
 
 __all__ = [
     "CLOUD_TYPE",
@@ -119,14 +128,18 @@ class TopicRoles:
     cloud: str
     wrenches: Mapping[str, str]  # input topic -> sensor id
     tf: tuple[str, ...]
+    action: str | None = None  # the command topic, when the action is read from one
 
     def topics(self) -> frozenset[str]:
         """Every input topic that is read."""
-        return frozenset({self.cloud, *self.wrenches, *self.tf})
+        extra = {self.action} if self.action else set()
+        return frozenset({self.cloud, *self.wrenches, *self.tf, *extra})
 
     def as_report(self) -> dict[str, str]:
         """Role -> input topic, for :class:`ConvertReport`."""
         out = {"cloud": self.cloud}
+        if self.action:
+            out["action"] = self.action
         out.update({f"wrench/{sensor}": topic for topic, sensor in self.wrenches.items()})
         for topic in self.tf:
             out[
@@ -221,6 +234,8 @@ def resolve_topics(
     """
     notes: list[str] = []
     cloud_t, wrench_t = frozenset({CLOUD_TYPE}), frozenset({WRENCH_TYPE})
+    spec = options.action
+    command = spec.topic if spec is not None and spec.source is ActionFrom.TOPIC else None
     if options.cloud_topic:
         _check_named(options.cloud_topic, cloud_t, topics, "cloud", where, "cloud_topic")
         cloud = options.cloud_topic
@@ -256,7 +271,7 @@ def resolve_topics(
                 "give each sensor its own id."
             )
     else:
-        found = sorted(t for t, types in topics.items() if WRENCH_TYPE in types)
+        found = sorted(t for t, types in topics.items() if WRENCH_TYPE in types and t != command)
         if not found:
             raise InputError(
                 f"{where}: the recording has no {WRENCH_TYPE} topic; it has: "
@@ -278,7 +293,9 @@ def resolve_topics(
             )
         wrenches = dict(zip(found, ids, strict=True))
         for topic in (
-            t for t, types in topics.items() if WRENCH_TYPE in types and t not in wrenches
+            t
+            for t, types in topics.items()
+            if WRENCH_TYPE in types and t not in wrenches and t != command
         ):
             notes.append(f"ignored the wrench topic {topic}")
 
@@ -292,7 +309,14 @@ def resolve_topics(
         tf.append(topic)
     for topic in sorted(t for t, types in topics.items() if types & _TF_TYPES and t not in tf):
         notes.append(f"ignored the transform topic {topic} (add it to tf_topics to read it)")
-    return TopicRoles(cloud, wrenches, tuple(tf)), notes
+    if command is not None:
+        _check_named(command, ACTION_TYPES, topics, "action", where, "action topic")
+        if command in wrenches:
+            raise InputError(
+                f"{where}: the topic {command} is named both as a wrench sensor and as the "
+                "action's command topic; name another wrench topic or command topic."
+            )
+    return TopicRoles(cloud, wrenches, tuple(tf), command), notes
 
 
 # -- point clouds ------------------------------------------------------------------------------
@@ -481,12 +505,15 @@ class _Assembler:
         report: ConvertReport,
         roles: TopicRoles,
         deserialize: Callable[[Any, str], Any],
+        unpack: Callable[[Any, str], bytes] | None = None,  # rosbag2 'message' compression
     ) -> None:
+        self.unpack = unpack
         self.sink, self.options, self.report, self.roles = sink, options, report, roles
         self.deserialize = deserialize
         self._last_cloud: int | None = None
         self._wrench: dict[str, _WrenchAcc] = {t: _WrenchAcc() for t in roles.wrenches}
         self._tf: dict[tuple[str, str], dict[str, list[tuple[int, tuple[float, ...]]]]] = {}
+        self._action: tuple[list[int], list[float]] = ([], [])
 
     def note(self, text: str) -> None:
         if text not in self.report.notes:
@@ -494,6 +521,9 @@ class _Assembler:
 
     def message(self, file: Path, topic: str, msgtype: str, data: Any, log_time: int) -> None:
         """Deserialise one message of a role topic and take what it holds."""
+        if self.unpack is not None:
+            where = f"{file}: the {msgtype} message on {topic} at log time {log_time} ns"
+            data = self.unpack(data, where)
         try:
             msg = self.deserialize(data, msgtype)
         except Exception as err:  # rosbags raises many kinds on malformed bytes
@@ -514,6 +544,12 @@ class _Assembler:
             if not acc.frames:
                 acc.frame = frame
             acc.frames.add(frame)
+        elif topic == self.roles.action:
+            t = _stamp(msg.header) if hasattr(msg, "header") else int(log_time)
+            assert self.options.action is not None and self.options.action.field is not None
+            where = f"{file} {topic} ({msgtype}) at t = {t} ns"
+            self._action[0].append(t)
+            self._action[1].append(field_value(msg, self.options.action.field, where))
         else:
             self._transforms(file, topic, msg)
 
@@ -588,6 +624,11 @@ class _Assembler:
                     f"kept {acc.frame!r}"
                 )
             self.sink.add_wrench(WrenchSeries(sensor, acc.frame, t, v[:, :3], v[:, 3:]))
+        if self.roles.action:
+            spec = self.options.action
+            assert spec is not None and spec.unit is not None
+            where = f"{source} {self.roles.action}{lost}"
+            self.sink.add_actions(action_series(*self._action, spec.unit, where))
         series: list[TransformSeries] = []
         for (parent, child), by_topic in sorted(self._tf.items()):
             rows: list[tuple[int, tuple[float, ...]]] = []
@@ -654,6 +695,7 @@ class _BagMeta:
     files: tuple[Path, ...]
     counts: Mapping[str, int]  # file name -> message count, where metadata.yaml has it
     compression_mode: str
+    info: Mapping[str, Any] = field(default_factory=dict)  # rosbag2_bagfile_information
 
 
 def _read_bag_metadata(folder: Path) -> _BagMeta:
@@ -670,6 +712,7 @@ def _read_bag_metadata(folder: Path) -> _BagMeta:
         storage = str(info["storage_identifier"])
         names = [PurePath(str(p)).name for p in info["relative_file_paths"]]
         mode = str(info.get("compression_mode") or "").lower()
+        fmt = str(info.get("compression_format") or "").lower()
         counts = {
             PurePath(str(f["path"])).name: int(f["message_count"])
             for f in info.get("files") or []
@@ -683,11 +726,13 @@ def _read_bag_metadata(folder: Path) -> _BagMeta:
         raise CorruptFileError(f"{bad} missing the key {err.args[0]!r}{fix}") from err
     except Exception as err:  # ruamel's YAMLError tree, TypeError/ValueError on wrong shapes
         raise CorruptFileError(f"{bad} malformed ({type(err).__name__}: {err}){fix}") from err
-    if mode in ("file", "message"):
+    if mode in ("file", "message") and fmt != "zstd":
         raise InputError(
-            f"{folder}: the bag is compressed in {mode!r} mode, which edopipe does not read "
-            "(it cannot bound the decompressed size); decompress it first with "
-            "`ros2 bag convert` to MCAP storage without compression, or with chunk compression."
+            f"{folder}: the bag is compressed in {mode!r} mode with "
+            + (f"the format {fmt!r}" if fmt else "no compression_format in metadata.yaml")
+            + "; edopipe reads only zstd in 'file' or 'message' mode (and MCAP chunk "
+            "compression). Recompress it to zstd, or remove the compression, with "
+            "`ros2 bag convert`."
         )
     files = tuple(folder / n for n in names if n not in ("", ".", ".."))
     missing = [p.name for p in files if not p.is_file()]
@@ -697,7 +742,7 @@ def _read_bag_metadata(folder: Path) -> _BagMeta:
             + (f"files that are missing: {', '.join(missing)}" if missing else "no storage files")
             + "; copy the whole bag folder."
         )
-    return _BagMeta(storage, files, counts, mode)
+    return _BagMeta(storage, files, counts, mode, info)
 
 
 def _convert_mcap(
@@ -707,6 +752,7 @@ def _convert_mcap(
     sink: Sink,
     options: IngestOptions,
     report: ConvertReport,
+    unpack: Callable[[Any, str], bytes] | None = None,
 ) -> None:
     opened: list[McapFile] = []
     lossy = False
@@ -733,7 +779,7 @@ def _convert_mcap(
                         f"{f.path}: topic {c.topic} is encoded as {c.message_encoding!r}, not "
                         "ROS 2 CDR; this is not a ROS 2 recording of that topic."
                     )
-        asm = _Assembler(sink, options, report, roles, ros2_typestore().deserialize_cdr)
+        asm = _Assembler(sink, options, report, roles, ros2_typestore().deserialize_cdr, unpack)
         for f in opened:
             losses: list[Loss] = []
             read = 0
@@ -764,12 +810,17 @@ def _convert_mcap(
 
 
 def _convert_sqlite(
-    source: Path, sink: Sink, options: IngestOptions, report: ConvertReport
+    source: Path,
+    sink: Sink,
+    options: IngestOptions,
+    report: ConvertReport,
+    unpack: Callable[[Any, str], bytes] | None = None,
+    folder: Path | None = None,  # what rosbags opens: the bag, or its plain temporary copy
 ) -> None:
     from rosbags.rosbag2 import Reader
 
     try:
-        reader = Reader(source)
+        reader = Reader(folder or source)
         reader.open()
     except Exception as err:  # rosbags ReaderError, apsw errors, missing files
         raise CorruptFileError(
@@ -783,7 +834,7 @@ def _convert_sqlite(
         roles = _resolve(topics, options, source, report)
         if options.salvage:
             report.notes.append("salvage does not apply to sqlite3 storage; read every message")
-        asm = _Assembler(sink, options, report, roles, ros2_typestore().deserialize_cdr)
+        asm = _Assembler(sink, options, report, roles, ros2_typestore().deserialize_cdr, unpack)
         conns = [c for c in reader.connections if c.topic in roles.topics()]
         for conn, log_time, data in _guarded(
             reader.messages(connections=conns), source, "sqlite3 bag"
@@ -800,15 +851,18 @@ def convert_ros2_bag(source: Path, sink: Sink, options: IngestOptions) -> Conver
     source = Path(source)
     report = ConvertReport(SourceKind.ROS2_BAG)
     meta = _read_bag_metadata(source)
-    if meta.storage == "mcap":
-        _convert_mcap(source, meta.files, meta.counts, sink, options, report)
-    elif meta.storage == "sqlite3":
-        _convert_sqlite(source, sink, options, report)
-    else:
+    if meta.storage not in ("mcap", "sqlite3"):
         raise InputError(
             f"{source}: the bag uses the storage plugin {meta.storage!r}; edopipe reads mcap and "
             "sqlite3. Convert it with `ros2 bag convert`."
         )
+    mode, limits = meta.compression_mode, options.limits
+    unpack = message_unpacker(limits.max_message_bytes) if mode == "message" else None
+    with plain_bag(source, meta.info, meta.files, meta.counts, mode, meta.storage, limits) as bag:
+        if meta.storage == "mcap":
+            _convert_mcap(source, bag.files, bag.counts, sink, options, report, unpack)
+        else:
+            _convert_sqlite(source, sink, options, report, unpack, bag.folder)
     return report
 
 

@@ -61,10 +61,13 @@ _MSG = struct.Struct("<HIQQ")
 
 
 class Limits(NamedTuple):
-    """Upper bounds on what a file may make the reader allocate."""
+    """Upper bounds on what a file may make the reader allocate (or, for disk, write)."""
 
     max_chunk_bytes: int = 1 << 30
     max_message_bytes: int = 1 << 30
+    # One storage file of a rosbag2 bag compressed in ``file`` mode, decompressed to a temporary
+    # file on disk (not memory): 64 GiB by default. ``message`` mode uses max_message_bytes.
+    max_bag_file_bytes: int = 64 << 30
 
 
 DEFAULT_LIMITS = Limits()

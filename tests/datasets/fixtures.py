@@ -7,7 +7,7 @@ responds linearly: its displacement is proportional to action / stiffness.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -137,8 +137,13 @@ def write_samples(
     rows: int = 8,
     cols: int = 8,
     chunk_size: int = 1 << 20,
+    drop_physical: Mapping[str, Collection[str] | None] | None = None,
 ) -> list[Path]:
-    """Write ``n`` samples (one episode per environment each) over the parameter grid."""
+    """Write ``n`` samples (one episode per environment each) over the parameter grid.
+
+    ``drop_physical`` maps sample ids to the physical properties their episodes leave out
+    (None: all of them), as real recordings whose manifest entries lack them.
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     grid_pts = param_grid(n)
@@ -146,6 +151,10 @@ def write_samples(
     out = []
     for i, (k, b) in enumerate(pts):
         sid = f"{prefix}{i:03d}"
+        physical = {"elastic_stiffness": k, "bending_stiffness": b}
+        if drop_physical is not None and sid in drop_physical:
+            drop = drop_physical[sid]
+            physical = {} if drop is None else {p: v for p, v in physical.items() if p not in drop}
         for env in envs:
             out.append(
                 write_processed(
@@ -154,6 +163,7 @@ def write_samples(
                     env,
                     stiffness=k,
                     bending=b,
+                    physical=physical,
                     source=source,
                     levels=levels,
                     rows=rows,

@@ -14,6 +14,7 @@ from edopipe.errors import ConfigError, DuplicateSampleError, UnsafeNameError
 from edopipe.ingest import manifest as manifest_mod
 from edopipe.ingest.base import SampleInfo
 from edopipe.ingest.manifest import load_manifest, lookup, recording_key
+from edopipe.rig import ActionFrom, ActionSpec, SensorConfig, TfMeasure, Unit
 
 
 def doc_blocks() -> list[str]:
@@ -46,11 +47,15 @@ def test_documented_toml_example(tmp_path: Path) -> None:
         environment="pull",
         physical={"bending": 0.1, "elastic_stiffness": 12.5, "mass": 0.031},
         textile={"material": "cotton", "weave": "plain"},
-        sensor={"jaw_axis": [0.0, 1.0, 0.0], "jaw_width": 0.02, "world_frame": "base_link"},
+        sensor=SensorConfig(jaw_axis=(0.0, 1.0, 0.0), jaw_width=0.02, world_frame="base_link"),
+        action=ActionSpec(ActionFrom.TF, measure=TfMeasure.SEPARATION, unit=Unit.M),
     )
     two = m["run_002"]
     assert two.environment == "bandage" and two.physical == {"mass": 0.029}
-    assert two.sensor["world_frame"] == "base_link"
+    assert two.sensor.world_frame == "base_link"
+    assert two.action == ActionSpec(
+        ActionFrom.TOPIC, topic="/bandage/force_cmd", field="data", unit=Unit.N
+    )
     assert m.root == tmp_path
 
 
@@ -58,7 +63,7 @@ def test_documented_csv_example(tmp_path: Path) -> None:
     _, csv_block = doc_blocks()
     m = load_manifest(write(tmp_path, "m.csv", csv_block))
     assert m["runs/run_001"] == SampleInfo(
-        "cotton-01", "pull", {"mass": 0.031}, {"material": "cotton"}, {"jaw_width": 0.02}
+        "cotton-01", "pull", {"mass": 0.031}, {"material": "cotton"}, SensorConfig(jaw_width=0.02)
     )
     assert m["run_002"].physical == {} and m["run_002"].environment == "lift"
 
@@ -88,7 +93,7 @@ def test_toml_defaults_merge_and_types(tmp_path: Path) -> None:
     assert info.environment == "lift"
     assert info.physical == {"mass": 1.0, "bending": 0.0025}
     assert info.textile == {"material": "wool", "gsm": "180"}
-    assert info.sensor == {
+    assert info.sensor.as_config() == {
         "jaw_axis": [0.0, 0.0, 1.0],
         "camera": "D435",
         "gripper_a_frame": "left_tcp",
@@ -111,8 +116,8 @@ def test_csv_comments_quotes_and_axis_cells(tmp_path: Path) -> None:
     )
     assert m["a.bag"].textile == {"note": "knit, loose"}
     assert m["a.bag"].environment == "bandage"
-    assert m["a.bag"].sensor == {"jaw_axis_local": [0.0, 0.0, 1.0]}
-    assert m["b.bag"].sensor == {"jaw_axis_local": [1.0, 0.0, 0.0]}
+    assert m["a.bag"].sensor.as_config() == {"jaw_axis_local": [0.0, 0.0, 1.0]}
+    assert m["b.bag"].sensor == SensorConfig(jaw_axis_local=(1.0, 0.0, 0.0))
 
 
 def test_lookup_by_relative_path_and_by_name(tmp_path: Path) -> None:
