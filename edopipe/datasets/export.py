@@ -306,6 +306,12 @@ def _check_shard_rows(n: int) -> int:
     return int(n)
 
 
+def _listing(items: Sequence[str], limit: int = 10) -> str:
+    """The first ``limit`` items, comma-separated, and how many more there are."""
+    more = f" and {len(items) - limit} more" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
+
+
 def _explore_indices(n: int, length: int) -> NDArray[np.int64]:
     return np.round(np.linspace(0, n - 1, length)).astype(np.int64)
 
@@ -399,9 +405,7 @@ def export(
                 )
         read[key] = r
     if no_actions:
-        shown = ", ".join(no_actions[:10]) + (
-            f" and {len(no_actions) - 10} more" if len(no_actions) > 10 else ""
-        )
+        shown = _listing(no_actions)
         raise InputError(
             f"{len(no_actions)} episode(s) have no /action topic, so they give no datapoints: "
             f"{shown}. Name each recording's action and re-ingest: action = {{ topic = "
@@ -411,9 +415,7 @@ def export(
     have = {sid for sid, _ in read}
     lacking = sorted(set(membership) - have)
     if lacking:
-        shown = ", ".join(lacking[:10]) + (
-            f" and {len(lacking) - 10} more" if len(lacking) > 10 else ""
-        )
+        shown = _listing(lacking)
         raise InputError(
             f"The split {split_file.name} names samples with no episode among the inputs: "
             f"{shown}. Pass all of the split's episodes."
@@ -421,9 +423,7 @@ def export(
     if check_hashes:
         unread = sorted(f"{sid}.{env}" for sid, env in set(seen_records) - set(read))
         if unread:
-            shown = ", ".join(unread[:10]) + (
-                f" and {len(unread) - 10} more" if len(unread) > 10 else ""
-            )
+            shown = _listing(unread)
             raise InputError(
                 f"The split {split_file.name} saw episodes that are not among the inputs: {shown}. "
                 "Pass all of them, or export with check_hashes=False."

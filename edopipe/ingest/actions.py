@@ -87,7 +87,8 @@ def field_value(msg: Any, path: str, where: str) -> float:
         value = getattr(value, part)
     if isinstance(value, bool) or not isinstance(value, int | float | np.number):
         raise InputError(
-            f"{where}: the field {path!r} holds {type(value).__name__}, not a number; name a "
+            f"{where}: the field {path!r} holds "
+            f"{getattr(value, '__msgtype__', type(value).__name__)}, not a number; name a "
             "numeric field as the action's field."
         )
     return float(value)

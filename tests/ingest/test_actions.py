@@ -198,6 +198,12 @@ BAD = [
         r"pose\.position\.y, pose\.position\.z, pose\.orientation\.x",
     ),
     (
+        dict(spec=parse_action_option("/bandage/force_cmd:pose.position")),
+        {"msgtype": "geometry_msgs/msg/PoseStamped"},
+        r"at t = \d+ ns: the field 'pose\.position' holds geometry_msgs/msg/Point, not a "
+        r"number; name a numeric field",
+    ),
+    (
         dict(spec=FLOAT_CMD),
         {"values": [0.0] * 5 + [float("nan")] + [1.0] * 6},
         r"/bandage/force_cmd: the action is nan at t = 1700000000250000000 ns \(1 such "
