@@ -638,6 +638,13 @@ def train_cmd(
     batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
     weight_decay: Annotated[float, typer.Option(help="Adam weight decay.")] = 1e-5,
+    schedule: Annotated[
+        str, typer.Option(help="lr schedule: constant, cosine or onecycle.")
+    ] = "constant",
+    warmup_epochs: Annotated[
+        int | None,
+        typer.Option(help="Linear lr warm-up epochs (default 0 / 5 % / 30 % of the epochs)."),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the initialisation and batches.")] = 0,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
     inverse: Annotated[bool, typer.Option(help="Train the inverse dynamics model.")] = False,
@@ -669,6 +676,8 @@ def train_cmd(
         batch_size=batch_size,
         lr=lr,
         weight_decay=weight_decay,
+        schedule=schedule,
+        warmup_epochs=warmup_epochs,
         seed=seed,
         device=device,
         resume=resume,

@@ -191,15 +191,28 @@ class _Column:
         return self.single if self.single is not None else torch.cat(self.parts)
 
 
-def _safe(std: Sequence[float | None]) -> Tensor:
-    s = torch.tensor([1.0 if not v else float(v) for v in std], dtype=torch.float32)
-    return s
+def _affine_stat(s: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
+    """(mean, scale) of one card statistic: readers divide by ``scale`` (the std, or 1 where the
+    export floored the channel); cards without it divide by the std, 1 where it is 0."""
+    mean = torch.tensor(s["mean"], dtype=torch.float32)
+    scale = s.get("scale")
+    if scale is None:
+        scale = [1.0 if not v else float(v) for v in s["std"]]
+    return mean, torch.tensor(scale, dtype=torch.float32)
+
+
+PER_ENVIRONMENT = ("positions", "delta", "force", "action")
+"""The statistics that are per environment: each row is normalised with its own environment's."""
 
 
 def statistics(directory: Path) -> dict[str, tuple[Tensor, Tensor]]:
-    """Normalisation (mean, std) tensors from the card: positions, delta, force, action/<env>, ...
+    """Normalisation (mean, scale) tensors from the card, as the datasets apply them.
 
-    Where a std is 0 it is given as 1, as the datasets divide by it.
+    ``positions``, ``delta``, ``force`` and ``action`` are per environment, as the paper
+    normalises each dataset on its own: ``"<stat>/<env>"`` holds that environment's train-split
+    (mean, scale), and ``"<stat>"`` stacks them over every environment code (shape (E, D), or
+    (E,) for the action), to be indexed by a row's ``env``. ``explore_positions``,
+    ``explore_forces`` and ``explore_actions`` come from the pull. ``x -> (x - mean) / scale``.
     """
     return _stats(read_card(Path(directory), check=False))
 
@@ -207,23 +220,36 @@ def statistics(directory: Path) -> dict[str, tuple[Tensor, Tensor]]:
 def _stats(card: DatasetCard) -> dict[str, tuple[Tensor, Tensor]]:
     st = card.statistics
     out: dict[str, tuple[Tensor, Tensor]] = {}
-    for key in (
-        "positions",
-        "delta",
-        "force",
-        "explore_positions",
-        "explore_forces",
-        "explore_actions",
-    ):
-        out[key] = (torch.tensor(st[key]["mean"], dtype=torch.float32), _safe(st[key]["std"]))
+    for key in ("explore_positions", "explore_forces", "explore_actions"):
+        out[key] = _affine_stat(st[key])
+    by_env = st.get("by_environment", {})
+    for key in ("positions", "delta", "force"):
+        pooled = _affine_stat(st[key])
+        rows = []
+        for env in ENVIRONMENTS:
+            own = by_env.get(env, {}).get(key)
+            out[f"{key}/{env}"] = _affine_stat(own) if own and own.get("count") else pooled
+            rows.append(out[f"{key}/{env}"])
+        out[key] = (torch.stack([m for m, _ in rows]), torch.stack([c for _, c in rows]))
     mean = torch.zeros(len(ENVIRONMENTS))
-    std = torch.ones(len(ENVIRONMENTS))
+    scale = torch.ones(len(ENVIRONMENTS))
     for env, s in st["action"].items():
-        out[f"action/{env}"] = (torch.tensor(s["mean"], dtype=torch.float32), _safe(s["std"]))
-        mean[ENVIRONMENTS.index(env)] = float(s["mean"][0])
-        std[ENVIRONMENTS.index(env)] = float(_safe(s["std"])[0])
-    out["action"] = (mean, std)
+        out[f"action/{env}"] = _affine_stat(s)
+        mean[ENVIRONMENTS.index(env)] = out[f"action/{env}"][0][0]
+        scale[ENVIRONMENTS.index(env)] = out[f"action/{env}"][1][0]
+    out["action"] = (mean, scale)
     return out
+
+
+def model_param_names(card: DatasetCard) -> tuple[str, ...]:
+    """The physical properties the models use: those that vary over the train split.
+
+    A property that is constant there tells no cloth from another, so OF does not read it, OS
+    does not predict it and the probe does not score it (the card's ``model_param_names``;
+    cards without it use every ``param_names``).
+    """
+    names = card.data.get("model_param_names", card.data.get("param_names", []))
+    return tuple(str(k) for k in names)
 
 
 class _Export:
@@ -272,7 +298,7 @@ class _Export:
         }
         ps = _Shard(self.directory / entry["params"])
         _check_rows(ps, self.sample_ids, split, self.directory, per_sample=True)
-        self.param_names: tuple[str, ...] = tuple(self.card.data["param_names"])
+        self.param_names: tuple[str, ...] = model_param_names(self.card)
         cols = [ps.tensor(k, []) for k in self.param_names]
         self.params = (
             torch.stack(cols, dim=1).to(torch.float32)
@@ -339,8 +365,11 @@ class InteractionDataset(Dataset[dict[str, Tensor]]):
         c = self.export.columns
         self._single = {k: c[k].single for k in (*_FLOATS, *_INDEX)}
         st = self.export.stats
-        # x -> (x - mean) / std as one fused x * scale + shift
+        # x -> (x - mean) / scale as one fused x * a + b. Per-environment statistics are
+        # indexed by each row's env code, or taken once when the dataset holds one environment.
+        self._per_env = code is None
         self._affine: dict[str, tuple[Tensor, Tensor]] = {}
+        v = self.export.columns["g0"].parts[0].shape[1]
         for key, stat in (
             ("g0", "positions"),
             ("gt", "positions"),
@@ -350,12 +379,19 @@ class InteractionDataset(Dataset[dict[str, Tensor]]):
             ("explore_graphs", "explore_positions"),
             ("explore_forces", "explore_forces"),
         ):
-            mean, std = st[stat]
+            per_env = stat in PER_ENVIRONMENT
+            if per_env and code is not None:
+                mean, std = st[f"{stat}/{env}"]
+                mean, std = (mean[0], std[0]) if stat == "action" else (mean, std)
+            else:
+                mean, std = st[stat]
             scale, shift = 1.0 / std, -mean / std
             if key in ("g0", "gt", "delta", "explore_graphs"):
                 # expanded to (V, 3): a contiguous inner block vectorises, a trailing 3 does not
-                v = self.export.columns["g0"].parts[0].shape[1]
-                scale, shift = scale.expand(v, 3).contiguous(), shift.expand(v, 3).contiguous()
+                lead = scale.shape[:-1]  # (E,) when indexed by env
+                shape = (*lead, v, 3)
+                scale = scale.unsqueeze(-2).expand(shape).contiguous()
+                shift = shift.unsqueeze(-2).expand(shape).contiguous()
             self._affine[key] = (scale, shift)
 
     def __reduce__(self) -> tuple[Any, ...]:
@@ -395,9 +431,9 @@ class InteractionDataset(Dataset[dict[str, Tensor]]):
         c = self.export.columns
         out = {k: c[k].item(row) for k in (*_FLOATS, *_INDEX)}
         if self.normalised:
-            for k in ("g0", "gt", "delta", "force"):
-                out[k] = self._scale(k, out[k])
-            out["action"] = self._scale("action", out["action"], out["env"])
+            env = out["env"] if self._per_env else None
+            for k in ("g0", "gt", "delta", "force", "action"):
+                out[k] = self._scale(k, out[k], env)
         s = int(out["sample"])
         if self.explore is not None:
             g = self.export.explore["graphs"][s, : self.explore]
@@ -421,9 +457,9 @@ class InteractionDataset(Dataset[dict[str, Tensor]]):
             c = self.export.columns
             out = Batch({k: c[k].take(idx) for k in (*_FLOATS, *_INDEX)})
         if self.normalised:
-            for k in ("g0", "gt", "delta", "force"):
-                self._scale(k, out[k], inplace=True)
-            self._scale("action", out["action"], out["env"], inplace=True)
+            env = out["env"] if self._per_env else None
+            for k in ("g0", "gt", "delta", "force", "action"):
+                self._scale(k, out[k], env, inplace=True)
         if self.explore is not None or self.with_params:
             s = out["sample"]
             if self.explore is not None:
@@ -627,16 +663,18 @@ def load_split(
     if normalised:
         st = ex.stats
 
-        def norm(x: Tensor, stat: str, env: Tensor | None = None) -> Tensor:
+        def norm(x: Tensor, stat: str) -> Tensor:
             mean, std = st[stat]
             scale, shift = 1.0 / std, -mean / std
-            if env is not None:
-                scale, shift = scale[env], shift[env]
+            if stat in PER_ENVIRONMENT:  # each row with its own environment's statistics
+                scale, shift = scale[c["env"]], shift[c["env"]]
+                if x.dim() == 3:  # (N, V, 3) graphs
+                    scale, shift = scale.unsqueeze(1), shift.unsqueeze(1)
             return x * scale + shift
 
         c["g0"], c["gt"] = norm(c["g0"], "positions"), norm(c["gt"], "positions")
         c["delta"], c["force"] = norm(c["delta"], "delta"), norm(c["force"], "force")
-        c["action"] = norm(c["action"], "action", c["env"])
+        c["action"] = norm(c["action"], "action")
         xg, xf = norm(xg, "explore_positions"), norm(xf, "explore_forces")
 
     def dev(t: Tensor) -> Tensor:

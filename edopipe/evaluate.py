@@ -25,13 +25,31 @@ and sorted by its card into the experiments of Section VI:
 Models that need physical properties (OF, OI, a forward OS, see :mod:`edopipe.groundtruth`)
 are scored on the test cloths that have them all; their cells then say ``(n = k of N)``.
 
+**Reference floors.** Every δG table (generalisation, Bandage2Lifting) and the inverse table
+also carry rows ``floor: ...``: predictors that learn nothing (:mod:`edopipe.floors`: the
+per-level mean of the training δG, the nearest training cloth by G0 and by true parameters; for
+inverse models the train mean action and the nearest cloths' actions), computed from the train
+split of the export the column's runs were trained on and scored exactly like the models: the
+same split, environment, normalised tensors (:meth:`_Data.split` and
+:func:`edopipe.train.prepare_data`) and per-cloth averaging (:func:`_cloth_mse`). They tell
+whether an environment can be solved without the exploratory action.
+
+**Seeds.** Runs that differ only by their seed (the same config otherwise, role and dataset)
+are one table row: the mean over the seeds, ± the std across test cloths of the seed-averaged
+per-cloth MSE, then ``(k seeds: ± s)``, the std across seeds of the runs' MSEs (population
+stds). A row of one run looks as it always did.
+
 Outputs in ``out_dir``: ``<table>.md`` and ``<table>.csv`` per table, ``results.csv`` (every
-number), PNG figures and ``report.md`` linking them all.
+number), PNG figures and ``report.md`` linking them all. The CSVs hold one row per run
+(``kind`` model, its ``seed``), one per group of seeds (``kind`` model, ``seed`` empty,
+``seeds`` k, ``seed_std``, ``run`` the runs joined by ``;``) and one per floor (``kind``
+reference, ``variant`` the floor's key, ``run`` empty).
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -41,10 +59,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from edopipe.data import SplitTensors, load_split, statistics
+from edopipe.data import SplitTensors, load_split, model_param_names, statistics
 from edopipe.datasets.export import DatasetCard, read_card
 from edopipe.datasets.versioning import CARD_NAME
 from edopipe.errors import InputError, UsageError
+from edopipe.floors import FloorData, FloorPrediction, forward_floors, inverse_floors, varies
 from edopipe.groundtruth import (
     complete,
     needs_ground_truth,
@@ -62,6 +81,7 @@ from edopipe.report import (
     mean_std,
     plot_bars,
     plot_graphs,
+    seed_spread,
     write_probe,
     write_text,
 )
@@ -88,21 +108,30 @@ FORWARD_SCALE = 1e3  # forward MSEs are shown x 10^-3, as in the paper
 
 @dataclass(frozen=True)
 class ResultRow:
-    """One model's test MSE in one table: mean and std across test samples."""
+    """One test MSE in one table: mean and std across test samples.
+
+    A run's row (``kind`` model, its ``seed``), a group of runs that differ only by their seed
+    (``kind`` model, ``seed`` None, ``seeds`` > 1, ``seed_std``), or a reference floor (``kind``
+    reference, ``variant`` the floor's key, no run, T or selection).
+    """
 
     table: str  # generalisation, bandage2lifting or inverse
     label: str
     variant: str
     env: str
     dataset_version: str
-    run: str  # the run folder's name
-    T: int
+    run: str  # the run folder's name (the runs joined by ';' for a group of seeds)
+    T: int | None
     split: str
     samples: int
     mean: float
     std: float
     selection: str  # the split the run's best checkpoint was chosen on
     samples_of: int | None = None  # the split's cloths, when only those with properties count
+    kind: str = "model"  # model or reference
+    seed: int | None = None  # the run's training seed (None for a group and a floor)
+    seeds: int = 1  # runs in the row
+    seed_std: float | None = None  # std across seeds of the runs' means (a group only)
 
 
 @dataclass(frozen=True)
@@ -115,13 +144,19 @@ class EvaluateReport:
     csv: Mapping[str, Path]  # name -> CSV
     figures: Mapping[str, Path]  # name -> PNG
     generalisation: str  # the Markdown generalisation table (Table II), for printing
-    rows: tuple[ResultRow, ...]
+    rows: tuple[ResultRow, ...]  # one per run and table it is in
     probe: tuple[ProbeRow, ...]
     skipped: Mapping[str, str] = field(default_factory=dict)  # section -> why it is empty
+    seed_groups: tuple[ResultRow, ...] = ()  # one per group of runs that differ by seed only
+    references: tuple[ResultRow, ...] = ()  # the floors, per table and column
 
     def paths(self) -> list[Path]:
         """Every written file."""
         return [self.report, *self.tables.values(), *self.csv.values(), *self.figures.values()]
+
+    def results(self) -> tuple[ResultRow, ...]:
+        """Every row of ``results.csv`` (which orders them per table): runs, groups, floors."""
+        return (*self.rows, *self.seed_groups, *self.references)
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,7 +268,7 @@ class _Data:
                     run.dataset_dir,
                     split,
                     len(set(full.sample.tolist())),
-                    self.card(run.dataset_dir).data.get("param_names", []),
+                    model_param_names(self.card(run.dataset_dir)),
                     f"run {run.loaded.name} ({display_name(cfg.variant)}) cannot be scored on it",
                     ", or leave the run out",
                 )
@@ -277,43 +312,207 @@ def _per_sample(err: Tensor, sample: Tensor) -> Tensor:
     return (sums[present] / counts[present]).cpu()
 
 
-def _score(run: _Run, data: _Data, split: str) -> tuple[float, float, int, int | None]:
-    """Mean and std across cloths, the cloths scored, and (when restricted) all the split's."""
+def _cloth_mse(pred: Tensor, target: Tensor, sample: Tensor) -> Tensor:
+    """Per cloth present, in sample order: the MSE over its datapoints, nodes and axes.
+
+    Models and floors are both scored through here.
+    """
+    err = (pred - target).pow(2).flatten(1).mean(1)
+    return _per_sample(err, sample)
+
+
+def _spread(per: Tensor) -> tuple[float, float]:
+    """Mean and population std across cloths (NaN without any)."""
+    if not per.numel():
+        return math.nan, math.nan
+    return float(per.mean()), float(per.std(unbiased=False))
+
+
+def _score(run: _Run, data: _Data, split: str) -> tuple[Tensor, int | None]:
+    """The per-cloth MSEs, and (when restricted to the cloths with properties) all the split's."""
     d = data.prepared(run, split)
     pred, target = _predict(run, d)
-    err = (pred - target).pow(2).flatten(1).mean(1)
-    per = _per_sample(err, d.sample)
-    std = float(per.std(unbiased=False)) if per.numel() else math.nan
+    per = _cloth_mse(pred, target, d.sample)
     of = None
     if needs_ground_truth(run.cfg.variant, run.cfg.inverse):
         full = len(set(data.split(run.dataset_dir, split, run.cfg.env).sample.tolist()))
         of = full if full != per.numel() else None
-    return float(per.mean()) if per.numel() else math.nan, std, int(per.numel()), of
+    return per, of
+
+
+# --------------------------------------------------------------------------------------------
+# Reference floors
+
+
+def _train_split(card: DatasetCard) -> str:
+    """The split the floors learn from: ``train`` (the first split, which the statistics use)."""
+    return "train" if "train" in card.splits else next(iter(card.splits))
+
+
+def _floor_data(st: SplitTensors, d: DeviceData, inverse: bool) -> FloorData:
+    """A split as the floors read it: the models' own prepared (normalised) tensors."""
+    dev = d.g0.device
+    return FloorData(
+        g0=d.g0,
+        delta=d.delta,
+        target=d.action if inverse else d.delta,
+        sample=d.sample,
+        env=st.env.to(dev),
+        level=st.level.to(dev),
+        params=st.params.to(dev),
+    )
+
+
+@dataclass(frozen=True)
+class _Floor:
+    """One floor scored on one (export, env, split): per-cloth MSEs, or why it was not."""
+
+    prediction: FloorPrediction
+    per: Tensor | None
+    samples_of: int | None
+
+
+def _score_floors(
+    data: _Data, dataset_dir: Path, env: str | None, split: str, inverse: bool
+) -> list[_Floor]:
+    """The floors of one export, environment and split, scored as :func:`_score` scores a run."""
+    card = data.card(dataset_dir)
+    sts = {name: data.split(dataset_dir, name, env) for name in (_train_split(card), split)}
+    train_st, test_st = sts[_train_split(card)], sts[split]
+    fd = {
+        name: _floor_data(
+            st, prepare_data(st, indices=None, params_norm=None, device=data.device), inverse
+        )
+        for name, st in sts.items()
+    }
+    train_fd, test_fd = fd[_train_split(card)], fd[split]
+    pstats = param_statistics(card)  # the card's train statistics, as OF reads its parameters
+    usable = pstats[0].numel() == train_st.params.shape[1]
+    fn = inverse_floors if inverse else forward_floors
+    preds = fn(
+        train_fd,
+        test_fd,
+        param_stats=pstats if usable else None,
+        param_names=model_param_names(card),
+    )
+    cloths = len(set(test_st.sample.tolist()))
+    out = []
+    for f in preds:
+        if f.pred is None:
+            out.append(_Floor(f, None, None))
+            continue
+        keep = f.scored
+        if keep is None:
+            per = _cloth_mse(f.pred, test_fd.target, test_fd.sample)
+        else:
+            rows = torch.nonzero(keep).flatten()
+            per = _cloth_mse(
+                f.pred.index_select(0, rows),
+                test_fd.target.index_select(0, rows),
+                test_fd.sample.index_select(0, rows),
+            )
+        out.append(_Floor(f, per, cloths if per.numel() != cloths else None))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Seeds
+
+
+@dataclass(frozen=True)
+class _Scored:
+    """A run's row in one table, with its per-cloth MSEs."""
+
+    run: _Run
+    row: ResultRow
+    per: Tensor
+
+
+@dataclass(frozen=True)
+class _Line:
+    """One table row: what is shown, and what the CSVs get for it (runs, then their group)."""
+
+    shown: ResultRow
+    runs: tuple[ResultRow, ...]
+    group: ResultRow | None = None
+
+
+def _seed_key(e: _Scored) -> str:
+    """What runs that differ only by their seed share: the config but the seed (and the names
+    of the runs they start from), the table's label, the role and the dataset."""
+    cfg = dict(e.run.cfg.to_dict())
+    cfg.pop("seed", None)
+    init = cfg.get("init_from")
+    if init:
+        cfg["init_from"] = {k: init.get(k) for k in ("variant", "env", "dataset_version")}
+    key = [e.row.table, e.row.label, e.row.env, e.run.role, e.row.dataset_version, cfg]
+    return json.dumps(key, sort_keys=True, default=str)
+
+
+def _lines(entries: Sequence[_Scored]) -> list[_Line]:
+    """Table rows of scored runs: runs that differ only by their (distinct) seeds are one row."""
+    groups: dict[str, list[_Scored]] = {}
+    for e in entries:
+        groups.setdefault(_seed_key(e), []).append(e)
+    out: list[_Line] = []
+    for members in groups.values():
+        members = sorted(members, key=lambda e: (e.run.cfg.seed, e.row.run))
+        seeds = [m.run.cfg.seed for m in members]
+        same_cloths = len({m.per.numel() for m in members}) == 1
+        if len(members) == 1 or len(set(seeds)) != len(seeds) or not same_cloths:
+            out.extend(_Line(m.row, (m.row,)) for m in members)
+            continue
+        per = torch.stack([m.per for m in members]).mean(0)
+        mean, std = _spread(per)
+        means = torch.tensor([m.row.mean for m in members], dtype=torch.float64)
+        group = replace(
+            members[0].row,
+            run=";".join(m.row.run for m in members),
+            mean=mean,
+            std=std,
+            seed=None,
+            seeds=len(members),
+            seed_std=float(means.std(unbiased=False)),
+        )
+        out.append(_Line(group, tuple(m.row for m in members), group))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
 # Labels and tables
 
 
-def _ordered(rows: list[ResultRow], order: Sequence[str]) -> list[ResultRow]:
-    def key(r: ResultRow) -> tuple[int, str, str]:
+def _ordered(lines: list[_Line], order: Sequence[str]) -> list[_Line]:
+    def key(line: _Line) -> tuple[int, str, str]:
+        r = line.shown
         rank = order.index(r.variant) if r.variant in order else len(order)
         return (rank, r.label, r.run)
 
-    return sorted(rows, key=key)
+    return sorted(lines, key=key)
 
 
-def _unique_labels(rows: list[ResultRow]) -> list[ResultRow]:
-    """Give duplicated labels within one column the run's name."""
+def _unique_labels(lines: list[_Line]) -> list[_Line]:
+    """Give duplicated labels within one column the run's name (runs and group alike)."""
     seen: dict[tuple[str, str, str], int] = {}
-    for r in rows:
+    for line in lines:
+        r = line.shown
         k = (r.label, r.env, r.dataset_version)
         seen[k] = seen.get(k, 0) + 1
     out = []
-    for r in rows:
+    for line in lines:
+        r = line.shown
         if seen[(r.label, r.env, r.dataset_version)] > 1:
-            r = replace(r, label=f"{r.label} [{r.run}]")
-        out.append(r)
+            label = f"{r.label} [{r.run}]"
+
+            def named(x: ResultRow, label: str = label) -> ResultRow:
+                return replace(x, label=label)
+
+            line = _Line(
+                named(r),
+                tuple(named(x) for x in line.runs),
+                None if line.group is None else named(line.group),
+            )
+        out.append(line)
     return out
 
 
@@ -340,6 +539,8 @@ def _pivot(
         for c in cols:
             hit = [r for r in rows if r.label == label and (r.env, r.dataset_version) == c]
             cell = mean_std(hit[0].mean, hit[0].std, scale) if hit else "-"
+            if hit and hit[0].seeds > 1 and hit[0].seed_std is not None:
+                cell += seed_spread(hit[0].seeds, hit[0].seed_std, scale)
             if hit and hit[0].samples_of is not None:
                 cell += f" (n = {hit[0].samples} of {hit[0].samples_of})"
             cells.append(cell)
@@ -361,6 +562,10 @@ _CSV_HEADER = (
     "std",
     "selection",
     "samples_of",
+    "kind",
+    "seed",
+    "seeds",
+    "seed_std",
 )
 
 
@@ -384,6 +589,31 @@ def _b2l_key(r: ResultRow) -> tuple[int, int, str]:
     group = 0 if r.variant == "NC" else 3 if r.variant == "OF" else 2 if direct else 1
     rank = FORWARD_ORDER.index(r.variant) if r.variant in FORWARD_ORDER else len(FORWARD_ORDER)
     return (group, rank, r.label)
+
+
+FLOORS_PURPOSE = (
+    "The rows marked `floor: …` are references that learn nothing, computed from the training "
+    "cloths alone and scored exactly like the models; they show whether an environment can be "
+    "solved without the exploratory action (a model that does not beat them has not used what "
+    "it observed)."
+)
+_FORWARD_FLOORS = (
+    "floor rows (references, no learning, from the train split): per-level mean = the mean "
+    "train δG of the environment at the test datapoint's action level; nearest cloth by G0 / by "
+    "parameters = the δG at that level of the training cloth with the nearest initial graph / "
+    "nearest physical parameters (those that vary, over their train std); the nearest level "
+    "the cloth has where it lacks that one, equally near cloths averaged."
+)
+_INVERSE_FLOORS = (
+    "floor rows (references, no learning, from the train split): train mean action = the mean "
+    "normalised train action of the environment; nearest cloth by G0 / by parameters = the "
+    "action of that training cloth's datapoint whose δG is nearest to the test datapoint's."
+)
+_SEEDS_NOTE = (
+    "(k seeds: ± s): a row of k runs that differ only by their seed gives the mean over the "
+    "seeds ± the std across test cloths of the seed-averaged per-cloth MSE, and s, the std "
+    "across seeds of the runs' MSEs (population stds); results.csv has every run as well."
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -507,8 +737,8 @@ def _qualitative(
     first = runs[0]
     st = data.split(first.dataset_dir, split, first.cfg.env)
     stats = statistics(first.dataset_dir)
-    pm, ps = (t.to(data.device) for t in stats["positions"])
-    dm, ds = (t.to(data.device) for t in stats["delta"])
+    pm, ps = (t.to(data.device) for t in stats[f"positions/{first.cfg.env}"])
+    dm, ds = (t.to(data.device) for t in stats[f"delta/{first.cfg.env}"])
     present = sorted(set(st.sample.tolist()))
     chosen = _pick_samples(st.params.cpu(), present)
     preds = {id(r): _predict(r, data.prepared(r, split))[0] for r in runs}
@@ -531,7 +761,7 @@ def _qualitative(
             )
         # Name only the parameters that vary across the split (mass, size... are constant).
         allp = st.params.cpu()
-        vary = [j for j in range(allp.shape[1]) if _varies(allp[:, j])]
+        vary = [j for j in range(allp.shape[1]) if varies(allp[:, j])]
         p = [float(st.params[s, j]) for j in vary]
         known = all(math.isfinite(v) for v in p)
         shown = [names[j] for j in vary if j < len(names)]
@@ -539,12 +769,6 @@ def _qualitative(
         figure_rows.append((f"{st.sample_ids[s]}" + (f" ({desc})" if desc else ""), panels))
     title = f"{first.env}: initial, true and predicted graphs on test cloths (grey: truth)"
     return plot_graphs(figure_rows, out, title=title)
-
-
-def _varies(column: Tensor) -> bool:
-    """Whether the known (finite) values of a parameter differ across the split."""
-    known = column[torch.isfinite(column)]
-    return known.numel() > 1 and float(known.std(correction=0)) > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -589,31 +813,29 @@ def evaluate(
     }
 
     # Scores of every run.
-    scored: list[tuple[_Run, ResultRow]] = []
+    scored: list[_Scored] = []
     for run in loaded_runs:
-        mean, std, n, of = _score(run, data, split)
+        per, of = _score(run, data, split)
+        mean, std = _spread(per)
         cfg = run.cfg
         label = display_name(cfg.variant)
-        scored.append(
-            (
-                run,
-                ResultRow(
-                    table="inverse" if run.role == "inverse" else "generalisation",
-                    label=label,
-                    variant=cfg.variant.value,
-                    env=run.env,
-                    dataset_version=run.loaded.dataset_version,
-                    run=run.loaded.name,
-                    T=cfg.T,
-                    split=split,
-                    samples=n,
-                    mean=mean,
-                    std=std,
-                    selection=str(run.loaded.card["selection"]["split"]),
-                    samples_of=of,
-                ),
-            )
+        row = ResultRow(
+            table="inverse" if run.role == "inverse" else "generalisation",
+            label=label,
+            variant=cfg.variant.value,
+            env=run.env,
+            dataset_version=run.loaded.dataset_version,
+            run=run.loaded.name,
+            T=cfg.T,
+            split=split,
+            samples=int(per.numel()),
+            mean=mean,
+            std=std,
+            selection=str(run.loaded.card["selection"]["split"]),
+            samples_of=of,
+            seed=cfg.seed,
         )
+        scored.append(_Scored(run, row, per))
 
     tables: dict[str, Path] = {}
     csvs: dict[str, Path] = {}
@@ -623,26 +845,100 @@ def evaluate(
     }
     sections: list[str] = []
     all_rows: list[ResultRow] = []
+    seed_groups: list[ResultRow] = []
+    references: list[ResultRow] = []
+    results: list[ResultRow] = []  # results.csv: per table, its runs, groups of seeds, floors
 
-    def emit(name: str, title: str, rows: list[ResultRow], scale: float, unit: str) -> str:
-        rows = _unique_labels(rows)
-        md, _ = _pivot(rows, scale, unit, names)
-        if any(r.samples_of is not None for r in rows):
+    # Where each table column's data lives: (env, version) -> (export, the env to load).
+    sources: dict[tuple[str, str], tuple[Path, str | None]] = {
+        (r.env, r.loaded.dataset_version): (r.dataset_dir, r.cfg.env) for r in loaded_runs
+    }
+    floor_cache: dict[tuple[str, str, bool], list[_Floor]] = {}
+
+    def floor_rows(
+        table: str, cols: Sequence[tuple[str, str]], inverse: bool
+    ) -> tuple[list[ResultRow], list[str]]:
+        """The floors of a table's columns, and a note per floor not computed for a column."""
+        rows: list[ResultRow] = []
+        notes: list[str] = []
+        for env, version in cols:
+            ds, cfg_env = sources[(env, version)]
+            key = (env, version, inverse)
+            if key not in floor_cache:
+                floor_cache[key] = _score_floors(data, ds, cfg_env, split, inverse)
+            multi = len({c[1] for c in cols}) > 1
+            where = _column_name((env, version), multi, names)
+            for f in floor_cache[key]:
+                p = f.prediction
+                if f.per is None:
+                    notes.append(f"{p.label}: not computed for {where}: {p.note}.")
+                    skipped[f"{p.label} ({table}, {where})"] = str(p.note)
+                    continue
+                mean, std = _spread(f.per)
+                rows.append(
+                    ResultRow(
+                        table=table,
+                        label=p.label,
+                        variant=p.key,
+                        env=env,
+                        dataset_version=version,
+                        run="",
+                        T=None,
+                        split=split,
+                        samples=int(f.per.numel()),
+                        mean=mean,
+                        std=std,
+                        selection="",
+                        samples_of=f.samples_of,
+                        kind="reference",
+                    )
+                )
+        return rows, notes
+
+    def emit(
+        name: str, title: str, lines: list[_Line], scale: float, unit: str, inverse: bool = False
+    ) -> tuple[str, list[ResultRow], list[ResultRow]]:
+        """Write one table (models, then floors); return its Markdown, models and floors."""
+        lines = _unique_labels(lines)
+        shown = [line.shown for line in lines]
+        floors, floor_notes = floor_rows(name, _columns(shown), inverse)
+        md, _ = _pivot([*shown, *floors], scale, unit, names)
+        models_of = any(r.samples_of is not None for r in shown)
+        floors_of = any(r.samples_of is not None for r in floors)
+        if models_of:
             md += (
                 "\n(n = k of N): a model that needs physical properties, scored on the k of the "
-                f"N {split} cloths that have them all.\n"
+                f"N {split} cloths that have them all"
+                + ("; a floor by parameters, on those with a known parameter" if floors_of else "")
+                + ".\n"
             )
+        elif floors_of:
+            md += (
+                "\n(n = k of N): a floor by parameters, scored on the k of the N "
+                f"{split} cloths with a known parameter.\n"
+            )
+        if any(r.seeds > 1 for r in shown):
+            md += "\n" + _SEEDS_NOTE + "\n"
+        if floors or floor_notes:
+            md += "\n" + (_INVERSE_FLOORS if inverse else _FORWARD_FLOORS) + "\n"
+            md += "".join(f"\n- {n}" for n in floor_notes) + ("\n" if floor_notes else "")
+        written = [x for line in lines for x in (*line.runs, *([line.group] if line.group else []))]
         tables[name] = write_text(out_dir / f"{name}.md", f"## {title}\n\n{md}")
-        csvs[name] = write_text(out_dir / f"{name}.csv", csv_bytes(_CSV_HEADER, _csv_rows(rows)))
-        all_rows.extend(rows)
+        csvs[name] = write_text(
+            out_dir / f"{name}.csv", csv_bytes(_CSV_HEADER, _csv_rows([*written, *floors]))
+        )
+        results.extend([*written, *floors])
+        all_rows.extend(x for line in lines for x in line.runs)
+        seed_groups.extend(line.group for line in lines if line.group is not None)
+        references.extend(floors)
         sections.append(f"## {title}\n\n{md}")
-        return md
+        return md, shown, floors
 
     # 1. Generalisation (Table II).
-    gen = _ordered([row for run, row in scored if run.role == "generalisation"], FORWARD_ORDER)
+    gen = _ordered(_lines([e for e in scored if e.run.role == "generalisation"]), FORWARD_ORDER)
     generalisation_md = ""
     if gen:
-        generalisation_md = emit(
+        generalisation_md, shown, floors = emit(
             "generalisation",
             f"Generalisation to unseen cloths (Table II): {split} MSE of the predicted state, "
             "normalised units, mean ± std across samples",
@@ -650,15 +946,19 @@ def evaluate(
             FORWARD_SCALE,
             " (×10⁻³)",
         )
-        panels = {
-            env: [(r.label, r.mean, r.std) for r in gen if r.env == env]
-            for env in dict.fromkeys(r.env for r in gen)
-        }
+        multi = len({r.dataset_version for r in shown}) > 1
+
+        def panel(r: ResultRow) -> str:
+            return _column_name((r.env, r.dataset_version), multi, names)
+
+        panels = list(dict.fromkeys(panel(r) for r in shown))
         figures["generalisation"] = plot_bars(
-            panels,
+            {p: [(r.label, r.mean, r.std) for r in shown if panel(r) == p] for p in panels},
             out_dir / "generalisation.png",
             ylabel=f"{split} MSE (normalised)",
-            title="Generalisation to unseen cloths",
+            title="Generalisation to unseen cloths"
+            + (" (lines: reference floors)" if floors else ""),
+            references={p: [(r.label, r.mean) for r in floors if panel(r) == p] for p in panels},
         )
     else:
         skipped["generalisation"] = "no forward run trained directly on its environment"
@@ -692,20 +992,20 @@ def evaluate(
         skipped["probe (some runs)"] = "; ".join(f"{k}: {v}" for k, v in left_out.items())
 
     # 3. Bandage2Lifting (Table I a).
-    transfer = [run for run, _ in scored if run.role == "transfer"]
+    transfer = [e.run for e in scored if e.run.role == "transfer"]
     if transfer:
         targets = {(run.env, run.loaded.dataset_version) for run in transfer}
         b2l = [
-            _b2l_row(run, row)
-            for run, row in scored
-            if run.role != "inverse" and (run.env, row.dataset_version) in targets
+            _Scored(e.run, _b2l_row(e.run, e.row), e.per)
+            for e in scored
+            if e.run.role != "inverse" and (e.run.env, e.row.dataset_version) in targets
         ]
         emit(
             "bandage2lifting",
             "Bandage2Lifting (Table I a): f_φ pretrained on another environment and frozen, "
             f"g fine-tuned; {split} MSE of δG, normalised units (X(L): trained on the target "
             "environment directly)",
-            sorted(b2l, key=_b2l_key),
+            sorted(_lines(b2l), key=lambda line: _b2l_key(line.shown)),
             FORWARD_SCALE,
             " (×10⁻³)",
         )
@@ -716,7 +1016,7 @@ def evaluate(
         )
 
     # 4. Inverse dynamics (Table I b).
-    inv = _ordered([row for run, row in scored if run.role == "inverse"], INVERSE_ORDER)
+    inv = _ordered(_lines([e for e in scored if e.run.role == "inverse"]), INVERSE_ORDER)
     if inv:
         emit(
             "inverse",
@@ -724,6 +1024,7 @@ def evaluate(
             inv,
             1.0,
             "",
+            inverse=True,
         )
     else:
         skipped["inverse"] = "no run trained with inverse=True"
@@ -734,7 +1035,7 @@ def evaluate(
         env_runs = [r for r in gen_runs if r.env == env and r.loaded.dataset_version == version]
         multi = len({r.loaded.dataset_version for r in gen_runs}) > 1
         key = f"qualitative_{env}" + (f"_{version}" if multi else "")
-        pn = list(data.card(env_runs[0].dataset_dir).data.get("param_names", []))
+        pn = list(model_param_names(data.card(env_runs[0].dataset_dir)))
         path = _qualitative(env_runs, data, split, out_dir / f"{key}.png", pn)
         if path is not None:
             figures[key] = path
@@ -743,16 +1044,28 @@ def evaluate(
 
     # Everything, and the index.
     csvs["results"] = write_text(
-        out_dir / "results.csv", csv_bytes(_CSV_HEADER, _csv_rows(all_rows))
+        out_dir / "results.csv", csv_bytes(_CSV_HEADER, _csv_rows(results))
     )
     runs_md = markdown_table(
-        ["run", "model", "env", "T", "role", "dataset", "best epoch", "selection", "cloths"],
+        [
+            "run",
+            "model",
+            "env",
+            "T",
+            "seed",
+            "role",
+            "dataset",
+            "best epoch",
+            "selection",
+            "cloths",
+        ],
         [
             [
                 r.loaded.name,
                 display_name(r.cfg.variant) + (" (inverse)" if r.cfg.inverse else ""),
                 r.env,
                 str(r.cfg.T),
+                str(r.cfg.seed),
                 r.role,
                 r.loaded.dataset_version,
                 str(r.loaded.card["metrics"]["best_epoch"]),
@@ -764,7 +1077,10 @@ def evaluate(
     )
     fig_md = "\n".join(f"![{k}]({p.name})" for k, p in figures.items())
     skip_md = "\n".join(f"- {k}: {v}" for k, v in skipped.items())
-    text = "# EDO-Net evaluation\n\n## Runs\n\n" + runs_md + "\n" + "\n".join(sections)
+    text = "# EDO-Net evaluation\n\n## Runs\n\n" + runs_md + "\n"
+    if references:
+        text += FLOORS_PURPOSE + "\n\n"
+    text += "\n".join(sections)
     if fig_md:
         text += "\n## Figures\n\n" + fig_md + "\n"
     if skip_md:
@@ -780,4 +1096,6 @@ def evaluate(
         rows=tuple(all_rows),
         probe=tuple(probe_rows),
         skipped=skipped,
+        seed_groups=tuple(seed_groups),
+        references=tuple(references),
     )

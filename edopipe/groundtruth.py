@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from edopipe.data import SplitTensors, sample_params
+from edopipe.data import SplitTensors, model_param_names, sample_params
 from edopipe.datasets.export import DatasetCard
 from edopipe.datasets.versioning import dump_json, read_json
 from edopipe.errors import CorruptFileError, InputError, UsageError
@@ -67,8 +67,8 @@ def needs_ground_truth(variant: Variant | str, inverse: bool = False) -> bool:
 
 
 def records_properties(card: DatasetCard) -> bool:
-    """Whether any sample of the export has a physical property."""
-    return bool(card.data.get("param_names"))
+    """Whether the export has a physical property the models can use (one that varies)."""
+    return bool(model_param_names(card))
 
 
 def no_properties_message(dataset_dir: Path, label: str) -> str:

@@ -32,6 +32,11 @@ def mean_std(mean: float, std: float, scale: float = 1.0, digits: int = 3) -> st
     return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
 
 
+def seed_spread(seeds: int, seed_std: float, scale: float = 1.0, digits: int = 3) -> str:
+    """' (3 seeds: ± s)': the std across seeds of a row of several runs, multiplied by ``scale``."""
+    return f" ({seeds} seeds: ± {seed_std * scale:.{digits}f})"
+
+
 def _numeric(cell: str) -> bool:
     head = cell.split(" ± ")[0].strip()
     try:
@@ -145,10 +150,17 @@ def plot_bars(
     *,
     ylabel: str,
     title: str,
+    references: Mapping[str, Sequence[tuple[str, float]]] | None = None,
 ) -> Path:
-    """One subplot per panel of (label, mean, std) bars with error bars, log-scaled y."""
+    """One subplot per panel of (label, mean, std) bars with error bars, log-scaled y.
+
+    ``references`` adds, per panel, (label, value) dashed horizontal lines with a legend.
+    """
     n = max(len(panels), 1)
-    fig = _figure(max(4.0, 0.9 * max((len(v) for v in panels.values()), default=1) + 1.5) * n, 3.6)
+    refs = references or {}
+    extra = max((len(v) for v in refs.values()), default=0)
+    width = max(4.0, 0.9 * max((len(v) for v in panels.values()), default=1) + 1.5) * n
+    fig = _figure(width, 3.6 + (0.2 * extra + 0.2 if extra else 0.0))
     for k, (name, bars) in enumerate(panels.items()):
         ax = fig.add_subplot(1, n, k + 1)
         x = np.arange(len(bars))
@@ -156,7 +168,19 @@ def plot_bars(
         stds = np.array([b[2] for b in bars])
         ax.bar(x, means, yerr=stds, capsize=3, color=[_COLOURS[i % 7] for i in range(len(bars))])
         ax.set_xticks(x, [b[0] for b in bars], rotation=20, fontsize=8)
-        if len(means) and np.all(means > 0):
+        lines = [(label, v) for label, v in refs.get(name, ()) if math.isfinite(v)]
+        for j, (label, value) in enumerate(lines):
+            ax.axhline(
+                value,
+                linestyle=("--", ":", "-.")[j % 3],
+                linewidth=1.2,
+                color=("0.2", "0.45", "0.65")[j % 3],
+                label=label,
+            )
+        if lines:  # below the axes, clear of the bars
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
+        shown = np.concatenate([means, np.array([v for _, v in lines])])
+        if len(shown) and np.all(shown > 0):
             ax.set_yscale("log")
         ax.set_ylabel(ylabel)
         ax.set_title(name)

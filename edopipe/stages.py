@@ -11,11 +11,15 @@ import dataclasses
 import hashlib
 import importlib.resources
 import importlib.util
+import os
+import re
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from edopipe.errors import ConfigError, PartialFailure, UsageError
+from edopipe.errors import ConfigError, EdopipeError, PartialFailure, UsageError
 from edopipe.pipeline import check_params, register_stage
 
 STAGE_CODE_VERSION = "1"
@@ -179,7 +183,14 @@ _TRAIN_KEYS = {
     "inverse",
     "os_weight",
     "threads",
+    "schedule",
+    "warmup_epochs",
 }
+# How the train stage runs its runs (never what they compute): left out of its version id.
+_TRAIN_EXECUTION = ("threads", "device", "workers", "executor")
+_RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation"}
+# The wall-clock time train.log gives at the end of each epoch line.
+_EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
 
 
 def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
@@ -194,85 +205,324 @@ def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
     return [{"variant": v, "env": e} for e in envs for v in variants]
 
 
+def _positive(p: dict[str, Any], key: str) -> int | None:
+    value = p.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"The train stage's `{key}` must be a positive integer, not {value!r}.")
+    return value
+
+
+def _seeds(p: dict[str, Any]) -> list[int] | None:
+    """The stage's `seeds`, checked; None when it gives none (each run then has one seed)."""
+    if "seeds" not in p:
+        return None
+    seeds = p["seeds"]
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
+        raise ConfigError(f"The train stage's `seeds` must be a list of integers, not {seeds!r}.")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"The train stage's `seeds` lists a seed twice ({seeds}).")
+    if "seed" in p:
+        raise ConfigError(
+            "The train stage gives both `seed` and `seeds`; keep `seeds` (its first seed "
+            "trains the runs without a name suffix)."
+        )
+    return list(seeds)
+
+
+@dataclass(frozen=True)
+class _TrainRun:
+    """One training run of the train stage, as sent to a worker (picklable)."""
+
+    name: str
+    dataset: Path
+    out_dir: Path
+    variant: str
+    env: str
+    init_from: Path | None
+    freeze_adaptation: bool
+    epochs: int
+    threads: int
+    options: tuple[tuple[str, Any], ...]  # the other keywords of edopipe.train.train
+
+
+@dataclass(frozen=True)
+class _TrainDone:
+    """What a worker reports of a finished run."""
+
+    seconds: float
+    best_epoch: int
+    best_loss: float
+    selection: str
+    note: str | None  # the ground-truth coverage line, when the run used only part of the data
+
+
+def _drop_wall_clock(run_dir: Path) -> None:
+    """Keep the wall-clock times of a finished run out of the stage output's hashed files.
+
+    train.log ends each epoch line with the epoch's wall time, and loss_curve.png plots the
+    losses against it: the only bytes of a run that are not a function of its inputs. The stage
+    output keeps train.log without the times and a loss curve drawn from that log (its wall-time
+    panel left empty), so that its manifest, and everything downstream, is the same on every
+    machine and executor. The files as train wrote them are kept beside them as ``.train.log``
+    and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
+    """
+    from edopipe.train import LOG_NAME, display_name, read_run_card
+
+    log = run_dir / LOG_NAME
+    if not log.is_file():
+        return
+    text = log.read_text()
+    os.replace(log, run_dir / f".{LOG_NAME}")
+    log.write_text(_EPOCH_TIME.sub("", text))
+    curve = run_dir / "loss_curve.png"
+    if not curve.is_file():
+        return
+    from edopipe.curves import write_loss_curve
+
+    os.replace(curve, run_dir / f".{curve.name}")
+    card = read_run_card(run_dir)
+    cfg = card["config"]
+    write_loss_curve(
+        run_dir,
+        best_epoch=int(card["metrics"]["best_epoch"]),
+        selection=str(card["selection"]["split"]),
+        metric=str(card["selection"]["metric"]),
+        title=f"{run_dir.name}: {display_name(cfg['variant'])}"
+        f"{' inverse' * bool(cfg['inverse'])} {cfg['env'] or 'all'}, batch {cfg['batch_size']}, "
+        f"{cfg.get('schedule', 'constant')} lr",
+    )
+
+
+def _train_run(run: _TrainRun) -> _TrainDone:
+    """Train one run with ``run.threads`` torch threads (in a pool worker, Ray or in-process)."""
+    import torch
+
+    from edopipe.train import train
+
+    torch.set_num_threads(run.threads)
+    t0 = time.perf_counter()
+    res = train(
+        run.dataset,
+        run.out_dir,
+        variant=run.variant,
+        env=run.env,
+        init_from=run.init_from,
+        freeze_adaptation=run.freeze_adaptation,
+        epochs=run.epochs,
+        progress=False,
+        **dict(run.options),
+    )
+    seconds = time.perf_counter() - t0
+    _drop_wall_clock(run.out_dir)
+    gt = res.ground_truth
+    return _TrainDone(
+        seconds=seconds,
+        best_epoch=res.best_epoch,
+        best_loss=res.best_loss,
+        selection=res.selection_split,
+        note=gt.line() if gt is not None and gt.partial else None,
+    )
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `train`: an export -> one run folder per declared model.
 
-    A model that needs physical properties (OF, OI, a forward OS) on an export that records none
-    is skipped with a printed note and listed in ``not_trained.json``, which the evaluate stage
-    reports; a run started from a skipped one is skipped too. The other models still train.
+    **Runs.** ``runs`` lists tables (variant, env, and optionally name, init_from,
+    freeze_adaptation and any training key); without it every ``variants`` x ``envs`` pair is
+    a run. A run's folder is its ``name``, by default ``<variant>-<env>`` in lower case
+    (``edo-bandage``).
+
+    **Seeds.** ``seeds = [0, 1, 2]`` (default: the single ``seed``, 0 unless given; a stage
+    gives one or the other, and its runs then give no ``seed`` of their own) trains every run
+    once per seed. The runs of the first seed keep their names; those of every other seed ``s``
+    are named ``<name>-s<s>`` with the seed's value (``edo-bandage-s1``, ``edo-b2l-s2``), and
+    their run cards record the seed (``config.seed``). A run with ``init_from`` starts from the
+    run of the same seed: ``edo-b2l-s1`` from ``edo-bandage-s1``.
+
+    **Execution** (``executor``, ``workers``, ``threads``, ``device``: not part of the stage's
+    version id). Independent runs train side by side: ``executor = "process"`` (default) on a
+    local process pool of ``workers`` processes (default: the number of cores divided by
+    ``threads``), ``"ray"`` as Ray tasks (as the simulate stage does; the run folders must be on
+    a file system the Ray workers share), ``"serial"`` one after another in this process. Each
+    run uses ``threads`` torch threads (default 1; a run may set its own). A run with
+    ``init_from`` starts once the run it starts from has finished. Every executor writes the
+    same bytes: checkpoints, run cards and metrics are deterministic on the CPU, and the two
+    files that hold wall-clock times are kept without them: ``train.log`` without its
+    per-epoch times, ``loss_curve.png`` redrawn from that log (see :func:`_drop_wall_clock`;
+    train's originals are the hidden ``.train.log`` and ``.loss_curve.png``, outside the
+    manifest). One line per finished run goes to stderr.
+
+    **Skips and failures.** A model that needs physical properties (OF, OI, a forward OS) on
+    an export that records none is skipped with a printed note and listed in
+    ``not_trained.json`` (with its seed), which the evaluate stage reports; a run started from
+    a skipped one is skipped too. The other models still train. A run that fails does not stop
+    the others, but a run started from it is not trained, and the stage then fails
+    (PartialFailure) naming them all.
     """
     import torch
 
     from edopipe.datasets.export import read_card
+    from edopipe.executors import (
+        DependencyFailed,
+        ExecutorKind,
+        default_workers,
+        executor_kind,
+        run_graph,
+    )
     from edopipe.groundtruth import (
         NOT_TRAINED,
         needs_ground_truth,
         records_properties,
         write_not_trained,
     )
-    from edopipe.train import train
 
-    p = check_params(params, _TRAIN_KEYS | {"variant", "variants", "env", "envs", "runs"}, "train")
+    p = check_params(
+        params,
+        {*_TRAIN_KEYS, *_TRAIN_EXECUTION, "seeds", "variant", "variants", "env", "envs", "runs"},
+        "train",
+    )
     cards = [q for q in inputs if q.name == "dataset.json"]
     if len(cards) != 1:
         raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
     dataset = cards[0].parent
-    torch.set_num_threads(int(p.pop("threads", 1)))
+    kind = executor_kind(str(p.get("executor", "process")))
+    threads = _positive(p, "threads") or 1
+    workers = _positive(p, "workers") or max(1, default_workers() // threads)
+    seeds = _seeds(p)
     common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
     has_properties = records_properties(read_card(dataset, check=False))
-    done: dict[str, Path] = {}
-    skipped: list[dict[str, Any]] = []
-    for run in _runs_spec(p):
-        unknown = sorted(
-            set(run) - _TRAIN_KEYS - {"variant", "env", "name", "init_from", "freeze_adaptation"}
-        )
+
+    declared = _runs_spec(p)
+    bases: list[str] = []
+    for run in declared:
+        unknown = sorted(set(run) - _TRAIN_KEYS - _RUN_KEYS)
         if unknown:
             raise ConfigError(f"A train run has unknown key(s) {', '.join(unknown)}.")
-        name = str(run.get("name") or f"{run['variant']}-{run['env']}".lower())
-        kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}}
+        base = str(run.get("name") or f"{run['variant']}-{run['env']}".lower())
         init = run.get("init_from")
-        inverse = bool(kw.get("inverse", False))
-        label = _label(str(run["variant"]), inverse)
-        why = None
-        if not has_properties and needs_ground_truth(str(run["variant"]), inverse):
-            why = f"{label} needs physical properties, and the export records none"
-        elif init is not None and any(s["name"] == str(init) for s in skipped):
-            why = f"it starts from run {init}, which was not trained"
-        if why is not None:
-            print(
-                f"train: skipped run {name}: {why}; add `physical = {{...}}` to the recordings' "
-                "manifest entries and re-ingest to train it.",
-                file=sys.stderr,
-                flush=True,
+        if init is not None and str(init) not in bases:
+            raise ConfigError(f"Run {base} starts from {init!r}, which is not an earlier run.")
+        if seeds is not None and "seed" in run:
+            raise ConfigError(
+                f"Run {base} gives its own seed, but the train stage lists `seeds`; drop one."
             )
-            skipped.append(
-                {
-                    "name": name,
-                    "variant": str(run["variant"]).upper(),
-                    "env": str(run["env"]),
-                    "inverse": inverse,
-                    "label": label,
-                    "reason": NOT_TRAINED,
-                    "why": why,
-                }
+        bases.append(base)
+
+    tasks: list[_TrainRun] = []
+    after: list[list[int]] = []
+    index: dict[str, int] = {}  # task index by run name
+    skipped: list[dict[str, Any]] = []
+    names: set[str] = set()
+    for k, seed in enumerate(seeds or [None]):
+        suffix = "" if k == 0 else f"-s{seed}"
+        for run, base in zip(declared, bases, strict=True):
+            name = base + suffix
+            if name in names:
+                raise ConfigError(
+                    f"Two train runs are named {name}; give them distinct names (runs of seed "
+                    f"s after the first are named <name>-s<s>)."
+                )
+            names.add(name)
+            kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}}
+            if seed is not None:
+                kw["seed"] = seed
+            run_threads = int(kw.pop("threads", threads))
+            init = None if run.get("init_from") is None else str(run["init_from"]) + suffix
+            inverse = bool(kw.get("inverse", False))
+            label = _label(str(run["variant"]), inverse)
+            why = None
+            if not has_properties and needs_ground_truth(str(run["variant"]), inverse):
+                why = f"{label} needs physical properties, and the export records none"
+            elif init is not None and init not in index:
+                why = f"it starts from run {init}, which was not trained"
+            if why is not None:
+                _say(
+                    f"train: skipped run {name}: {why}; add `physical = {{...}}` to the "
+                    "recordings' manifest entries and re-ingest to train it."
+                )
+                skipped.append(
+                    {
+                        "name": name,
+                        "variant": str(run["variant"]).upper(),
+                        "env": str(run["env"]),
+                        "inverse": inverse,
+                        "seed": int(kw.get("seed", 0)),
+                        "label": label,
+                        "reason": NOT_TRAINED,
+                        "why": why,
+                    }
+                )
+                continue
+            index[name] = len(tasks)
+            after.append([] if init is None else [index[init]])
+            tasks.append(
+                _TrainRun(
+                    name=name,
+                    dataset=dataset,
+                    out_dir=out_dir / name,
+                    variant=str(run["variant"]),
+                    env=str(run["env"]),
+                    init_from=None if init is None else out_dir / init,
+                    freeze_adaptation=bool(run.get("freeze_adaptation", False)),
+                    epochs=int(kw.pop("epochs", 100)),
+                    threads=run_threads,
+                    options=tuple(sorted(kw.items())),
+                )
             )
-            continue
-        if init is not None and str(init) not in done:
-            raise ConfigError(f"Run {name} starts from {init!r}, which is not an earlier run.")
-        res = train(
-            dataset,
-            out_dir / name,
-            variant=str(run["variant"]),
-            env=str(run["env"]),
-            init_from=done[str(init)] if init is not None else None,
-            freeze_adaptation=bool(run.get("freeze_adaptation", False)),
-            epochs=int(kw.pop("epochs", 100)),
-            progress=False,
-            **kw,
+
+    if tasks:
+        n = len(tasks)
+        where = (
+            "one after another in this process"
+            if kind is ExecutorKind.SERIAL
+            else f"on {min(workers, n)} {kind.value} worker(s)"
         )
-        if res.ground_truth is not None and res.ground_truth.partial:
-            print(f"train: run {name}: {res.ground_truth.line()}", file=sys.stderr, flush=True)
-        done[name] = out_dir / name
+        _say(f"train: {n} run(s) {where}, {threads} torch thread(s) each")
+    failed: list[tuple[str, str]] = []
+    not_run: list[str] = []
+    before = torch.get_num_threads()
+    try:
+        results = run_graph(_train_run, tasks, after, executor=kind, workers=workers)
+        for k, (i, result) in enumerate(results, 1):
+            name = tasks[i].name
+            if isinstance(result, DependencyFailed):
+                parent = tasks[result.prerequisite].name
+                state = "was not trained" if parent in not_run else "failed"
+                not_run.append(name)
+                failed.append((name, f"it starts from run {parent}, which {state}"))
+                _say(f"train: [{k}/{n}] skipped run {name}: {failed[-1][1]}")
+            elif isinstance(result, BaseException):
+                why = str(result) if isinstance(result, EdopipeError) else repr(result)
+                failed.append((name, why))
+                _say(f"train: [{k}/{n}] run {name} failed: {why}")
+            else:
+                if result.note is not None:
+                    _say(f"train: run {name}: {result.note}")
+                _say(
+                    f"train: [{k}/{n}] run {name} done in {result.seconds:.1f} s: best epoch "
+                    f"{result.best_epoch}, {result.selection} loss {result.best_loss:.4g}"
+                )
+    finally:
+        torch.set_num_threads(before)  # the serial executor trains in this process
+    if failed:
+        errors = [f for f in failed if f[0] not in not_run]
+        raise PartialFailure(
+            f"{len(errors)} of {len(tasks)} training run(s) failed"
+            + (f" and {len(not_run)} that start from them were not trained" if not_run else "")
+            + ": "
+            + "; ".join(f"{name}: {why}" for name, why in failed),
+            failed,
+        )
     if skipped:
         write_not_trained(out_dir, skipped)
 
@@ -370,7 +620,7 @@ def _register() -> None:
         ),
         consumes=("dataset",),
         produces="runs",
-        execution_params=("threads", "device"),
+        execution_params=_TRAIN_EXECUTION,
         description="EDO-Net and baselines trained on an export",
     )
     register_stage(

@@ -24,7 +24,12 @@ A run folder holds::
     last.pt         the latest epoch, with the optimizer state, for ``resume=True``
     metrics.jsonl   one JSON line per epoch: epoch, train_loss, val_loss, best (no timings)
     train.log       human-readable progress with wall-clock timings (the only place they go)
+    loss_curve.png  train and val loss against epoch and wall time (:mod:`edopipe.curves`)
     run.json        the run card, written last: config, dataset version and lineage, metrics
+
+The learning rate follows ``schedule`` (constant, cosine or onecycle with a linear warm-up,
+:mod:`edopipe.schedule`), stepped after every optimiser step; the last checkpoint carries the
+scheduler's state, so a resumed run continues it.
 
 Checkpoints are ``torch.save`` files of plain data and tensors only, read back with
 ``torch.load(weights_only=True)``, so a checkpoint from elsewhere cannot run code. Each embeds
@@ -51,7 +56,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from edopipe import __version__
-from edopipe.data import SplitTensors, load_split
+from edopipe.curves import LOSS_CURVE_NAME, write_loss_curve
+from edopipe.data import SplitTensors, load_split, model_param_names
 from edopipe.datasets.export import DatasetCard, read_card
 from edopipe.datasets.versioning import (
     CARD_NAME,
@@ -77,6 +83,16 @@ from edopipe.groundtruth import Coverage, needs_ground_truth, require, restrict
 from edopipe.io.atomic import atomic_output, write_bytes_atomic
 from edopipe.model import EdoNet, InverseModel, ModelConfig, Variant, count_parameters
 from edopipe.runtime import tune_allocator
+from edopipe.schedule import (
+    DEFAULT_SCHEDULE,
+    check_schedule,
+    check_warmup,
+    default_warmup,
+    describe,
+    has_horizon,
+    make_scheduler,
+    steps_per_epoch,
+)
 
 __all__ = [
     "BEST_CHECKPOINT",
@@ -105,9 +121,9 @@ __all__ = [
 
 TRAIN_CODE_VERSION = "1"
 RUN_SCHEMA = "edopipe.run"
-RUN_SCHEMA_VERSION = "1.1"  # 1.1: ground_truth
+RUN_SCHEMA_VERSION = "1.2"  # 1.1: ground_truth; 1.2: schedule, loss_curve
 CHECKPOINT_FORMAT = "edopipe.checkpoint"
-CHECKPOINT_VERSION = "1.0"
+CHECKPOINT_VERSION = "1.1"  # 1.1: scheduler (last.pt of a scheduled run)
 RUN_CARD_NAME = "run.json"
 METRICS_NAME = "metrics.jsonl"
 LOG_NAME = "train.log"
@@ -172,6 +188,8 @@ class TrainConfig:
     batch_size: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-5
+    schedule: str = DEFAULT_SCHEDULE  # constant | cosine | onecycle (edopipe.schedule)
+    warmup_epochs: int = 0
     seed: int = 0
     inverse: bool = False
     freeze_adaptation: bool = False
@@ -198,6 +216,7 @@ class TrainConfig:
             )
         if not math.isfinite(self.os_weight) or self.os_weight < 0:
             raise UsageError(f"os_weight must be finite and non-negative, not {self.os_weight!r}.")
+        check_warmup(check_schedule(self.schedule), self.warmup_epochs, self.epochs)
         if self.model.variant is not self.variant:
             raise UsageError(
                 f"The model config is switched to {self.model.variant.value}, but the run to "
@@ -286,10 +305,13 @@ def prepare_data(
 
 
 def param_statistics(card: DatasetCard) -> tuple[Tensor, Tensor]:
-    """Train-split (mean, std) of the physical parameters from the card; a std of 0 gives 1."""
+    """Train-split (mean, std) of the physical parameters the models use (those that vary over
+    the train split, :func:`edopipe.data.model_param_names`), from the card."""
     st = card.statistics.get("params", {})
-    mean = [0.0 if m is None else float(m) for m in st.get("mean", [])]
-    std = [1.0 if not s else float(s) for s in st.get("std", [])]
+    names = [str(k) for k in card.data.get("param_names", [])]
+    keep = [names.index(k) for k in model_param_names(card)]
+    mean = [0.0 if st["mean"][j] is None else float(st["mean"][j]) for j in keep]
+    std = [1.0 if not st["std"][j] else float(st["std"][j]) for j in keep]
     return torch.tensor(mean, dtype=torch.float32), torch.tensor(std, dtype=torch.float32)
 
 
@@ -365,6 +387,14 @@ class Trainer:
         self.aux = config.variant is Variant.OS and not config.inverse and config.os_weight > 0
         trainable = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = adam(trainable, lr=config.lr, weight_decay=config.weight_decay)
+        self.steps = steps_per_epoch(train.n, config.batch_size)
+        self.scheduler = make_scheduler(  # None for a constant lr without warm-up
+            self.optimizer,
+            config.schedule,
+            warmup_epochs=config.warmup_epochs,
+            epochs=config.epochs,
+            steps=self.steps,
+        )
         if device.type == "cpu":
             tune_allocator()
 
@@ -389,6 +419,8 @@ class Trainer:
             loss = main + weight * aux if self.aux else main
             loss.backward()
             self.optimizer.step()
+            if self.scheduler is not None:
+                self.scheduler.step()
             sums += torch.stack([main.detach(), aux.detach()]) * idx.shape[0]
         return sums / max(d.n, 1)
 
@@ -409,6 +441,10 @@ class Trainer:
     def opt_state(self) -> dict[str, Any]:
         """A CPU copy of the optimizer's state, for the last checkpoint."""
         return _to_cpu(self.optimizer.state_dict())  # type: ignore[no-any-return]
+
+    def sched_state(self) -> dict[str, Any] | None:
+        """A copy of the lr scheduler's state (plain data), None without a scheduler."""
+        return None if self.scheduler is None else _to_cpu(self.scheduler.state_dict())
 
 
 def _to_cpu(value: Any) -> Any:
@@ -439,6 +475,7 @@ class Checkpoint:
     model: Mapping[str, Tensor]
     optimizer: Mapping[str, Any] | None
     info: Mapping[str, Any] = field(default_factory=dict)  # plain run notes (JSON)
+    scheduler: Mapping[str, Any] | None = None  # the lr scheduler's state (last.pt)
 
 
 def save_checkpoint(
@@ -453,6 +490,7 @@ def save_checkpoint(
     model: Mapping[str, Tensor],
     optimizer: Mapping[str, Any] | None = None,
     info: Mapping[str, Any] | None = None,
+    scheduler: Mapping[str, Any] | None = None,
 ) -> None:
     """Write a checkpoint atomically (temporary file, fsync, rename)."""
     obj: dict[str, Any] = {
@@ -470,6 +508,8 @@ def save_checkpoint(
     }
     if optimizer is not None:
         obj["optimizer"] = dict(optimizer)
+    if scheduler is not None:
+        obj["scheduler"] = dict(scheduler)
     with atomic_output(Path(path), overwrite=True) as f:
         torch.save(obj, f)
 
@@ -508,6 +548,7 @@ def load_checkpoint(path: Path, device: torch.device | str | None = None) -> Che
             model=obj["model"],
             optimizer=obj.get("optimizer"),
             info=json.loads(obj.get("info", "{}")),
+            scheduler=obj.get("scheduler"),
         )
     except (KeyError, TypeError, ValueError, ConfigError) as err:
         raise CorruptFileError(f"{path} is an incomplete edopipe checkpoint ({err}).") from err
@@ -645,6 +686,8 @@ def _run_steps(
         k: cfg[k]
         for k in ("variant", "env", "T", "epochs", "batch_size", "lr", "weight_decay", "seed")
     }
+    params["schedule"] = cfg.get("schedule", DEFAULT_SCHEDULE)  # run cards before 1.2: none
+    params["warmup_epochs"] = cfg.get("warmup_epochs", 0)
     params["inverse"] = cfg["inverse"]
     if init:
         params["init_from"] = init.get("run_id")
@@ -909,6 +952,8 @@ def _plan(
     batch_size: int,
     lr: float,
     weight_decay: float,
+    schedule: str,
+    warmup_epochs: int | None,
     seed: int,
     device: str | torch.device,
     inverse: bool,
@@ -919,6 +964,7 @@ def _plan(
     resume: bool,
 ) -> _Plan:
     var = _parse_variant(variant)
+    check_schedule(schedule)
     _check_variant(var, inverse, freeze_adaptation, init_from, resume)
     card = _open_export(dataset_dir)
     _check_env(card, env)
@@ -935,7 +981,7 @@ def _plan(
     selection = _choose_selection(card, env, val_split)
     t_used = _resolve_T(card, var, T)
     length = int(card.data["shapes"]["exploration"]["graphs"]["shape"][0])
-    param_names = [str(k) for k in card.data.get("param_names", [])]
+    param_names = list(model_param_names(card))
     model_cfg = ModelConfig(
         variant=var,
         rows=int(card.graph["rows"]),
@@ -954,6 +1000,8 @@ def _plan(
         batch_size=batch_size,
         lr=float(lr),
         weight_decay=float(weight_decay),
+        schedule=schedule,
+        warmup_epochs=default_warmup(schedule, epochs) if warmup_epochs is None else warmup_epochs,
         seed=int(seed),
         inverse=bool(inverse),
         freeze_adaptation=bool(freeze_adaptation),
@@ -1012,6 +1060,12 @@ def _resume_point(plan: _Plan, resume: bool) -> tuple[_Plan, Checkpoint | None]:
         plan = replace(plan, config=config, init_rel=start.info.get("init_rel"))
     if config.freeze_adaptation and config.init_from is None:
         raise UsageError(_FREEZE_NEEDS_INIT)
+    if has_horizon(start.config.schedule) and config.epochs != start.config.epochs:
+        raise UsageError(
+            f"The run in {out_dir} follows the {start.config.schedule} lr schedule over "
+            f"{start.config.epochs} epochs; resume it with epochs={start.config.epochs}, or "
+            "start a new run for another length."
+        )
     diff = _config_diff(start.config, config)
     if diff:
         raise UsageError(
@@ -1067,6 +1121,7 @@ class _Outcome:
     first: int = 1
     deterministic: bool = False
     aux: bool = False
+    steps: int = 0  # optimiser steps per epoch
 
 
 def _loop(
@@ -1090,10 +1145,17 @@ def _loop(
         res.deterministic = deterministic
         val = data[plan.selection] if plan.has_val else None
         trainer = Trainer(model, cfg, data["train"], val, plan.device)
-        res.aux = trainer.aux
+        res.aux, res.steps = trainer.aux, trainer.steps
         if start is not None:
             if start.optimizer is not None:
                 trainer.optimizer.load_state_dict(dict(start.optimizer))
+            if trainer.scheduler is not None:
+                if start.scheduler is None:
+                    raise CorruptFileError(
+                        f"{start.path} has no state of the {cfg.schedule} lr schedule to resume "
+                        "from; start a new run."
+                    )
+                trainer.scheduler.load_state_dict(dict(start.scheduler))
             res.first, res.best_loss, res.best_epoch = (
                 start.epoch + 1,
                 start.best_loss,
@@ -1114,6 +1176,7 @@ def _loop(
             epoch: int,
             state: Mapping[str, Tensor],
             opt: Mapping[str, Any] | None,
+            sched: Mapping[str, Any] | None = None,
         ) -> None:
             save_checkpoint(
                 path,
@@ -1126,6 +1189,7 @@ def _loop(
                 model=state,
                 optimizer=opt,
                 info=info,
+                scheduler=sched,
             )
 
         every = plan.checkpoint_every
@@ -1137,7 +1201,8 @@ def _loop(
             log.write(
                 f"{'resume at epoch ' + str(res.first) if start else 'start'}: "
                 f"{cfg.variant.value}{' inverse' if cfg.inverse else ''} env={cfg.env} "
-                f"T={cfg.T} epochs={cfg.epochs} device={plan.device} train="
+                f"T={cfg.T} epochs={cfg.epochs} schedule={cfg.schedule} warmup="
+                f"{cfg.warmup_epochs} device={plan.device} train="
                 f"{data['train'].n} datapoints, selection on {plan.selection}\n"
             )
             if plan.ground_truth is not None:
@@ -1179,7 +1244,8 @@ def _loop(
                     if best_state is not None:
                         checkpoint(best_path, "best", res.best_epoch, best_state, None)
                         best_state = None
-                    checkpoint(last_path, "last", epoch, trainer.model_state(), trainer.opt_state())
+                    state, opt = trainer.model_state(), trainer.opt_state()
+                    checkpoint(last_path, "last", epoch, state, opt, trainer.sched_state())
                 shown = f"loss {res.train_loss:.4g}" + (
                     f" val {res.val_loss:.4g}" if val is not None else ""
                 )
@@ -1268,7 +1334,9 @@ def _write_run_card(
             "final_train_loss": res.train_loss,
             "final_val_loss": res.val_loss if has_val else None,
         },
+        "schedule": describe(cfg.schedule, cfg.warmup_epochs, cfg.epochs, res.steps, cfg.lr),
         "checkpoints": {"best": BEST_CHECKPOINT, "last": LAST_CHECKPOINT},
+        "loss_curve": LOSS_CURVE_NAME,
         "device": plan.device.type,
         "deterministic": res.deterministic,
         "normalisation": "train-split statistics of the dataset card: positions, δG, forces, "
@@ -1290,6 +1358,8 @@ def train(
     batch_size: int = 8,
     lr: float = 1e-3,
     weight_decay: float = 1e-5,
+    schedule: str = DEFAULT_SCHEDULE,
+    warmup_epochs: int | None = None,
     seed: int = 0,
     device: str | torch.device = "auto",
     resume: bool = False,
@@ -1310,6 +1380,8 @@ def train(
     for an inverse model; ``freeze_adaptation`` then keeps f_φ fixed. ``val_split`` (default:
     "val" when the export has a non-empty one, else the train loss) selects the best checkpoint.
     ``checkpoint_every`` epochs (and after the last) best.pt and last.pt are written.
+    ``schedule`` (constant, cosine or onecycle) shapes the lr after a linear warm-up of
+    ``warmup_epochs`` (None: 0, 5 % or 30 % of the epochs, :mod:`edopipe.schedule`).
     """
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise UsageError(f"checkpoint_every must be a positive integer, not {checkpoint_every!r}.")
@@ -1323,6 +1395,8 @@ def train(
         batch_size=batch_size,
         lr=lr,
         weight_decay=weight_decay,
+        schedule=schedule,
+        warmup_epochs=warmup_epochs,
         seed=seed,
         device=device,
         inverse=inverse,
@@ -1338,6 +1412,16 @@ def train(
     model, loaded = _new_model(plan, start)
     info = {"init_rel": plan.init_rel, "init_loaded": loaded}
     res = _loop(plan, model, data, start, info, progress)
+    cfg = plan.config
+    model_name = display_name(cfg.variant) + (" inverse" if cfg.inverse else "")
+    write_loss_curve(
+        plan.out_dir,
+        best_epoch=res.best_epoch,
+        selection=plan.selection,
+        metric="MSE of the normalised action" if cfg.inverse else "MSE of normalised δG",
+        title=f"{plan.out_dir.name}: {model_name} {cfg.env or 'all'}, batch {cfg.batch_size}, "
+        f"{cfg.schedule} lr",
+    )
     run_id, card_path = _write_run_card(plan, model, res, loaded)
     out = plan.out_dir
     return TrainResult(

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from edopipe import data
-from edopipe.datasets.export import read_card
+from edopipe.datasets.export import ENVIRONMENTS, read_card
 from edopipe.datasets.versioning import digest, sha256_file
 from edopipe.errors import CorruptFileError, DuplicateSampleError, EdopipeError, UsageError
 from tests.datasets.fixtures import make_export
@@ -133,23 +133,37 @@ def test_writing_into_a_view_never_reaches_the_file(exported: Path, tmp_path: Pa
     assert sha256_file(d / "train/interactions-00000.arrow") == before
 
 
-def test_normalised_items_use_train_statistics(exported: Path) -> None:
+def test_normalised_items_use_train_statistics_of_their_environment(exported: Path) -> None:
     ds = data.InteractionDataset(exported, "train")
     b = ds.__getitems__(list(range(len(ds))))
-    pos = torch.cat([b["g0"].reshape(-1, 3), b["gt"].reshape(-1, 3)]).double()
-    assert torch.allclose(pos.mean(0), torch.zeros(3, dtype=torch.float64), atol=1e-4)
-    assert torch.allclose(pos.std(0, correction=0), torch.ones(3, dtype=torch.float64), atol=1e-3)
-    for code in (1, 2):
-        a = b["action"][b["env"] == code].double()
+    for code in (1, 2):  # lift and bandage: each normalised with its own train statistics
+        m = b["env"] == code
+        pos = torch.cat([b["g0"][m].reshape(-1, 3), b["gt"][m].reshape(-1, 3)]).double()
+        assert torch.allclose(pos.mean(0), torch.zeros(3, dtype=torch.float64), atol=1e-4)
+        std = pos.std(0, correction=0)
+        assert torch.allclose(std, torch.ones(3, dtype=torch.float64), atol=1e-3)
+        delta = b["delta"][m].reshape(-1, 3).double()
+        assert torch.allclose(delta.mean(0), torch.zeros(3, dtype=torch.float64), atol=1e-4)
+        a = b["action"][m].double()
         assert abs(float(a.mean())) < 1e-5 and abs(float(a.std(correction=0)) - 1) < 1e-4
     raw = data.InteractionDataset(exported, "train", normalised=False)
     st = data.statistics(exported)
     i = raw[11]
-    want = (i["force"] - st["force"][0]) / st["force"][1]
+    env = ENVIRONMENTS[int(i["env"])]
+    want = (i["force"] - st[f"force/{env}"][0]) / st[f"force/{env}"][1]
     assert torch.allclose(ds[11]["force"], want, atol=1e-5)
+    assert torch.equal(st["force"][0][int(i["env"])], st[f"force/{env}"][0])
     t = data.load_split(exported, "train", normalised=True)
     assert torch.allclose(t.g0, b["g0"], atol=1e-5)
+    assert torch.allclose(t.delta, b["delta"], atol=1e-5)
+    assert torch.allclose(t.force, b["force"], atol=1e-5)
     assert torch.allclose(t.action, b["action"], atol=1e-5)
+    # one environment: the same values, its statistics taken once
+    one = data.InteractionDataset(exported, "train", env="bandage")
+    mb = b["env"] == ENVIRONMENTS.index("bandage")
+    assert torch.allclose(one.__getitems__(list(range(len(one))))["g0"], b["g0"][mb], atol=1e-6)
+    tb = data.load_split(exported, "train", "bandage", normalised=True)
+    assert torch.allclose(tb.delta, b["delta"][mb], atol=1e-5)
 
 
 def test_load_split(exported: Path) -> None:

@@ -83,12 +83,24 @@ def test_generalisation_table_has_every_model_per_environment(report: EvaluateRe
     md = report.generalisation
     lines = md.splitlines()
     assert "bandage MSE (×10⁻³)" in lines[0] and "lift MSE (×10⁻³)" in lines[0]
-    models = [ln.split("|")[1].strip() for ln in lines[2:]]
-    assert models == ["NC", "EDO1", "EDO-Net", "OS", "OF"]  # the paper's order
+    models = [ln.split("|")[1].strip() for ln in lines[2:] if ln.startswith("| ")]
+    assert models == [  # the paper's order, then the reference floors
+        "NC",
+        "EDO1",
+        "EDO-Net",
+        "OS",
+        "OF",
+        "floor: per-level mean",
+        "floor: nearest cloth by G0",
+        "floor: nearest cloth by parameters",
+    ]
     assert md in report.tables["generalisation"].read_text()
     rows = [r for r in _csv(report.csv["generalisation"])]
     assert {(r["label"], r["env"]) for r in rows} >= {("EDO-Net", "lift"), ("OF", "bandage")}
     assert all(int(r["samples"]) == 2 and r["split"] == "test" for r in rows)
+    assert {r["kind"] for r in rows if r["label"].startswith("floor: ")} == {"reference"}
+    assert {r["kind"] for r in rows if not r["label"].startswith("floor: ")} == {"model"}
+    assert len([r for r in rows if r["kind"] == "reference"]) == 6  # 3 floors x 2 envs
     of = next(r for r in rows if r["label"] == "OF")
     assert float(of["std"]) >= 0 and float(of["mean"]) > 0
 
@@ -122,15 +134,27 @@ def test_probe_reports_mse_against_T_for_seen_and_unseen(report: EvaluateReport)
 def test_bandage2lifting_and_inverse_tables_are_labelled_from_the_run_cards(
     report: EvaluateReport,
 ) -> None:
-    b2l = [r["label"] for r in _csv(report.csv["bandage2lifting"])]
-    assert b2l == ["NC", "EDO-Net", "EDO(L)-Net"]
+    b2l = _csv(report.csv["bandage2lifting"])
+    assert [r["label"] for r in b2l if r["kind"] == "model"] == ["NC", "EDO-Net", "EDO(L)-Net"]
+    floors = ["floor: per-level mean", "floor: nearest cloth by G0"]
+    floors.append("floor: nearest cloth by parameters")
+    assert [(r["label"], r["env"]) for r in b2l if r["kind"] == "reference"] == [
+        (f, "lift") for f in floors
+    ]
     assert "EDO(L)-Net" in report.tables["bandage2lifting"].read_text()
-    inv = [r["label"] for r in _csv(report.csv["inverse"])]
-    assert inv == ["NC", "EDO-Net", "OI"]
+    inv = _csv(report.csv["inverse"])
+    assert [r["label"] for r in inv if r["kind"] == "model"] == ["NC", "EDO-Net", "OI"]
+    assert [r["label"] for r in inv if r["kind"] == "reference"] == [
+        "floor: train mean action",
+        "floor: nearest cloth by G0 (action at the nearest δG)",
+        "floor: nearest cloth by parameters (action at the nearest δG)",
+    ]
     inverse_rows = [r for r in report.rows if r.table == "inverse"]
     assert {r.run for r in inverse_rows} == {"inv_edo", "inv_nc", "inv_oi"}
     results = _csv(report.csv["results"])
-    assert len(results) == len(report.rows)
+    assert len(results) == len(report.results())
+    assert len([r for r in results if r["kind"] == "model"]) == len(report.rows)  # one seed each
+    assert report.seed_groups == ()
 
 
 def test_a_subset_gives_the_same_numbers_and_says_what_is_missing(

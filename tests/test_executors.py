@@ -5,11 +5,19 @@ from __future__ import annotations
 import os
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from edopipe.errors import SimulationError, UsageError
-from edopipe.executors import ExecutorKind, WorkerCrashed, default_workers, run_tasks
+from edopipe.executors import (
+    DependencyFailed,
+    ExecutorKind,
+    WorkerCrashed,
+    default_workers,
+    run_graph,
+    run_tasks,
+)
 
 
 def square(x: int) -> int:
@@ -107,3 +115,88 @@ def allocator_tuned(_: int) -> int:
 def test_pool_workers_tune_their_allocator() -> None:
     results = collect("process", 2, [0, 1], fn=allocator_tuned)
     assert results == {0: 1, 1: 1}
+
+
+# --------------------------------------------------------------------------------------------
+# run_graph: tasks that wait for others
+
+
+def after_its_prerequisite(task: tuple[str, int, int | None]) -> int:
+    """Task (folder, index, prerequisite): fail unless the prerequisite has finished, then
+    take a while and leave a mark that this one has (module level, for pool workers)."""
+    folder, i, before = task
+    if before is not None and not Path(folder, f"done-{before}").exists():
+        raise SimulationError(f"Task {i} started before task {before} had finished.")
+    if i == 4:
+        raise SimulationError("Task 4 fails on purpose.")
+    time.sleep(0.2 if before is None else 0.05)
+    Path(folder, f"done-{i}").touch()
+    return i * 10
+
+
+# 0 <- 1 <- 2 (a chain), 3 (alone), 4 (fails) <- 5 <- 6
+AFTER: list[list[int]] = [[], [0], [1], [], [], [4], [5]]
+
+
+@pytest.mark.parametrize(("executor", "workers"), [("serial", 1), ("process", 2), ("process", 3)])
+def test_a_task_starts_after_its_prerequisites_and_not_after_a_failed_one(
+    executor: str, workers: int, tmp_path: Path
+) -> None:
+    tasks = [(str(tmp_path), i, AFTER[i][0] if AFTER[i] else None) for i in range(7)]
+    results = list(
+        run_graph(after_its_prerequisite, tasks, AFTER, executor=executor, workers=workers)
+    )
+    assert sorted(i for i, _ in results) == list(range(7))
+    got = dict(results)
+    assert {i: got[i] for i in (0, 1, 2, 3)} == {0: 0, 1: 10, 2: 20, 3: 30}
+    assert isinstance(got[4], SimulationError)
+    five, six = got[5], got[6]
+    assert isinstance(five, DependencyFailed) and isinstance(six, DependencyFailed)
+    assert (five.task, five.prerequisite, six.task, six.prerequisite) == (5, 4, 6, 5)
+    assert "Task 6 of 7 was not run: it waits for task 5, which failed." in str(five)
+    assert "Task 7 of 7 was not run: it waits for task 6, which was not run." in str(six)
+    order = [i for i, _ in results]
+    assert order.index(4) < order.index(5) < order.index(6)  # the failure, then what it stops
+    assert not (tmp_path / "done-5").exists() and not (tmp_path / "done-6").exists()
+    if executor == "serial":
+        assert order == list(range(7))  # serially, the given order
+
+
+def test_a_dependency_failure_survives_pickling() -> None:
+    import pickle
+
+    err = pickle.loads(pickle.dumps(DependencyFailed("Task 2 was not run.", 1, 0)))
+    assert (str(err), err.task, err.prerequisite) == ("Task 2 was not run.", 1, 0)
+
+
+def test_bad_prerequisites_are_usage_errors() -> None:
+    with pytest.raises(UsageError, match=r"prerequisites form a cycle \(tasks 1, 2\)"):
+        list(run_graph(square, [1, 2, 5], [[1], [0], []], executor="serial"))
+    with pytest.raises(UsageError, match=r"Task 1 of 2 waits for 0, which is not another task"):
+        list(run_graph(square, [1, 2], [[0], []], executor="serial"))
+    with pytest.raises(UsageError, match=r"Task 2 of 2 waits for 7"):
+        list(run_graph(square, [1, 2], [[], [7]], executor="serial"))
+    with pytest.raises(UsageError, match=r"2 tasks but prerequisites for 1"):
+        list(run_graph(square, [1, 2], [[]], executor="serial"))
+
+
+def test_a_crash_in_a_graph_fails_its_task_and_what_waits_for_it() -> None:
+    # 2 kills its worker; 3 waits for 2; 4 waits for 1
+    results = dict(
+        run_graph(
+            crash_on_two, [0, 1, 2, 3, 4], [[], [], [], [2], [1]], executor="process", workers=2
+        )
+    )
+    assert isinstance(results[2], WorkerCrashed)
+    assert isinstance(results[3], DependencyFailed) and results[3].prerequisite == 2
+    assert {x: results[x] for x in (0, 1, 4)} == {0: 100, 1: 101, 4: 104}
+
+
+@pytest.mark.slow
+def test_ray_runs_a_graph_like_the_pool(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    tasks = [(str(tmp_path), i, AFTER[i][0] if AFTER[i] else None) for i in range(7)]
+    got = dict(run_graph(after_its_prerequisite, tasks, AFTER, executor="ray", workers=2))
+    assert {i: got[i] for i in (0, 1, 2, 3)} == {0: 0, 1: 10, 2: 20, 3: 30}
+    assert isinstance(got[4], SimulationError)
+    assert isinstance(got[5], DependencyFailed) and isinstance(got[6], DependencyFailed)

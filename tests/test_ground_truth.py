@@ -218,7 +218,7 @@ def test_evaluation_of_a_partial_export_says_how_many_cloths_count(
         "(n = k of N): a model that needs physical properties, scored on the k of the N test" in md
     )
     with open(rep.csv["results"], newline="") as f:
-        got = {r["run"]: r["samples_of"] for r in csv.DictReader(f)}
+        got = {r["run"]: r["samples_of"] for r in csv.DictReader(f) if r["kind"] == "model"}
     assert got == {"nc": "", "edo": "", "os": "2", "of": "2"}
     # The probe is fitted and scored on the cloths with every property only, and says so.
     assert {p.run for p in rep.probe} == {"edo", "os"}

@@ -329,7 +329,8 @@ def test_shipped_pipelines_parse(name: str) -> None:
         assert sp.params["ratios"] == [0.8, 0.2]
         ex = next(s for s in pipe.stages if s.stage == "export")
         assert ex.params["interaction_envs"] == ["bandage"]
-    elif name == "sim-quick":  # 12 cloths: 60/20/20 leaves two unseen test cloths
+    elif name in ("sim-quick", "sim-paper-subset"):
+        # 60/20/20: 2 unseen test cloths of sim-quick's 12, 8 of the subset's 42
         assert sp.params["ratios"] == [0.6, 0.2, 0.2]
     else:
         assert sp.params["ratios"] == [0.8, 0.1, 0.1]

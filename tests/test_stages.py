@@ -153,7 +153,7 @@ def test_the_train_stage_says_how_many_samples_a_partial_export_gives(
         r"physical properties \(bending_stiffness, elastic_stiffness\); .* lacks? them\.",
         err,
     ), err
-    assert "nc-bandage" not in err  # NC uses every sample and has nothing to say
+    assert "train: run nc-bandage:" not in err  # NC uses every sample and has nothing to say
     assert sorted(p.name for p in runs.iterdir()) == ["nc-bandage", "of-bandage"]
 
 

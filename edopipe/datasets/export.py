@@ -279,24 +279,55 @@ def _write_batch(path: Path, columns: Mapping[str, pa.Array], kind: str) -> None
         w.write_batch(batch)
 
 
-def _stats(x: NDArray[Any], axis_len: int) -> dict[str, Any]:
+STD_FLOOR_GROUP = 1e-4
+"""A channel whose std is at most this fraction of the largest std of its group is floored."""
+STD_FLOOR_STAT = 1e-6
+"""... or at most this fraction of the largest std of the whole statistic (all its groups)."""
+
+
+def _scales(std: Sequence[float], group: int) -> tuple[list[float], list[bool]]:
+    """What readers divide by: the std, or 1 for a floored channel (centred, not scaled).
+
+    Channels come in groups of ``group`` (x, y, z of a position; the force or the torque of one
+    sensor). A channel is floored when its std is 0, or numerical noise next to its group's or
+    the statistic's largest std: dividing by it would feed amplified noise to the models.
+    """
+    sd = np.asarray(std, np.float64)
+    if not len(sd):
+        return [], []
+    top = float(sd.max())
+    groups = sd.reshape(-1, group).max(axis=1).repeat(group)
+    floored = (sd <= 0) | (sd <= STD_FLOOR_GROUP * groups) | (sd <= STD_FLOOR_STAT * top)
+    return [1.0 if f else float(v) for v, f in zip(sd, floored, strict=True)], floored.tolist()
+
+
+def _stats(x: NDArray[Any], axis_len: int, group: int | None = None) -> dict[str, Any]:
     flat = np.asarray(x).reshape(-1, axis_len)
     if len(flat) == 0:
-        return {"mean": [0.0] * axis_len, "std": [0.0] * axis_len, "count": 0}
+        zero = [0.0] * axis_len
+        return {"mean": zero, "std": zero, "scale": [1.0] * axis_len,
+                "floored": [True] * axis_len, "count": 0}  # fmt: skip
+    std = [float(v) for v in flat.std(axis=0, dtype=np.float64)]
+    scale, floored = _scales(std, group or axis_len)
     return {
         "mean": [float(v) for v in flat.mean(axis=0, dtype=np.float64)],
-        "std": [float(v) for v in flat.std(axis=0, dtype=np.float64)],
+        "std": std,
+        "scale": scale,
+        "floored": floored,
         "count": len(flat),
     }
 
 
 def _nan_stats(x: NDArray[np.float64]) -> dict[str, Any]:
-    out: dict[str, Any] = {"mean": [], "std": [], "count": []}
+    out: dict[str, Any] = {"mean": [], "std": [], "count": [], "constant": []}
     for j in range(x.shape[1]):
         col = x[:, j][np.isfinite(x[:, j])]
         out["mean"].append(float(col.mean()) if len(col) else None)
         out["std"].append(float(col.std()) if len(col) else None)
         out["count"].append(len(col))
+        # the same for every train sample that gives it: it tells no cloth from another
+        spread = float(col.max() - col.min()) if len(col) >= 2 else np.inf
+        out["constant"].append(spread <= 1e-12 * max(1.0, float(np.abs(col).max(initial=0.0))))
     return out
 
 
@@ -579,6 +610,11 @@ def export(
         "environments": list(ENVIRONMENTS),
         "force_layout": force_layout,
         "param_names": list(keys),
+        # the properties that vary over the train split: what OF reads, OS predicts and the
+        # probe decodes; a constant one tells no cloth from another (in statistics.params)
+        "model_param_names": [
+            k for k, c in zip(keys, stats["params"]["constant"], strict=True) if not c
+        ],
         "split_names": list(sf.names),
         "splits": split_entries,
         "shapes": shapes,
@@ -715,21 +751,24 @@ def _statistics(
                 np.concatenate([train["g0"][m].reshape(-1, 3), train["gt"][m].reshape(-1, 3)]), 3
             ),
             "delta": _stats(train["delta"][m], 3),
-            "force": _stats(train["force"][m], force_dim),
+            "force": _stats(train["force"][m], force_dim, 3),
         }
     params = np.array(
         [[sf.physical.get(s, {}).get(k, np.nan) for k in keys] for s in ids], np.float64
     )
     return {
         "split": sf.names[0],
-        "definition": "population mean and std over every value of the train split; where std "
-        "is 0 readers divide by 1",
+        "definition": "population mean and std over every value of the train split, per "
+        "environment in by_environment (what the readers use) and pooled; readers divide by "
+        "scale: the std, or 1 where the channel is floored (std 0, or at most "
+        f"{STD_FLOOR_GROUP:g} of its group's largest std or {STD_FLOOR_STAT:g} of the "
+        "statistic's)",
         "positions": _stats(positions, 3),
         "delta": _stats(train["delta"], 3),
-        "force": _stats(train["force"], force_dim),
+        "force": _stats(train["force"], force_dim, 3),
         "action": action,
         "explore_positions": _stats(train["explore_graphs"], 3),
-        "explore_forces": _stats(train["explore_forces"], force_dim),
+        "explore_forces": _stats(train["explore_forces"], force_dim, 3),
         "explore_actions": _stats(train["explore_actions"], 1),
         "params": _nan_stats(params.reshape(len(ids), len(keys))),
         "by_environment": by_env,

@@ -16,6 +16,11 @@ joints; force control (bandage) switches the z joint's velocity motor off and ap
 every step (pybullet clears joint torques after each), TORQUE_CONTROL with the pull, the tip
 link's weight and a damping term that vanishes at rest.
 
+The bandage scene (:attr:`Obstacle.CYLINDER`) also holds a thin static support plate above
+the cylinder, ``SUPPORT_GAP`` radii clear of it: the cloth starts flat on it, the gripped
+edges level with the resting cloth (one collision margin above the plate), so the cloth sits
+clear of the arm with no spring stretched until :meth:`Scene.remove_support`.
+
 Everything public takes and returns unscaled SI units; :class:`Scene` converts to the scaled
 pybullet world (see :mod:`edopipe.sim.grid`).
 """
@@ -42,7 +47,11 @@ class Obstacle(StrEnum):
 
     NONE = "none"
     TABLE_SPHERE = "table_sphere"
-    CYLINDER = "cylinder"
+    CYLINDER = "cylinder"  # the arm, with a removable support above it (see Scene.support_top)
+
+
+SUPPORT_GAP = 0.25
+"""Gap between the cylinder's top and the bandage support's underside, in cylinder radii."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,6 +266,7 @@ class Scene:
         self.obstacle = obstacle
         self.client = int(self.p.connect(self.p.DIRECT))
         self.sphere: int | None = None
+        self.support: int | None = None
         try:
             self._build()
         except BaseException:
@@ -271,8 +281,26 @@ class Scene:
         if self.obstacle is Obstacle.TABLE_SPHERE:
             return c.table_height + 2 * c.collision_margin
         if self.obstacle is Obstacle.CYLINDER:
-            return c.cylinder_height + c.cylinder_radius + 2 * c.collision_margin
+            # One margin: where the cloth rests on the support, so the held edges and the
+            # resting cloth lie level and no spring is stretched (none of the stiffness shows).
+            return self.support_top + c.collision_margin
         return c.pull_height
+
+    @property
+    def support_half_thickness(self) -> float:
+        """Half the thickness of the bandage support plate [m] (one collision margin)."""
+        return self.config.collision_margin
+
+    @property
+    def support_top(self) -> float:
+        """Height of the top of the bandage support [m]: the cloth lies flat on it, clear of
+        the cylinder, until :meth:`remove_support` (bandage only)."""
+        c = self.config
+        return (
+            c.cylinder_height
+            + c.cylinder_radius * (1 + SUPPORT_GAP)
+            + 2 * self.support_half_thickness
+        )
 
     @property
     def sphere_start(self) -> NDArray[np.float64]:
@@ -358,6 +386,20 @@ class Scene:
                 baseOrientation=p.getQuaternionFromEuler([0, np.pi / 2, 0]),  # axis along x
                 physicsClientId=cid,
             )
+            # A thin static plate above the cylinder holds the cloth flat and clear of it
+            # (a cloth hung from two edges sags by a stiffness-dependent 5-10 cm).
+            half = [c.width, c.length, self.support_half_thickness]
+            plate = p.createCollisionShape(
+                p.GEOM_BOX, halfExtents=[h * s for h in half], physicsClientId=cid
+            )
+            self.support = int(
+                p.createMultiBody(
+                    baseMass=0,
+                    baseCollisionShapeIndex=plate,
+                    basePosition=[0, 0, (self.support_top - half[2]) * s],
+                    physicsClientId=cid,
+                )
+            )
         self.grippers = (
             Gantry(self, np.array([0.0, -c.length / 2, z0])),
             Gantry(self, np.array([0.0, c.length / 2, z0])),
@@ -389,6 +431,13 @@ class Scene:
             self.cloth, -1, flags=self.p.MESH_DATA_SIMULATION_MESH, physicsClientId=self.client
         )
         return np.asarray(verts, np.float64) / self.config.scale
+
+    def remove_support(self) -> None:
+        """Take the bandage support away: from the next step the cloth can fall onto the arm."""
+        if self.support is None:
+            raise SimulationError("This scene has no support to remove.")
+        self.p.removeBody(self.support, physicsClientId=self.client)
+        self.support = None
 
     def read_sphere(self) -> NDArray[np.float64]:
         """Centre of the sphere [m]."""
@@ -455,6 +504,10 @@ class Scene:
                 d = c.cylinder_radius - float(radial.min())
                 if d > tol * c.cylinder_radius:
                     return "cylinder", d
+            if self.support is not None:
+                d = self.support_top - float(nodes[:, 2].min())
+                if d > 2 * self.support_half_thickness:
+                    return "support", d
         return None
 
     def close(self) -> None:

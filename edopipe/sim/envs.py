@@ -11,12 +11,22 @@ for ``settle_steps`` with both grippers holding still, and then records:
   a displacement a_j = j * lift_max / (lift_levels - 1), j = 0 .. lift_levels - 1. Each level
   is reached in ``lift_move_steps`` (linear ramp) and held for ``lift_settle_steps``; the state
   at the end of the hold is the observation of that level.
-- **bandage**: the cloth lies over a horizontal cylinder along x; both grippers hold x and y
-  and pull down with a force a_j = j * bandage_max_force / (bandage_levels - 1) [N each]
-  under torque control of the z joint (its velocity motor off, the link weight
-  compensated). The force is ramped over ``bandage_move_steps`` and held for
-  ``bandage_settle_steps``. Before level 0, the z joint is released at 0 N for another
-  ``settle_steps`` so the cloth draws taut.
+- **bandage**: a horizontal cylinder along x (the arm) lies under the cloth. Level 0
+  (a_0 = 0 N) is the cloth before contact, held flat above the arm: it settles for
+  ``settle_steps`` on a thin static support (its top ``SUPPORT_GAP`` radii plus two
+  collision margins above the cylinder's top; see :class:`~edopipe.sim.cloth.Scene`) with
+  both gripped edges held level with it under position control, so no spring is stretched
+  and G0 is the same for every cloth up to contact jitter of about 0.1 mm (hung from its two
+  edges, a cloth would sag by 5-10 cm, by its stiffness). With the default geometry the
+  cloth is 0.365 m high, every node at least R + 0.025 m from the cylinder's axis, and the
+  grippers carry only their edge rows' weight. Level 0 is held ``bandage_move_steps +
+  bandage_settle_steps`` and observed. Then the support is removed and, from level 1 on,
+  both grippers hold x and y and pull down with a force
+  a_j = j * bandage_max_force / (bandage_levels - 1) [N each] under torque control of the z
+  joint (its velocity motor off, the link weight compensated): the cloth falls onto the
+  cylinder and is pulled down over it. Each force is ramped over ``bandage_move_steps`` and
+  held for ``bandage_settle_steps``; level 1 is held another ``2 * settle_steps`` for the
+  cloth to drape and draw taut.
 
 Wrenches and gripper positions are recorded at every simulation step of the recorded phase
 (from the first observation to the last); the unrecorded settling before it only sets up the
@@ -200,18 +210,24 @@ def _levels_run(
     move: int,
     hold: int,
     command: Callable[[float], None],
+    *,
+    first: int = 0,
+    first_extra: int = 0,
 ) -> None:
+    """Ramp to each level in ``move`` steps (from 0 for the first), hold ``hold`` steps and
+    observe, every step recorded. ``first`` is the level index of ``values[0]``; the first
+    level is held ``first_extra`` steps longer."""
     prev = 0.0
     for j, target in enumerate(values.tolist()):
         for i in range(1, move + 1):
             command(prev + (target - prev) * i / move)
             rec.advance(True)
         command(target)
-        for _ in range(hold - 1):
+        for _ in range(hold - 1 + (first_extra if j == 0 else 0)):
             rec.advance(True)
         before = rec.scene.read_nodes()
         rec.advance(True)
-        rec.observe(target, j, before)
+        rec.observe(target, first + j, before)
         prev = target
 
 
@@ -232,20 +248,29 @@ def run_lift(config: SimConfig, sample: Sample) -> EnvResult:
 
 
 def run_bandage(config: SimConfig, sample: Sample) -> EnvResult:
-    """Partial bandage: grippers pull the cloth down over a cylinder with a force a."""
+    """Partial bandage: the cloth, held flat above a cylinder, is pulled down over it with a
+    force a; level 0 is the cloth before contact."""
     with Scene(config, sample, Obstacle.CYLINDER) as scene:
         rec = _Recorder(scene, Environment.BANDAGE)
         rec.settle(config.settle_steps)
+        rec.sample()
+
+        def hold(_: float) -> None:
+            for g in scene.grippers:
+                g.hold([0.0, 0.0, 0.0])
 
         def pull(f: float) -> None:
             for g in scene.grippers:
                 g.pull_down(f)
 
-        pull(0.0)
-        rec.settle(config.settle_steps)
-        rec.sample()
         values = levels(config.bandage_max_force, config.bandage_levels)
-        _levels_run(rec, values, config.bandage_move_steps, config.bandage_settle_steps, pull)
+        move, settle = config.bandage_move_steps, config.bandage_settle_steps
+        _levels_run(rec, values[:1], move, settle, hold)
+        scene.remove_support()
+        pull(0.0)
+        _levels_run(
+            rec, values[1:], move, settle, pull, first=1, first_extra=2 * config.settle_steps
+        )
         return rec.result(ActionKind.FORCE, config.bandage_levels, config.bandage_max_force)
 
 

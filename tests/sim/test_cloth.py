@@ -106,6 +106,30 @@ def test_check_rejects_passing_through_obstacles() -> None:
             scene.check(above, "now")
 
 
+def test_bandage_scene_holds_the_cloth_on_a_support_clear_of_the_cylinder() -> None:
+    with Scene(TINY, Sample(20.0, 1.0), Obstacle.CYLINDER) as scene:
+        top = TINY.cylinder_height + TINY.cylinder_radius
+        assert scene.support is not None and scene.support_top > top
+        assert scene.cloth_height == pytest.approx(scene.support_top + TINY.collision_margin)
+        for _ in range(60):
+            scene.step()
+        nodes = scene.read_nodes()
+        assert nodes[:, 2].min() > scene.support_top  # resting on it
+        assert np.ptp(nodes[:, 2]) < 1e-3  # flat, the held edges level with the rest
+        under = nodes.copy()
+        under[5, 2] = scene.support_top - 0.02  # below the support, above the cylinder
+        with pytest.raises(SimulationError, match=r"passed through the support now"):
+            scene.check(under, "now")
+        scene.remove_support()
+        assert scene.support is None
+        scene.check(under, "now")  # gone: nothing to pass through
+        for _ in range(120):
+            scene.step()
+        assert scene.read_nodes()[:, 2].min() < top  # the cloth fell onto the cylinder
+        with pytest.raises(SimulationError, match="no support to remove"):
+            scene.remove_support()
+
+
 def test_surface_cloud_is_on_the_surface_with_noise_and_holes() -> None:
     mesh = grid_mesh(6, 6, 0.3, 0.3)
     kw = dict(points=4000, noise=0.001, holes=2, hole_radius=0.03)

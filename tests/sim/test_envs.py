@@ -83,10 +83,42 @@ def test_lift_and_bandage_record_thirty_levels() -> None:
         assert len(r.nodes) == 30 and np.all(np.diff(r.steps) == 1)
     z0 = at_obs(lift, lift.gripper_position)[:, :, 2] - lift.gripper_position[:, :1, 2]
     np.testing.assert_allclose(z0, np.stack([lift.action_value] * 2), atol=2e-3)
-    # force control: at each level the cloth pulls each gripper up by about a (the quick
-    # grid's short settling lags a little, most on the first levels where it draws taut)
+    # level 0: held on its support, each gripper carries only its edge row's weight
     fz = at_obs(band, band.force)[:, :, 2]
-    np.testing.assert_allclose(fz[:, 3:], np.stack([band.action_value[3:]] * 2), atol=0.08)
+    np.testing.assert_allclose(fz[:, 0], -QUICK.mass * QUICK.gravity / QUICK.rows, atol=0.03)
+    # force control: from level 1 on the cloth pulls each gripper up by about a (the quick
+    # grid's short settling lags a little; level 1 is held longer, for the cloth to drape)
+    np.testing.assert_allclose(fz[:, 1:], np.stack([band.action_value[1:]] * 2), atol=0.08)
+
+
+BAND = SimConfig(
+    rows=7, cols=7, settle_steps=40, bandage_levels=3, bandage_move_steps=2, bandage_settle_steps=8
+)  # a tiny bandage: about 0.1 s a run
+
+
+def test_bandage_starts_flat_above_the_arm_the_same_for_every_cloth() -> None:
+    c = BAND
+    soft, stiff = (run_env("bandage", c, Sample(k, kb)) for k, kb in ((10.0, 0.01), (46.0, 5.01)))
+    for r in (soft, stiff):
+        np.testing.assert_allclose(r.action_value, [0.0, 0.5, 1.0])
+        assert r.action_index.tolist() == [0, 1, 2] and np.all(np.diff(r.steps) == 1)
+        radial = np.hypot(r.nodes[..., 1], r.nodes[..., 2] - c.cylinder_height)  # (N, V)
+        radial[np.abs(r.nodes[..., 0]) > c.cylinder_length / 2] = np.inf  # off the cylinder
+        # level 0: held flat above the arm, every node clear of it by 2 cm
+        assert radial[0].min() > c.cylinder_radius + 0.02
+        assert np.ptp(r.nodes[0, :, 2]) < 1e-3
+        # the force levels: the cloth lies on the arm, both held edges below its axis
+        assert radial[1:].min(axis=1).max() < c.cylinder_radius + 0.015
+        assert at_obs(r, r.gripper_position)[:, 1:, 2].max() < c.cylinder_height
+    # G0 is the same for very different cloths; under the pull they differ by centimetres
+    np.testing.assert_allclose(soft.nodes[0], stiff.nodes[0], rtol=0, atol=3e-4)
+    assert np.abs(soft.nodes[1:] - stiff.nodes[1:]).max(axis=(1, 2)).min() > 0.01
+    # and the stiffer cloth is pulled down less at every force level
+    soft_z, stiff_z = (at_obs(r, r.gripper_position)[:, 1:, 2] for r in (soft, stiff))
+    assert (stiff_z > soft_z + 0.01).all()
+    again = run_env("bandage", c, Sample(10.0, 0.01))
+    for name in ("nodes", "force", "torque", "gripper_position", "steps"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(soft, name))
 
 
 def test_levels_have_a_fixed_step_and_include_both_ends() -> None:
