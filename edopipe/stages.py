@@ -43,6 +43,14 @@ _MODEL = (
     "edopipe.model.kernels",
 )
 _KERNELS = (("edopipe.model", "edge_kernels.cpp"),)
+# What decides a training run's bytes, besides the model: the trainer and what it calls.
+_LEARNING = (
+    "edopipe.train",
+    "edopipe.groundtruth",
+    "edopipe.data",
+    "edopipe.schedule",
+    "edopipe.curves",
+)
 
 
 def code_version(*modules: str, resources: tuple[tuple[str, str], ...] = ()) -> str:
@@ -615,9 +623,7 @@ def _register() -> None:
     register_stage(
         "train",
         train_stage,
-        code_version(
-            "edopipe.train", "edopipe.groundtruth", "edopipe.data", *_MODEL, resources=_KERNELS
-        ),
+        code_version(*_LEARNING, *_MODEL, resources=_KERNELS),
         consumes=("dataset",),
         produces="runs",
         execution_params=_TRAIN_EXECUTION,
@@ -629,9 +635,8 @@ def _register() -> None:
         code_version(
             "edopipe.evaluate",
             "edopipe.report",
-            "edopipe.train",
-            "edopipe.groundtruth",
-            "edopipe.data",
+            "edopipe.floors",
+            *_LEARNING,
             *_MODEL,
             resources=_KERNELS,
         ),

@@ -49,9 +49,11 @@ def test_model_stages_are_versioned_by_the_model_code_and_the_kernels(stage: str
         "edopipe.train",
         "edopipe.groundtruth",
         "edopipe.data",
+        "edopipe.schedule",
+        "edopipe.curves",
     ]
     if stage == "evaluate":
-        modules += ["edopipe.evaluate", "edopipe.report"]
+        modules += ["edopipe.evaluate", "edopipe.report", "edopipe.floors"]
     assert STAGES[stage].code_version == code_version(*modules, resources=kernels)
 
 
