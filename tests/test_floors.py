@@ -15,7 +15,7 @@ from edopipe.datasets.export import read_card
 from edopipe.evaluate import EvaluateReport, evaluate
 from edopipe.floors import FloorData, forward_floors, inverse_floors
 from edopipe.train import param_statistics, train
-from tests.datasets.fixtures import make_export, write_samples
+from tests.datasets.fixtures import SMALL_EXPORT, make_export, make_small_export, write_samples
 from tests.test_train import make_clean_export
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -309,24 +309,14 @@ def test_cloths_without_parameters_are_left_out_of_that_floor_and_counted(
     tmp_path: Path,
 ) -> None:
     write_samples(tmp_path / "episodes", 20, envs=("pull", "bandage"), rows=4, cols=4, levels=8)
-    kw = {"rows": 4, "cols": 4, "explore_length": 8, "interaction_envs": ["bandage"]}
-    full = make_export(tmp_path, **kw)
+    full = make_export(tmp_path, **SMALL_EXPORT)
     splits = {k: list(v["samples"]) for k, v in read_card(full).splits.items()}
     # one test cloth and one train cloth lack a property: the first is not scored, the
     # second is no candidate
     drop: dict[str, list[str] | None] = {splits["test"][0]: None}
     drop[splits["train"][0]] = ["bending_stiffness"]
     root = tmp_path / "partial"
-    write_samples(
-        root / "episodes",
-        20,
-        envs=("pull", "bandage"),
-        rows=4,
-        cols=4,
-        levels=8,
-        drop_physical=drop,
-    )
-    export = make_export(root, **kw)
+    export = make_small_export(root, drop)
     train(export, root / "nc", variant="nc", env="bandage", T=1, epochs=1, progress=False)
     rep = evaluate([root / "nc"], root / "report", probe_epochs=5, probe_T=(1,))
     by = {r.variant: r for r in rep.references}

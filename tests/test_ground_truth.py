@@ -20,26 +20,17 @@ from edopipe.errors import InputError, UsageError
 from edopipe.evaluate import evaluate
 from edopipe.train import LAST_CHECKPOINT, LOG_NAME, METRICS_NAME, load_checkpoint, read_run_card
 from edopipe.train import train as train_run
-from tests.datasets.fixtures import make_export, write_samples
+from tests.datasets.fixtures import SMALL_EXPORT, make_small_export
 
 PROPS = "bending_stiffness, elastic_stiffness"
-EXPORT_KW = {"rows": 4, "cols": 4, "explore_length": 8, "interaction_envs": ["bandage"]}
+EXPORT_KW = SMALL_EXPORT
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def build(root: Path, drop: dict[str, list[str] | None]) -> Path:
     """The 20 cloths with the physical properties of ``drop`` left out, split and exported."""
-    write_samples(
-        root / "episodes",
-        20,
-        envs=("pull", "bandage"),
-        rows=4,
-        cols=4,
-        levels=8,
-        drop_physical=drop,
-    )
-    return make_export(root, **EXPORT_KW)
+    return make_small_export(root, drop)
 
 
 @pytest.fixture(scope="module")

@@ -187,3 +187,22 @@ def make_export(root: Path, n: int = 20, *, seed: int = 0, **export_kw: Any) -> 
     split([eps], root / "split.json", seed=seed, overwrite=True)
     export([eps], root / "split.json", root / "export", overwrite=True, **export_kw)
     return root / "export"
+
+
+SMALL_EXPORT = {"rows": 4, "cols": 4, "explore_length": 8, "interaction_envs": ["bandage"]}
+"""A 4 x 4, 8-level bandage export: what the ground-truth and floor tests train on."""
+
+
+def make_small_export(root: Path, drop: Mapping[str, Collection[str] | None]) -> Path:
+    """20 small pull + bandage cloths, with the physical properties of ``drop`` left out
+    (see :func:`write_samples`), split and exported under ``root``."""
+    write_samples(
+        Path(root) / "episodes",
+        20,
+        envs=("pull", "bandage"),
+        rows=4,
+        cols=4,
+        levels=8,
+        drop_physical=drop,
+    )
+    return make_export(root, **SMALL_EXPORT)
