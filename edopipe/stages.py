@@ -196,7 +196,7 @@ _TRAIN_KEYS = {
 }
 # How the train stage runs its runs (never what they compute): left out of its version id.
 _TRAIN_EXECUTION = ("threads", "device", "workers", "executor")
-_RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation"}
+_RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation", "seeds"}
 # The wall-clock time train.log gives at the end of each epoch line.
 _EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
 
@@ -222,8 +222,8 @@ def _positive(p: dict[str, Any], key: str) -> int | None:
     return value
 
 
-def _seeds(p: dict[str, Any]) -> list[int] | None:
-    """The stage's `seeds`, checked; None when it gives none (each run then has one seed)."""
+def _seeds(p: dict[str, Any], where: str = "The train stage") -> list[int] | None:
+    """The `seeds` of the stage (or of one run, `where`), checked; None when it gives none."""
     if "seeds" not in p:
         return None
     seeds = p["seeds"]
@@ -232,13 +232,13 @@ def _seeds(p: dict[str, Any]) -> list[int] | None:
         or not seeds
         or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
     ):
-        raise ConfigError(f"The train stage's `seeds` must be a list of integers, not {seeds!r}.")
+        raise ConfigError(f"{where}'s `seeds` must be a list of integers, not {seeds!r}.")
     if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"The train stage's `seeds` lists a seed twice ({seeds}).")
+        raise ConfigError(f"{where}'s `seeds` lists a seed twice ({seeds}).")
     if "seed" in p:
         raise ConfigError(
-            "The train stage gives both `seed` and `seeds`; keep `seeds` (its first seed "
-            "trains the runs without a name suffix)."
+            f"{where} gives both `seed` and `seeds`; keep `seeds` (its first seed "
+            "trains the run without a name suffix)."
         )
     return list(seeds)
 
@@ -354,8 +354,10 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     gives one or the other, and its runs then give no ``seed`` of their own) trains every run
     once per seed. The runs of the first seed keep their names; those of every other seed ``s``
     are named ``<name>-s<s>`` with the seed's value (``edo-bandage-s1``, ``edo-b2l-s2``), and
-    their run cards record the seed (``config.seed``). A run with ``init_from`` starts from the
-    run of the same seed: ``edo-b2l-s1`` from ``edo-bandage-s1``.
+    their run cards record the seed (``config.seed``). A run may list its own ``seeds`` instead
+    (when the stage lists none), to repeat only the headline rows of a table. A run with
+    ``init_from`` starts from the run of the same seed: ``edo-b2l-s1`` from ``edo-bandage-s1``;
+    it trains the seeds of the run it starts from, or the first of them.
 
     **Execution** (``executor``, ``workers``, ``threads``, ``device``: not part of the stage's
     version id). Independent runs train side by side: ``executor = "process"`` (default) on a
@@ -412,6 +414,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
 
     declared = _runs_spec(p)
     bases: list[str] = []
+    run_seeds: list[list[int]] = []  # the seeds each declared run trains, in order
     for run in declared:
         unknown = sorted(set(run) - _TRAIN_KEYS - _RUN_KEYS)
         if unknown:
@@ -420,10 +423,22 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
         init = run.get("init_from")
         if init is not None and str(init) not in bases:
             raise ConfigError(f"Run {base} starts from {init!r}, which is not an earlier run.")
-        if seeds is not None and "seed" in run:
+        if seeds is not None and ("seed" in run or "seeds" in run):
             raise ConfigError(
-                f"Run {base} gives its own seed, but the train stage lists `seeds`; drop one."
+                f"Run {base} gives its own seed(s), but the train stage lists `seeds`; drop one."
             )
+        own = _seeds(run, f"Run {base}")
+        fallback = [int(run.get("seed", p.get("seed", 0)))]
+        plan = own or seeds or fallback
+        if init is not None:
+            parent = run_seeds[bases.index(str(init))]
+            if parent[: len(plan)] != plan:
+                raise ConfigError(
+                    f"Run {base} trains seed(s) {plan} but starts from run {init}, which trains "
+                    f"{parent}; a run that starts from another trains its seeds, or the first "
+                    "of them, in the same order."
+                )
+        run_seeds.append(plan)
         bases.append(base)
 
     tasks: list[_TrainRun] = []
@@ -431,9 +446,12 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     index: dict[str, int] = {}  # task index by run name
     skipped: list[dict[str, Any]] = []
     names: set[str] = set()
-    for k, seed in enumerate(seeds or [None]):
-        suffix = "" if k == 0 else f"-s{seed}"
-        for run, base in zip(declared, bases, strict=True):
+    for k in range(max(len(plan) for plan in run_seeds)):
+        for run, base, plan in zip(declared, bases, run_seeds, strict=True):
+            if k >= len(plan):
+                continue
+            seed = plan[k]
+            suffix = "" if k == 0 else f"-s{seed}"
             name = base + suffix
             if name in names:
                 raise ConfigError(
@@ -442,8 +460,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
                 )
             names.add(name)
             kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}}
-            if seed is not None:
-                kw["seed"] = seed
+            kw["seed"] = seed
             run_threads = int(kw.pop("threads", threads))
             init = None if run.get("init_from") is None else str(run["init_from"]) + suffix
             inverse = bool(kw.get("inverse", False))

@@ -168,6 +168,36 @@ def test_the_suffix_is_the_seed_and_bad_seed_lists_are_refused(
         assert list((tmp_path / f"bad{i}").iterdir()) == []  # refused before any training
 
 
+def test_a_run_can_list_its_own_seeds_and_the_runs_from_it_follow_them(
+    export: Path, tmp_path: Path
+) -> None:
+    # The headline rows of a table over three seeds, the others once: what sim-paper does.
+    runs = [
+        {"variant": "NC", "env": "lift", "seeds": [0, 2]},
+        {"name": "b2l", "variant": "NC", "env": "lift", "init_from": "nc-lift"},
+        {"variant": "NC", "env": "bandage"},
+    ]
+    out = _train(export, tmp_path / "a", runs=runs, executor="serial", epochs=1)
+    assert sorted(p.name for p in out.iterdir()) == ["b2l", "nc-bandage", "nc-lift", "nc-lift-s2"]
+    assert read_run_card(out / "nc-lift-s2")["config"]["seed"] == 2
+    assert read_run_card(out / "b2l")["init_from"]["name"] == "nc-lift"
+    bad = [
+        (
+            {"seeds": [0], "runs": [{**RUNS[1], "seeds": [1]}]},
+            r"Run nc-lift gives its own seed\(s\), but the train stage lists `seeds`",
+        ),
+        ({"runs": [{**RUNS[1], "seeds": [1, 1]}]}, r"Run nc-lift's `seeds` lists a seed twice"),
+        ({"runs": [{**RUNS[1], "seeds": [1], "seed": 1}]}, r"Run nc-lift gives both `seed` an"),
+        (
+            {"runs": [RUNS[0], {**RUNS[2], "seeds": [0, 1]}]},
+            r"Run b2l trains seed\(s\) \[0, 1\] but starts from run edo-bandage, which trains \[0\]",
+        ),
+    ]
+    for i, (params, match) in enumerate(bad):
+        with pytest.raises(ConfigError, match=match):
+            _train(export, tmp_path / f"bad{i}", **params)
+
+
 def test_a_failed_run_skips_the_runs_started_from_it_and_the_others_finish(
     export: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
