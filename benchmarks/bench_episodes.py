@@ -76,7 +76,7 @@ def run() -> list[Row]:
 
         def whole() -> None:
             with episodes.open(episode) as ep:
-                list(ep._f.iter_messages(None))
+                ep.messages(ep.topics)  # every message of every topic, clouds too
 
         t_light, t_whole = interleaved(light, whole, repeat=5)
         rows.append(

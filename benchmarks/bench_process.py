@@ -80,17 +80,18 @@ def run() -> list[Row]:
             5,
             setup=[lambda: shutil.rmtree(root / "g2", ignore_errors=True), None, None],
         )
-        t_s, t_rs, t_rs_stock = interleaved_all(
-            [smooth, lambda: _read_all(root / "graphs"), lambda: _read_all_stock(root / "graphs")],
+        # smooth-forces against reading with the episode store is no longer a target (issue 15):
+        # every faster read lowered that ratio. Against the stock libraries it is reported.
+        t_s, t_rs_stock = interleaved_all(
+            [smooth, lambda: _read_all_stock(root / "graphs")],
             5,
-            setup=[lambda: shutil.rmtree(root / "s2", ignore_errors=True), None, None],
+            setup=[lambda: shutil.rmtree(root / "s2", ignore_errors=True), None],
         )
         store = "vs reading the same episodes with the episode store"
         stock = "vs reading the same channels with the stock mcap reader and protobuf"
         for name, t, ref, target, note in (
             ("extract-graphs (sim mesh), 1 worker", t_e, t_re, "reported", store),
             ("extract-graphs (sim mesh), 1 worker", t_e, t_re_stock, "reported", stock),
-            ("smooth-forces, 1 worker", t_s, t_rs, ">= 0.5x reading", store),
             ("smooth-forces, 1 worker", t_s, t_rs_stock, "reported", stock),
         ):
             rows.append(

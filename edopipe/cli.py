@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -11,11 +10,18 @@ import typer
 import typer._click as click  # typer 0.29 vendors its own click
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from edopipe import __version__
-from edopipe.errors import EdopipeError, ExitCode, LossyResult, PartialFailure, UsageError
+from edopipe import __version__, cli_checks
+from edopipe.cli_output import progress_bar, show_info, show_results, shown, stage_summary
+from edopipe.errors import (
+    EdopipeError,
+    ExitCode,
+    LossyResult,
+    OutputExistsError,
+    PartialFailure,
+    UsageError,
+)
 from edopipe.runtime import tune_allocator
 
 app = typer.Typer(
@@ -25,10 +31,13 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help is plain text: "[m]" and "[[stages]]" must show as written
 )
-# Wide output when piped, so tables are not cut to 80 columns in logs.
-console = Console(stderr=True, width=None if sys.stderr.isatty() else 160)
-out = Console(width=None if sys.stdout.isatty() else 160)
+# Wide output when piped, so tables are not cut to 80 columns in logs. No markup unless a
+# print asks for it (markup=True, with every piece of text in it escaped): a path, topic or
+# message holding "[red]" or "[/]" is shown as written, never styled or a MarkupError.
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 160, markup=False)
+out = Console(width=None if sys.stdout.isatty() else 160, markup=False)
 
 
 def _version(value: bool) -> None:
@@ -46,37 +55,6 @@ def _root(
     """Data and training toolchain for learning cloth elasticity from graph dynamics."""
 
 
-def progress_bar(items: Iterator[Path], total: int, label: str = "working") -> Iterator[Path]:
-    """Wrap an iterator of paths in a rich progress bar with a count and an ETA."""
-    with Progress(
-        TextColumn(f"[bold]{label}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.description}"),
-        console=console,
-        transient=False,
-    ) as bar:
-        task = bar.add_task("", total=total)
-        for item in items:
-            bar.update(task, description=item.name)
-            yield item
-            bar.advance(task)
-
-
-def _kv(pairs: list[str], what: str, cast: type = str) -> dict[str, object]:
-    result: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--{what} expects KEY=VALUE, got {pair!r}.")
-        try:
-            result[key] = cast(value)
-        except ValueError as err:
-            raise UsageError(f"--{what} {pair!r}: {value!r} is not a number.") from err
-    return result
-
-
 @app.command()
 def info(
     path: Annotated[Path, typer.Argument(help="An MCAP file.")],
@@ -87,37 +65,7 @@ def info(
     """
     from edopipe.inspect import info as file_info
 
-    fi = file_info(path)
-    span = fi.span_ns
-    out.print(f"[bold]{fi.path}[/]  {fi.size / 1e6:.2f} MB, written by {fi.library!r}")
-    if span:
-        out.print(
-            f"time span {span[0]} .. {span[1]} ns ({(span[1] - span[0]) / 1e9:.3f} s), "
-            f"{fi.chunks} chunks ({', '.join(fi.compression) or 'none'})"
-            + ("" if fi.indexed else ", [red]no index (truncated?)[/]")
-        )
-    table = Table(title="channels")
-    for col in ("topic", "schema", "encoding", "messages", "rate [Hz]", "first [ns]", "last [ns]"):
-        table.add_column(col, justify="right" if col[0] in "mrfl" else "left")
-    for c in fi.channels:
-        rate = c.rate_hz
-        table.add_row(
-            c.topic,
-            c.schema,
-            c.encoding,
-            str(c.count),
-            f"{rate:.1f}" if rate else "-",
-            str(c.first_ns if c.first_ns is not None else "-"),
-            str(c.last_ns if c.last_ns is not None else "-"),
-        )
-    out.print(table)
-    for name, data in fi.metadata:
-        mt = Table(title=f"metadata: {name}", show_header=False)
-        mt.add_column("key")
-        mt.add_column("value", overflow="fold")
-        for k, v in data.items():
-            mt.add_row(k, v if len(v) < 400 else v[:400] + " ...")
-        out.print(mt)
+    show_info(out, file_info(path))
 
 
 @app.command()
@@ -209,13 +157,18 @@ def ingest(
     from edopipe.ingest import ingest as run_ingest
     from edopipe.rig import SensorConfig, parse_action_from_option, parse_action_option
 
+    cli_checks.environment(environment)
+    if sample_id is not None:
+        from edopipe.ingest.manifest import check_name
+
+        check_name(sample_id, "sample id (--sample-id)")
     if sample_id and len(sources) > 1:
         raise UsageError("--sample-id names one recording; use --manifest for several.")
     if action_topic and action_from:
         raise UsageError("Give --action-topic or --action-from, not both.")
     if not action_tolerance_ms > 0:
         raise UsageError(f"--action-tolerance-ms must be above 0, not {action_tolerance_ms}.")
-    sensor_raw: dict[str, object] = dict(_kv(sensor_key, "sensor"))
+    sensor_raw: dict[str, object] = dict(cli_checks.kv(sensor_key, "sensor"))
     if jaw_width is not None:
         sensor_raw["jaw_width"] = jaw_width
     sensor = SensorConfig.parse(sensor_raw, "--sensor")
@@ -228,7 +181,7 @@ def ingest(
     )
     options = IngestOptions(
         cloud_topic=cloud_topic,
-        wrench_topics={k: str(v) for k, v in _kv(wrench_topic, "wrench-topic").items()},
+        wrench_topics={k: str(v) for k, v in cli_checks.kv(wrench_topic, "wrench-topic").items()},
         world_frame=world_frame,
         salvage=salvage,
         action=action,
@@ -237,8 +190,8 @@ def ingest(
     )
     if topics is not None:
         options = load_topic_map(topics, options)
-    physical = {k: float(v) for k, v in _kv(param, "param", float).items()}  # type: ignore[arg-type]
-    textiles = {k: str(v) for k, v in _kv(textile, "textile").items()}
+    physical = {k: float(v) for k, v in cli_checks.kv(param, "param", float).items()}  # type: ignore[arg-type]
+    textiles = {k: str(v) for k, v in cli_checks.kv(textile, "textile").items()}
     table = None
     if manifest is not None:
         from edopipe.ingest.manifest import load_manifest
@@ -265,16 +218,20 @@ def ingest(
         infos=infos,
         options=options,
         overwrite=overwrite,
-        progress=lambda it, n: progress_bar(it, n, "ingest"),
+        progress=lambda it, n: progress_bar(console, it, n, "ingest"),
     )
     for p in report.written:
         out.print(f"wrote {p}")
     for src, why in report.warnings:
-        console.print(f"[yellow]warning {escape(str(src))}:[/] {escape(why)}", highlight=False)
+        console.print(
+            f"[yellow]warning {escape(str(src))}:[/] {escape(why)}", highlight=False, markup=True
+        )
     for src, why in report.lossy:
-        console.print(f"[yellow]salvaged {escape(str(src))}: {escape(why)}[/]")
+        console.print(f"[yellow]salvaged {escape(str(src))}: {escape(why)}[/]", markup=True)
     for src, why in report.failed:
-        console.print(f"[red]failed {escape(str(src))}:[/] {escape(why)}", highlight=False)
+        console.print(
+            f"[red]failed {escape(str(src))}:[/] {escape(why)}", highlight=False, markup=True
+        )
     out.print(
         f"{len(report.written)} episode(s) written, {len(report.failed)} failed, "
         f"{len(report.lossy)} salvaged with losses."
@@ -283,20 +240,6 @@ def ingest(
         raise PartialFailure(f"{len(report.failed)} of {len(sources)} recording(s) failed.")
     if report.lossy:
         raise LossyResult(f"{len(report.lossy)} recording(s) were salvaged with losses.")
-
-
-def _stage_summary(report: object) -> None:
-    from edopipe.process import StageReport
-
-    assert isinstance(report, StageReport)
-    for path, why in report.failed:
-        console.print(f"[red]failed {path}:[/] {why}", highlight=False)
-    out.print(
-        f"{report.stage}: {len(report.written)} written, {len(report.skipped)} skipped "
-        f"(already complete), {len(report.failed)} failed."
-    )
-    if report.failed:
-        raise PartialFailure(f"{len(report.failed)} episode(s) failed in {report.stage}.")
 
 
 ExecutorOpt = Annotated[str, typer.Option(help="process (local pool), ray or serial.")]
@@ -332,6 +275,7 @@ def extract_graphs(
     """
     from edopipe.process import ExtractParams, run_stage
 
+    cli_checks.executor(executor)
     frames: list[str | None] = [None, None]
     if gripper_frames is not None:
         frames = [f.strip() for f in gripper_frames.split(",")]  # type: ignore[misc]
@@ -345,8 +289,10 @@ def extract_graphs(
         gripper_b_frame=frames[1],
         jaw_width=jaw_width,
     )
-    _stage_summary(
-        run_stage("extract-graphs", inputs, out_dir, params, executor=executor, workers=workers)
+    stage_summary(
+        console,
+        out,
+        run_stage("extract-graphs", inputs, out_dir, params, executor=executor, workers=workers),
     )
 
 
@@ -374,11 +320,14 @@ def smooth_forces(
     """
     from edopipe.process import SmoothParams, run_stage
 
+    cli_checks.executor(executor)
     params = SmoothParams(
         window=window, order=order, rate_hz=rate, short=short, pair_tolerance_ms=pair_tolerance_ms
     )
-    _stage_summary(
-        run_stage("smooth-forces", inputs, out_dir, params, executor=executor, workers=workers)
+    stage_summary(
+        console,
+        out,
+        run_stage("smooth-forces", inputs, out_dir, params, executor=executor, workers=workers),
     )
 
 
@@ -405,6 +354,8 @@ def simulate(
     from edopipe.sim.grid import load_grid
     from edopipe.simulate import simulate as run_sim
 
+    cli_checks.executor(executor)
+    cli_checks.environments(env)
     the_grid = load_grid(grid)
     if dry_run:
         table = Table(title=f"grid {the_grid.name}: {len(the_grid)} samples")
@@ -437,19 +388,6 @@ def simulate(
     )
     out.print(report.summary(), markup=False, highlight=False)
     report.raise_for_failures()
-
-
-def _ratios(text: str | None) -> tuple[float, ...] | None:
-    if text is None:
-        return None
-    try:
-        parts = [float(x) for x in text.replace(",", "/").split("/")]
-    except ValueError as err:
-        raise UsageError(f"--ratios expects numbers like 80/10/10, got {text!r}.") from err
-    total = sum(parts)
-    if total <= 0 or any(x < 0 for x in parts):
-        raise UsageError(f"--ratios must be non-negative and not all zero, got {text!r}.")
-    return tuple(x / total for x in parts)
 
 
 @app.command("split")
@@ -490,7 +428,7 @@ def split_cmd(
     result = split(
         episode_inputs(inputs),
         out_file,
-        ratios=_ratios(ratios),
+        ratios=cli_checks.ratios(ratios),
         seed=seed,
         stratify=stratify,
         holdout=ranges or None,
@@ -620,7 +558,7 @@ def run(
         pipeline, store=store, force=force, until=until, progress=lambda line: out.print(line)
     )
     out.print(f"{report.pipeline}: {len(report.ran)} stage(s) ran, {len(report.skipped)} skipped")
-    _show_results(report)
+    show_results(out, report)
 
 
 @app.command("train")
@@ -663,8 +601,14 @@ def train_cmd(
     """
     import torch
 
-    from edopipe.train import train
+    from edopipe.train import LAST_CHECKPOINT, RUN_CARD_NAME, train
 
+    cli_checks.train_options(variant, env, schedule, device)
+    if not resume and any((out_dir / n).exists() for n in (RUN_CARD_NAME, LAST_CHECKPOINT)):
+        raise OutputExistsError(
+            f"{out_dir} already holds a training run; pass --resume to continue it, or choose "
+            "another --out folder."
+        )
     torch.set_num_threads(threads)
     r = train(
         dataset,
@@ -699,6 +643,7 @@ def evaluate_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the probe.")] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[int, typer.Option(help="CPU threads for torch.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace a report already in --out.")] = False,
 ) -> None:
     """Reproduce the paper's evaluations on unseen test samples: tables and PNG figures.
 
@@ -706,41 +651,16 @@ def evaluate_cmd(
     """
     import torch
 
+    from edopipe.cli_checks import refuse_existing
     from edopipe.evaluate import evaluate
 
+    refuse_existing(out_dir, overwrite, "a report")
     torch.set_num_threads(threads)
     report = evaluate(runs, out_dir, probe_epochs=probe_epochs, seed=seed, device=device)
     out.print(report.generalisation, markup=False, highlight=False)
     for name, path in sorted(report.figures.items()):
         out.print(f"figure {name}: {path}")
     out.print(f"report: {report.report}")
-
-
-def _shown(path: Path) -> str:
-    """A path as the user would type it: relative to the working folder when inside it."""
-    resolved = path.resolve()
-    try:
-        return str(resolved.relative_to(Path.cwd()))
-    except ValueError:
-        return str(resolved)
-
-
-def _show_results(report: object) -> None:
-    """Print the generalisation table and the figure paths of a run's evaluate stage."""
-    from edopipe.pipeline import RunReport
-
-    assert isinstance(report, RunReport)
-    for stage in report.stages:
-        if stage.stage != "evaluate":
-            continue
-        table = stage.out_dir / "generalisation.md"
-        if table.is_file():
-            out.print(table.read_text(encoding="utf-8"), markup=False, highlight=False)
-        for png in sorted(stage.out_dir.glob("*.png")):
-            out.print(f"figure: {_shown(png)}")
-        report_md = stage.out_dir / "report.md"
-        if report_md.is_file():
-            out.print(f"report: {_shown(report_md)}")
 
 
 @app.command()
@@ -769,7 +689,7 @@ def demo(
             if episode is not None:
                 info(episode)
             break
-    _show_results(report)
+    show_results(out, report)
 
 
 samples_app = typer.Typer(
@@ -803,7 +723,7 @@ def samples_real(
 
     s = write_real_samples(out_dir, textiles=textiles, seed=seed, small=small)
     out.print(
-        f"wrote {_shown(s.root)}: {len(s.recordings)} rosbag2 recordings, a pull and a bandage "
+        f"wrote {shown(s.root)}: {len(s.recordings)} rosbag2 recordings, a pull and a bandage "
         f"of each of {len(s.textiles)} textile(s), {s.bytes / 1e6:.1f} MB",
         highlight=False,
     )
@@ -814,8 +734,8 @@ def samples_real(
             else "no physical properties in the manifest"
         )
         out.print(f"  {t.sample_id}  {t.material:<14} {props}", highlight=False)
-    root = _shown(s.root)
-    out.print(f"manifest: {_shown(s.manifest)}", highlight=False)
+    root = shown(s.root)
+    out.print(f"manifest: {shown(s.manifest)}", highlight=False)
     out.print(
         f"next: edopipe ingest {root}/t* --manifest {root}/manifest.toml "
         "--wrench-topic /ft_a/wrench=a --wrench-topic /ft_b/wrench=b --out data/episodes\n"
@@ -845,8 +765,15 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Exit as err:
         return int(err.exit_code)
     except EdopipeError as err:
-        console.print(f"[red]error:[/] {err}", highlight=False)
+        console.print(f"[red]error:[/] {escape(str(err))}", highlight=False, markup=True)
         return int(err.exit_code)
+    except OSError as err:  # a path that cannot be created or read: /proc/nope, a lost disk
+        from edopipe.cli_checks import os_error_message
+
+        console.print(
+            f"[red]error:[/] {escape(os_error_message(err))}", highlight=False, markup=True
+        )
+        return int(ExitCode.ERROR)
     except KeyboardInterrupt:
         console.print("interrupted")
         return 130

@@ -14,20 +14,23 @@ topic                   schema                      content
 ``/action``             edopipe.Action              the discretised actions
 ======================  ==========================  =============================================
 
-Point clouds are written into chunks of their own, and every other channel into separate
-chunks, so reading the light channels never decompresses a cloud.
+Point clouds are written into chunks of their own, and every other topic into chunks of its
+own, so reading the light channels never decompresses a cloud (see :class:`EpisodeWriter`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import struct
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
+from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from edopipe import __version__
@@ -35,8 +38,6 @@ from edopipe.errors import CorruptFileError, InputError
 from edopipe.io.atomic import Sync, atomic_output, clear_stale_temps, temp_path
 from edopipe.io.descriptors import MESSAGE_TYPES, file_descriptor_set
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Channel, Limits, McapFile, RawMessage
-from edopipe.io.mcapwriter import McapWriter
-from edopipe.payloads import Payloads
 from edopipe.records import (
     METADATA_NAME,
     ActionSeries,
@@ -61,8 +62,11 @@ TOPIC_ACTION = "/action"
 
 EPISODE_SUFFIX = ".mcap"
 PROFILE = ""  # no MCAP well-known profile fits protobuf episodes
-_COMPRESSION = ("none", "lz4", "zstd")
-_CLOUDS, _LIGHT = "clouds", "light"  # chunk groups: clouds never share a chunk with the rest
+_COMPRESSION = {
+    "none": CompressionType.NONE,
+    "lz4": CompressionType.LZ4,
+    "zstd": CompressionType.ZSTD,
+}
 
 
 HASH_SUFFIX = ".sha256"
@@ -106,7 +110,16 @@ def episode_filename(meta: EpisodeMeta) -> str:
 
 
 class EpisodeWriter:
-    """Write one episode atomically; nothing appears at ``path`` until :meth:`close` succeeds."""
+    """Write one episode atomically; nothing appears at ``path`` until :meth:`close` succeeds.
+
+    The file is written by the stock ``mcap`` writer (data, chunk and summary CRCs on) at
+    :meth:`close`: the header, then the ``edopipe.episode`` metadata record at the start of the
+    data section (so a cut file still says what it is), then the clouds and then each light
+    topic, with a ``flush`` (which ends the chunk) before each new topic. So clouds never share
+    a chunk with a light channel, nor one light topic with another, and reading a light topic
+    decompresses only its own chunks. Clouds wait in an unlinked temporary file next to the
+    output until then, one encoded message after another, so memory stays bounded.
+    """
 
     def __init__(
         self,
@@ -124,22 +137,16 @@ class EpisodeWriter:
         self._compute_hash = compute_hash
         if compression not in _COMPRESSION:
             raise InputError(f"Unknown compression {compression!r}; use none, lz4 or zstd.")
+        self._compression = _COMPRESSION[compression]
+        self._chunk_size = chunk_size
         # where the bytes are once closed: the temporary file when its commit is deferred
         self.written_to = temp_path(self.path) if sync is Sync.DEFER else self.path
         self._ctx = atomic_output(self.path, overwrite=overwrite, sync=sync)
         self._file = self._ctx.__enter__()
-        self._w = McapWriter(
-            self._file,
-            library=f"edopipe {__version__}",
-            profile=PROFILE,
-            compression=compression,
-            chunk_size=chunk_size,
-        )
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}
-        self._light: dict[str, tuple[str, Payloads]] = {}
+        self._spool: BinaryIO | None = None
+        self._clouds: list[tuple[str, int, int]] = []  # topic, log time, payload size
+        self._light: dict[str, tuple[str, list[tuple[int, bytes]]]] = {}
         self._known_digests: dict[str, bytes] = {}
-        self._copied: set[str] = set()
         self._last_cloud_t: dict[str, int] = {}
         self._cloud_hash: dict[str, TopicHasher] = {}
         self._closed = False
@@ -149,62 +156,47 @@ class EpisodeWriter:
         """Replace the metadata; it is written at :meth:`close`, so converters can add to it."""
         self.meta = meta
 
-    def _channel(self, topic: str, schema_name: str) -> int:
-        if topic in self._channels:
-            cid, existing = self._channels[topic]
-            if existing != schema_name:
-                raise InputError(f"Topic {topic} is already written with schema {existing}.")
-            return cid
-        if schema_name not in self._schemas:
-            self._schemas[schema_name] = self._w.register_schema(
-                schema_name, "protobuf", file_descriptor_set(schema_name)
-            )
-        cid = self._w.register_channel(topic, "protobuf", self._schemas[schema_name])
-        self._channels[topic] = (cid, schema_name)
-        return cid
-
     def _check_topic(self, topic: str) -> None:
         if not topic.startswith("/") or any(
             part != "" and check_name(part, "topic component") != part for part in topic.split("/")
         ):
             raise InputError(f"Topic {topic!r} must start with '/'.")
+        if topic in self._light:
+            raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
 
     def add_cloud(self, cloud: PointCloud, topic: str = TOPIC_CLOUD) -> None:
-        """Write one point cloud now, into the cloud chunks."""
-        self._check_topic(topic)
-        last = self._last_cloud_t.get(topic)
-        if last is not None and cloud.t_ns <= last:
-            raise InputError(
-                f"{self.meta.sample_id}: cloud on {topic} at t = {cloud.t_ns} ns is not after "
-                f"the previous one at {last} ns; timestamps must increase."
-            )
-        self._last_cloud_t[topic] = cloud.t_ns
+        """Add one point cloud (kept on disk until :meth:`close`)."""
         self._add_cloud_bytes(topic, cloud.t_ns, cloud.encode())
 
     def _add_cloud_bytes(self, topic: str, t: int, data: bytes) -> None:
-        cid = self._channel(topic, PointCloud.SCHEMA)
-        if not self._compute_hash:
-            self._w.add_messages([(cid, t, data)], group=_CLOUDS)
-            return
-        if topic not in self._cloud_hash:
-            self._cloud_hash[topic] = TopicHasher(topic, PointCloud.SCHEMA)
-        self._cloud_hash[topic].add(t, data)
-        self._w.add_messages([(cid, t, data)], group=_CLOUDS)
-
-    def _add_light(
-        self, topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]
-    ) -> None:
         self._check_topic(topic)
-        if topic in self._light or topic in self._copied:
-            raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
-        items = msgs if isinstance(msgs, Payloads) else Payloads.from_pairs(msgs)
-        if not items.strictly_increasing():
-            bad = int(np.flatnonzero(np.diff(items.t_ns) <= 0)[0])
+        last = self._last_cloud_t.get(topic)
+        if last is not None and t <= last:
             raise InputError(
-                f"{self.meta.sample_id}: on {topic}, t = {int(items.t_ns[bad + 1])} ns follows "
-                f"{int(items.t_ns[bad])} ns; timestamps must be strictly increasing "
-                "(sort and de-duplicate first)."
+                f"{self.meta.sample_id}: cloud on {topic} at t = {t} ns is not after "
+                f"the previous one at {last} ns; timestamps must increase."
             )
+        self._last_cloud_t[topic] = t
+        if self._spool is None:
+            self._spool = tempfile.TemporaryFile(dir=self.path.parent)
+        self._spool.write(data)
+        self._clouds.append((topic, t, len(data)))
+        if self._compute_hash:
+            if topic not in self._cloud_hash:
+                self._cloud_hash[topic] = TopicHasher(topic, PointCloud.SCHEMA)
+            self._cloud_hash[topic].add(t, data)
+
+    def _add_light(self, topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> None:
+        self._check_topic(topic)
+        if topic in self._last_cloud_t:
+            raise InputError(f"{self.meta.sample_id}: topic {topic} was already added.")
+        items = list(msgs)
+        for (t0, _a), (t1, _b) in itertools.pairwise(items):
+            if t1 <= t0:
+                raise InputError(
+                    f"{self.meta.sample_id}: on {topic}, t = {t1} ns follows {t0} ns; "
+                    "timestamps must be strictly increasing (sort and de-duplicate first)."
+                )
         self._light[topic] = (schema, items)
 
     def add_wrench(self, series: WrenchSeries, topic: str | None = None) -> None:
@@ -231,7 +223,7 @@ class EpisodeWriter:
         self,
         topic: str,
         schema_name: str,
-        msgs: Payloads | Iterable[tuple[int, bytes]],
+        msgs: Iterable[tuple[int, bytes]],
         *,
         digest: bytes | None = None,
     ) -> None:
@@ -244,86 +236,72 @@ class EpisodeWriter:
             raise InputError(f"Schema {schema_name!r} is not an edopipe episode schema.")
         if schema_name == PointCloud.SCHEMA:
             for t, data in msgs:
-                last = self._last_cloud_t.get(topic)
-                if last is not None and t <= last:
-                    raise InputError(f"{self.meta.sample_id}: clouds on {topic} are not in order.")
-                self._last_cloud_t[topic] = t
                 self._add_cloud_bytes(topic, t, data)
         else:
             self._add_light(topic, schema_name, msgs)
-            if digest is not None:
-                self._known_digests[topic] = digest
-
-    def copy_chunks(self, src: Episode, digests: dict[str, bytes]) -> bool:
-        """Copy every topic of ``src`` by copying its chunks byte for byte; False if it cannot.
-
-        Nothing is decompressed or recompressed. It works on a fresh writer, for a source whose
-        channel ids are 0, 1, ... (as edopipe writes them), whose chunks can all be copied
-        whole; ``digests`` are the source's topic digests (:meth:`Episode.topic_digests`).
-        """
-        channels = src._f.channels
-        if self._channels or self._light or self._last_cloud_t:
-            return False
-        if sorted(channels) != list(range(len(channels))):
-            return False
-        chunks = []
-        for ci in sorted(src._f.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            raw = src._f.raw_chunk(ci)
-            if raw is None:
-                return False
-            chunks.append((ci, raw))
-        for cid in sorted(channels):
-            c = channels[cid]
-            if self._channel(c.topic, c.schema_name) != cid:
-                raise AssertionError("channel ids of a fresh writer follow registration order")
-        for ci, (record, indexes, counts) in chunks:
-            self._w.copy_chunk(ci, record, indexes, counts)
-        topics = {c.topic for c in channels.values()}
-        self._copied |= topics
-        self._known_digests.update({t: digests[t] for t in topics})
-        return True
+        if digest is not None:
+            self._known_digests[topic] = digest
 
     def close(self) -> Path:
-        """Write the light channels, the summary, fsync and rename into place."""
+        """Write the episode with the stock mcap writer, fsync and rename into place."""
         if self._closed:
             return self.path
-        self._w.flush_group(_CLOUDS)
-        self._write_light()
-        self._w.add_metadata(METADATA_NAME, self.meta.to_mcap())
-        self._w.finish()
+        try:
+            self._write()
+        except BaseException as exc:
+            self.abort(exc)
+            raise
         if self._compute_hash:
             digests = {t: h.digest() for t, h in self._cloud_hash.items()}
-            digests.update({t: self._known_digests[t] for t in self._copied})
             for topic, (schema, items) in self._light.items():
-                known = self._known_digests.get(topic)
-                digests[topic] = known if known is not None else topic_digest(topic, schema, items)
+                digests[topic] = self._known_digests.get(topic) or topic_digest(
+                    topic, schema, items
+                )
             self.content_hash = combine_digests(self.meta, digests)
         self._closed = True
         self._ctx.__exit__(None, None, None)
         return self.path
 
-    def _write_light(self) -> None:
-        # One batch, topic after topic (sorted), each in time order: payloads stay consecutive,
-        # so the records are packed with one masked copy. Readers order by log time through
-        # the message indexes; MCAP does not ask chunks to be time-ordered.
-        topics = sorted(self._light)
-        if not topics:
-            return
-        batches = [self._light[t][1] for t in topics]
-        cids = np.concatenate(
-            [
-                np.full(len(b), self._channel(t, self._light[t][0]))
-                for t, b in zip(topics, batches, strict=True)
-            ]
+    def _write(self) -> None:
+        w = Writer(
+            self._file,
+            chunk_size=self._chunk_size,
+            compression=self._compression,
+            enable_crcs=True,
+            enable_data_crcs=True,
         )
-        joined = Payloads.concat(batches)
-        starts, lengths = joined.offsets[:-1], joined.lengths
-        self._w.add_batch(cids, joined.t_ns, joined.data, starts, lengths, group=_LIGHT)
+        w.start(profile=PROFILE, library=f"edopipe {__version__}")
+        w.add_metadata(METADATA_NAME, self.meta.to_mcap())
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+        topics = [(t, PointCloud.SCHEMA) for t in self._last_cloud_t]
+        topics += [(t, self._light[t][0]) for t in sorted(self._light)]
+        for topic, schema in topics:
+            if schema not in schemas:
+                schemas[schema] = w.register_schema(schema, "protobuf", file_descriptor_set(schema))
+            channels[topic] = w.register_channel(topic, "protobuf", schemas[schema])
+        if self._spool is not None:
+            self._spool.seek(0)
+            seq: dict[str, int] = {}
+            for topic, t, size in self._clouds:
+                data = self._spool.read(size)
+                w.add_message(channels[topic], t, data, t, seq.setdefault(topic, 0))
+                seq[topic] += 1
+            self._spool.close()
+            self._spool = None
+        for topic in sorted(self._light):
+            w.flush()  # ends the chunk: clouds and every light topic in chunks of their own
+            cid = channels[topic]
+            for i, (t, data) in enumerate(self._light[topic][1]):
+                w.add_message(cid, t, data, t, i)
+        w.finish()
 
     def abort(self, exc: BaseException) -> None:
         """Discard the partial file."""
         if not self._closed:
             self._closed = True
+            if self._spool is not None:
+                self._spool.close()
             self._ctx.__exit__(type(exc), exc, exc.__traceback__)
 
     def __enter__(self) -> EpisodeWriter:
@@ -369,18 +347,27 @@ def write(
 
 
 class Episode:
-    """A canonical episode opened for reading. Use as a context manager or call :meth:`close`."""
+    """A canonical episode opened for reading. Use as a context manager or call :meth:`close`.
+
+    Opening checks the whole file without decompressing it: record framing, the data-section
+    CRC (which covers the metadata), the summary CRC and the summary's agreement with the data
+    section. Every chunk read is checked too (CRC, records, message indexes), so a damaged
+    episode raises CorruptFileError naming the file and the byte offset.
+    """
 
     def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = Path(path)
-        self._cache: dict[str, Payloads] = {}
+        self._cache: dict[str, list[tuple[int, bytes]]] = {}
         self._digests: dict[str, bytes] | None = None
         self._f = McapFile(self.path, limits)
         try:
-            if not self._f.has_summary:
+            self._f.check()
+            if self._f.data_crc is None or not self._f.data_crc[1]:
+                at = self._f.data_crc[0] if self._f.data_crc else 0
                 raise CorruptFileError(
-                    f"{self.path}: {self._f.summary_problem}; an episode written by edopipe "
-                    "always has one. Re-create it, or run `edopipe ingest --salvage` on it."
+                    f"{self.path}: the DataEnd record at byte {at} carries no data-section CRC, "
+                    "so the metadata cannot be checked; an episode written by edopipe always "
+                    "has one. Re-create it with `edopipe ingest`."
                 )
             records = [d for name, d in self._f.metadata() if name == METADATA_NAME]
             if len(records) != 1:
@@ -420,39 +407,16 @@ class Episode:
         counts = dict(stats.channel_message_counts) if stats else {}
         return {c.topic: int(counts.get(cid, 0)) for cid, c in self._f.channels.items()}
 
-    def payloads(self, topics: Iterable[str]) -> dict[str, Payloads]:
-        """Messages of the given topics, in time order, reading only the chunks they are in.
-
-        Light topics are read once and kept, so decoding, hashing and copying share one read.
-        """
+    def messages(self, topics: Iterable[str]) -> dict[str, list[tuple[int, bytes]]]:
+        """(log time, payload) of the given light topics, in time order; read once and kept."""
         by_topic = self.topics
         wanted = [t for t in topics if t in by_topic]
         missing = {by_topic[t].id: t for t in wanted if t not in self._cache}
-        if not missing:
-            return {t: self._cache[t] for t in wanted}
-        clouds = {c.id for c in by_topic.values() if c.schema_name == PointCloud.SCHEMA}
-        # The light messages of other topics in the chunks we read are kept too (they are
-        # decompressed anyway), but only for topics that have no message in a chunk we skip:
-        # light chunks hold one topic after another, so a topic can begin in a chunk we read
-        # and go on in one we do not, and a partial topic must never enter the cache.
-        keep = set(missing)
-        if not keep & clouds:
-            unread: set[int] = set()
-            for ci in self._f.chunk_indexes:
-                present = set(ci.message_index_offsets)
-                if not present & keep:
-                    unread |= present
-            cached = {by_topic[t].id for t in self._cache if t in by_topic}
-            keep |= set(self._f.channels) - clouds - unread - cached
-        fresh = self._f.read_payloads(set(missing), keep_channels=keep)
-        result = {}
-        for cid, msgs in fresh.items():
-            topic = self._f.channels[cid].topic
-            if cid not in clouds:
-                self._cache.setdefault(topic, msgs)
-            if cid in missing:
-                result[topic] = msgs
-        return {t: self._cache.get(t) or result[t] for t in wanted}
+        if missing:
+            got = self._f.read(missing)
+            for cid, msgs in got.items():
+                self._cache[missing[cid]] = [(m.log_time, m.data) for m in msgs]
+        return {t: self._cache[t] for t in wanted}
 
     def _payloads(self, topic: str) -> list[bytes]:
         if topic not in self.topics:
@@ -460,12 +424,12 @@ class Episode:
                 f"{self.path} (sample {self.meta.sample_id}) has no topic {topic}; "
                 f"it has: {', '.join(sorted(self.topics)) or 'none'}."
             )
-        return self.payloads([topic])[topic].blobs()
+        return [data for _t, data in self.messages([topic])[topic]]
 
     def _decode(self, topic: str, decoder: Any) -> Any:
         try:
             return decoder(self._payloads(topic), where=f"{self.path} {topic}")
-        except (ValueError, struct.error) as err:
+        except (ValueError, struct.error) as err:  # protobuf DecodeError is a ValueError too
             raise CorruptFileError(f"{self.path}: {topic} does not decode ({err}).") from err
 
     def wrench_topics(self, prefix: str = WRENCH_PREFIX) -> list[str]:
@@ -475,11 +439,11 @@ class Episode:
     def wrenches(self, prefix: str = WRENCH_PREFIX) -> dict[str, WrenchSeries]:
         """Wrench series by sensor id, for topics under ``prefix``."""
         topics = self.wrench_topics(prefix)
-        batches = self.payloads(topics)
+        self.messages(topics)
         out = {}
         for t in topics:
             try:
-                out[t[len(prefix) :]] = WrenchSeries.decode(batches[t])
+                out[t[len(prefix) :]] = WrenchSeries.decode(self._payloads(t))
             except Exception as err:  # protobuf DecodeError and numpy shape errors
                 raise CorruptFileError(f"{self.path}: {t} does not decode ({err}).") from err
         return out
@@ -498,7 +462,10 @@ class Episode:
         """All frame transforms, one series per (parent, child)."""
         if topic not in self.topics:
             return []
-        return decode_transforms(self._payloads(topic))
+        try:
+            return decode_transforms(self._payloads(topic))
+        except ValueError as err:
+            raise CorruptFileError(f"{self.path}: {topic} does not decode ({err}).") from err
 
     def transform(self, parent: str, child: str) -> TransformSeries:
         """The transform series child -> parent."""
@@ -513,16 +480,16 @@ class Episode:
         """Raw cloud messages in time order, one chunk in memory at a time."""
         if topic not in self.topics:
             return
-        cid = self.topics[topic].id
-        for ci in sorted(self._f.chunk_indexes, key=lambda c: c.message_start_time):
-            if cid in ci.message_index_offsets:
-                chunk = [m for m in self._f.read_chunk(ci) if m.channel_id == cid]
-                yield from sorted(chunk, key=lambda m: m.log_time)
+        for msgs in self._f.iter_chunks(self.topics[topic].id):
+            yield from msgs
 
     def clouds(self, topic: str = TOPIC_CLOUD) -> Iterator[PointCloud]:
         """Point clouds in time order, decoded one chunk at a time."""
         for m in self.raw_clouds(topic):
-            yield PointCloud.decode(m.data, where=f"{self.path} {topic}")
+            try:
+                yield PointCloud.decode(m.data, where=f"{self.path} {topic}")
+            except ValueError as err:
+                raise CorruptFileError(f"{self.path}: {topic} does not decode ({err}).") from err
 
     def content_hash(self) -> str:
         """SHA-256 over the decoded records and metadata, independent of MCAP framing."""
@@ -534,7 +501,7 @@ class Episode:
             digests = {}
             topics = self.topics
             light = [t for t, c in topics.items() if c.schema_name != PointCloud.SCHEMA]
-            batches = self.payloads(light)
+            batches = self.messages(light)
             for topic, c in topics.items():
                 if topic in batches:
                     digests[topic] = topic_digest(topic, c.schema_name, batches[topic])
@@ -590,16 +557,12 @@ def _topic_hash(
     return h.digest()
 
 
-def topic_digest(topic: str, schema: str, msgs: Payloads | Iterable[tuple[int, bytes]]) -> bytes:
+def topic_digest(topic: str, schema: str, msgs: Iterable[tuple[int, bytes]]) -> bytes:
     """SHA-256 of one topic's messages, in time order.
 
     It covers the topic and schema names, the message count, every log time and payload size,
-    and the SHA-256 of the payloads one after another, so the payloads are hashed as they lie,
-    with no copy to lay sizes between them.
+    and the SHA-256 of the payloads one after another (content hash v2).
     """
-    if isinstance(msgs, Payloads):
-        inner = hashlib.sha256(np.ascontiguousarray(msgs.data).data).digest()
-        return _topic_hash(_topic_head(topic, schema), msgs.t_ns, msgs.lengths, inner)
     hasher = TopicHasher(topic, schema)
     for t, data in msgs:
         hasher.add(t, data)

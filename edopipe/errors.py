@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from enum import IntEnum
 
 
@@ -74,3 +75,42 @@ class PartialFailure(EdopipeError):
     def __init__(self, message: str, failures: list[tuple[str, str]] | None = None) -> None:
         super().__init__(message)
         self.failures = failures or []
+
+
+class UnknownChoiceError(UsageError):
+    """A value that is not one of a fixed set of names (an environment, variant, stage...)."""
+
+
+def did_you_mean(value: object, choices: Iterable[str]) -> str:
+    """`` Did you mean 'x'?`` for the choice closest to ``value``, or an empty string."""
+    from difflib import get_close_matches
+
+    options = [str(c) for c in choices]
+    text = str(value)
+    close = get_close_matches(text, options, n=1, cutoff=0.6)
+    if not close:
+        lowered = {o.lower(): o for o in options}
+        close = get_close_matches(text.lower(), list(lowered), n=1, cutoff=0.6)
+        close = [lowered[c] for c in close]
+    return f" Did you mean {close[0]!r}?" if close else ""
+
+
+def choice(
+    value: object,
+    choices: Iterable[str],
+    what: str,
+    where: str = "",
+    error: type[EdopipeError] = UnknownChoiceError,
+) -> str:
+    """``value`` when it is one of ``choices``; else raise ``error`` listing them, with a hint.
+
+    ``where`` (a file and entry, or an option such as ``--environment``) starts the message.
+    """
+    options = [str(c) for c in choices]
+    if isinstance(value, str) and value in options:
+        return value
+    prefix = f"{where}: " if where else ""
+    raise error(
+        f"{prefix}the {what} {value!r} is not one of {', '.join(options)}."
+        f"{did_you_mean(value, options)} Use one of them."
+    )

@@ -5,7 +5,9 @@ function's return value or the exception it raised; one failing task never stops
 Tasks and results must be picklable and the function importable (a module-level function):
 the process pool starts its workers with ``forkserver`` (``spawn`` where that is missing), so
 each worker is a fresh interpreter with its own pybullet. A task's result depends only on the
-task, never on the executor or the worker count.
+task, never on the executor or the worker count. Workers exit when the process that owns the
+pool dies, even by ``kill -9`` (see :func:`_worker_init`), and so do the forkserver and the
+resource tracker.
 
 :func:`run_graph` does the same for tasks that wait for others (a training run that starts
 from another run's weights): a task starts once every task it waits for has returned, and a
@@ -19,11 +21,17 @@ starts a local Ray with ``workers`` CPUs (and shuts it down afterwards) when non
 
 from __future__ import annotations
 
+import ctypes
 import heapq
 import logging
 import multiprocessing
 import os
+import select
+import signal
+import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -32,7 +40,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, TypeVar
 
-from edopipe.errors import EdopipeError, UsageError
+from edopipe.errors import EdopipeError, UsageError, did_you_mean
+from edopipe.io.atomic import pid_alive
 from edopipe.runtime import tune_allocator
 
 T = TypeVar("T")
@@ -80,8 +89,11 @@ def executor_kind(executor: ExecutorKind | str) -> ExecutorKind:
     try:
         return ExecutorKind(executor)
     except ValueError:
-        names = ", ".join(k.value for k in ExecutorKind)
-        raise UsageError(f"Unknown executor {executor!r}; use one of: {names}.") from None
+        names = [k.value for k in ExecutorKind]
+        raise UsageError(
+            f"Unknown executor {executor!r}; use one of: {', '.join(names)}."
+            f"{did_you_mean(executor, names)}"
+        ) from None
 
 
 @contextmanager
@@ -91,6 +103,7 @@ def _progress(description: str | None, total: int) -> Iterator[Callable[[], None
         yield lambda: None
         return
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -111,7 +124,7 @@ def _progress(description: str | None, total: int) -> Iterator[Callable[[], None
         console=Console(stderr=True),
     )
     with progress:
-        task_id = progress.add_task(description, total=total)
+        task_id = progress.add_task(escape(description), total=total)
         yield lambda: progress.advance(task_id)
 
 
@@ -283,6 +296,41 @@ def _mp_context(preload: str) -> Any:
     return multiprocessing.get_context("spawn")
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _worker_init(owner: int) -> None:
+    """Initialise a pool worker: tune the allocator, and exit when the pool's owner dies.
+
+    A worker's parent is the forkserver, not the process that owns the pool, so two watches:
+    ``PR_SET_PDEATHSIG`` (Linux) kills the worker when the forkserver goes (which it does when
+    its owner dies), and a thread waits for the owner itself to exit (a pidfd, or polling).
+    Without them a killed ``edopipe`` leaves its workers, blocked on the task queue, for good.
+    """
+    tune_allocator()
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no prctl: the thread suffices
+            pass
+    threading.Thread(
+        target=_exit_with, args=(owner,), name="edopipe-owner-watch", daemon=True
+    ).start()
+
+
+def _exit_with(owner: int) -> None:
+    """Block until process ``owner`` exits, then end this process at once."""
+    try:
+        fd = os.pidfd_open(owner)
+    except (AttributeError, OSError):  # gone already, or no pidfd: poll
+        while pid_alive(owner):
+            time.sleep(0.5)
+    else:
+        select.select([fd], [], [])  # a pidfd turns readable when its process exits
+    os._exit(1)
+
+
 def _call_tuned(fn: Callable[[T], R], task: T) -> R:
     """Run one task in a Ray worker, with the allocator tuned as in every edopipe process."""
     tune_allocator()
@@ -310,7 +358,8 @@ def _pool_round(
     pool = ProcessPoolExecutor(
         max_workers=workers,
         mp_context=_mp_context(getattr(fn, "__module__", "")),
-        initializer=tune_allocator,
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
     )
     running: dict[Future[R], int] = {}
     broken = False

@@ -99,7 +99,7 @@ def info(path: str | Path) -> FileInfo:
             channels = f.channels
             compression = tuple(sorted({ci.compression or "none" for ci in f.chunk_indexes}))
             chunks = len(f.chunk_indexes)
-            metadata = f.metadata()
+            metadata = f.metadata()  # checks the data section first
         else:
             channels, metadata = {}, []
             for kind, rec in f.walk(salvage=True):
@@ -191,6 +191,16 @@ def validate(path: str | Path) -> list[Problem]:
         with McapFile(path) as f:
             if not f.has_summary:
                 add(f"{f.summary_problem}; the file is not finished or not indexed.")
+            else:
+                try:
+                    f.check()  # framing, data-section CRC, the summary against the data
+                    if f.data_crc is not None and not f.data_crc[1]:
+                        add(
+                            f"the DataEnd record at byte {f.data_crc[0]} carries no data-section "
+                            "CRC, so the metadata records are not protected."
+                        )
+                except EdopipeError as err:
+                    add(str(err).removeprefix(f"{path}: "))
             decoders = _Decoders()
             losses: list[Loss] = []
             last_t: dict[int, int] = {}
@@ -225,6 +235,8 @@ def validate(path: str | Path) -> list[Problem]:
                     metas.append(rec[1])
             for loss in losses:
                 add(f"corrupt data at byte {loss.offset}: {loss.reason}.")
+            if any(loss.unproven_metadata for loss in losses):
+                metas = []
             for cid, n in sorted(bad_decode.items()):
                 add(
                     f"topic {f.channels[cid].topic}: {n} message(s) do not decode with the "
@@ -241,7 +253,9 @@ def validate(path: str | Path) -> list[Problem]:
                             f"channel {cid} holds {counts.get(cid, 0)} messages but the "
                             f"summary says {n}."
                         )
-            if not metas:
+            if not metas and any(loss.unproven_metadata for loss in losses):
+                add(f"the '{METADATA_NAME}' metadata record is not proven intact.")
+            elif not metas:
                 add(f"there is no '{METADATA_NAME}' metadata record; ingest the file first.")
             elif len(metas) > 1:
                 add(f"there are {len(metas)} '{METADATA_NAME}' metadata records, not one.")

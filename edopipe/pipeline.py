@@ -25,8 +25,16 @@ stage's code version, so an unchanged stage is skipped, a changed one gets a new
 the old, and everything downstream of a changed output reruns.
 
 A cached output is reused only after :func:`edopipe.datasets.versioning.verify` passes; a corrupt
-one is rebuilt. The store is locked while a run writes; a run that was killed leaves partial
-directories (no manifest) that the next run removes before redoing those stages.
+one is rebuilt. The store is locked while a run writes (an ``flock``, see
+:func:`edopipe.io.atomic.store_lock`); a run that was killed leaves partial directories
+(``.<version>.partial-<pid>``, no manifest) that the next run removes, once their owner is
+provably gone, before redoing those stages.
+
+**Checked whole first.** :func:`validate` checks the file before any stage runs: the name
+(one file name, never a path), every stage name (a typo is a usage error, exit 2, with a
+suggestion), every stage's parameters (each registered stage's ``check``: unknown keys with
+the valid ones and a suggestion, enum values, every ``runs`` entry of a train stage), the
+inputs and the sources.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ import contextlib
 import hashlib
 import inspect
 import os
+import re
 import shutil
 import time
 import tomllib
@@ -58,8 +67,8 @@ from edopipe.datasets.versioning import (
     version_id,
     write_manifest,
 )
-from edopipe.errors import ConfigError, EdopipeError
-from edopipe.io.atomic import fsync_dir, store_lock, write_bytes_atomic
+from edopipe.errors import ConfigError, EdopipeError, UnknownChoiceError, did_you_mean
+from edopipe.io.atomic import fsync_dir, pid_alive, store_lock, write_bytes_atomic
 
 STAGE_ORDER = (
     "simulate",
@@ -82,6 +91,15 @@ class StageFn(Protocol):
     def __call__(self, inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None: ...
 
 
+class ParamCheck(Protocol):
+    """Checks a stage's declared parameters before anything runs; raises ConfigError.
+
+    ``where`` names the pipeline file and the stage, to start the message with.
+    """
+
+    def __call__(self, params: Mapping[str, Any], where: str) -> None: ...
+
+
 @dataclass(frozen=True)
 class StageSpec:
     """A registered stage: its callable, code version, and the kinds of output it reads/writes.
@@ -97,6 +115,7 @@ class StageSpec:
     produces: str = "episodes"
     execution_params: frozenset[str] = frozenset({"workers"})
     description: str = ""
+    check: ParamCheck | None = None
 
 
 STAGES: dict[str, StageSpec] = {}
@@ -113,8 +132,12 @@ def register_stage(
     execution_params: Iterable[str] = ("workers",),
     description: str = "",
     replace: bool = True,
+    check: ParamCheck | None = None,
 ) -> StageSpec:
-    """Register (or with ``replace`` re-register) a stage callable under ``name``."""
+    """Register (or with ``replace`` re-register) a stage callable under ``name``.
+
+    ``check`` validates the stage's parameters when a pipeline is loaded, before any stage runs.
+    """
     if not replace and name in STAGES:
         raise ConfigError(f"A stage named {name!r} is already registered.")
     spec = StageSpec(
@@ -125,6 +148,7 @@ def register_stage(
         produces=produces,
         execution_params=frozenset(execution_params),
         description=description,
+        check=check,
     )
     STAGES[name] = spec
     return spec
@@ -220,6 +244,33 @@ class RunReport:
 
 _STAGE_KEYS = {"stage", "id", "params", "inputs", "sources"}
 _PIPELINE_KEYS = {"name", "description", "store"}
+# A pipeline's name and its stage ids become file names (refs/<name>.json): one path component.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._\-]{0,127}")
+
+
+def safe_name(value: Any, what: str, where: str) -> str:
+    """``value`` when it is safe as one file name; else a ConfigError starting with ``where``."""
+    if not isinstance(value, str) or not _NAME.fullmatch(value) or ".." in value:
+        raise ConfigError(
+            f"{where}: the {what} {value!r} is not allowed; use 1-128 letters, digits, '.', '_' "
+            "or '-', starting with a letter or digit, with no '/' and no '..' (it names a file "
+            "in the store)."
+        )
+    return value
+
+
+def unknown_keys(
+    given: Iterable[str], allowed: Iterable[str], what: str, where: str, hint: str = ""
+) -> None:
+    """Raise ConfigError naming the keys of ``given`` not in ``allowed``, the valid keys and a
+    suggestion for the first unknown one."""
+    names = sorted(set(allowed))
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown {what} key(s) {', '.join(map(repr, unknown))}; the valid keys "
+            f"are {', '.join(names)}.{did_you_mean(unknown[0], names)}{hint}"
+        )
 
 
 def _strings(value: Any, what: str, where: str) -> tuple[str, ...]:
@@ -238,16 +289,12 @@ def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise ConfigError(f"{path} is not a valid TOML pipeline file ({err}).") from err
     head = data.get("pipeline", {})
-    if not isinstance(head, dict) or set(head) - _PIPELINE_KEYS:
-        raise ConfigError(
-            f"{path}: the [pipeline] table may hold {', '.join(sorted(_PIPELINE_KEYS))} only."
-        )
-    extra = set(data) - {"pipeline", "stages"}
-    if extra:
-        raise ConfigError(
-            f"{path}: unknown top-level key(s) {', '.join(sorted(extra))}; use [pipeline] and "
-            "[[stages]]."
-        )
+    if not isinstance(head, dict):
+        raise ConfigError(f"{path}: 'pipeline' must be a table, [pipeline]; fix the file.")
+    unknown_keys(head, _PIPELINE_KEYS, "[pipeline]", str(path))
+    unknown_keys(
+        data, {"pipeline", "stages"}, "top-level", str(path), " Put stages in [[stages]] tables."
+    )
     raw = data.get("stages")
     if not isinstance(raw, list) or not raw:
         raise ConfigError(f"{path} declares no stages; add [[stages]] tables.")
@@ -257,13 +304,10 @@ def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
         where = f"{path}, stage {i}"
         if not isinstance(s, dict) or "stage" not in s:
             raise ConfigError(f"{where}: every [[stages]] table needs a 'stage' name.")
-        unknown = set(s) - _STAGE_KEYS
-        if unknown:
-            raise ConfigError(
-                f"{where}: unknown key(s) {', '.join(sorted(unknown))}; stage tables take "
-                f"{', '.join(sorted(_STAGE_KEYS))} (put stage options under [stages.params])."
-            )
-        sid = str(s.get("id", s["stage"]))
+        unknown_keys(s, _STAGE_KEYS, "stage", where, " Put stage options under [stages.params].")
+        if not isinstance(s["stage"], str):
+            raise ConfigError(f"{where}: 'stage' must be a stage name, not {s['stage']!r}.")
+        sid = safe_name(s.get("id", s["stage"]), "stage id", where)
         if sid in ids:
             raise ConfigError(f"{where}: the stage id {sid!r} is used twice; give one an 'id'.")
         params = s.get("params", {})
@@ -281,8 +325,11 @@ def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
         ids.add(sid)
     if store is None:
         store = path.parent / head["store"] if "store" in head else DEFAULT_STORE
+    if "store" in head and not isinstance(head["store"], str):
+        raise ConfigError(f"{path}: [pipeline] store must be a path (a string).")
+    name = safe_name(head.get("name", path.stem), "pipeline name", f"{path}, [pipeline]")
     return Pipeline(
-        name=str(head.get("name", path.stem)),
+        name=name,
         path=path,
         store=Path(store),
         stages=tuple(decls),
@@ -304,16 +351,20 @@ class _Output:
 
 def _spec(d: StageDecl, pipe: Pipeline) -> StageSpec:
     if d.stage not in STAGES:
-        raise ConfigError(
-            f"{pipe.path}: stage {d.id!r} uses {d.stage!r}, which is not registered (registered: "
-            f"{', '.join(sorted(STAGES)) or 'none'}). Register it with "
-            "edopipe.pipeline.register_stage(), or run up to an earlier stage."
+        raise UnknownChoiceError(
+            f"{pipe.path}: stage {d.id!r} uses {d.stage!r}, which is not a registered stage "
+            f"(registered: {', '.join(sorted(STAGES)) or 'none'}).{did_you_mean(d.stage, STAGES)}"
+            " Fix the name, or register it with edopipe.pipeline.register_stage()."
         )
     return STAGES[d.stage]
 
 
 def _upstream(
-    d: StageDecl, spec: StageSpec, before: Sequence[StageDecl], specs: Mapping[str, StageSpec]
+    d: StageDecl,
+    spec: StageSpec,
+    before: Sequence[StageDecl],
+    specs: Mapping[str, StageSpec],
+    where: str = "The pipeline",
 ) -> list[str]:
     if d.inputs is not None:
         return list(d.inputs)
@@ -324,8 +375,8 @@ def _upstream(
             if d.sources:
                 continue
             raise ConfigError(
-                f"Stage {d.id!r} ({d.stage}) reads {kind!r}, but no earlier stage produces it; "
-                "add one before it, or name its inputs explicitly."
+                f"{where}: stage {d.id!r} ({d.stage}) reads {kind!r}, but no earlier stage "
+                "produces it; add one before it, or name its inputs explicitly."
             )
         if found[-1] not in out:
             out.append(found[-1])
@@ -347,10 +398,15 @@ def _clear_partials(store: Path) -> list[str]:
         return cleared
     for stage_dir in sorted(p for p in store.iterdir() if p.is_dir()):
         for p in sorted(stage_dir.iterdir()):
-            if p.name.startswith(".") and (".partial-" in p.name or ".old-" in p.name):
+            m = _LEFTOVER.fullmatch(p.name)
+            # Only a leftover whose owner is provably gone: a live owner is still writing it.
+            if m and int(m["pid"]) != os.getpid() and not pid_alive(int(m["pid"])):
                 shutil.rmtree(p, ignore_errors=True)
                 cleared.append(f"{stage_dir.name}/{p.name}")
     return cleared
+
+
+_LEFTOVER = re.compile(r"\..+\.(?:partial|old)-(?P<pid>[0-9]{1,10})")
 
 
 def _execute(spec: StageSpec, d: StageDecl, paths: list[Path], tmp: Path, where: str) -> None:
@@ -383,18 +439,17 @@ def run(
     ``force`` reruns every stage; ``until`` stops after the stage with that id; ``progress`` is
     called with one line per stage as it finishes.
     """
-    import edopipe.stages  # noqa: F401  (registers the built-in stages)
-
     pipe = load_pipeline(Path(pipeline_toml), store=store)
     decls = list(pipe.stages)
     if until is not None:
         ids = [d.id for d in decls]
         if until not in ids:
-            raise ConfigError(f"{pipe.path} has no stage {until!r}; its stages are {ids}.")
+            raise UnknownChoiceError(
+                f"{pipe.path} has no stage {until!r} for --until; its stages are "
+                f"{', '.join(ids)}.{did_you_mean(until, ids)}"
+            )
         decls = decls[: ids.index(until) + 1]
-    specs = {d.id: _spec(d, pipe) for d in decls}
-    for i, d in enumerate(decls):
-        _upstream(d, specs[d.id], decls[:i], specs)
+    specs = validate(pipe)
     root = pipe.store
     runs: list[StageRun] = []
     with store_lock(root):
@@ -416,11 +471,6 @@ def run(
                     paths.append(o.dir / rel)
             for src in d.sources:
                 p = pipe.path.parent / src
-                if not p.exists():
-                    raise ConfigError(
-                        f"{pipe.path}: stage {d.id!r} names the source {src!r}, which does not "
-                        f"exist (paths are relative to the pipeline file)."
-                    )
                 refs.append(InputRef(f"source:{src}", _source_hash(p), path=src))
                 paths.append(p)
             key_params = {k: v for k, v in d.params.items() if k not in spec.execution_params}
@@ -487,6 +537,33 @@ def run(
     return RunReport(pipe.name, root, tuple(runs), tuple(cleared))
 
 
+def validate(pipe: Pipeline) -> dict[str, StageSpec]:
+    """Check a whole pipeline before any stage runs; the specs of its stages by id.
+
+    Every stage must be registered, its parameters must pass its stage's check (every key,
+    every ``runs`` entry of a train stage), its inputs must resolve to earlier stages and its
+    sources must exist. Raises ConfigError (UsageError for an unknown stage name) naming the
+    file and the stage.
+    """
+    import edopipe.stages  # noqa: F401  (registers the built-in stages)
+
+    decls = list(pipe.stages)
+    specs = {d.id: _spec(d, pipe) for d in decls}
+    for i, d in enumerate(decls):
+        where = f"{pipe.path}, stage {i + 1} ({d.id!r})"
+        spec = specs[d.id]
+        if spec.check is not None:
+            spec.check(d.params, where)
+        _upstream(d, spec, decls[:i], specs, where)
+        for src in d.sources:
+            if not (pipe.path.parent / src).exists():
+                raise ConfigError(
+                    f"{where}: the source {src!r} does not exist (paths are relative to the "
+                    "pipeline file); fix the path or create it."
+                )
+    return specs
+
+
 def _write_ref(pipe: Pipeline, runs: Sequence[StageRun], *, complete: bool) -> None:
     """Record the versions of the pipeline's latest run in ``<store>/refs/<name>.json``."""
     data = {
@@ -509,14 +586,19 @@ def _write_ref(pipe: Pipeline, runs: Sequence[StageRun], *, complete: bool) -> N
 # The stages edopipe.datasets provides
 
 
-def check_params(params: Mapping[str, Any], allowed: Iterable[str], stage: str) -> dict[str, Any]:
-    """A copy of a stage's parameters; raise ConfigError naming any the stage does not take."""
-    names = set(allowed)
-    unknown = sorted(set(params) - names)
+def check_params(
+    params: Mapping[str, Any], allowed: Iterable[str], stage: str, where: str = ""
+) -> dict[str, Any]:
+    """A copy of a stage's parameters; raise ConfigError naming any the stage does not take,
+    with the valid ones and a suggestion."""
+    taken = set(allowed)
+    names = sorted(taken - {"overwrite"})  # the ones worth listing
+    unknown = sorted(set(params) - taken)
     if unknown:
         raise ConfigError(
-            f"Stage {stage!r} has no parameter(s) {', '.join(unknown)}; it takes "
-            f"{', '.join(sorted(names - {'overwrite'}))}."
+            f"{where or 'The pipeline'}: stage {stage!r} has no parameter(s) "
+            f"{', '.join(map(repr, unknown))}; it takes {', '.join(names)}."
+            f"{did_you_mean(unknown[0], names)} Fix [stages.params]."
         )
     return dict(params)
 
@@ -528,6 +610,18 @@ def _keywords(fn: Callable[..., Any], params: Mapping[str, Any], stage: str) -> 
         if p.kind is inspect.Parameter.KEYWORD_ONLY
     }
     return check_params(params, names, stage)
+
+
+def _keyword_check(fn: Callable[..., Any], stage: str) -> ParamCheck:
+    def check(params: Mapping[str, Any], where: str) -> None:
+        names = {
+            p.name
+            for p in inspect.signature(fn).parameters.values()
+            if p.kind is inspect.Parameter.KEYWORD_ONLY
+        }
+        check_params(params, names, stage, where)
+
+    return check
 
 
 def split_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
@@ -557,6 +651,7 @@ register_stage(
     consumes=("episodes",),
     produces="split",
     description="assign samples to train/val/test by sample id",
+    check=_keyword_check(split, "split"),
 )
 register_stage(
     "export",
@@ -565,6 +660,7 @@ register_stage(
     consumes=("episodes", "split"),
     produces="dataset",
     description="Arrow IPC shards and the dataset card",
+    check=_keyword_check(export, "export"),
 )
 
 

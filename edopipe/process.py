@@ -140,9 +140,7 @@ def _copy_channels(src: Episode, w: EpisodeWriter, skip: set[str]) -> None:
         t for t, c in src.topics.items() if t not in skip and c.schema_name != PointCloud.SCHEMA
     ]
     digests = src.topic_digests()  # already computed for the input hash: reused for the copy
-    if not skip & set(src.topics) and w.copy_chunks(src, digests):
-        return  # every topic is kept: the chunks are copied as they are
-    batches = src.payloads(light)
+    batches = src.messages(light)
     for topic in sorted(batches):
         w.add_raw(topic, src.topics[topic].schema_name, batches[topic], digest=digests[topic])
     for topic, c in sorted(src.topics.items()):

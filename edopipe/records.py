@@ -21,8 +21,6 @@ from edopipe import __version__
 from edopipe._proto.edopipe import Action_pb2, ClothGraph_pb2, Wrench_pb2
 from edopipe._proto.foxglove import FrameTransforms_pb2, PackedElementField_pb2, PointCloud_pb2
 from edopipe.errors import CorruptFileError, InputError, SchemaVersionError, UnsafeNameError
-from edopipe.payloads import Payloads
-from edopipe.wire import ROWS_MIN, Rows, decode_wrenches, varint
 
 SCHEMA_VERSION = "1.0"
 """Version of the episode format: major.minor. A reader refuses a newer major version."""
@@ -34,7 +32,7 @@ _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._\-]{0,127}$")
 
 def check_name(name: str, what: str) -> str:
     """Return ``name`` when it is safe as one path component, else raise UnsafeNameError."""
-    if not _SAFE_NAME.match(name) or ".." in name:
+    if not _SAFE_NAME.fullmatch(name) or ".." in name:
         raise UnsafeNameError(
             f"The {what} {name!r} is not allowed: use 1-128 letters, digits, '.', '_' or '-', "
             "starting with a letter or digit, with no path separators and no '..'."
@@ -204,28 +202,8 @@ class WrenchSeries:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def encode(self) -> Payloads:
-        """The protobuf messages of every sample, built with numpy (byte-identical to protobuf).
-
-        The wire format is laid out in fixed-width rows and the bytes proto3 leaves out are
-        masked away: zero varints of the timestamp, and doubles whose bits are all zero (+0.0;
-        -0.0 is kept). Negative times, which the row layout does not cover, and series shorter
-        than ``ROWS_MIN`` (faster that way) go through protobuf.
-        """
-        n = len(self.t_ns)
-        if n == 0 or n < ROWS_MIN or int(self.t_ns.min()) < 0:
-            return Payloads.from_pairs(self.encode_protobuf())
-        names = len(self.frame_id.encode()) + len(self.sensor_id.encode())
-        r = Rows(n, 15 + names + 10 + 2 * 30)
-        r.timestamp(1, self.t_ns)
-        r.text(2, self.frame_id)
-        r.text(3, self.sensor_id)
-        r.message(4, lambda m: m.doubles(self.force))
-        r.message(5, lambda m: m.doubles(self.torque))
-        return r.payloads(self.t_ns)
-
-    def encode_protobuf(self) -> Iterator[tuple[int, bytes]]:
-        """Yield (t_ns, protobuf bytes) per sample through the protobuf library (the reference)."""
+    def encode(self) -> Iterator[tuple[int, bytes]]:
+        """Yield (t_ns, protobuf bytes) per sample."""
         msg = Wrench_pb2.Wrench(frame_id=self.frame_id, sensor_id=self.sensor_id)
         for t, f, q in zip(
             self.t_ns.tolist(), self.force.tolist(), self.torque.tolist(), strict=True
@@ -236,18 +214,8 @@ class WrenchSeries:
             yield t, msg.SerializeToString()
 
     @classmethod
-    def decode(cls, payloads: Sequence[bytes] | Payloads) -> WrenchSeries:
-        """Decode protobuf payloads of one sensor into a series, as arrays where it can."""
-        rows = decode_wrenches(payloads)
-        if rows is None:
-            blobs = payloads.blobs() if isinstance(payloads, Payloads) else payloads
-            return cls.decode_protobuf(blobs)
-        fq = rows.force_torque
-        return cls(rows.sensor_id, rows.frame_id, rows.t_ns, fq[:, :3], fq[:, 3:])
-
-    @classmethod
-    def decode_protobuf(cls, payloads: Sequence[bytes]) -> WrenchSeries:
-        """Decode payloads one by one through the protobuf library (the reference)."""
+    def decode(cls, payloads: Sequence[bytes]) -> WrenchSeries:
+        """Decode the protobuf payloads of one sensor into a series."""
         parse = Wrench_pb2.Wrench.FromString
         times: list[int] = []
         values: list[tuple[float, ...]] = []
@@ -274,9 +242,6 @@ _NUMERIC = {
     PackedElementField_pb2.PackedElementField.FLOAT32: np.dtype("<f4"),
     PackedElementField_pb2.PackedElementField.FLOAT64: np.dtype("<f8"),
 }
-
-
-_DATA_TAG = bytes([6 << 3 | 2])  # field 6, length-delimited
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,11 +310,8 @@ class PointCloud:
             msg.fields.add(
                 name=name, offset=4 * i, type=PackedElementField_pb2.PackedElementField.FLOAT32
             )
-        # Append field 6 (data) by hand: the payload is copied once, straight from the array,
-        # instead of into the message and again out of it. Protobuf parsers accept fields in
-        # any order, and the bytes equal what SerializeToString gives for the same message.
-        body = memoryview(packed).cast("B")  # type: ignore[arg-type]
-        return b"".join((msg.SerializeToString(), _DATA_TAG, varint(body.nbytes), body))
+        msg.data = packed.tobytes()
+        return msg.SerializeToString()
 
     @classmethod
     def decode(cls, data: bytes, *, where: str = "point cloud") -> PointCloud:
@@ -615,46 +577,8 @@ class TransformSeries:
         return out
 
 
-def encode_transforms(series: Sequence[TransformSeries]) -> Payloads:
-    """One foxglove.FrameTransforms message per distinct timestamp, in time order.
-
-    Built with numpy, byte-identical to :func:`encode_transforms_protobuf`; negative times,
-    which the row layout does not cover, and fewer than ``ROWS_MIN`` samples go through
-    protobuf.
-    """
-    t_all = np.concatenate([s.t_ns for s in series]) if series else np.zeros(0, np.int64)
-    if not len(t_all) or len(t_all) < ROWS_MIN or int(t_all.min()) < 0:
-        return Payloads.from_pairs(encode_transforms_protobuf(series))
-    per = []
-    for s in series:
-        names = len(s.parent.encode()) + len(s.child.encode())
-        r = Rows(len(s), 3 + 15 + names + 10 + 30 + 39)
-
-        def entry(m: Rows, s: TransformSeries = s) -> None:
-            m.timestamp(1, s.t_ns)
-            m.text(2, s.parent)
-            m.text(3, s.child)
-            m.message(4, lambda v: v.doubles(s.translation))
-            m.message(5, lambda v: v.doubles(s.rotation))
-
-        r.message(1, entry)  # FrameTransforms.transforms, repeated
-        per.append(r)
-    width = max(r.col for r in per)
-    rows = np.concatenate([np.pad(r.rows[:, : r.col], ((0, 0), (0, width - r.col))) for r in per])
-    keep = np.concatenate([np.pad(r.keep[:, : r.col], ((0, 0), (0, width - r.col))) for r in per])
-    size = np.concatenate([r.size for r in per])
-    which = np.repeat(np.arange(len(series)), [len(s) for s in series])
-    within = np.concatenate([np.arange(len(s)) for s in series])
-    order = np.lexsort((within, which, t_all))
-    rows, keep, t = rows[order], keep[order], t_all[order]
-    first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
-    offsets = np.zeros(len(first) + 1, np.int64)
-    np.cumsum(np.add.reduceat(size[order], first), out=offsets[1:])
-    return Payloads(t[first], rows[keep], offsets)
-
-
-def encode_transforms_protobuf(series: Sequence[TransformSeries]) -> Iterator[tuple[int, bytes]]:
-    """Yield (t_ns, FrameTransforms bytes) through the protobuf library (the reference)."""
+def encode_transforms(series: Sequence[TransformSeries]) -> Iterator[tuple[int, bytes]]:
+    """One foxglove.FrameTransforms message per distinct timestamp, in time order."""
     rows: list[tuple[int, int, int]] = []
     for s_i, s in enumerate(series):
         rows.extend((t, s_i, j) for j, t in enumerate(s.t_ns.tolist()))

@@ -307,7 +307,7 @@ class ActionSpec:
     @staticmethod
     def _path(value: Any, where: str) -> str:
         path = text(value, "action.field", where).strip()
-        if not _FIELD_PATH.match(path):
+        if not _FIELD_PATH.fullmatch(path):
             raise _fail(
                 where,
                 f"action.field is {path!r}; give a dotted path into the message such as data, "

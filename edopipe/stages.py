@@ -15,12 +15,13 @@ import os
 import re
 import sys
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from edopipe.errors import ConfigError, EdopipeError, PartialFailure, UsageError
-from edopipe.pipeline import check_params, register_stage
+from edopipe.errors import ConfigError, EdopipeError, PartialFailure, UsageError, choice
+from edopipe.pipeline import ParamCheck, check_params, register_stage, safe_name, unknown_keys
 
 STAGE_CODE_VERSION = "1"
 _EXECUTION = ("workers", "executor")
@@ -28,10 +29,8 @@ _EXECUTION = ("workers", "executor")
 _SHARED = (
     "edopipe.records",
     "edopipe.episodes",
-    "edopipe.wire",
-    "edopipe.payloads",
-    "edopipe.io.mcapwriter",
     "edopipe.io.mcapfile",
+    "edopipe.io.mcaprecords",
     "edopipe.io.descriptors",
 )
 # Everything a trained model's numbers depend on: the model code and the kernels it compiles.
@@ -79,11 +78,49 @@ def _episodes(inputs: list[Path]) -> list[Path]:
     return sorted(p for p in inputs if p.suffix == ".mcap" and not p.name.startswith("."))
 
 
+_SIMULATE_KEYS = {"grid", "envs", "seed", "cloud", "workers", "executor"}
+_ENVIRONMENTS = ("pull", "lift", "bandage")
+_INTERACTIONS = ("bandage", "lift")  # what a model trains on
+_EXECUTORS = ("process", "ray", "serial")
+
+
+def _checked(body: Callable[[Mapping[str, Any], str], None]) -> ParamCheck:
+    """A stage's parameter check whose every message starts with the file and the stage."""
+
+    def check(params: Mapping[str, Any], where: str) -> None:
+        try:
+            body(params, where)
+        except ConfigError as err:
+            text = str(err)
+            raise type(err)(text if text.startswith(where) else f"{where}: {text}") from err
+
+    return check
+
+
+def _executor(p: Mapping[str, Any], where: str) -> None:
+    if "executor" in p:
+        choice(p["executor"], _EXECUTORS, "executor", where, ConfigError)
+
+
+def _check_simulate(params: Mapping[str, Any], where: str) -> None:
+    p = check_params(params, _SIMULATE_KEYS, "simulate", where)
+    _executor(p, where)
+    envs = p.get("envs", list(_ENVIRONMENTS))
+    if isinstance(envs, str):
+        envs = [e.strip() for e in envs.split(",")]
+    if not isinstance(envs, list) or not envs:
+        raise ConfigError(f"{where}: `envs` must be a list of environments, not {envs!r}.")
+    for env in envs:
+        choice(env, _ENVIRONMENTS, "environment", where, ConfigError)
+    if not isinstance(p.get("grid", "quick"), str):
+        raise ConfigError(f"{where}: `grid` must be quick, paper or a grid file name.")
+
+
 def simulate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `simulate`: a parameter grid -> simulated episodes."""
     from edopipe.simulate import simulate
 
-    p = check_params(params, {"grid", "envs", "seed", "cloud", "workers", "executor"}, "simulate")
+    p = check_params(params, _SIMULATE_KEYS, "simulate")
     grid = p.get("grid", "quick")
     grid_files = [q for q in inputs if q.suffix == ".toml"]
     if grid_files and grid not in ("quick", "paper"):
@@ -100,27 +137,33 @@ def simulate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
     report.raise_for_failures()
 
 
+_INGEST_KEYS = {
+    "manifest",
+    "world_frame",
+    "wrench_topics",
+    "cloud_topic",
+    "salvage",
+    "workers",
+    "action",
+    "sensor",
+    "action_tolerance_ms",
+}
+
+
+def _check_ingest(params: Mapping[str, Any], where: str) -> None:
+    p = check_params(params, _INGEST_KEYS, "ingest", where)
+    for key in ("manifest", "world_frame", "cloud_topic"):
+        if key in p and not isinstance(p[key], str):
+            raise ConfigError(f"{where}: `{key}` must be a string, not {p[key]!r}.")
+
+
 def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `ingest`: recordings (a source folder) + a manifest -> episodes."""
     from edopipe.ingest import IngestOptions, ingest
     from edopipe.ingest.manifest import load_manifest, lookup
     from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 
-    p = check_params(
-        params,
-        {
-            "manifest",
-            "world_frame",
-            "wrench_topics",
-            "cloud_topic",
-            "salvage",
-            "workers",
-            "action",
-            "sensor",
-            "action_tolerance_ms",
-        },
-        "ingest",
-    )
+    p = check_params(params, _INGEST_KEYS, "ingest")
     folders = [q for q in inputs if q.is_dir()]
     if len(folders) != 1:
         raise ConfigError("The ingest stage needs exactly one source folder of recordings.")
@@ -180,6 +223,19 @@ def _episode_stage(stage: str, params_cls: Any, allowed: set[str]) -> Any:
     return fn
 
 
+def _episode_check(stage: str, params_cls: Any, allowed: set[str]) -> ParamCheck:
+    def body(params: Mapping[str, Any], where: str) -> None:
+        p = check_params(params, allowed | set(_EXECUTION), stage, where)
+        _executor(p, where)
+        fields = {f.name for f in dataclasses.fields(params_cls)}
+        try:
+            params_cls(**{k: v for k, v in p.items() if k in fields})
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{where}: the {stage} stage parameters are invalid: {err}.") from err
+
+    return _checked(body)
+
+
 _TRAIN_KEYS = {
     "T",
     "epochs",
@@ -197,6 +253,16 @@ _TRAIN_KEYS = {
 # How the train stage runs its runs (never what they compute): left out of its version id.
 _TRAIN_EXECUTION = ("threads", "device", "workers", "executor")
 _RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation", "seeds"}
+_TRAIN_PARAMS = {
+    *_TRAIN_KEYS,
+    *_TRAIN_EXECUTION,
+    "seeds",
+    "variant",
+    "variants",
+    "env",
+    "envs",
+    "runs",
+}
 # The wall-clock time train.log gives at the end of each epoch line.
 _EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
 
@@ -206,11 +272,93 @@ def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
     if "runs" in p:
         runs = p["runs"]
         if not isinstance(runs, list) or not all(isinstance(r, dict) for r in runs):
-            raise ConfigError("The train stage's `runs` must be a list of tables.")
+            raise ConfigError(
+                "The train stage's `runs` must be a list of tables, e.g. "
+                '[{ variant = "EDO", env = "bandage" }].'
+            )
         return [dict(r) for r in runs]
     variants = p.get("variants", [p.get("variant", "EDO")])
     envs = p.get("envs", [p.get("env", "bandage")])
     return [{"variant": v, "env": e} for e in envs for v in variants]
+
+
+def _run_entry(run: dict[str, Any], i: int) -> str:
+    """Check one declared run (entry ``i`` of ``runs``, 1-based); its base name."""
+    where = f"The train stage's run {i}"
+    unknown_keys(run, _TRAIN_KEYS | _RUN_KEYS, "run", where)
+    for key in ("variant", "env"):
+        if key not in run:
+            raise ConfigError(
+                f"{where} ({run.get('name', 'unnamed')}) has no `{key}`; give every run a "
+                "variant (EDO, NC, EDO1, OF, OS or OI) and an env (bandage or lift)."
+            )
+    variant = run["variant"]
+    choice(
+        variant.upper() if isinstance(variant, str) else variant,
+        _variants(),
+        "variant",
+        where,
+        ConfigError,
+    )
+    choice(run["env"], _INTERACTIONS, "env", where, ConfigError)
+    if "schedule" in run:
+        _schedule(run["schedule"], where)
+    base = run.get("name") or f"{variant}-{run['env']}".lower()
+    return safe_name(base, "run name", where)
+
+
+def _variants() -> tuple[str, ...]:
+    from edopipe.model.config import Variant
+
+    return tuple(v.value for v in Variant)
+
+
+def _schedule(value: Any, where: str) -> None:
+    from edopipe.schedule import SCHEDULES
+
+    choice(value, SCHEDULES, "lr schedule", where, ConfigError)
+
+
+def _plan(
+    p: dict[str, Any], seeds: list[int] | None
+) -> tuple[list[dict[str, Any]], list[str], list[list[int]]]:
+    """The declared runs, their base names and the seeds each trains, checked."""
+    declared = _runs_spec(p)
+    bases: list[str] = []
+    run_seeds: list[list[int]] = []  # the seeds each declared run trains, in order
+    for i, run in enumerate(declared, 1):
+        base = _run_entry(run, i)
+        init = run.get("init_from")
+        if init is not None and str(init) not in bases:
+            raise ConfigError(f"Run {base} starts from {init!r}, which is not an earlier run.")
+        if seeds is not None and ("seed" in run or "seeds" in run):
+            raise ConfigError(
+                f"Run {base} gives its own seed(s), but the train stage lists `seeds`; drop one."
+            )
+        own = _seeds(run, f"Run {base}")
+        fallback = [int(run.get("seed", p.get("seed", 0)))]
+        plan = own or seeds or fallback
+        if init is not None:
+            parent = run_seeds[bases.index(str(init))]
+            if parent[: len(plan)] != plan:
+                raise ConfigError(
+                    f"Run {base} trains seed(s) {plan} but starts from run {init}, which trains "
+                    f"{parent}; a run that starts from another trains its seeds, or the first "
+                    "of them, in the same order."
+                )
+        run_seeds.append(plan)
+        bases.append(base)
+    return declared, bases, run_seeds
+
+
+def _check_train(params: Mapping[str, Any], where: str) -> None:
+    p = check_params(params, _TRAIN_PARAMS, "train", where)
+    _executor(p, where)
+    if "schedule" in p:
+        _schedule(p["schedule"], "The train stage")
+    for key in ("threads", "workers", "epochs", "batch_size", "T"):
+        _positive(p, key)
+    _plan(p, _seeds(p))
 
 
 def _positive(p: dict[str, Any], key: str) -> int | None:
@@ -396,11 +544,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
         write_not_trained,
     )
 
-    p = check_params(
-        params,
-        {*_TRAIN_KEYS, *_TRAIN_EXECUTION, "seeds", "variant", "variants", "env", "envs", "runs"},
-        "train",
-    )
+    p = check_params(params, _TRAIN_PARAMS, "train")
     cards = [q for q in inputs if q.name == "dataset.json"]
     if len(cards) != 1:
         raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
@@ -412,34 +556,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
     has_properties = records_properties(read_card(dataset, check=False))
 
-    declared = _runs_spec(p)
-    bases: list[str] = []
-    run_seeds: list[list[int]] = []  # the seeds each declared run trains, in order
-    for run in declared:
-        unknown = sorted(set(run) - _TRAIN_KEYS - _RUN_KEYS)
-        if unknown:
-            raise ConfigError(f"A train run has unknown key(s) {', '.join(unknown)}.")
-        base = str(run.get("name") or f"{run['variant']}-{run['env']}".lower())
-        init = run.get("init_from")
-        if init is not None and str(init) not in bases:
-            raise ConfigError(f"Run {base} starts from {init!r}, which is not an earlier run.")
-        if seeds is not None and ("seed" in run or "seeds" in run):
-            raise ConfigError(
-                f"Run {base} gives its own seed(s), but the train stage lists `seeds`; drop one."
-            )
-        own = _seeds(run, f"Run {base}")
-        fallback = [int(run.get("seed", p.get("seed", 0)))]
-        plan = own or seeds or fallback
-        if init is not None:
-            parent = run_seeds[bases.index(str(init))]
-            if parent[: len(plan)] != plan:
-                raise ConfigError(
-                    f"Run {base} trains seed(s) {plan} but starts from run {init}, which trains "
-                    f"{parent}; a run that starts from another trains its seeds, or the first "
-                    "of them, in the same order."
-                )
-        run_seeds.append(plan)
-        bases.append(base)
+    declared, bases, run_seeds = _plan(p, seeds)
 
     tasks: list[_TrainRun] = []
     after: list[list[int]] = []
@@ -562,6 +679,13 @@ def _label(variant: str, inverse: bool) -> str:
         return variant
 
 
+_EVALUATE_KEYS = {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}
+
+
+def _check_evaluate(params: Mapping[str, Any], where: str) -> None:
+    check_params(params, _EVALUATE_KEYS, "evaluate", where)
+
+
 def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `evaluate`: run folders (+ their export) -> tables and figures."""
     import torch
@@ -569,9 +693,7 @@ def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
     from edopipe.evaluate import evaluate
     from edopipe.groundtruth import NOT_TRAINED_NAME, read_not_trained
 
-    p = check_params(
-        params, {"split", "probe_epochs", "seed", "probe_T", "threads", "device"}, "evaluate"
-    )
+    p = check_params(params, _EVALUATE_KEYS, "evaluate")
     torch.set_num_threads(int(p.pop("threads", 1)))
     runs = sorted({q.parent for q in inputs if q.name == "run.json"})
     not_trained = [r for q in inputs if q.name == NOT_TRAINED_NAME for r in read_not_trained(q)]
@@ -600,6 +722,7 @@ def _register() -> None:
         produces="episodes",
         execution_params=_EXECUTION,
         description="pybullet cloth episodes over a parameter grid",
+        check=_checked(_check_simulate),
     )
     register_stage(
         "ingest",
@@ -609,6 +732,7 @@ def _register() -> None:
             "edopipe.ingest.base",
             "edopipe.ingest.rosbag",
             "edopipe.ingest.folder",
+            "edopipe.ingest.clouds",
             "edopipe.ingest.manifest",
             "edopipe.ingest.copy",
             "edopipe.ingest.actions",
@@ -620,6 +744,7 @@ def _register() -> None:
         produces="episodes",
         execution_params=_EXECUTION,
         description="recordings -> canonical episodes",
+        check=_checked(_check_ingest),
     )
     extract_fields = {f.name for f in dataclasses.fields(ExtractParams)}
     smooth_fields = {f.name for f in dataclasses.fields(SmoothParams)}
@@ -629,6 +754,7 @@ def _register() -> None:
         code_version("edopipe.process", "edopipe.graphs", "edopipe.rig", "edopipe.frames"),
         execution_params=_EXECUTION,
         description="rows x cols graphs from meshes or clouds",
+        check=_episode_check("extract-graphs", ExtractParams, extract_fields),
     )
     register_stage(
         "smooth-forces",
@@ -636,6 +762,7 @@ def _register() -> None:
         code_version("edopipe.process", "edopipe.forces"),
         execution_params=_EXECUTION,
         description="Savitzky-Golay forces paired with the graphs",
+        check=_episode_check("smooth-forces", SmoothParams, smooth_fields),
     )
     register_stage(
         "train",
@@ -645,6 +772,7 @@ def _register() -> None:
         produces="runs",
         execution_params=_TRAIN_EXECUTION,
         description="EDO-Net and baselines trained on an export",
+        check=_checked(_check_train),
     )
     register_stage(
         "evaluate",
@@ -661,6 +789,7 @@ def _register() -> None:
         produces="report",
         execution_params=("threads", "device"),
         description="the paper's tables and figures on unseen samples",
+        check=_checked(_check_evaluate),
     )
 
 

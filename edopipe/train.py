@@ -42,6 +42,7 @@ an uninterrupted one.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -514,6 +515,19 @@ def save_checkpoint(
         torch.save(obj, f)
 
 
+def _refusal(err: Exception) -> str:
+    """What torch refused in a checkpoint, without its advice to load it unsafely.
+
+    torch's message suggests ``weights_only=False``, which would run whatever code the file
+    holds; only the line naming what was refused (``WeightsUnpickler error: ...``) is kept.
+    """
+    for line in str(err).splitlines():
+        line = line.strip()
+        if line.startswith("WeightsUnpickler error:") and "weights_only" not in line:
+            return f"{type(err).__name__}: {line}"
+    return type(err).__name__
+
+
 def load_checkpoint(path: Path, device: torch.device | str | None = None) -> Checkpoint:
     """Read a checkpoint with ``torch.load(weights_only=True)``: no code can run from it."""
     path = Path(path)
@@ -524,9 +538,9 @@ def load_checkpoint(path: Path, device: torch.device | str | None = None) -> Che
     except Exception as err:  # unpickling refuses anything but tensors and plain data
         raise CorruptFileError(
             f"{path} is not a readable edopipe checkpoint, or holds more than tensors and plain "
-            f"data ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
-            "re-train or fetch it again."
-        ) from err
+            f"data ({_refusal(err)}); do not load it any other way: re-train, or fetch it "
+            "again from a source you trust."
+        ) from None
     if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
         raise CorruptFileError(f"{path} is not an edopipe checkpoint (no 'format' marker).")
     version = str(obj.get("format_version", ""))
@@ -736,7 +750,45 @@ def _open_export(dataset_dir: Path) -> DatasetCard:
             "reads only the shards written by `edopipe export`; pass that folder (e.g. "
             "<store>/export/<version-id>)."
         )
-    return read_card(dataset_dir, check=True)
+    card = read_card(dataset_dir, check=True)
+    _verify_once(card)
+    return card
+
+
+VERIFIED_DIR = "verified"
+"""Folder of the cache (:func:`cache_dir`) holding one marker per verified export."""
+
+
+def cache_dir() -> Path:
+    """edopipe's cache folder on this machine: ``$EDOPIPE_CACHE_DIR``, else the user's cache."""
+    given = os.environ.get("EDOPIPE_CACHE_DIR")
+    if given:
+        return Path(given)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "edopipe"
+
+
+def _verify_once(card: DatasetCard) -> None:
+    """Rehash the shards of an export against its card, once per machine.
+
+    The marker is keyed by the card's digest and by each shard's size and modification time,
+    so a shard that is rewritten (or a card that changes) is verified again; a flipped byte is
+    found before anything trains on it. Without a writable cache every training verifies.
+    """
+    state = [
+        [rel, entry.size, (card.path / rel).stat().st_mtime_ns]
+        for rel, entry in sorted(card.files.items())
+    ]
+    key = hashlib.sha256(json.dumps([str(card.data.get("digest")), state]).encode()).hexdigest()[
+        :32
+    ]
+    marker = cache_dir() / VERIFIED_DIR / key
+    if marker.is_file():
+        return
+    read_card(card.path, check=True, sha256=True)  # CorruptFileError naming every changed shard
+    with contextlib.suppress(OSError):
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(marker, f"{card.path.resolve()}\n".encode(), overwrite=True)
 
 
 def _split_rows(card: DatasetCard, split: str, env: str | None) -> int:

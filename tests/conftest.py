@@ -19,6 +19,18 @@ from edopipe.records import (
 )
 
 
+@pytest.fixture(autouse=True, scope="session")
+def private_cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """edopipe's machine cache (shard verification markers) in a folder of this test session.
+
+    Worker processes inherit the variable, so no test writes to the user's cache.
+    """
+    mp = pytest.MonkeyPatch()
+    mp.setenv("EDOPIPE_CACHE_DIR", str(tmp_path_factory.mktemp("edopipe-cache")))
+    yield
+    mp.undo()
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread() -> Iterator[None]:
     """One intra-op torch thread for a test module (``pytestmark = usefixtures(...)``).

@@ -18,7 +18,6 @@ from edopipe.errors import (
     SchemaVersionError,
     UnsafeNameError,
 )
-from edopipe.io import mcapfile
 from edopipe.records import (
     METADATA_NAME,
     EpisodeMeta,
@@ -96,12 +95,15 @@ def test_light_channels_do_not_read_cloud_chunks(
 ) -> None:
     read = []
     with episodes.open(episode) as ep:
-        orig = ep._f._chunk_data
-        monkeypatch.setattr(ep._f, "_chunk_data", lambda ci: read.append(ci) or orig(ci))
+        orig = ep._f._read_chunk
+        monkeypatch.setattr(ep._f, "_read_chunk", lambda info: read.append(info) or orig(info))
         ep.wrenches()
         ep.graphs()
         cloud_id = ep.topics["/cloud"].id
-    assert read and all(cloud_id not in ci.message_index_offsets for ci in read)
+        assert read and all(cloud_id not in info.index for info in read)
+        read.clear()
+        assert len(list(ep.clouds())) == 4
+    assert read and all(set(info.index) == {cloud_id} for info in read)
 
 
 def test_stock_reader_decodes_without_our_code(episode: Path) -> None:
@@ -116,17 +118,17 @@ def test_stock_reader_decodes_without_our_code(episode: Path) -> None:
     assert meta[METADATA_NAME]["sample_id"] == "s001"
 
 
-def test_crcs_are_written(episode: Path) -> None:
-    with episode.open("rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None
-    data = episode.read_bytes()
-    from edopipe.io.mcapfile import McapFile
+def test_crcs_are_written_and_metadata_comes_first(episode: Path) -> None:
+    from mcap.records import Chunk, DataEnd, Header, Metadata
+    from mcap.stream_reader import StreamReader
 
-    with McapFile(episode) as m:
-        assert all(ci.chunk_length > 0 for ci in m.chunk_indexes)
-        kinds = [k for k, _ in m.walk()]
-    assert "message" in kinds and len(data) > 0
+    with episode.open("rb") as f:
+        recs = list(StreamReader(f, emit_chunks=True, validate_crcs=True).records)
+    assert isinstance(recs[0], Header) and isinstance(recs[1], Metadata)
+    assert recs[1].name == METADATA_NAME
+    assert all(r.uncompressed_crc for r in recs if isinstance(r, Chunk))
+    assert [r.data_section_crc for r in recs if isinstance(r, DataEnd)] != [0]
+    assert recs[-1].summary_crc != 0
 
 
 def test_refuses_to_overwrite(episode: Path) -> None:
@@ -204,15 +206,9 @@ def test_writer_knows_the_content_hash(tmp_path: Path) -> None:
         assert w.content_hash == ep.content_hash()
 
 
-@pytest.mark.parametrize("indexed", [False, True])
 @pytest.mark.parametrize("first", ["/wrench/a", "/wrench/b", "/graph", "/tf"])
-def test_reading_one_topic_never_leaves_another_half_read(
-    tmp_path: Path, first: str, indexed: bool, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # Small chunks: the light topics, written one after another, share chunks at their edges,
-    # so reading one topic decompresses the start or the end of the next.
-    if indexed:  # every chunk through its message indexes, however few messages it holds
-        monkeypatch.setattr(mcapfile, "INDEXED_MIN", 0)
+def test_reading_one_topic_reads_it_whole(tmp_path: Path, first: str) -> None:
+    # Small chunks: every light topic spans several chunks of its own.
     p = tmp_path / "small-chunks.mcap"
     with episodes.open(write_episode(tmp_path / "src.mcap")) as src:
         w, g, act, tf = src.wrenches(), src.graphs(), src.actions(), src.transforms()
@@ -227,10 +223,10 @@ def test_reading_one_topic_never_leaves_another_half_read(
         want = fresh.content_hash()
     with episodes.open(p) as ep:
         chunks = [set(ci.message_index_offsets) for ci in ep._f.chunk_indexes]
-        assert len(chunks) > 3 and any(len(c) > 1 for c in chunks)
-        ep.payloads([first])
+        assert len(chunks) > 5 and all(len(c) == 1 for c in chunks)
+        ep.messages([first])
         counts = ep.message_counts()
-        assert {t: len(m) for t, m in ep.payloads(list(counts)).items()} == counts
+        assert {t: len(m) for t, m in ep.messages(list(counts)).items()} == counts
         got = ep.wrenches()
         assert ep.content_hash() == want
     for s in ("a", "b"):
@@ -238,17 +234,16 @@ def test_reading_one_topic_never_leaves_another_half_read(
 
 
 @given(msgs=st.lists(st.tuples(st.integers(-(2**62), 2**62), st.binary(max_size=50)), max_size=20))
-def test_topic_digest_is_the_same_from_arrays_pairs_and_streaming(
+def test_topic_digest_is_the_same_from_pairs_and_streaming(
     msgs: list[tuple[int, bytes]],
 ) -> None:
     from edopipe.episodes import TopicHasher, topic_digest
-    from edopipe.payloads import Payloads
 
     hasher = TopicHasher("/wrench/a", "edopipe.Wrench")
     for t, data in msgs:
         hasher.add(t, data)
     want = hasher.digest()
-    assert topic_digest("/wrench/a", "edopipe.Wrench", Payloads.from_pairs(msgs)) == want
+    assert topic_digest("/wrench/a", "edopipe.Wrench", list(msgs)) == want
     assert topic_digest("/wrench/a", "edopipe.Wrench", iter(msgs)) == want
     # moving a byte from one payload to the next changes the digest
     if len(msgs) >= 2 and msgs[0][1]:

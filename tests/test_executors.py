@@ -200,3 +200,68 @@ def test_ray_runs_a_graph_like_the_pool(tmp_path: Path) -> None:
     assert {i: got[i] for i in (0, 1, 2, 3)} == {0: 0, 1: 10, 2: 20, 3: 30}
     assert isinstance(got[4], SimulationError)
     assert isinstance(got[5], DependencyFailed) and isinstance(got[6], DependencyFailed)
+
+
+def sleep_and_tell(path: str) -> int:
+    """Write this worker's pid to ``path``, then block (module level, for pool workers)."""
+    Path(path).write_text(str(os.getpid()))
+    time.sleep(120)
+    return 0
+
+
+_ORPHANS = """
+import sys
+from edopipe.executors import run_tasks
+from tests.test_executors import sleep_and_tell
+list(run_tasks(sleep_and_tell, [sys.argv[1] + "/0", sys.argv[1] + "/1"], workers=2))
+"""
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_pool_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
+    """kill -9 of the pool's owner: the forkserver, the resource tracker and the workers go."""
+    import contextlib
+    import signal
+    import subprocess
+
+    from edopipe.io.atomic import pid_alive
+
+    root = Path(__file__).resolve().parents[1]
+    parent = subprocess.Popen([sys.executable, "-c", _ORPHANS, str(tmp_path)], cwd=root)
+    left: set[int] = set()
+    try:
+        deadline = time.monotonic() + 600  # niced on a busy machine, start-up is slow
+        while len(list(tmp_path.iterdir())) < 2 or any(
+            not p.read_text() for p in tmp_path.iterdir()
+        ):
+            assert parent.poll() is None and time.monotonic() < deadline, "no workers started"
+            time.sleep(0.1)
+        workers = {int(p.read_text()) for p in tmp_path.iterdir()}
+        helpers = _children(parent.pid)  # the forkserver and the resource tracker
+        assert helpers
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        left = workers | helpers
+        deadline = time.monotonic() + 20  # seconds, even niced on a busy machine
+        while (left := {p for p in left if pid_alive(p)}) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not left, f"processes outlived their parent: {sorted(left)}"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        for pid in left:  # on failure, leave no orphan behind
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ import pytest
 
 from edopipe import data
 from edopipe.datasets.versioning import MANIFEST_NAME, diff, lineage, verify
-from edopipe.errors import ConfigError, LockedError
+from edopipe.errors import ConfigError, LockedError, UsageError
 from edopipe.pipeline import (
     STAGES,
     StageError,
@@ -158,18 +157,18 @@ def test_a_corrupt_cache_entry_is_rebuilt(toy: list[str], tmp_path: Path) -> Non
 
 
 def test_a_second_run_is_refused_while_the_store_is_locked(toy: list[str], tmp_path: Path) -> None:
+    from tests.io.test_atomic import hold
+
     path = toy_file(tmp_path)
-    holder = subprocess.Popen(["sleep", "30"])
+    holder = hold(tmp_path / "store")
     try:
-        (tmp_path / "store").mkdir()
-        (tmp_path / "store" / ".edopipe.lock").write_text(str(holder.pid))
         with pytest.raises(LockedError, match=f"pid {holder.pid}"):
             run(path)
         assert toy == []
     finally:
         holder.kill()
         holder.wait()
-    # the holder is dead now: its lock is stale and is cleared
+    # the holder is dead now: the kernel released its lock
     r = run(path)
     assert r.ran == ["gen", "double", "total"]
     assert not (tmp_path / "store" / ".edopipe.lock").exists()
@@ -211,19 +210,25 @@ def test_a_failing_stage_keeps_the_earlier_outputs(toy: list[str], tmp_path: Pat
 def test_until_runs_a_prefix(toy: list[str], tmp_path: Path) -> None:
     r = run(toy_file(tmp_path), until="double")
     assert [s.id for s in r.stages] == ["gen", "double"]
-    with pytest.raises(ConfigError, match="has no stage 'nope'"):
+    with pytest.raises(UsageError, match="has no stage 'nope' for --until; its stages are"):
         run(toy_file(tmp_path), until="nope")
+    with pytest.raises(UsageError, match="Did you mean 'double'"):
+        run(toy_file(tmp_path), until="doubel")
 
 
 def test_pipeline_file_errors(toy: list[str], tmp_path: Path) -> None:
     p = toml(tmp_path / "a.toml", [("gen", {}), ("simulate-nothing", {})])
-    with pytest.raises(ConfigError, match="'simulate-nothing', which is not registered"):
+    with pytest.raises(
+        UsageError, match="'simulate-nothing', which is not a registered stage .* Did you mean"
+    ):
         run(p)
     p = toml(tmp_path / "b.toml", [("total", {})])
     with pytest.raises(ConfigError, match="reads 'mid', but no earlier stage produces it"):
         run(p)
     (tmp_path / "c.toml").write_text('[[stages]]\nstage = "gen"\nparam = 1\n')
-    with pytest.raises(ConfigError, match="unknown key\\(s\\) param"):
+    with pytest.raises(
+        ConfigError, match="unknown stage key\\(s\\) 'param'.* Did you mean 'params'"
+    ):
         load_pipeline(tmp_path / "c.toml")
     (tmp_path / "d.toml").write_text('[[stages]]\nstage = "gen"\n[[stages]]\nstage = "gen"\n')
     with pytest.raises(ConfigError, match="used twice"):
@@ -254,7 +259,7 @@ def test_sources_are_hashed(tmp_path: Path) -> None:
         r2 = run(tmp_path / "s.toml")
         assert r2.ran == ["count"] and r2.stages[0].version_id != r1.stages[0].version_id
         (tmp_path / "s.toml").write_text(text.replace('"rec"', '"gone"'))
-        with pytest.raises(ConfigError, match="names the source 'gone', which does not exist"):
+        with pytest.raises(ConfigError, match="the source 'gone' does not exist"):
             run(tmp_path / "s.toml")
 
 
@@ -306,8 +311,13 @@ def test_split_and_export_in_a_pipeline(tmp_path: Path) -> None:
         assert any(p.key == "split.seed" for p in dd.params) and dd.moved
         assert len(list((tmp_path / "store" / "export").iterdir())) == 2
         stages[2] = ("export", {"rows": 8, "cols": 8, "explore_lenght": 30})
-        with pytest.raises(StageError, match="no parameter\\(s\\) explore_lenght"):
+        stages[0] = ("episodes", {"samples": 11})
+        with pytest.raises(
+            ConfigError,
+            match="no parameter\\(s\\) 'explore_lenght'.* Did you mean 'explore_length'",
+        ):
             run(toml(tmp_path / "p.toml", stages, name="real"))
+        assert len(list((tmp_path / "store" / "episodes").iterdir())) == 1  # refused before any ran
 
 
 def test_split_and_export_are_registered() -> None:

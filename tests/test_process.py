@@ -15,7 +15,6 @@ from edopipe.episodes import hash_record_path
 from edopipe.errors import InputError
 from edopipe.forces import PairingError
 from edopipe.inspect import validate
-from edopipe.io.mcapfile import McapFile
 from edopipe.process import (
     PAIRED_PREFIX,
     ExtractParams,
@@ -227,43 +226,36 @@ def test_extract_uses_the_episode_sensor_frames_and_composes_tf_chains(tmp_path:
 
 
 @pytest.mark.parametrize("make", [sim_episode, _flat_cloud_episode])
-def test_outputs_copy_the_input_chunks_byte_for_byte(tmp_path: Path, make: Any) -> None:
+def test_outputs_keep_every_input_message(tmp_path: Path, make: Any) -> None:
     src = make(tmp_path / "in" / "x.bandage.mcap")
     dst = tmp_path / "out" / src.name
     extract_episode(src, dst, ExtractParams())
-    with McapFile(src) as f:
-        raws = [f.raw_chunk(ci) for ci in f.chunk_indexes]
-    data = dst.read_bytes()
-    assert all(r is not None and r[0] + r[1] in data for r in raws), "a chunk was not copied"
     assert validate(dst) == []
     with episodes.open(src) as a, episodes.open(dst) as b:
         assert set(a.topics) < set(b.topics)
-        for topic in a.topics:
-            assert list(b.payloads([topic])[topic]) == list(a.payloads([topic])[topic])
+        for topic, c in a.topics.items():
+            if c.schema_name == PointCloud.SCHEMA:
+                assert [m.data for m in b.raw_clouds(topic)] == [
+                    m.data for m in a.raw_clouds(topic)
+                ]
+            else:
+                assert b.messages([topic]) == a.messages([topic])
         assert b.content_hash() in hash_record_path(dst).read_text()
         counts = b.message_counts()
         clouds = {c.id for c in b.topics.values() if c.schema_name == PointCloud.SCHEMA}
         for ci in b._f.chunk_indexes:  # clouds and light channels still never share a chunk
             ids = set(ci.message_index_offsets)
             assert ids <= clouds or not ids & clouds
-    stock = list(make_reader(io.BytesIO(data)).iter_messages())
+    stock = list(make_reader(io.BytesIO(dst.read_bytes())).iter_messages())
     assert len(stock) == sum(counts.values())
 
 
-def test_replacing_a_topic_repacks_instead_of_copying(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_replacing_a_topic_keeps_the_others(tmp_path: Path) -> None:
     src = sim_episode(tmp_path / "in" / "k.lift.mcap")
     g, s1, s2 = (tmp_path / d / src.name for d in ("g", "s1", "s2"))
     extract_episode(src, g, ExtractParams())
     smooth_episode(g, s1, SmoothParams())
-    copies = []
-    copy = episodes.EpisodeWriter.copy_chunks
-    monkeypatch.setattr(
-        episodes.EpisodeWriter, "copy_chunks", lambda w, *a: copies.append(1) or copy(w, *a)
-    )
     smooth_episode(s1, s2, SmoothParams(window=41))  # replaces the smoothed and paired topics
-    assert not copies
     assert validate(s2) == []
     with episodes.open(s1) as a, episodes.open(s2) as b:
         assert a.topics.keys() == b.topics.keys()
@@ -273,11 +265,21 @@ def test_replacing_a_topic_repacks_instead_of_copying(
         )
 
 
-def test_only_a_fresh_writer_copies_chunks(tmp_path: Path) -> None:
-    src = sim_episode(tmp_path / "k.lift.mcap")
-    with episodes.open(src) as ep, episodes.EpisodeWriter(tmp_path / "o.mcap", ep.meta) as w:
-        w.add_actions(ActionSeries("force", [1], [0.0], [0], 2, 1.0), "/other")
-        assert not w.copy_chunks(ep, ep.topic_digests())
+def test_a_stage_names_a_damaged_episode_skips_it_and_does_the_rest(tmp_path: Path) -> None:
+    # One byte of the metadata changed (a label 10 -> 30): the data-section CRC tells.
+    good = sim_episode(tmp_path / "in" / "a.lift.mcap")
+    bad = sim_episode(tmp_path / "in" / "b.lift.mcap", seed=1)
+    data = bad.read_bytes()
+    at = data.index(b'"elastic_stiffness":') + len(b'"elastic_stiffness":')
+    bad.write_bytes(data[:at] + bytes([data[at] ^ 0x02]) + data[at + 1 :])
+    report = run_stage(
+        "extract-graphs", [good, bad], tmp_path / "out", ExtractParams(), executor="serial"
+    )
+    assert [p.name for p in report.written] == [good.name]
+    assert [p for p, _ in report.failed] == [bad]
+    why = report.failed[0][1]
+    assert str(bad) in why and "data-section CRC" in why and "byte" in why
+    assert not (tmp_path / "out" / bad.name).exists()
 
 
 def test_run_stage_syncs_every_file_before_its_rename_and_the_folder_once(

@@ -1,9 +1,6 @@
-"""Record encodings that edopipe writes without the protobuf library."""
+"""Records round-trip through their protobuf encoding."""
 
 from __future__ import annotations
-
-from collections.abc import Iterator
-from unittest import mock
 
 import numpy as np
 import pytest
@@ -11,63 +8,52 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from edopipe import records
+from edopipe._proto.edopipe import Wrench_pb2
+from edopipe.errors import UnsafeNameError
 from edopipe.records import (
+    PointCloud,
     TransformSeries,
     WrenchSeries,
+    check_name,
     decode_transforms,
     encode_transforms,
-    encode_transforms_protobuf,
 )
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _rows_for_every_size() -> Iterator[None]:
-    """Short series go through protobuf for speed; here the row encoders take every size."""
-    with mock.patch.object(records, "ROWS_MIN", 0):
-        yield
-
 
 specials = st.sampled_from([0.0, -0.0, float("nan"), float("inf"), float("-inf"), 5e-324])
 values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), specials)
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and a.tobytes() == b.tobytes()  # bit for bit, NaN and -0.0 too
+
+
 @settings(max_examples=60, deadline=None)
 @given(
-    times=st.lists(st.integers(0, 2**63 - 1), min_size=1, max_size=20, unique=True),
+    times=st.lists(st.integers(-(2**40), 2**62), min_size=1, max_size=20, unique=True),
     data=st.data(),
     sensor=st.sampled_from(["", "a", "left_gripper", "é"]),
     frame=st.sampled_from(["", "tool0", "x" * 200]),
 )
-def test_wrench_encoding_is_byte_identical_to_protobuf(
+def test_wrenches_round_trip(
     times: list[int], data: st.DataObject, sensor: str, frame: str
 ) -> None:
-    t = np.sort(np.array(times, np.int64))
-    t[0] = data.draw(st.sampled_from([0, 1, 10**9, int(t[0])]))
-    t = np.unique(t)
+    t = np.array(sorted(times), np.int64)
     fq = data.draw(hnp.arrays(np.float64, (len(t), 6), elements=values))
     series = WrenchSeries(sensor, frame, t, fq[:, :3], fq[:, 3:])
-    assert list(series.encode()) == list(series.encode_protobuf())
-
-
-def test_negative_times_fall_back_to_protobuf() -> None:
-    series = WrenchSeries("a", "f", np.array([-5, 3]), np.ones((2, 3)), np.zeros((2, 3)))
-    assert list(series.encode()) == list(series.encode_protobuf())
-
-
-def test_encoded_wrenches_decode_to_the_same_series() -> None:
-    rng = np.random.default_rng(0)
-    t = np.cumsum(rng.integers(1, 10**7, 500))
-    series = WrenchSeries("a", "f", t, rng.normal(size=(500, 3)), rng.normal(size=(500, 3)))
-    back = WrenchSeries.decode([p for _, p in series.encode()])
-    assert np.array_equal(back.t_ns, t)
-    assert np.array_equal(back.force, series.force) and np.array_equal(back.torque, series.torque)
+    encoded = list(series.encode())
+    assert [x for x, _ in encoded] == t.tolist()
+    back = WrenchSeries.decode([p for _, p in encoded])
+    assert (back.sensor_id, back.frame_id) == (sensor, frame)
+    assert _same(back.t_ns, t) and _same(back.force, series.force)
+    assert _same(back.torque, series.torque)
+    first = Wrench_pb2.Wrench.FromString(encoded[0][1])
+    assert first.force.x == series.force[0, 0] or np.isnan(series.force[0, 0])
 
 
 @st.composite
 def transform_series(draw: st.DrawFn, name: str) -> TransformSeries:
     """A series with shared or own times, any values, and names up to the longest allowed."""
-    times = draw(st.lists(st.integers(0, 40), min_size=0, max_size=8, unique=True))
+    times = draw(st.lists(st.integers(-3, 40), min_size=0, max_size=8, unique=True))
     t = np.array(sorted(times), np.int64) * draw(st.sampled_from([1, 10**9, 10**9 + 7]))
     n = len(t)
     trans = draw(hnp.arrays(np.float64, (n, 3), elements=values))
@@ -76,30 +62,33 @@ def transform_series(draw: st.DrawFn, name: str) -> TransformSeries:
     return TransformSeries(parent, name, t, trans, rot)
 
 
-@settings(max_examples=80, deadline=None)
-@given(
-    data=st.data(),
-    names=st.lists(st.sampled_from(["a", "gripper_b", "c" * 120, "sphere"]), max_size=4),
-)
-def test_transform_encoding_is_byte_identical_to_protobuf(
-    data: st.DataObject, names: list[str]
-) -> None:
-    series = [data.draw(transform_series(name)) for name in names]
-    assert list(encode_transforms(series)) == list(encode_transforms_protobuf(series))
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), names=st.lists(st.sampled_from(["a", "gripper_b", "c" * 120]), max_size=3))
+def test_transforms_round_trip_one_message_per_stamp(data: st.DataObject, names: list[str]) -> None:
+    series = [data.draw(transform_series(name)) for name in dict.fromkeys(names)]
+    encoded = list(encode_transforms(series))
+    stamps = sorted({int(t) for s in series for t in s.t_ns})
+    assert [t for t, _ in encoded] == stamps
+    back = {(s.parent, s.child): s for s in decode_transforms([p for _, p in encoded])}
+    for s in series:
+        if len(s):
+            got = back[(s.parent, s.child)]
+            assert _same(got.t_ns, s.t_ns) and _same(got.translation, s.translation)
+            assert _same(got.rotation, s.rotation)
 
 
-def test_transforms_at_negative_times_fall_back_to_protobuf() -> None:
-    s = TransformSeries("w", "c", np.array([-5, 3]), np.ones((2, 3)), np.zeros((2, 4)))
-    assert list(encode_transforms([s])) == list(encode_transforms_protobuf([s]))
-    back = decode_transforms([p for _, p in encode_transforms([s])])
-    assert back[0].t_ns.tolist() == [-5, 3]
+def test_clouds_round_trip_packed_and_unpacked() -> None:
+    rng = np.random.default_rng(0)
+    packed = rng.normal(size=(50, 4)).astype("<f4")
+    a = PointCloud.from_packed(7, "cam", packed, ["x", "y", "z", "intensity"])
+    b = PointCloud(7, "cam", packed[:, :3].copy(), {"intensity": packed[:, 3].copy()})
+    assert a.encode() == b.encode()
+    back = PointCloud.decode(a.encode())
+    assert _same(back.points, a.points) and _same(back.fields["intensity"], packed[:, 3].copy())
 
 
-def test_short_series_are_encoded_by_protobuf() -> None:
-    t = np.arange(3, dtype=np.int64)
-    series = WrenchSeries("a", "f", t, np.ones((3, 3)), np.zeros((3, 3)))
-    with mock.patch.object(records, "Rows", side_effect=AssertionError("Rows used")):
-        with mock.patch.object(records, "ROWS_MIN", 4):
-            assert list(series.encode()) == list(series.encode_protobuf())
-        with mock.patch.object(records, "ROWS_MIN", 3), pytest.raises(AssertionError):
-            series.encode()
+def test_a_name_with_a_trailing_newline_is_not_safe() -> None:
+    assert check_name("t01", "sample id") == "t01"
+    for bad in ("t01\n", "t01\r", "../t01", ".t01"):
+        with pytest.raises(UnsafeNameError, match="sample id"):
+            check_name(bad, "sample id")

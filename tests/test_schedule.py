@@ -142,7 +142,10 @@ def test_the_cli_takes_a_schedule_and_refuses_an_unknown_one(
 ) -> None:
     base = ["train", str(tiny), "--T", "4", "--epochs", "2"]
     assert main([*base, "--out", str(tmp_path / "bad"), "--schedule", "linear"]) == 2
-    assert "Unknown lr schedule 'linear'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "the lr schedule 'linear' is not one of constant, cosine, onecycle" in err
+    assert main([*base, "--out", str(tmp_path / "bad2"), "--schedule", "cosin"]) == 2
+    assert "did you mean 'cosine'" in capsys.readouterr().err.lower()
     out = tmp_path / "ok"
     assert main([*base, "--out", str(out), "--schedule", "onecycle", "--warmup-epochs", "1"]) == 0
     card = read_run_card(out)

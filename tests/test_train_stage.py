@@ -190,7 +190,8 @@ def test_a_run_can_list_its_own_seeds_and_the_runs_from_it_follow_them(
         ({"runs": [{**RUNS[1], "seeds": [1], "seed": 1}]}, r"Run nc-lift gives both `seed` an"),
         (
             {"runs": [RUNS[0], {**RUNS[2], "seeds": [0, 1]}]},
-            r"Run b2l trains seed\(s\) \[0, 1\] but starts from run edo-bandage, which trains \[0\]",
+            r"Run b2l trains seed\(s\) \[0, 1\] but starts from run edo-bandage, which "
+            r"trains \[0\]",
         ),
     ]
     for i, (params, match) in enumerate(bad):

@@ -482,13 +482,9 @@ def verify(path: Path) -> list[str]:
             return [str(err)]
         return check_files(path, m.files)
     if (path / CARD_NAME).is_file():
-        from edopipe.datasets.export import read_card
+        from edopipe.datasets.cardcheck import verify_export
 
-        try:
-            card = read_card(path, check=False)
-        except InputError as err:
-            return [str(err)]
-        return check_files(path, card.files)
+        return verify_export(path)
     raise InputError(
         f"{path} has no {MANIFEST_NAME} or {CARD_NAME}, so it is not a versioned output (or it is "
         "incomplete: an interrupted stage writes its manifest last). Rebuild it."

@@ -16,10 +16,12 @@ from edopipe.errors import (
     EdopipeError,
     InputError,
     UsageError,
+    choice,
 )
 from edopipe.frames import TransformTree
 from edopipe.ingest.actions import check_coverage, derive_action
 from edopipe.ingest.base import Converter, ConvertReport, IngestOptions, SampleInfo, SourceKind
+from edopipe.ingest.manifest import ENVIRONMENTS, check_name
 from edopipe.io.atomic import store_lock
 from edopipe.io.mcapfile import McapFile
 from edopipe.records import (
@@ -30,7 +32,6 @@ from edopipe.records import (
     Source,
     TransformSeries,
     WrenchSeries,
-    check_name,
 )
 from edopipe.rig import ActionFrom, ActionSpec, SensorConfig
 
@@ -68,21 +69,15 @@ def detect(source: Path) -> SourceKind:
     if head.startswith(b"#ROSBAG V2.0"):
         return SourceKind.ROS1_BAG
     if head.startswith(b"\x89MCAP0\r\n"):
+        # Nothing is decompressed: the header's profile, the summary, and the records outside
+        # chunks (an episode's metadata record is the first of its data section).
         try:
             with McapFile(source) as m:
-                if m.has_summary:
-                    names = [name for name, _ in m.metadata()]
-                    encodings = {c.message_encoding for c in m.channels.values()}
-                else:
-                    names, encodings = [], set()
-                    for kind, rec in m.walk(salvage=True):
-                        if kind == "metadata":
-                            names.append(rec[0])
-                        elif kind == "channel":
-                            encodings.add(rec.message_encoding)
+                names, encodings = m.outline()
+                profile = m.header.profile
         except EdopipeError:
-            encodings, names = {"cdr"}, []
-        if METADATA_NAME in names or encodings == {"protobuf"}:
+            names, encodings, profile = [], set(), ""
+        if METADATA_NAME in names or (profile != "ros2" and "cdr" not in encodings):
             return SourceKind.EPISODE
         return SourceKind.ROS2_MCAP
     raise InputError(
@@ -227,8 +222,8 @@ def ingest_one(
 ) -> tuple[Path, ConvertReport]:
     """Convert one recording into ``out_dir/<sample>.<environment>.mcap``; atomic."""
     check_name(info.sample_id, "sample id")
+    env = Environment(choice(info.environment, ENVIRONMENTS, "environment", str(source)))
     kind = detect(source)
-    env = Environment(info.environment)
     sensor = info.sensor.merged(options.sensor)
     if options.world_frame:  # --world-frame, or world_frame in a topic mapping: wins too
         sensor = replace(sensor, world_frame=options.world_frame)
@@ -326,7 +321,13 @@ def ingest(
         raise UsageError("Give at least one recording to ingest.")
     report = IngestReport()
     claimed: dict[tuple[str, str], Path] = {}
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(
+            f"Cannot create the output folder {out_dir} ({err.strerror}); give --out a folder "
+            "you can write to."
+        ) from err
     with store_lock(out_dir):
         items: Iterator[Path] = iter(sources)
         if progress is not None:
@@ -350,4 +351,13 @@ def ingest(
                     )
             except EdopipeError as err:
                 report.failed.append((source, str(err)))
+            except (OSError, RuntimeError) as err:  # a link loop, an unreadable file...
+                why = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+                report.failed.append(
+                    (
+                        source,
+                        f"{source} could not be read ({type(err).__name__}: {why}); check "
+                        "the files and links of the recording.",
+                    )
+                )
     return report

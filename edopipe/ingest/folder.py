@@ -63,14 +63,19 @@ and listed in the report's notes. Parse errors name the file and line.
     sensors = { left = "a", right = "b" }        # CSV sensor name -> sensor id
     wrench_frames = { a = "ft_a", b = "ft_b" }   # sensor id -> frame; default "ft_<id>"
 
-Paths must stay inside the recording folder. ``IngestOptions.wrench_topics`` maps CSV sensor
-names to sensor ids too, and wins over ``sensors``.
+Paths must stay inside the recording folder, symlinks followed: a part, or a cloud file, that
+is a link to a file outside it is refused, and a symlink loop is an error naming the link.
+``IngestOptions.wrench_topics`` maps CSV sensor names to sensor ids too, and wins over
+``sensors``.
 
-**Bounds.** Before open3d sees a file, its header is parsed: a PLY's ``element vertex N`` or
-a PCD's ``POINTS`` must fit in the file's size and ``12 N`` bytes in
-``IngestOptions.limits.max_message_bytes``. An ascii body must start with its ``N`` points,
-one a line, all numbers, so that a truncated or garbled file is an error rather than a cloud
-of garbage (open3d reads on past a bad value).
+**Bounds.** Before open3d sees a file, its header is parsed and bounded
+(:mod:`edopipe.ingest.clouds`): a PLY's ``element vertex N`` or a PCD's ``POINTS`` (which
+must equal its ``WIDTH`` x ``HEIGHT``) must fit in the file's size, and the memory that
+reading the cloud takes (88 bytes a point for x, y, z: open3d's doubles, which may double
+while they grow, and the float32 copies) must fit in ``IngestOptions.limits.max_message_bytes``,
+so that neither a lying header nor a sparse file can make one cloud take more. An ascii body
+must start with its ``N`` points, one a line, all numbers, so that a truncated or garbled file
+is an error rather than a cloud of garbage (open3d reads on past a bad value).
 """
 
 from __future__ import annotations
@@ -79,14 +84,11 @@ import decimal
 import itertools
 import re
 import tomllib
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from edopipe.errors import ConfigError, InputError, UnsafeNameError
 from edopipe.ingest.base import (
@@ -97,23 +99,25 @@ from edopipe.ingest.base import (
     check_finite,
     check_times,
 )
-from edopipe.ingest.manifest import iter_csv
-from edopipe.io.mcapfile import Limits
-from edopipe.records import PointCloud, TransformSeries, WrenchSeries, check_name
+from edopipe.ingest.clouds import (
+    check_cloud_file,
+    empty_cloud,
+    read_cloud,
+)
+from edopipe.ingest.manifest import check_name, iter_csv
+from edopipe.records import TransformSeries, WrenchSeries
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
 LAYOUT_FILE = "folder.toml"
 MAX_LAYOUT_BYTES = 1 << 20
 """Largest ``folder.toml`` read [bytes]."""
-MAX_HEADER_BYTES = 1 << 16
-"""Longest PLY or PCD header read [bytes]."""
 
 _INT64_MAX = (1 << 63) - 1
 _UNITS = {"ns": 1, "us": 1_000, "ms": 1_000_000, "s": 1_000_000_000}
-_STEM_STAMP = re.compile(r"^(?:.*?[^0-9.])?(?P<int>[0-9]{1,20})(?:\.(?P<frac>[0-9]{1,30}))?$")
-_STAMP_S = re.compile(r"^[0-9]{1,20}(?:\.[0-9]{0,30})?(?:[eE][+-]?[0-9]{1,3})?$")
+_STEM_STAMP = re.compile(r"(?:.*?[^0-9.])?(?P<int>[0-9]{1,20})(?:\.(?P<frac>[0-9]{1,30}))?")
+_STAMP_S = re.compile(r"[0-9]{1,20}(?:\.[0-9]{0,30})?(?:[eE][+-]?[0-9]{1,3})?")
 _AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
-_WIDE = re.compile(r"^(?P<sensor>.+?)[_.](?P<axis>[ft][xyz])$")
+_WIDE = re.compile(r"(?P<sensor>.+?)[_.](?P<axis>[ft][xyz])")
 _TF_COLUMNS = ("parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw")
 _LAYOUT_KEYS = (
     "clouds",
@@ -125,12 +129,6 @@ _LAYOUT_KEYS = (
     "sensors",
     "wrench_frames",
 )
-_PLY_TYPES = {
-    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
-    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
-    **dict.fromkeys(("int", "uint", "int32", "uint32", "float", "float32"), 4),
-    **dict.fromkeys(("double", "float64"), 8),
-}
 
 
 # --- time stamps -------------------------------------------------------------------------
@@ -165,7 +163,7 @@ def parse_t_ns(text: str, where: str) -> int:
 
 def parse_stamp_s(text: str, where: str) -> int:
     """Parse a ``stamp_s`` cell (decimal seconds) into nanoseconds, rounding to the nearest."""
-    if not _STAMP_S.match(text):
+    if not _STAMP_S.fullmatch(text):
         raise InputError(
             f"{where}: stamp_s {text!r} is not a non-negative decimal number of seconds."
         )
@@ -179,7 +177,7 @@ def parse_filename_stamp(name: str, unit: str = "auto") -> int | None:
         if stem.lower().endswith(suffix):
             stem = stem[: -len(suffix)]
             break
-    match = _STEM_STAMP.match(stem)
+    match = _STEM_STAMP.fullmatch(stem)
     if not match:
         return None
     text = match.group("int") + ("." + match.group("frac") if match.group("frac") else "")
@@ -241,6 +239,7 @@ def read_layout(folder: Path) -> FolderLayout:
     path = folder / LAYOUT_FILE
     if not path.is_file():
         return FolderLayout()
+    _contained(path, folder, "layout file")
     if path.stat().st_size > MAX_LAYOUT_BYTES:
         raise ConfigError(f"{path} is larger than {MAX_LAYOUT_BYTES} bytes; it is not a layout.")
     try:
@@ -278,15 +277,37 @@ def read_layout(folder: Path) -> FolderLayout:
     )
 
 
+def _resolved(path: Path, what: str) -> Path:
+    """``path`` with every symlink followed; an InputError for a loop or an unreadable link."""
+    try:
+        return path.resolve(strict=False)
+    except (OSError, RuntimeError) as err:  # Python 3.11 raises RuntimeError for a loop
+        raise InputError(
+            f"{path}: the {what} cannot be resolved ({err}); it is a symlink loop or an "
+            "unreadable link. Replace it with the real file or folder."
+        ) from None
+
+
 def _inside(root: Path, rel: str, what: str) -> Path:
-    """``root / rel``, refusing absolute paths and paths that leave ``root``."""
+    """``root / rel``, refusing absolute paths and paths (or symlinks) that leave ``root``."""
     if not rel or Path(rel).is_absolute():
         raise ConfigError(f"{root}: the {what} {rel!r} must be a path relative to the folder.")
     path = root / rel
-    if not path.resolve().is_relative_to(root.resolve()):
+    if not _resolved(path, what).is_relative_to(_resolved(root, "recording folder")):
         raise UnsafeNameError(
-            f"{root}: the {what} {rel!r} points outside the recording folder; keep every part "
-            "of a recording inside its folder."
+            f"{root}: the {what} {rel!r} points outside the recording folder (a '..' or a "
+            "symlink); keep every part of a recording inside its folder."
+        )
+    return path
+
+
+def _contained(path: Path, root: Path, what: str) -> Path:
+    """``path`` when it (a symlink followed) lies inside ``root``; else UnsafeNameError."""
+    target = _resolved(path, what)
+    if not target.is_relative_to(_resolved(root, "recording folder")):
+        raise UnsafeNameError(
+            f"{path}: the {what} is a symlink to {target}, outside the recording folder {root}; "
+            "copy the file into the folder instead of linking to it."
         )
     return path
 
@@ -303,287 +324,10 @@ def is_cloud_folder(path: Path) -> bool:
     )
 
 
-# --- cloud files: header checks and reading ------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CloudHeader:
-    """What a PLY or PCD header declares, checked against the file's size."""
-
-    points: int
-    encoding: str  # "ascii", "binary" or "binary_compressed"
-    body_offset: int  # bytes of header
-    ascii_values: int  # values per point of an ascii body whose points come first, else 0
-    field_names: tuple[str, ...] = ()
-
-
-def _header_lines(path: Path, head: bytes, end: Any) -> tuple[list[str], int]:
-    """Header lines up to and including the one ``end`` accepts, and the header's length."""
-    lines: list[str] = []
-    pos = 0
-    while True:
-        nl = head.find(b"\n", pos, MAX_HEADER_BYTES)
-        if nl < 0:
-            raise InputError(
-                f"{path}: no end of header in its first {min(len(head), MAX_HEADER_BYTES)} "
-                "bytes; the file is truncated or not a PLY/PCD cloud."
-            )
-        try:
-            line = head[pos:nl].decode("ascii").strip()
-        except UnicodeDecodeError:
-            raise InputError(
-                f"{path}: the header holds non-ASCII bytes; the file is corrupt or not a "
-                "PLY/PCD cloud."
-            ) from None
-        lines.append(line)
-        pos = nl + 1
-        if end(line):
-            return lines, pos
-
-
-def _bad_header(path: Path, line: str) -> InputError:
-    return InputError(f"{path}: the header line {line!r} is malformed; re-export the cloud.")
-
-
-def _ply_header(path: Path, head: bytes, size: int) -> tuple[CloudHeader, int]:
-    """Parse a PLY header; returns it and the least number of body bytes it needs."""
-    if not head.startswith((b"ply\n", b"ply\r\n")):
-        raise InputError(f"{path}: the file does not start with 'ply'; it is not a PLY cloud.")
-    lines, offset = _header_lines(path, head, lambda s: s == "end_header")
-    encoding = ""
-    elements: list[tuple[str, int, list[tuple[str, int, bool]]]] = []
-    for line in lines[1:-1]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        if words[0] == "format" and len(words) == 3:
-            encoding = words[1]
-        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), []))
-        elif words[0] == "property" and elements and len(words) == 3 and words[1] in _PLY_TYPES:
-            elements[-1][2].append((words[2], _PLY_TYPES[words[1]], False))
-        elif (
-            words[0] == "property"
-            and elements
-            and len(words) == 5
-            and words[1] == "list"
-            and words[2] in _PLY_TYPES
-            and words[3] in _PLY_TYPES
-        ):
-            elements[-1][2].append((words[4], _PLY_TYPES[words[2]], True))
-        else:
-            raise _bad_header(path, line)
-    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InputError(f"{path}: the PLY format {encoding!r} is not ascii or binary.")
-    vertex = [e for e in elements if e[0] == "vertex"]
-    if len(vertex) != 1:
-        raise InputError(f"{path}: the PLY header declares no single 'element vertex'.")
-    _, n, props = vertex[0]
-    names = tuple(p[0] for p in props)
-    if not {"x", "y", "z"} <= set(names):
-        raise InputError(f"{path}: the PLY vertices have no x, y and z properties.")
-    ascii_mode = encoding == "ascii"
-    # Least body size: 1 byte per ascii value plus a separator, a list's count in binary.
-    need = sum(
-        count * sum(2 if ascii_mode else nbytes for _, nbytes, _ in p) for _, count, p in elements
-    )
-    first_scalar = elements[0][0] == "vertex" and not any(is_list for *_, is_list in props)
-    return (
-        CloudHeader(
-            points=n,
-            encoding="ascii" if ascii_mode else "binary",
-            body_offset=offset,
-            ascii_values=len(props) if ascii_mode and first_scalar else 0,
-            field_names=names,
-        ),
-        max(need - 1, 0) if ascii_mode else need,
-    )
-
-
-def _pcd_header(path: Path, head: bytes, size: int) -> tuple[CloudHeader, int]:
-    """Parse a PCD header; returns it and the least number of body bytes it needs."""
-    lines, offset = _header_lines(path, head, lambda s: s.startswith("DATA"))
-    fields: dict[str, list[str]] = {}
-    for line in lines:
-        words = line.split()
-        if not words or words[0].startswith("#"):
-            continue
-        fields[words[0].upper()] = words[1:]
-    try:
-        names = fields["FIELDS"]
-        sizes = [int(s) for s in fields["SIZE"]]
-        counts = [int(c) for c in fields.get("COUNT", ["1"] * len(names))]
-        width, height = int(fields["WIDTH"][0]), int(fields.get("HEIGHT", ["1"])[0])
-        n = int(fields["POINTS"][0]) if "POINTS" in fields else width * height
-        encoding = fields["DATA"][0].lower()
-    except (KeyError, IndexError, ValueError) as err:
-        raise InputError(
-            f"{path}: the PCD header is incomplete or malformed ({err!r}); re-export the cloud."
-        ) from err
-    if len(sizes) != len(names) or len(counts) != len(names) or n < 0 or min([*sizes, 1]) < 1:
-        raise InputError(f"{path}: the PCD header's FIELDS, SIZE and COUNT do not agree.")
-    if not {"x", "y", "z"} <= set(names):
-        raise InputError(f"{path}: the PCD fields have no x, y and z.")
-    row = sum(s * c for s, c in zip(sizes, counts, strict=True))
-    values = sum(counts)
-    if encoding == "ascii":
-        need = max(2 * n * values - 1, 0)
-    elif encoding == "binary":
-        need = n * row
-    elif encoding == "binary_compressed":
-        need = 8
-        if size >= offset + 8 and n:
-            packed, unpacked = np.frombuffer(head[offset : offset + 8], "<u4").tolist()
-            if unpacked != n * row or packed > size - offset - 8:
-                raise InputError(
-                    f"{path}: the compressed PCD declares {packed} bytes packing {unpacked}, but "
-                    f"{n} points need {n * row} and the file holds {size - offset - 8}; it is "
-                    "truncated or crafted."
-                )
-            need += packed
-    else:
-        raise InputError(f"{path}: the PCD DATA kind {encoding!r} is not one open3d reads.")
-    header = CloudHeader(
-        points=n,
-        encoding=encoding,
-        body_offset=offset,
-        ascii_values=values if encoding == "ascii" else 0,
-        field_names=tuple(
-            name if count == 1 else f"{name}[{j}]"
-            for name, count in zip(names, counts, strict=True)
-            for j in range(count)
-        ),
-    )
-    return header, need
-
-
-def check_cloud_file(path: Path, limits: Limits) -> CloudHeader:
-    """Parse a cloud file's header and bound it by the file's size and ``limits``."""
-    try:
-        size = path.stat().st_size
-        with path.open("rb") as f:
-            head = f.read(MAX_HEADER_BYTES + 8)
-    except OSError as err:
-        raise InputError(f"Cannot read the cloud {path} ({err.strerror}).") from err
-    reader = _ply_header if path.suffix.lower() == ".ply" else _pcd_header
-    header, need = reader(path, head, size)
-    body = size - header.body_offset
-    if 12 * header.points > limits.max_message_bytes:
-        raise InputError(
-            f"{path}: the header declares {header.points} points, more than the "
-            f"{limits.max_message_bytes // 12} a cloud may hold; the file is crafted or the "
-            "limit too low."
-        )
-    if need > body:
-        raise InputError(
-            f"{path}: the header declares {header.points} points, which need at least {need} "
-            f"bytes, but only {body} follow the header; the file is truncated or crafted."
-        )
-    if header.encoding == "ascii" and body > limits.max_message_bytes:
-        raise InputError(
-            f"{path}: the ascii cloud is {size} bytes, more than the "
-            f"{limits.max_message_bytes} edopipe reads; convert it to binary."
-        )
-    return header
-
-
-def _check_ascii_body(path: Path, header: CloudHeader) -> None:
-    """Raise unless an ascii body starts with its points, one a line, all numbers.
-
-    open3d reads on silently past a bad value and returns garbage, so this is checked first.
-    """
-    n, k = header.points, header.ascii_values
-    if not n or not k:
-        return
-    with path.open("rb") as f, warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "input contained no data" is handled below
-        f.seek(header.body_offset)
-        try:
-            rows = np.loadtxt(f, dtype=np.float64, comments=None, max_rows=n, ndmin=2)
-        except ValueError:
-            rows = None
-    if rows is None or rows.shape != (n, k):
-        _diagnose_ascii(path, header)
-
-
-def _diagnose_ascii(path: Path, header: CloudHeader) -> None:
-    """Find and report the first bad point of an ascii body (the slow path of the check)."""
-    n, k = header.points, header.ascii_values
-    names = header.field_names
-    with path.open("rb") as f:
-        head_lines = f.read(header.body_offset).count(b"\n")
-        i = 0
-        for line_no, line in enumerate(f, head_lines + 1):
-            tokens = line.split()
-            if not tokens:
-                continue
-            if len(tokens) != k:
-                raise InputError(
-                    f"{path}, line {line_no}: point {i} has {len(tokens)} values where the "
-                    f"header declares {k}; the file is truncated or was written with a failure."
-                )
-            for j, token in enumerate(tokens):
-                try:
-                    float(token)
-                except ValueError:
-                    name = names[j] if j < len(names) else f"value {j}"
-                    raise InputError(
-                        f"{path}, line {line_no}: point {i} has {name} = {token[:40]!r}, which "
-                        "is not a number; re-export the cloud."
-                    ) from None
-            i += 1
-            if i == n:
-                return
-    raise InputError(
-        f"{path}: the ascii body holds {i} of the {n} points its header declares; the file is "
-        "truncated."
-    )
-
-
-def _empty(path: Path, t_ns: int) -> InputError:
-    return InputError(
-        f"{path} (t = {t_ns} ns) is an empty cloud: its header declares 0 points. Remove the "
-        "file or fix the recording."
-    )
-
-
-def read_cloud(path: Path, t_ns: int, frame_id: str, limits: Limits) -> tuple[PointCloud, int]:
-    """Read one PLY/PCD file with open3d; returns the cloud and how many points were dropped."""
-    import open3d as o3d  # deferred: importing open3d takes a second
-
-    header = check_cloud_file(path, limits)
-    if header.points == 0:
-        raise _empty(path, t_ns)
-    if header.ascii_values:
-        _check_ascii_body(path, header)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pcd = o3d.io.read_point_cloud(path, format=path.suffix.lower().lstrip("."))
-    pts64 = np.asarray(pcd.points)
-    if len(pts64) != header.points:
-        raise InputError(
-            f"{path} (t = {t_ns} ns): open3d read {len(pts64)} of the {header.points} points "
-            "its header declares; the file is malformed or truncated. Re-export it."
-        )
-    with np.errstate(over="ignore", invalid="ignore"):
-        pts = pts64.astype(np.float32)
-    keep = np.isfinite(pts).all(axis=1)
-    dropped = int(len(pts) - keep.sum())
-    if dropped == len(pts):
-        raise InputError(
-            f"{path} (t = {t_ns} ns) is an empty cloud: all its {dropped} points are NaN or "
-            "inf. Remove the file or fix the recording."
-        )
-    fields: dict[str, NDArray[np.float32]] = {}
-    if pcd.has_colors():
-        rgb = np.asarray(pcd.colors, dtype=np.float32)[keep]
-        fields = {"red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]}
-    return PointCloud(t_ns=t_ns, frame_id=frame_id, points=pts[keep], fields=fields), dropped
-
-
 # --- the cloud list ------------------------------------------------------------------------
 
 
-def _cloud_index(index: Path, clouds: Path) -> list[tuple[int, Path]]:
+def _cloud_index(index: Path, clouds: Path, root: Path) -> list[tuple[int, Path]]:
     rows = iter_csv(index, "cloud index", InputError)
     line, header = next(rows)
     if "file" not in header:
@@ -595,7 +339,7 @@ def _cloud_index(index: Path, clouds: Path) -> list[tuple[int, Path]]:
     for line, cells in rows:
         where = f"{index}, line {line}"
         name = cells[col_file]
-        path = _inside(clouds, name, "cloud file")
+        path = _contained(_inside(clouds, name, "cloud file"), root, "cloud file")
         if path.suffix.lower() not in CLOUD_SUFFIXES or not path.is_file():
             raise InputError(f"{where}: {name!r} is not a .ply or .pcd file of {clouds}.")
         t = _parse_time(t_name, cells[col_t], where)
@@ -610,11 +354,12 @@ def _cloud_index(index: Path, clouds: Path) -> list[tuple[int, Path]]:
     return out
 
 
-def _cloud_files(clouds: Path, unit: str) -> list[tuple[int, Path]]:
+def _cloud_files(clouds: Path, unit: str, root: Path) -> list[tuple[int, Path]]:
     found: list[tuple[int, Path]] = []
     for path in clouds.iterdir():
         if path.name.startswith(".") or path.suffix.lower() not in CLOUD_SUFFIXES:
             continue
+        _contained(path, root, "cloud file")
         if not path.is_file():
             continue
         t = parse_filename_stamp(path.name, unit)
@@ -644,9 +389,9 @@ def list_clouds(source: Path, layout: FolderLayout) -> tuple[list[tuple[int, Pat
     if layout.cloud_index is not None and not index.is_file():
         raise InputError(f"{source}: the cloud index {layout.cloud_index!r} does not exist.")
     items = (
-        _cloud_index(index, clouds)
+        _cloud_index(index, clouds, source)
         if index.is_file()
-        else _cloud_files(clouds, layout.filename_unit)
+        else _cloud_files(clouds, layout.filename_unit, source)
     )
     if not items:
         raise InputError(
@@ -687,7 +432,7 @@ def _wrench_columns(
     for i, name in enumerate(header):
         if name in _AXES:
             by_sensor.setdefault("a", {})[name] = i
-        elif m := _WIDE.match(name):
+        elif m := _WIDE.fullmatch(name):
             by_sensor.setdefault(m.group("sensor"), {})[m.group("axis")] = i
     if not by_sensor:
         raise InputError(
@@ -835,7 +580,7 @@ def convert_folder(source: Path, sink: Sink, options: IngestOptions) -> ConvertR
     clouds, timing = list_clouds(source, layout)
     for t, path in clouds:  # fail fast, before the slow reads
         if check_cloud_file(path, options.limits).points == 0:
-            raise _empty(path, t)
+            raise empty_cloud(path, t)
     report.topics["cloud"] = _rel(timing, source)
 
     wrench_path = _inside(source, layout.wrench, "wrench CSV")

@@ -61,7 +61,11 @@ Both formats share the rules:
 - property names are 1-64 letters, digits, ``_`` or ``-``, starting with a letter;
 - any other key or column is an error naming the file and the line or entry;
 - a recording listed twice is an error, and two recordings claiming the same sample id in
-  the same environment raise :class:`~edopipe.errors.DuplicateSampleError` naming both.
+  the same environment raise :class:`~edopipe.errors.DuplicateSampleError` naming both;
+- an entry that breaks a rule is rejected alone: the other entries are still used, and the
+  error (naming the file and the entry or line) is raised when its recording is looked up, so
+  that ingest reports that recording as failed and writes the others. Errors of the file as a
+  whole (not TOML or CSV, unknown top-level keys or columns) reject the manifest.
 """
 
 from __future__ import annotations
@@ -79,9 +83,11 @@ from edopipe.errors import (
     DuplicateSampleError,
     EdopipeError,
     UnsafeNameError,
+    did_you_mean,
 )
 from edopipe.ingest.base import SampleInfo
-from edopipe.records import Environment, check_name
+from edopipe.records import Environment
+from edopipe.records import check_name as _records_check_name
 from edopipe.rig import ActionSpec, SensorConfig, number, text
 
 MAX_MANIFEST_BYTES = 16 << 20
@@ -93,19 +99,50 @@ MAX_CSV_LINE = 1 << 16
 ENVIRONMENTS = tuple(e.value for e in Environment)
 
 
-_PROPERTY_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]{0,63}$")
+_PROPERTY_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_\-]{0,63}")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._\-]{0,127}")
+
+
+def check_name(name: str, what: str) -> str:
+    """``name`` when it is safe as one path component, else raise UnsafeNameError.
+
+    The whole name must match (``re.fullmatch``): a final newline, which ``$`` lets through,
+    is refused like any other character outside letters, digits, '.', '_' and '-'.
+    """
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or ".." in name:
+        raise UnsafeNameError(
+            f"The {what} {name!r} is not allowed: use 1-128 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit, with no path separators, no '..' and no "
+            "newline."
+        )
+    return _records_check_name(name, what)
+
+
 _ENTRY_KEYS = ("recording", "sample_id", "environment", "physical", "textile", "sensor", "action")
 _DEFAULT_KEYS = ("environment", "physical", "textile", "sensor", "action")
 _GROUPS = ("physical", "textile", "sensor", "action")
 
 
 class Manifest(dict[str, SampleInfo]):
-    """Samples by recording key, remembering the manifest file (and so the folder) they name."""
+    """Samples by recording key, remembering the manifest file (and so the folder) they name.
 
-    def __init__(self, path: Path, entries: Mapping[str, SampleInfo]) -> None:
+    An entry that does not validate does not reject the others: ``rejected`` maps its
+    recording key to the reason (raised again when that recording is looked up), and
+    ``problems`` holds the reasons of entries whose recording cannot even be named.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        entries: Mapping[str, SampleInfo],
+        rejected: Mapping[str, EdopipeError] | None = None,
+        problems: tuple[str, ...] = (),
+    ) -> None:
         super().__init__(entries)
         self.path = path
         self.root = path.parent
+        self.rejected = dict(rejected or {})
+        self.problems = problems
 
 
 def iter_csv(
@@ -169,7 +206,7 @@ def _fail(where: str, message: str) -> ConfigError:
 
 
 def _property_name(name: Any, group: str, where: str) -> str:
-    if not isinstance(name, str) or not _PROPERTY_NAME.match(name):
+    if not isinstance(name, str) or not _PROPERTY_NAME.fullmatch(name):
         raise _fail(
             where,
             f"the {group} name {name!r} is not allowed; use 1-64 letters, digits, '_' or '-', "
@@ -187,7 +224,11 @@ def _group_value(group: str, name: str, value: Any, where: str) -> Any:
 
 def _environment(value: Any, where: str) -> str:
     if not isinstance(value, str) or value.strip().lower() not in ENVIRONMENTS:
-        raise _fail(where, f"the environment {value!r} is not one of {', '.join(ENVIRONMENTS)}.")
+        raise _fail(
+            where,
+            f"the environment {value!r} is not one of {', '.join(ENVIRONMENTS)}."
+            f"{did_you_mean(value, ENVIRONMENTS)}",
+        )
     return value.strip().lower()
 
 
@@ -206,7 +247,7 @@ def recording_key(value: Any, where: str = "recording") -> str:
         raise _fail(where, f"the recording {value!r} must be a non-empty relative path or name.")
     text = value.strip()
     pure = PurePosixPath(text)
-    if pure.is_absolute() or "\\" in text or re.match(r"^[A-Za-z]:", text):
+    if pure.is_absolute() or "\\" in text or re.match(r"[A-Za-z]:", text):
         raise _fail(
             where,
             f"the recording {text!r} must be a path relative to the manifest's folder, "
@@ -274,6 +315,8 @@ def _check_keys(table: Mapping[str, Any], allowed: tuple[str, ...], where: str) 
 
 
 def _read_toml(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """The entries of a TOML manifest: (where, merged fields); an entry with unknown keys
+    carries them under ``_unknown``, for its own error."""
     try:
         with path.open("rb") as f:
             doc = tomllib.load(f)
@@ -293,8 +336,11 @@ def _read_toml(path: Path) -> list[tuple[str, dict[str, Any]]]:
     for i, entry in enumerate(entries, 1):
         name = entry.get("recording")
         where = f"{path}, [[recording]] entry {i}" + (f" ({name!r})" if name else "")
-        _check_keys(entry, _ENTRY_KEYS, where)
-        out.append((where, _merge(defaults, entry)))
+        fields = _merge(defaults, entry)
+        unknown = sorted(set(entry) - set(_ENTRY_KEYS))
+        if unknown:
+            fields["_unknown"] = unknown
+        out.append((where, fields))
     return out
 
 
@@ -356,23 +402,41 @@ def load_manifest(path: Path) -> Manifest:
     samples: dict[str, SampleInfo] = {}
     origin: dict[str, str] = {}
     claims: dict[tuple[str, str], str] = {}
+    rejected: dict[str, EdopipeError] = {}
+    problems: list[str] = []
     for where, fields in entries:
-        key, info = _sample(fields, where)
-        if key in samples:
-            raise ConfigError(
-                f"{where}: the recording {key!r} is listed a second time (first at "
-                f"{origin[key]}); keep one entry per recording."
-            )
-        claim = (info.sample_id, info.environment)
-        if claim in claims:
-            other = claims[claim]
-            raise DuplicateSampleError(
-                f"{path}: recordings {other!r} ({origin[other]}) and {key!r} ({where}) both "
-                f"claim sample {info.sample_id!r} in environment {info.environment!r}; give "
-                "each recording its own sample id."
-            )
+        try:
+            if "recording" not in fields:
+                raise _fail(where, "the 'recording' is missing; every recording needs one.")
+            key = recording_key(fields["recording"], where)
+        except EdopipeError as err:
+            problems.append(str(err))
+            continue
+        try:
+            if "_unknown" in fields:
+                _check_keys({k: None for k in fields["_unknown"]}, _ENTRY_KEYS, where)
+            _, info = _sample(fields, where)
+            if key in samples or key in rejected:
+                first = origin.get(key, "an earlier entry")
+                raise ConfigError(
+                    f"{where}: the recording {key!r} is listed a second time (first at "
+                    f"{first}); keep one entry per recording."
+                )
+            claim = (info.sample_id, info.environment)
+            if claim in claims:
+                other = claims[claim]
+                raise DuplicateSampleError(
+                    f"{path}: recordings {other!r} ({origin[other]}) and {key!r} ({where}) "
+                    f"both claim sample {info.sample_id!r} in environment "
+                    f"{info.environment!r}; give each recording its own sample id."
+                )
+        except EdopipeError as err:
+            if key in samples and "listed a second time" in str(err):
+                del samples[key]  # which of the two is right is not known: neither is used
+            rejected[key] = err
+            continue
         samples[key], origin[key], claims[claim] = info, where, key
-    return Manifest(path, samples)
+    return Manifest(path, samples, rejected, tuple(problems))
 
 
 def lookup(manifest: Mapping[str, SampleInfo], source: Path) -> SampleInfo:
@@ -386,13 +450,19 @@ def lookup(manifest: Mapping[str, SampleInfo], source: Path) -> SampleInfo:
     elif not source.is_absolute():
         keys.append(PurePosixPath(*[p for p in source.parts if p != "."]).as_posix())
     keys.append(source.name)
+    rejected: Mapping[str, EdopipeError] = getattr(manifest, "rejected", {})
     for key in keys:
         if key in manifest:
             return manifest[key]
+        if key in rejected:
+            err = rejected[key]
+            raise type(err)(f"{err} Fix that entry of the manifest and ingest again.") from err
     where = getattr(manifest, "path", "the manifest")
     known = ", ".join(sorted(manifest)) or "none"
+    problems: tuple[str, ...] = getattr(manifest, "problems", ())
+    broken = f" Entries that could not be read: {' '.join(problems)}" if problems else ""
     raise ConfigError(
         f"The recording {source} is not in {where}; add a [[recording]] entry or CSV line "
         f"for it (by its path relative to the manifest's folder or by name). "
-        f"Known recordings: {known}."
+        f"Known recordings: {known}.{broken}"
     )

@@ -70,8 +70,9 @@ from edopipe.ingest.base import (
     check_times,
 )
 from edopipe.ingest.compression import message_unpacker, plain_bag
+from edopipe.ingest.manifest import check_name  # the strict (fullmatch) name check
 from edopipe.io.mcapfile import Limits, Loss, McapFile
-from edopipe.records import PointCloud, TransformSeries, WrenchSeries, check_name
+from edopipe.records import PointCloud, TransformSeries, WrenchSeries
 from edopipe.rig import ActionFrom
 
 __all__ = [
@@ -698,6 +699,25 @@ class _BagMeta:
     info: Mapping[str, Any] = field(default_factory=dict)  # rosbag2_bagfile_information
 
 
+def _refuse_aliases(yaml: Any, text: str, path: Path, fix: str) -> None:
+    """Raise unless the YAML ``text`` is free of anchors and aliases.
+
+    ``ros2 bag`` never writes them, and nested aliases expand exponentially when composed (a
+    400-byte "billion laughs" file takes gigabytes), so the events are scanned first: that
+    costs as much as the text is long, since nothing is expanded yet.
+    """
+    from ruamel.yaml.events import AliasEvent
+
+    for event in yaml.parse(text):
+        if isinstance(event, AliasEvent) or getattr(event, "anchor", None) is not None:
+            line = event.start_mark.line + 1 if event.start_mark is not None else "?"
+            raise CorruptFileError(
+                f"{path}, line {line}: the rosbag2 metadata uses a YAML anchor or alias "
+                f"({'*' if isinstance(event, AliasEvent) else '&'}{event.anchor}), which "
+                f"ros2 bag never writes and which can expand without bound; remove it{fix}"
+            )
+
+
 def _read_bag_metadata(folder: Path) -> _BagMeta:
     from ruamel.yaml import YAML
 
@@ -707,7 +727,9 @@ def _read_bag_metadata(folder: Path) -> _BagMeta:
     try:
         if path.stat().st_size > _MAX_METADATA_BYTES:
             raise InputError(f"{bad} larger than {_MAX_METADATA_BYTES} bytes{fix}")
-        doc = YAML(typ="safe", pure=True).load(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        _refuse_aliases(YAML(typ="safe", pure=True), text, path, fix)
+        doc = YAML(typ="safe", pure=True).load(text)
         info = doc["rosbag2_bagfile_information"]
         storage = str(info["storage_identifier"])
         names = [PurePath(str(p)).name for p in info["relative_file_paths"]]

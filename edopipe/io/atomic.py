@@ -112,52 +112,74 @@ def clear_stale_temps(folder: Path, names: Iterable[str]) -> None:
         if not entry.name.startswith(".") or ".partial-" not in entry.name:
             continue
         name, pid = entry.name[1:].rsplit(".partial-", 1)
-        if (
-            name in wanted
-            and pid.isdigit()
-            and int(pid) != os.getpid()
-            and not _pid_alive(int(pid))
-        ):
+        if name in wanted and pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid)):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(entry.path)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs (or may run: another user's); False only when provably gone.
+
+    A zombie (dead, not yet reaped) counts as gone.
+    """
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except OSError as err:
         return err.errno == errno.EPERM
-    return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[-1].split()[:1]
+    except OSError:
+        return True
+    return state != [b"Z"]
+
+
+LOCK_NAME = ".edopipe.lock"
+
+
+def lock_holder(directory: Path) -> int | None:
+    """The pid recorded in ``directory``'s lock file (informational; the lock is the flock)."""
+    try:
+        text = (Path(directory) / LOCK_NAME).read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return int(text) if text.isdigit() else None
 
 
 @contextlib.contextmanager
 def store_lock(directory: Path) -> Iterator[Path]:
-    """Hold ``directory/.edopipe.lock``; refuse when a live process holds it, clear a stale one."""
+    """Hold ``directory/.edopipe.lock`` exclusively; refuse when another process holds it.
+
+    The lock is an ``flock`` taken through :mod:`filelock`: atomic, and released by the kernel
+    when its holder exits or is killed, so there is no stale lock to clear (a killed holder
+    leaves the file, which is no lock). The file records the holder's pid, for messages only,
+    and is removed on release.
+    """
+    from filelock import FileLock, Timeout
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    lock = directory / ".edopipe.lock"
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(lock.read_text().strip() or "0")
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _pid_alive(pid):
-                raise LockedError(
-                    f"{directory} is locked by a running edopipe process (pid {pid}); wait for "
-                    f"it to finish, or remove {lock} if that process is not edopipe."
-                ) from None
-            with contextlib.suppress(FileNotFoundError):
-                lock.unlink()
-            continue
-        with os.fdopen(fd, "w") as f:
+    path = directory / LOCK_NAME
+    lock = FileLock(path, timeout=0, is_singleton=False, thread_local=False)
+    try:
+        lock.acquire()
+    except Timeout:
+        pid = lock_holder(directory)
+        who = f" (pid {pid})" if pid else ""
+        raise LockedError(
+            f"{directory} is locked by a running edopipe process{who}; wait for it to finish "
+            "and run again, or write to another folder."
+        ) from None
+    try:
+        with open(path, "r+", encoding="ascii") as f:
             f.write(str(os.getpid()))
-        try:
-            yield lock
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                lock.unlink()
-        return
-    raise LockedError(f"Could not take the lock {lock}; remove it if no edopipe is running.")
+            f.truncate()
+        yield path
+    finally:
+        # Unlinked while still held: a taker that opened it just before sees a file with no
+        # name left once it gets the flock, and filelock then does not count it as taken.
+        with contextlib.suppress(OSError):
+            path.unlink()
+        lock.release()

@@ -1,10 +1,27 @@
-"""A defensive MCAP reader over untrusted bytes.
+"""Checked reading of untrusted MCAP files, on the stock ``mcap`` library.
 
-It parses records itself, from an mmap, so that every declared length is checked against the
-bytes that exist and every chunk's declared uncompressed size against a limit *before* anything
-is allocated or decompressed. Chunk, data-section and summary CRCs are verified. Any failure is a
-:class:`~edopipe.errors.CorruptFileError` naming the file and byte offset; no third-party exception
-escapes. With a summary, messages of chosen channels are read from only the chunks that hold them.
+Every record is parsed by ``mcap``'s :class:`~mcap.stream_reader.StreamReader`, with CRC
+validation on (it checks the data-section CRC) and a record size limit from :class:`Limits`.
+The stock reader is subclassed only to see each record's opcode, offset and declared length.
+Our own code stays where the stock library lacks something, each for the reason given:
+
+* **Bounded chunk decompression** (:func:`decompress_chunk`). The stock reader decompresses lz4
+  chunks with an unbounded ``lz4.frame.decompress`` and zstd chunks into the size they declare,
+  so a few kilobytes can claim gigabytes. Here the declared size is capped by
+  ``Limits.max_chunk_bytes`` before anything is allocated, and the output of every chunk is
+  capped at its declared size.
+* **Exact records.** The stock reader skips the bytes a record leaves unread and every unknown
+  opcode. Here a record must fill exactly the length it declares, no field may run past it, and
+  an opcode the MCAP specification does not allow at that place (data section, chunk, summary)
+  is an error; opcodes 0x80-0xFF, which the specification reserves for applications, are skipped
+  where records may appear.
+* **The summary CRC**, which the stock reader does not check, and the summary's agreement with
+  the data section (chunk, message and metadata indexes, statistics).
+* **Salvage of a damaged or cut file** (:meth:`McapFile.walk`): a chunk whose CRC fails is
+  dropped whole, a cut chunk keeps only its complete messages, and what was kept and lost is
+  counted per topic.
+
+Any failure is a :class:`~edopipe.errors.CorruptFileError` naming the file and the byte offset.
 """
 
 from __future__ import annotations
@@ -12,65 +29,33 @@ from __future__ import annotations
 import contextlib
 import io
 import mmap
-import struct
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import lz4.frame
-import numpy as np
-import zstandard
 from mcap import records as mr
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from numpy.typing import NDArray
+from mcap.opcode import Opcode
+from mcap.stream_reader import MAGIC_SIZE
 
 from edopipe.errors import CorruptFileError, InputError
-from edopipe.payloads import Payloads
-
-MAGIC = b"\x89MCAP0\r\n"
-
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = (
-    0x01,
-    0x02,
-    0x03,
-    0x04,
-    0x05,
-    0x06,
+from edopipe.io.mcaprecords import (
+    CHUNK_OPS,
+    DATA_OPS,
+    DEFAULT_LIMITS,
+    FOOTER_LEN,
+    MAGIC,
+    PARSE_ERRORS,
+    SUMMARY_OPS,
+    Bad,
+    Limits,
+    View,
+    decompress_chunk,
+    records,
 )
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
-OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET = 0x0B, 0x0C, 0x0D, 0x0E
-OP_DATA_END = 0x0F
 
-_REC = struct.Struct("<BQ")
-PARSE_ERRORS = (
-    EOFError,
-    ValueError,
-    struct.error,
-    UnicodeDecodeError,
-    KeyError,
-    IndexError,
-    OverflowError,
-    McapError,
-    zstandard.ZstdError,
-    RuntimeError,
-)
-_MSG = struct.Struct("<HIQQ")
-
-
-class Limits(NamedTuple):
-    """Upper bounds on what a file may make the reader allocate (or, for disk, write)."""
-
-    max_chunk_bytes: int = 1 << 30
-    max_message_bytes: int = 1 << 30
-    # One storage file of a rosbag2 bag compressed in ``file`` mode, decompressed to a temporary
-    # file on disk (not memory): 64 GiB by default. ``message`` mode uses max_message_bytes.
-    max_bag_file_bytes: int = 64 << 30
-
-
-DEFAULT_LIMITS = Limits()
+__all__ = ["DEFAULT_LIMITS", "MAGIC", "Channel", "Limits", "Loss", "McapFile", "RawMessage"]
 
 
 @dataclass(frozen=True)
@@ -98,243 +83,60 @@ class RawMessage(NamedTuple):
 
 @dataclass
 class Loss:
-    """What a salvage pass could not recover."""
+    """What a salvage pass could not recover, and what it kept (messages per topic)."""
 
     offset: int
     reason: str
     lost_bytes: int
     lost_messages: int = 0
     unknown_tail: bool = False
+    lost: dict[str, int] = field(default_factory=dict)
+    kept: dict[str, int] | None = None  # set on the last loss of a file: every message kept
+    unproven_metadata: bool = False  # the data-section CRC fails: metadata records unproven
 
     def describe(self) -> str:
         """One sentence for the user."""
-        msgs = f"{self.lost_messages} message(s)" + (" or more" if self.unknown_tail else "")
-        return f"lost {msgs} ({self.lost_bytes} bytes from offset {self.offset}: {self.reason})"
-
-
-def _parse(cls: Any, body: bytes | memoryview) -> Any:
-    return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
-
-
-class ChunkView(NamedTuple):
-    """A Chunk record whose compressed data is a view into the file, not a copy."""
-
-    message_start_time: int
-    message_end_time: int
-    uncompressed_size: int
-    uncompressed_crc: int
-    compression: str
-    data: memoryview
-
-
-_CHUNK_HEAD = struct.Struct("<QQQII")
-
-
-def parse_chunk(body: memoryview) -> ChunkView:
-    """Parse the body of a Chunk record without copying its data."""
-    start, end, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
-    pos = _CHUNK_HEAD.size
-    if clen > 64 or pos + clen + 8 > len(body):
-        raise ValueError("chunk compression name is malformed")
-    compression = bytes(body[pos : pos + clen]).decode()
-    pos += clen
-    (dlen,) = struct.unpack_from("<Q", body, pos)
-    pos += 8
-    if dlen != len(body) - pos:
-        raise ValueError(f"chunk declares {dlen} data bytes but its record holds {len(body) - pos}")
-    return ChunkView(start, end, size, crc, compression, body[pos:])
-
-
-def parse_message(body: bytes | memoryview) -> RawMessage:
-    """Parse the body of a Message record."""
-    if len(body) < _MSG.size:
-        raise ValueError("message record shorter than its fixed fields")
-    ch, seq, log_t, pub_t = _MSG.unpack_from(body, 0)
-    return RawMessage(ch, seq, log_t, pub_t, bytes(body[_MSG.size :]))
-
-
-class CutRecord(EOFError):
-    """A record header or body runs past the end of the bytes available."""
-
-    def __init__(self, message: str, offset: int) -> None:
-        super().__init__(message)
-        self.offset = offset
-
-
-_MSG_REC = struct.Struct("<BQHIQQ")
-
-
-def messages_in(data: bytes) -> list[RawMessage]:
-    """Every Message record in decompressed chunk bytes, in one tight loop."""
-    out: list[RawMessage] = []
-    pos, n = 0, len(data)
-    rec, unpack = _REC.unpack_from, _MSG_REC.unpack_from
-    while pos < n:
-        if n - pos < _REC.size:
-            raise CutRecord(f"record header cut at offset {pos} of a chunk", pos)
-        opcode, length = rec(data, pos)
-        end = pos + _REC.size + length
-        if end > n:
-            raise CutRecord(f"record at offset {pos} of a chunk runs past the chunk", pos)
-        if opcode == OP_MESSAGE:
-            if length < _MSG.size:
-                raise ValueError(f"message record at offset {pos} of a chunk is too short")
-            _, _, ch, seq, log_t, pub_t = unpack(data, pos)
-            out.append(RawMessage(ch, seq, log_t, pub_t, data[pos + _MSG_REC.size : end]))
-        pos = end
-    return out
-
-
-INDEXED_MIN = 256  # messages in a chunk below which parsing record by record is faster
-_INDEX_HEAD = struct.Struct("<HI")  # message index: channel id, byte length of its entries
-MESSAGE_HEAD = np.dtype(
-    [
-        ("opcode", "u1"),
-        ("length", "<u8"),
-        ("channel", "<u2"),
-        ("sequence", "<u4"),
-        ("log_time", "<u8"),
-        ("publish_time", "<u8"),
-    ]
-)  # a Message record up to its payload, packed: 31 bytes
-
-
-class _Part(NamedTuple):
-    """One channel's messages from one chunk, with their sequence numbers."""
-
-    payloads: Payloads
-    seq: NDArray[np.int64]
-    ordered: bool  # already in (log time, sequence) order
-
-
-def indexed_messages(data: bytes, index: dict[int, NDArray[np.uint64]]) -> dict[int, _Part] | None:
-    """Messages of decompressed chunk bytes, located by the chunk's message indexes.
-
-    None unless the indexed records are messages of the channels and times the index says
-    and account for every byte of the chunk (so no message can be missed): then the caller
-    parses the chunk record by record instead.
-    """
-    buf = np.frombuffer(data, np.uint8)
-    if not index:
-        return None
-    labels = np.concatenate([np.full(len(e), cid, np.int64) for cid, e in index.items()])
-    entries = np.concatenate(list(index.values()))
-    if (entries[:, 1] > len(buf)).any():
-        return None
-    order = np.argsort(entries[:, 1], kind="stable")
-    at = entries[order, 1].astype(np.int64)
-    width = MESSAGE_HEAD.itemsize
-    if len(at) == 0 or at[0] != 0 or (at > len(buf) - width).any():
-        return None
-    head = np.ascontiguousarray(buf[at[:, None] + np.arange(width)]).view(MESSAGE_HEAD)[:, 0]
-    length = head["length"]
-    if (
-        (head["opcode"] != OP_MESSAGE).any()
-        or (length < _MSG.size).any()
-        or (length > len(buf)).any()
-        or (head["channel"] != labels[order]).any()
-        or (head["log_time"] != entries[order, 0]).any()
-    ):
-        return None
-    end = at + _REC.size + length.astype(np.int64)
-    if (at[1:] != end[:-1]).any() or end[-1] != len(buf):
-        return None
-    out = {}
-    for cid in index:
-        rows = labels[order] == cid
-        t_ns = head["log_time"][rows].view(np.int64)
-        size = length[rows].astype(np.int64) - _MSG.size
-        payloads = Payloads.from_ranges(t_ns, buf, at[rows] + width, size)
-        out[cid] = _Part(payloads, head["sequence"][rows].astype(np.int64), False)
-    return out
-
-
-def _linear_parts(data: bytes) -> dict[int, _Part]:
-    """Messages of decompressed chunk bytes, record by record, grouped by channel and sorted."""
-    by_channel: dict[int, list[RawMessage]] = {}
-    for m in messages_in(data):
-        by_channel.setdefault(m.channel_id, []).append(m)
-    out = {}
-    for cid, msgs in by_channel.items():
-        msgs.sort(key=lambda m: (m.log_time, m.sequence))  # stable, like the indexed path
-        log = np.array([m.log_time for m in msgs], np.uint64).view(np.int64)
-        payloads = Payloads.from_lists(log, [m.data for m in msgs])
-        out[cid] = _Part(payloads, np.array([m.sequence for m in msgs], np.int64), True)
-    return out
-
-
-def merge_parts(parts: list[_Part]) -> Payloads:
-    """One channel's parts from several chunks as Payloads in (log time, sequence) order."""
-    if not parts:
-        return Payloads(np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(1, np.int64))
-    if len(parts) == 1 and parts[0].ordered:
-        return parts[0].payloads
-    batch = parts[0].payloads if len(parts) == 1 else Payloads.concat([p.payloads for p in parts])
-    log = batch.t_ns
-    seq = np.concatenate([p.seq for p in parts])
-    if np.all((log[1:] > log[:-1]) | ((log[1:] == log[:-1]) & (seq[1:] >= seq[:-1]))):
-        return batch
-    order = np.lexsort((seq, log.view(np.uint64)))  # stable: ties keep file order
-    lengths = batch.lengths
-    return Payloads.from_ranges(log[order], batch.data, batch.offsets[:-1][order], lengths[order])
-
-
-def iter_records(
-    buf: bytes | memoryview | mmap.mmap, start: int, end: int
-) -> Iterator[tuple[int, int, memoryview]]:
-    """Yield (offset, opcode, body) of every record in buf[start:end]; raise ValueError if cut."""
-    view = memoryview(buf)
-    pos = start
-    while pos < end:
-        if end - pos < _REC.size:
-            raise CutRecord(f"record header cut at offset {pos}", pos)
-        opcode, length = _REC.unpack_from(view, pos)
-        if length > end - pos - _REC.size:
-            raise CutRecord(
-                f"record at offset {pos} declares {length} bytes but only "
-                f"{end - pos - _REC.size} remain",
-                pos,
-            )
-        body = view[pos + _REC.size : pos + _REC.size + length]
-        yield pos, opcode, body
-        pos += _REC.size + length
-
-
-def decompress_chunk(chunk: Any, limits: Limits, *, partial: bool = False) -> bytes:
-    """Decompress a chunk's records, bounded by its declared size and the limits; check its CRC."""
-    size = int(chunk.uncompressed_size)
-    if size > limits.max_chunk_bytes:
-        raise ValueError(
-            f"chunk declares {size} uncompressed bytes, over the limit of {limits.max_chunk_bytes}"
-        )
-    comp = chunk.compression
-    data: bytes
-    if comp == "":
-        data = bytes(chunk.data)
-    elif comp == "zstd":
-        dctx = zstandard.ZstdDecompressor()
-        if partial:
-            data = dctx.decompressobj().decompress(chunk.data)[:size]
+        if self.unknown_tail:
+            lost = "an unknown number of messages after it"
+            if self.lost_messages:
+                lost = f"{self.lost_messages} message(s) and an unknown number after them"
         else:
-            data = dctx.decompress(chunk.data, max_output_size=size)
-    elif comp == "lz4":
-        dec = lz4.frame.LZ4FrameDecompressor()
-        data = dec.decompress(chunk.data, max_length=size + 1)
-        if not partial and not dec.eof:
-            raise ValueError("lz4 chunk is incomplete or larger than it declares")
-    else:
-        raise ValueError(f"unsupported chunk compression {comp!r}")
-    if partial:
-        return data
-    if len(data) != size:
-        raise ValueError(f"chunk decompressed to {len(data)} bytes, not the declared {size}")
-    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValueError("chunk CRC mismatch")
-    return data
+            lost = f"{self.lost_messages} message(s)"
+        if self.lost:
+            lost += " (" + ", ".join(f"{t}: {n}" for t, n in sorted(self.lost.items())) + ")"
+        text = f"{self.reason} at byte {self.offset}; lost {lost}"
+        if self.kept is not None:
+            kept = sum(self.kept.values())
+            per = ", ".join(f"{t}: {n}" for t, n in sorted(self.kept.items()))
+            text += f"; kept {kept} message(s)" + (f" ({per})" if per else "")
+        return text
+
+
+@dataclass
+class _ChunkInfo:
+    """A chunk as the data section holds it, and the message indexes that follow it."""
+
+    offset: int
+    length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+    times: tuple[int, int]
+    index: dict[int, tuple[int, list[tuple[int, int]]]] = field(default_factory=dict)
+    index_length: int = 0
+
+
+def _message(rec: Any) -> RawMessage:
+    return RawMessage(rec.channel_id, rec.sequence, rec.log_time, rec.publish_time, rec.data)
 
 
 class McapFile:
-    """An MCAP file opened for defensive reading. Use as a context manager."""
+    """An MCAP file opened for checked reading. Use as a context manager.
+
+    Opening reads the header and the summary (a damaged or missing summary is noted in
+    ``summary_problem``, not raised); :meth:`check` verifies the whole data section, which
+    :meth:`read` needs; :meth:`walk` reads linearly, optionally salvaging.
+    """
 
     def __init__(self, path: str | Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = Path(path)
@@ -345,24 +147,47 @@ class McapFile:
         self.metadata_indexes: list[Any] = []
         self.statistics: Any = None
         self.header: Any = None
+        self.footer: Any = None
+        self.footer_at = 0
         self.has_summary = False
         self.summary_problem: str | None = None
-        self._indexes: dict[int, dict[int, NDArray[np.uint64]] | None] = {}
+        self.data_crc: tuple[int, int] | None = None  # (DataEnd offset, its CRC), once checked
+        self._chunks: dict[int, _ChunkInfo] | None = None
+        self._loose: list[RawMessage] = []
+        self._metadata: list[tuple[int, str, dict[str, str]]] = []
+        self._raw_channels: dict[int, Any] = {}
         try:
             self._file = open(self.path, "rb")
         except OSError as err:
             raise InputError(f"Cannot open {self.path}: {err.strerror}.") from err
         try:
-            size = self._file.seek(0, io.SEEK_END)
-            if size < len(MAGIC):
-                raise CorruptFileError(f"{self.path}: {size} bytes is too short to be MCAP.")
-            self._mm: mmap.mmap | bytes = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
-            self.size = size
-            if self._mm[: len(MAGIC)] != MAGIC:
+            self.size = self._file.seek(0, io.SEEK_END)
+            if self.size < MAGIC_SIZE:
                 raise CorruptFileError(
-                    f"{self.path}: not an MCAP file (the first bytes are not the MCAP magic)."
+                    f"{self.path}: the file ends at byte {self.size}, too short to be an MCAP "
+                    "file; re-record or re-export it."
                 )
-            self._read_header()
+            self._mm = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+            if self._mm[:MAGIC_SIZE] != MAGIC:
+                raise CorruptFileError(
+                    f"{self.path}: not an MCAP file (the first bytes at byte 0 are not the MCAP "
+                    "magic); point edopipe at an .mcap file."
+                )
+            try:
+                for _o, _e, rec in records(
+                    self._mm,
+                    MAGIC_SIZE,
+                    self.size,
+                    frozenset({Opcode.HEADER}),
+                    "its place",
+                    limits,
+                ):
+                    self.header = rec
+                    break
+            except Bad as err:
+                raise self._corrupt(err.offset, f"the header is bad: {err.what}") from err
+            if self.header is None:
+                raise self._corrupt(MAGIC_SIZE, "the file ends before its header")
             self._read_summary()
         except BaseException:
             self.close()
@@ -372,8 +197,7 @@ class McapFile:
     def close(self) -> None:
         """Release the mmap and the file."""
         mm = getattr(self, "_mm", None)
-        if isinstance(mm, mmap.mmap):
-            # A traceback may still hold a memoryview into the map; then the GC closes it.
+        if mm is not None:
             with contextlib.suppress(BufferError):
                 mm.close()
         self._file.close()
@@ -386,79 +210,77 @@ class McapFile:
 
     def _corrupt(self, offset: int, what: str) -> CorruptFileError:
         return CorruptFileError(
-            f"{self.path}: corrupt MCAP at byte {offset}: {what}. "
-            "Re-record or re-export the file, or ingest it with --salvage to keep what is intact."
+            f"{self.path}: corrupt MCAP at byte {offset}: {what}. Re-record or re-export the "
+            "file, or ingest it with --salvage to keep what is proven intact."
         )
 
-    # -- structure ----------------------------------------------------------------------------
-    def _read_header(self) -> None:
-        try:
-            _off, op, body = next(iter_records(self._mm, len(MAGIC), self.size))
-            if op != OP_HEADER:
-                raise ValueError("the first record is not a Header")
-            self.header = _parse(mr.Header, body)
-        except (StopIteration, *PARSE_ERRORS) as err:
-            raise self._corrupt(len(MAGIC), f"bad header ({err})") from err
-
+    # -- summary ------------------------------------------------------------------------------
     def _read_summary(self) -> None:
-        """Load schemas, channels and indexes from the summary, when the file has one."""
-        footer_at = self.size - len(MAGIC) - _REC.size - 20
-        if footer_at < len(MAGIC) or self._mm[self.size - len(MAGIC) :] != MAGIC:
-            self.summary_problem = "the file does not end with the MCAP magic (truncated?)"
-            return
-        try:
-            op, length = _REC.unpack_from(self._mm, footer_at)
-            if op != OP_FOOTER or length != 20:
-                raise ValueError("no footer record before the closing magic")
-            summary_start, _offsets_start, summary_crc = struct.unpack_from(
-                "<QQI", self._mm, footer_at + _REC.size
+        """Load schemas, channels and indexes from the summary, when it is there and intact."""
+        at = self.size - MAGIC_SIZE - FOOTER_LEN
+        if at < MAGIC_SIZE or self._mm[self.size - MAGIC_SIZE :] != MAGIC:
+            self.summary_problem = (
+                f"the file does not end with the MCAP magic at byte {self.size - MAGIC_SIZE} "
+                "(cut off?)"
             )
-            if summary_start == 0:
-                self.summary_problem = "the file has no summary section"
+            return
+        self.footer_at = at
+        try:
+            footer = next(
+                records(
+                    self._mm,
+                    at,
+                    at + FOOTER_LEN,
+                    frozenset({Opcode.FOOTER}),
+                    "its place",
+                    self.limits,
+                )
+            )[2]
+            self.footer = footer
+            start, offsets = int(footer.summary_start), int(footer.summary_offset_start)
+            if start == 0:
+                self.summary_problem = "the file has no summary"
                 return
-            if not len(MAGIC) < summary_start <= footer_at:
-                raise ValueError(f"summary start {summary_start} is outside the file")
-            if summary_crc:
-                crc = zlib.crc32(self._mm[summary_start : footer_at + _REC.size + 16])
-                if crc != summary_crc:
-                    raise ValueError("summary CRC mismatch")
-            for _off, opcode, body in iter_records(self._mm, summary_start, footer_at):
-                self._summary_record(opcode, body)
+            if not MAGIC_SIZE < start <= at or not (offsets == 0 or start <= offsets <= at):
+                raise Bad(at, f"the footer points at a summary at byte {start}, outside the file")
+            crc = zlib.crc32(self._mm[start : at + 1 + 8 + 16])
+            if footer.summary_crc and crc != footer.summary_crc:
+                raise Bad(start, "the summary CRC does not match")
+            for _o, _e, rec in records(
+                self._mm, start, at, SUMMARY_OPS, "the summary", self.limits
+            ):
+                self._summary_record(rec)
+            for c in list(self._raw_channels.values()):
+                self._add_channel(c, start)
             self.has_summary = True
-        except PARSE_ERRORS as err:
-            self.summary_problem = f"the summary is corrupt ({err})"
+        except Bad as err:
+            self.summary_problem = f"the summary is corrupt at byte {err.offset}: {err.what}"
             self.schemas.clear()
             self.channels.clear()
             self.chunk_indexes.clear()
             self.metadata_indexes.clear()
+            self.statistics = None
 
-    def _summary_record(self, opcode: int, body: memoryview) -> None:
-        if opcode == OP_SCHEMA:
-            s = _parse(mr.Schema, body)
-            self.schemas[s.id] = s
-        elif opcode == OP_CHANNEL:
-            self._add_channel(_parse(mr.Channel, body))
-        elif opcode == OP_CHUNK_INDEX:
-            ci = _parse(mr.ChunkIndex, body)
-            if ci.chunk_start_offset + ci.chunk_length > self.size:
-                raise ValueError("a chunk index points past the end of the file")
-            self.chunk_indexes.append(ci)
-        elif opcode == OP_METADATA_INDEX:
-            mi = _parse(mr.MetadataIndex, body)
-            if mi.offset + mi.length > self.size:
-                raise ValueError("a metadata index points past the end of the file")
-            self.metadata_indexes.append(mi)
-        elif opcode == OP_STATISTICS:
-            self.statistics = _parse(mr.Statistics, body)
+    def _summary_record(self, rec: Any) -> None:
+        if isinstance(rec, mr.Schema):
+            self.schemas[rec.id] = rec
+        elif isinstance(rec, mr.Channel):
+            self._raw_channels[rec.id] = rec
+        elif isinstance(rec, mr.ChunkIndex):
+            self.chunk_indexes.append(rec)
+        elif isinstance(rec, mr.MetadataIndex):
+            self.metadata_indexes.append(rec)
+        elif isinstance(rec, mr.Statistics):
+            self.statistics = rec
 
-    def _add_channel(self, c: Any) -> None:
+    def _add_channel(self, c: Any, offset: int) -> Channel:
         if c.schema_id == 0:
             schema = None
         elif c.schema_id in self.schemas:
             schema = self.schemas[c.schema_id]
         else:
-            raise ValueError(f"channel {c.topic!r} refers to unknown schema {c.schema_id}")
-        self.channels[c.id] = Channel(
+            raise Bad(offset, f"channel {c.topic!r} refers to unknown schema {c.schema_id}")
+        ch = Channel(
             id=c.id,
             topic=c.topic,
             message_encoding=c.message_encoding,
@@ -467,270 +289,387 @@ class McapFile:
             schema_data=bytes(schema.data) if schema else b"",
             metadata=dict(c.metadata),
         )
+        known = self.channels.get(c.id)
+        if known is not None and known != ch:
+            raise Bad(offset, f"channel {c.id} is defined twice, as {known.topic} and {c.topic}")
+        self.channels[c.id] = ch
+        return ch
 
-    # -- reading ------------------------------------------------------------------------------
     def topics(self) -> dict[str, Channel]:
-        """Channels by topic (summary only)."""
+        """Channels by topic."""
         return {c.topic: c for c in self.channels.values()}
 
-    def metadata(self) -> list[tuple[str, dict[str, str]]]:
-        """All metadata records, from the index when there is one, else by a linear scan."""
+    # -- the checked data section -------------------------------------------------------------
+    def check(self) -> None:
+        """Verify the data section (record framing, data-section CRC) against the summary.
+
+        Chunks are not decompressed here; :meth:`read` checks each one it reads (CRC, records,
+        message indexes). Raises CorruptFileError at the first problem.
+        """
+        if self._chunks is not None:
+            return
         if not self.has_summary:
-            return [(name, data) for kind, (name, data) in self.walk() if kind == "metadata"]
-        out = []
-        for mi in self.metadata_indexes:
+            raise CorruptFileError(
+                f"{self.path}: {self.summary_problem}; an episode written by edopipe always has "
+                "an intact summary. Re-create it, or run `edopipe ingest --salvage` on it."
+            )
+        chunks: dict[int, _ChunkInfo] = {}
+        current: _ChunkInfo | None = None
+        end, finished = 0, False
+        try:
+            for off, stop, rec in records(
+                self._mm,
+                0,
+                self.size,
+                DATA_OPS | {Opcode.HEADER},
+                "the data section",
+                self.limits,
+                data_section=True,
+            ):
+                end = stop
+                if isinstance(rec, mr.Header):
+                    if off != MAGIC_SIZE:
+                        raise Bad(off, "a second header record in the data section")
+                    continue
+                if isinstance(rec, mr.MessageIndex):
+                    if current is None or rec.channel_id in current.index:
+                        raise Bad(off, "a message index that does not follow its chunk")
+                    current.index[rec.channel_id] = (off, rec.records)
+                    current.index_length = stop - (current.offset + current.length)
+                    continue
+                current = None
+                if isinstance(rec, mr.Chunk):
+                    if rec.uncompressed_size > self.limits.max_chunk_bytes:
+                        raise Bad(
+                            off,
+                            f"the chunk declares {rec.uncompressed_size} uncompressed bytes, "
+                            f"over the limit of {self.limits.max_chunk_bytes}",
+                        )
+                    current = chunks[off] = _ChunkInfo(
+                        off,
+                        stop - off,
+                        rec.compression,
+                        len(rec.data),
+                        rec.uncompressed_size,
+                        (rec.message_start_time, rec.message_end_time),
+                    )
+                elif isinstance(rec, mr.Metadata):
+                    self._metadata.append((off, rec.name, dict(rec.metadata)))
+                elif isinstance(rec, mr.Message):
+                    self._loose.append(_message(rec))
+                elif isinstance(rec, mr.DataEnd):
+                    finished = True
+                    self.data_crc = (off, rec.data_section_crc)
+            if not finished:
+                raise Bad(end, "the data section has no DataEnd record", cut=True)
+            self._agree(chunks, end)
+        except Bad as err:
+            self._metadata.clear()
+            self._loose.clear()
+            raise self._corrupt(err.offset, err.what) from err
+        self._chunks = chunks
+
+    def _agree(self, chunks: dict[int, _ChunkInfo], end: int) -> None:
+        """Raise Bad unless the summary describes exactly the data section that was read."""
+        assert self.footer is not None
+        if end != self.footer.summary_start:
+            raise Bad(
+                end, f"the data section ends here, the footer says {self.footer.summary_start}"
+            )
+        if len(self.chunk_indexes) != len(chunks):
+            raise Bad(
+                end,
+                f"the summary lists {len(self.chunk_indexes)} chunks, the file holds {len(chunks)}",
+            )
+        counts: dict[int, int] = {}
+        for ci in self.chunk_indexes:
+            info = chunks.get(ci.chunk_start_offset)
+            offsets = {cid: off for cid, (off, _e) in info.index.items()} if info else None
+            if (
+                info is None
+                or ci.chunk_length != info.length
+                or ci.compression != info.compression
+                or ci.compressed_size != info.compressed_size
+                or ci.uncompressed_size != info.uncompressed_size
+                or dict(ci.message_index_offsets) != offsets
+                or ci.message_index_length != info.index_length
+                or (ci.message_start_time, ci.message_end_time) != info.times
+            ):
+                raise Bad(ci.chunk_start_offset, "the chunk index does not match the chunk")
+            for cid, (off, entries) in info.index.items():
+                if cid not in self.channels:
+                    raise Bad(off, f"a message index names unknown channel {cid}")
+                counts[cid] = counts.get(cid, 0) + len(entries)
+        for m in self._loose:
+            counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
+        seen = [(off, name) for off, name, _d in self._metadata]
+        if sorted(seen) != sorted((mi.offset, mi.name) for mi in self.metadata_indexes):
+            raise Bad(end, "the metadata indexes do not match the metadata records")
+        stats = self.statistics
+        if stats is not None and all(info.index for info in chunks.values()):
+            listed = {k: v for k, v in stats.channel_message_counts.items() if v}
+            if listed != counts or stats.message_count != sum(counts.values()):
+                raise Bad(end, "the statistics do not count the messages the indexes list")
+
+    def metadata(self) -> list[tuple[str, dict[str, str]]]:
+        """The metadata records of the checked data section, in file order."""
+        self.check()
+        return [(name, data) for _off, name, data in self._metadata]
+
+    def _chunkrecords(self, offset: int, length: int) -> tuple[Any, bytes]:
+        rec = next(
+            records(
+                self._mm,
+                offset,
+                offset + length,
+                frozenset({Opcode.CHUNK}),
+                "its place",
+                self.limits,
+            )
+        )[2]
+        return rec, decompress_chunk(rec, self.limits)
+
+    def _read_chunk(self, info: _ChunkInfo) -> list[RawMessage]:
+        """The messages of a chunk, its CRC checked and its message indexes matched."""
+        try:
             try:
-                _off, op, body = next(iter_records(self._mm, mi.offset, mi.offset + mi.length))
-                if op != OP_METADATA:
-                    raise ValueError("the metadata index does not point at a metadata record")
-                rec = _parse(mr.Metadata, body)
-            except (StopIteration, *PARSE_ERRORS) as err:
-                raise self._corrupt(mi.offset, f"bad metadata record ({err})") from err
-            out.append((rec.name, dict(rec.metadata)))
+                _chunk, data = self._chunkrecords(info.offset, info.length)
+            except PARSE_ERRORS as err:
+                raise Bad(info.offset, str(err)) from err
+            out: list[RawMessage] = []
+            found: dict[int, list[tuple[int, int]]] = {}
+            try:
+                for off, _stop, rec in records(
+                    data, 0, len(data), CHUNK_OPS, "a chunk", self.limits
+                ):
+                    if isinstance(rec, mr.Message):
+                        out.append(_message(rec))
+                        found.setdefault(rec.channel_id, []).append((rec.log_time, off))
+                    elif isinstance(rec, mr.Schema):
+                        known = self.schemas.get(rec.id)
+                        if known is None or known != rec:
+                            raise Bad(off, f"schema {rec.id} differs from the summary's")
+                    elif isinstance(rec, mr.Channel) and self._raw_channels.get(rec.id) != rec:
+                        raise Bad(off, f"channel {rec.id} differs from the summary's")
+            except Bad as err:
+                raise Bad(info.offset, f"{err.what} (at byte {err.offset} of the chunk)") from err
+            want = {cid: sorted(entries) for cid, (_o, entries) in info.index.items()}
+            if info.index and {cid: sorted(e) for cid, e in found.items()} != want:
+                raise Bad(info.offset, "the message indexes do not match the chunk's messages")
+        except Bad as err:
+            raise self._corrupt(err.offset, err.what) from err
         return out
 
-    def read_chunk(self, ci: Any) -> Iterator[RawMessage]:
-        """Yield the messages of the chunk an index points at, verifying its CRC."""
-        data = self._chunk_data(ci)
-        try:
-            msgs = messages_in(data)
-        except PARSE_ERRORS as err:
-            raise self._corrupt(ci.chunk_start_offset, f"bad chunk ({err})") from err
-        yield from msgs
+    def read(self, channel_ids: Iterable[int]) -> dict[int, list[RawMessage]]:
+        """Messages of the given channels, each in log-time order (ties in file order).
 
-    def _chunk_data(self, ci: Any) -> bytes:
-        """The decompressed, CRC-checked records of the chunk an index points at."""
-        start = ci.chunk_start_offset
-        try:
-            _off, op, body = next(iter_records(self._mm, start, start + ci.chunk_length))
-            if op != OP_CHUNK:
-                raise ValueError("the chunk index does not point at a chunk")
-            return decompress_chunk(parse_chunk(body), self.limits)
-        except (StopIteration, *PARSE_ERRORS) as err:
-            raise self._corrupt(start, f"bad chunk ({err})") from err
-
-    def _message_index(self, ci: Any) -> dict[int, NDArray[np.uint64]] | None:
-        """(log time, offset) entries per channel of a chunk's message indexes.
-
-        None unless the index records follow the chunk directly and are exactly those its
-        chunk index lists (as edopipe writes them). Parsed once per chunk: a stage that reads a
-        chunk and then copies it asks twice.
+        Only the chunks whose message indexes list one of the channels are decompressed.
         """
-        key = ci.chunk_start_offset
-        if key not in self._indexes:
-            self._indexes[key] = self._parse_message_index(ci)
-        return self._indexes[key]
-
-    def _parse_message_index(self, ci: Any) -> dict[int, NDArray[np.uint64]] | None:
-        end = ci.chunk_start_offset + ci.chunk_length
-        stop = end + ci.message_index_length
-        if stop > self.size:
-            return None
-        out, seen = {}, {}
-        try:
-            for off, op, body in iter_records(self._mm, end, stop):
-                if op != OP_MESSAGE_INDEX:
-                    return None
-                ch, size = _INDEX_HEAD.unpack_from(body, 0)
-                if size != len(body) - _INDEX_HEAD.size or size % 16:
-                    return None
-                seen[ch] = off
-                out[ch] = np.frombuffer(body[_INDEX_HEAD.size :], "<u8").reshape(-1, 2).copy()
-        except PARSE_ERRORS:
-            return None
-        return out if seen == dict(ci.message_index_offsets) else None
-
-    def raw_chunk(self, ci: Any) -> tuple[bytes, bytes, dict[int, int]] | None:
-        """A chunk record, the message index records right after it, and its message counts.
-
-        None when the indexes are not laid out as :meth:`_message_index` requires, so the bytes
-        cannot be copied as they are.
-        """
-        index = self._message_index(ci)
-        if index is None:
-            return None
-        start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
-        stop = end + ci.message_index_length
-        counts = {cid: len(e) for cid, e in index.items()}
-        return bytes(self._mm[start:end]), bytes(self._mm[end:stop]), counts
-
-    def read_payloads(
-        self,
-        channel_ids: Iterable[int],
-        *,
-        keep_channels: Iterable[int] = (),
-        indexed_min: int | None = None,
-    ) -> dict[int, Payloads]:
-        """Messages of the given channels as :class:`Payloads`, in log-time order per channel.
-
-        Only the chunks whose index lists one of the channels are read; ``keep_channels`` are
-        returned too from those chunks. A chunk is parsed through its message indexes when they
-        account for all of it (files edopipe writes) and hold at least ``indexed_min`` messages
-        (default :data:`INDEXED_MIN`), else record by record.
-        """
+        self.check()
+        assert self._chunks is not None
         wanted = set(channel_ids)
-        keep = wanted | set(keep_channels)
-        minimum = INDEXED_MIN if indexed_min is None else indexed_min
-        if not self.has_summary:
-            raise InputError(f"{self.path} has no summary; read it with walk() instead.")
-        parts: dict[int, list[_Part]] = {cid: [] for cid in keep}
-        for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            if not wanted & set(ci.message_index_offsets):
-                continue
-            data = self._chunk_data(ci)
-            # (a message index holds 15 bytes of headers per channel and 16 per message)
-            index = None if ci.message_index_length < 16 * minimum else self._message_index(ci)
-            got = None if index is None else indexed_messages(data, index)
-            if got is None:
-                try:
-                    got = _linear_parts(data)
-                except PARSE_ERRORS as err:
-                    raise self._corrupt(ci.chunk_start_offset, f"bad chunk ({err})") from err
-            for cid in keep & got.keys():
-                parts[cid].append(got[cid])
-        return {cid: merge_parts(p) for cid, p in parts.items()}
+        out: dict[int, list[RawMessage]] = {cid: [] for cid in wanted}
+        for info in self._chunks_of(wanted):
+            for m in self._read_chunk(info):
+                if m.channel_id in wanted:
+                    out[m.channel_id].append(m)
+        for m in self._loose:
+            if m.channel_id in wanted:
+                out[m.channel_id].append(m)
+        for msgs in out.values():
+            msgs.sort(key=lambda m: m.log_time)  # stable: ties keep file order
+        return out
 
-    def iter_messages(
-        self,
-        channel_ids: Iterable[int] | None = None,
-        *,
-        keep_channels: Iterable[int] | None = None,
-    ) -> Iterator[RawMessage]:
-        """Yield messages of the given channels (all when None), in log-time order per channel.
+    def _chunks_of(self, wanted: set[int]) -> list[_ChunkInfo]:
+        assert self._chunks is not None
+        return [
+            info
+            for off, info in sorted(self._chunks.items())
+            if not info.index or wanted & set(info.index)
+        ]
 
-        With a summary only the chunks whose index lists one of the channels are read;
-        ``keep_channels`` widens what is yielded from those chunks without reading more.
+    def iter_chunks(self, channel_id: int) -> Iterator[list[RawMessage]]:
+        """The messages of one channel chunk by chunk (one chunk in memory at a time)."""
+        self.check()
+        for info in self._chunks_of({channel_id}):
+            msgs = [m for m in self._read_chunk(info) if m.channel_id == channel_id]
+            yield sorted(msgs, key=lambda m: m.log_time)
+        loose = [m for m in self._loose if m.channel_id == channel_id]
+        if loose:
+            yield sorted(loose, key=lambda m: m.log_time)
+
+    def outline(self) -> tuple[list[str], set[str]]:
+        """Metadata names and channel encodings seen without decompressing anything.
+
+        From the summary when it is intact, else from the records of the data section outside
+        chunks, up to the first problem (for format detection).
         """
-        wanted = None if channel_ids is None else set(channel_ids)
-        keep = wanted if keep_channels is None or wanted is None else wanted | set(keep_channels)
-        if not self.has_summary:
-            for kind, msg in self.walk():
-                if kind == "message" and (keep is None or msg.channel_id in keep):
-                    yield msg
-            return
-        batch: list[RawMessage] = []
-        for ci in sorted(self.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            if wanted is not None and not wanted & set(ci.message_index_offsets):
-                continue
-            batch.extend(m for m in self.read_chunk(ci) if keep is None or m.channel_id in keep)
-        batch.sort(key=lambda m: (m.channel_id, m.log_time, m.sequence))
-        yield from batch
+        names: list[str] = [mi.name for mi in self.metadata_indexes]
+        encodings = {c.message_encoding for c in self.channels.values()}
+        if self.has_summary:
+            return names, encodings
+        with contextlib.suppress(Bad):
+            for _o, _s, rec in records(
+                self._mm,
+                0,
+                self.size,
+                DATA_OPS | {Opcode.HEADER},
+                "the data section",
+                self.limits,
+                data_section=True,
+            ):
+                if isinstance(rec, mr.Metadata):
+                    names.append(rec.name)
+                elif isinstance(rec, mr.Channel):
+                    encodings.add(rec.message_encoding)
+        return names, encodings
 
+    # -- the linear pass, with salvage --------------------------------------------------------
     def walk(
         self, *, salvage: bool = False, losses: list[Loss] | None = None
     ) -> Iterator[tuple[str, Any]]:
-        """Linear pass over the data section, verifying every CRC on the way.
+        """Linear pass over the data section, decompressing and checking every chunk.
 
-        Yields ("schema", rec), ("channel", Channel), ("message", RawMessage) and
-        ("metadata", (name, data)). Strict mode raises CorruptFileError at the first problem;
-        salvage mode appends a :class:`Loss` to ``losses`` and stops there, keeping every
-        complete message before it (and the complete messages of a cut chunk).
+        Yields ("channel", Channel), ("message", RawMessage) and ("metadata", (name, data)).
+        Strict mode raises CorruptFileError at the first problem. Salvage mode appends a
+        :class:`Loss` to ``losses`` for each problem: a chunk that fails (CRC, size, records) is
+        dropped whole and the walk goes on after it; a cut chunk gives its complete messages;
+        any other problem ends the walk there.
         """
-        pending_index: dict[int, int] = {}
-        channels: dict[int, Channel] = {}
-        self.channels_seen = channels
-        pos = len(MAGIC)
+        found: list[Loss] = []
+        kept: dict[int, int] = {}
+        walker = records(
+            self._mm,
+            0,
+            self.size,
+            DATA_OPS | {Opcode.HEADER},
+            "the data section",
+            self.limits,
+            data_section=True,
+        )
+        dropped: Loss | None = None
+        pos, finished = MAGIC_SIZE, False
         try:
-            for pos, opcode, body in iter_records(self._mm, len(MAGIC), self.size):
-                if opcode == OP_SCHEMA:
-                    s = _parse(mr.Schema, body)
-                    self.schemas[s.id] = s
-                    yield "schema", s
-                elif opcode == OP_CHANNEL:
-                    before = dict(self.channels)
-                    self._add_channel(_parse(mr.Channel, body))
-                    new = {k: v for k, v in self.channels.items() if k not in before}
-                    for c in new.values():
-                        channels[c.id] = c
-                        yield "channel", c
-                elif opcode == OP_MESSAGE:
-                    yield "message", parse_message(body)
-                elif opcode == OP_CHUNK:
-                    chunk = parse_chunk(body)
-                    data = decompress_chunk(chunk, self.limits)
-                    for _o, op2, b2 in iter_records(data, 0, len(data)):
-                        if op2 == OP_SCHEMA:
-                            s = _parse(mr.Schema, b2)
-                            self.schemas[s.id] = s
-                        elif op2 == OP_CHANNEL:
-                            c = _parse(mr.Channel, b2)
-                            if c.id not in self.channels:
-                                self._add_channel(c)
-                                channels[c.id] = self.channels[c.id]
-                                yield "channel", self.channels[c.id]
-                        elif op2 == OP_MESSAGE:
-                            yield "message", parse_message(b2)
-                elif opcode == OP_MESSAGE_INDEX:
-                    mi = _parse(mr.MessageIndex, body)
-                    pending_index[mi.channel_id] = len(mi.records)
-                elif opcode == OP_METADATA:
-                    rec = _parse(mr.Metadata, body)
+            for off, stop, rec in walker:
+                pos = stop
+                if isinstance(rec, mr.MessageIndex):
+                    if dropped is not None:
+                        self._count_lost(dropped, rec.channel_id, len(rec.records))
+                    continue
+                dropped = None
+                if isinstance(rec, mr.Header):
+                    if off != MAGIC_SIZE:
+                        raise Bad(off, "a second header record in the data section")
+                elif isinstance(rec, mr.Chunk):
+                    try:
+                        data = decompress_chunk(rec, self.limits)
+                        items = list(self._chunk_items(data, off))
+                    except (Bad, *PARSE_ERRORS) as err:
+                        what = err.what if isinstance(err, Bad) else str(err)
+                        if not salvage:
+                            raise Bad(off, what) from err
+                        dropped = Loss(off, f"a damaged chunk ({what})", stop - off)
+                        found.append(dropped)
+                        continue
+                    for kind, item in items:
+                        if kind == "message":
+                            kept[item.channel_id] = kept.get(item.channel_id, 0) + 1
+                        yield kind, item
+                elif isinstance(rec, mr.Channel):
+                    if rec.id not in self.channels or self._raw_channels.get(rec.id) != rec:
+                        self._raw_channels = {**self._raw_channels, rec.id: rec}
+                        yield "channel", self._add_channel(rec, off)
+                elif isinstance(rec, mr.Schema):
+                    self.schemas[rec.id] = rec
+                elif isinstance(rec, mr.Message):
+                    kept[rec.channel_id] = kept.get(rec.channel_id, 0) + 1
+                    yield "message", _message(rec)
+                elif isinstance(rec, mr.Metadata):
                     yield "metadata", (rec.name, dict(rec.metadata))
-                elif opcode == OP_DATA_END:
-                    (crc,) = struct.unpack_from("<I", body, 0)
-                    if crc and zlib.crc32(self._mm[:pos]) != crc:
-                        raise ValueError("data section CRC mismatch")
-                    return
-                elif opcode == OP_FOOTER:
-                    return
-            raise EOFError("the file ends before its data-end record")
-        except PARSE_ERRORS as err:
-            # A cut record is reported where it starts, not at the record before it.
-            if isinstance(err, CutRecord) and err.offset > pos:
-                pos = err.offset
+                elif isinstance(rec, mr.DataEnd):
+                    finished = True
+            if not finished:
+                raise Bad(pos, "the file ends before its DataEnd record (cut off?)", cut=True)
+        except Bad as err:
             if not salvage:
-                raise self._corrupt(pos, str(err)) from err
-            loss = Loss(offset=pos, reason=str(err), lost_bytes=self.size - pos, unknown_tail=True)
-            yield from self._salvage_cut_chunk(pos, loss)
-            if losses is not None:
-                losses.append(loss)
+                raise self._corrupt(err.offset, err.what) from err
+            loss = Loss(err.offset, err.what, self.size - err.offset, unknown_tail=True)
+            if err.what == "the data-section CRC does not match":
+                loss = Loss(err.offset, err.what, 0, unproven_metadata=True)
+            elif err.cut:
+                for kind, item in self._salvage_cut_chunk(err.offset, loss):
+                    if kind == "message":
+                        kept[item.channel_id] = kept.get(item.channel_id, 0) + 1
+                    yield kind, item
+            found.append(loss)
+        if found:
+            self._finish_losses(found, kept)
+        if losses is not None:
+            losses.extend(found)
+
+    def _chunk_items(self, data: bytes, chunk_at: int) -> Iterator[tuple[str, Any]]:
+        for off, _stop, rec in records(data, 0, len(data), CHUNK_OPS, "a chunk", self.limits):
+            if isinstance(rec, mr.Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, mr.Channel):
+                if rec.id not in self.channels:
+                    self._raw_channels = {**self._raw_channels, rec.id: rec}
+                    yield "channel", self._add_channel(rec, chunk_at)
+                elif self._raw_channels.get(rec.id) != rec:
+                    raise Bad(off, f"channel {rec.id} is defined twice, differently")
+            elif isinstance(rec, mr.Message):
+                yield "message", _message(rec)
+
+    def _count_lost(self, loss: Loss, channel_id: int, n: int) -> None:
+        c = self.channels.get(channel_id)
+        topic = c.topic if c else f"channel {channel_id}"
+        loss.lost[topic] = loss.lost.get(topic, 0) + n
+        loss.lost_messages += n
+
+    def _finish_losses(self, found: list[Loss], kept: dict[int, int]) -> None:
+        """Exact lost counts of the tail from an intact summary; kept counts per topic."""
+        stats = self.statistics if self.has_summary else None
+        tail = found[-1]
+        if tail.unknown_tail and stats is not None:
+            counted: dict[int, int] = dict(kept)
+            by_topic = {c.topic: cid for cid, c in self.channels.items()}
+            for loss in found[:-1]:
+                for topic, n in loss.lost.items():
+                    cid = by_topic.get(topic, -1)
+                    counted[cid] = counted.get(cid, 0) + n
+            for cid, n in stats.channel_message_counts.items():
+                if n > counted.get(cid, 0):
+                    self._count_lost(tail, cid, n - counted.get(cid, 0))
+            tail.unknown_tail = False
+        tail.kept = {}
+        for cid, n in kept.items():
+            c = self.channels.get(cid)
+            tail.kept[c.topic if c else f"channel {cid}"] = n
 
     def _salvage_cut_chunk(self, pos: int, loss: Loss) -> Iterator[tuple[str, Any]]:
-        """Recover the complete messages at the start of a chunk cut off at ``pos``."""
+        """The complete messages at the start of a chunk cut off at ``pos`` (bounded)."""
+        if pos >= self.size or self._mm[pos] != Opcode.CHUNK:
+            return
+        body = self._mm[pos + 9 :]
         try:
-            if self._mm[pos] != OP_CHUNK or self.size - pos < _REC.size + 32:
-                return
-            view = memoryview(self._mm)[pos + _REC.size :]
-            stream = ReadDataStream(io.BytesIO(bytes(view[:32])))
-            stream.read8()
-            stream.read8()
-            usize = stream.read8()
-            stream.read4()
-            clen = stream.read4()
+            view = View(body, 0, len(body))
+            head = [view.read(8), view.read(8), view.read(8), view.read(4)]
+            size = int.from_bytes(head[2], "little")
+            clen = int.from_bytes(view.read(4), "little")
             if clen > 16:
                 return
-            comp = bytes(view[32 : 32 + clen]).decode()
-            data_start = 32 + clen + 8
-            fake = mr.Chunk(
-                compression=comp,
-                data=bytes(view[data_start:]),
-                message_start_time=0,
-                message_end_time=0,
-                uncompressed_crc=0,
-                uncompressed_size=usize,
-            )
+            comp = view.read(clen).decode()
+            view.read(8)
+            fake = mr.Chunk(comp, bytes(body[view.pos :]), 0, 0, 0, size)
             data = decompress_chunk(fake, self.limits, partial=True)
-        except Exception:
+        except (Bad, *PARSE_ERRORS):
             return
-        view2 = memoryview(data)
-        p = 0
-        while p + _REC.size <= len(data):
-            op, length = _REC.unpack_from(view2, p)
-            if length > len(data) - p - _REC.size:
-                break
-            b = view2[p + _REC.size : p + _REC.size + length]
-            try:
-                if op == OP_CHANNEL:
-                    c = _parse(mr.Channel, b)
-                    if c.id not in self.channels:
-                        self._add_channel(c)
-                        yield "channel", self.channels[c.id]
-                elif op == OP_SCHEMA:
-                    s = _parse(mr.Schema, b)
-                    self.schemas[s.id] = s
-                elif op == OP_MESSAGE:
-                    yield "message", parse_message(b)
-            except PARSE_ERRORS:
-                break
-            p += _REC.size + length
-        loss.reason += "; recovered the complete messages at the start of the cut chunk"
+        got = 0
+        try:
+            for kind, item in self._chunk_items(data, pos):
+                got += kind == "message"
+                yield kind, item
+        except (Bad, *PARSE_ERRORS):
+            pass
+        if got:
+            loss.reason += f"; kept the {got} complete message(s) at the start of the cut chunk"

@@ -84,7 +84,9 @@ def test_episodes_in_small_chunks_give_the_same_dataset(tmp_path: Path) -> None:
         eps = write_samples(tmp_path / name, 6, chunk_size=chunk)
         with episodes.open(eps[0]) as ep:
             chunks = [set(ci.message_index_offsets) for ci in ep._f.chunk_indexes]
-        assert len(chunks) == 1 if chunk > 2048 else len(chunks) > 3
+        # every light topic is in chunks of its own (the episode store flushes between topics)
+        assert all(len(c) == 1 for c in chunks)
+        assert len(chunks) == len(ep.topics) if chunk > 2048 else len(chunks) > len(ep.topics)
         split([tmp_path / name], tmp_path / f"{name}.json", seed=0)
         card = export([tmp_path / name], tmp_path / f"{name}.json", tmp_path / f"{name}-export")
         versions.append(card.version_id)

@@ -506,3 +506,74 @@ def test_cli_ingests_folders_with_a_manifest(
         assert ep.meta.config["sensor"] == {"jaw_width": 0.02}
         assert ep.meta.config["ingest"]["kind"] == "cloud-folder"
         assert len(list(ep.clouds())) == 3
+
+
+# --- hostile layouts (issue 16) ------------------------------------------------------------
+
+
+def test_a_pcd_whose_points_disagree_with_width_and_height(tmp_path: Path) -> None:
+    from edopipe.ingest.clouds import check_cloud_file
+
+    path = tmp_path / "cloud_000000000001.pcd"
+    path.write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 100\nHEIGHT 1\n"
+        "POINTS 10\nDATA ascii\n" + "0 0 0\n" * 100
+    )
+    with pytest.raises(
+        InputError,
+        match=r"cloud_000000000001\.pcd: the PCD header declares POINTS 10, but WIDTH x HEIGHT "
+        r"is 100 x 1 = 100; the header lies about its size\. Re-export the cloud\.",
+    ):
+        check_cloud_file(path, Limits())
+
+
+def test_memory_per_cloud_is_bounded_not_only_the_count(tmp_path: Path) -> None:
+    from edopipe.ingest.clouds import check_cloud_file, cloud_memory
+
+    n = 1_000_000
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    ).encode()
+    path = tmp_path / "cloud_000000000001.ply"
+    with path.open("wb") as f:
+        f.write(header)
+        f.truncate(len(header) + 12 * n)  # sparse
+    limits = Limits(max_message_bytes=64 << 20)
+    assert 12 * n < limits.max_message_bytes < cloud_memory(check_cloud_file(path, Limits()))
+    with pytest.raises(
+        InputError,
+        match=r"reading its 1000000 points would take about \d+ MiB of memory, more than the "
+        r"64 MiB one cloud may use .*downsample the cloud",
+    ):
+        check_cloud_file(path, limits)
+
+
+def test_a_symlinked_cloud_or_layout_outside_the_folder_is_refused(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "rec", n=2)
+    cloud = sorted(folder.glob("*.ply"))[0]
+    outside = tmp_path / "elsewhere.ply"
+    cloud.rename(outside)
+    cloud.symlink_to(outside)
+    with pytest.raises(UnsafeNameError, match=r"the cloud file is a symlink to .*elsewhere\.ply"):
+        ingest(folder, tmp_path / "out")
+    cloud.unlink()
+    (folder / "clouds.csv").write_text("file,t_ns\n../elsewhere.ply,5\n")
+    with pytest.raises(UnsafeNameError, match=r"points outside the recording folder"):
+        ingest(folder, tmp_path / "out2")
+    (folder / "clouds.csv").unlink()
+    (tmp_path / "layout.toml").write_text('clouds = "."\n')
+    (folder / "folder.toml").symlink_to(tmp_path / "layout.toml")
+    with pytest.raises(UnsafeNameError, match=r"folder\.toml: the layout file is a symlink to"):
+        ingest(folder, tmp_path / "out3")
+
+
+def test_a_symlink_loop_is_an_input_error(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "rec", n=1)
+    (folder / "c1").symlink_to("c2")
+    (folder / "c2").symlink_to("c1")
+    (folder / "folder.toml").write_text('clouds = "c1"\n')
+    with pytest.raises(
+        InputError, match=r"c1: the clouds folder cannot be resolved .*symlink loop"
+    ):
+        ingest(folder, tmp_path / "out")

@@ -88,22 +88,20 @@ def test_sample_id_cannot_escape_out(episode: Path, tmp_path: Path) -> None:
 
 
 def test_store_is_locked_against_a_concurrent_run(episode: Path, tmp_path: Path) -> None:
-    import subprocess
-    import sys
+    from edopipe.errors import LockedError
+    from tests.io.test_atomic import hold
 
     out = tmp_path / "out"
-    out.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    holder = hold(out)
     try:
-        (out / ".edopipe.lock").write_text(str(holder.pid))
         with pytest.raises(
-            Exception, match=rf"locked by a running edopipe process \(pid {holder.pid}\)"
+            LockedError, match=rf"locked by a running edopipe process \(pid {holder.pid}\)"
         ):
             ingest([episode], out, infos=lambda s: SampleInfo("s001"), options=IngestOptions())
     finally:
         holder.kill()
         holder.wait()
-    # The holder is dead now: its stale lock is cleared and the run goes ahead.
+    # The holder is dead now: the kernel released its lock and the run goes ahead.
     report = ingest([episode], out, infos=lambda s: SampleInfo("s001"), options=IngestOptions())
     assert report.written and not (out / ".edopipe.lock").exists()
 

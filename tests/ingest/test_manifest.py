@@ -237,10 +237,16 @@ TOML_ERRORS = [
 ]
 
 
+def load_and_look(path: Path, recording: str = "r") -> None:
+    """Load a manifest and look up one recording: an error of the file raises at load, an
+    error of one entry when its recording is looked up (the other entries are kept)."""
+    lookup(load_manifest(path), path.parent / recording)
+
+
 @pytest.mark.parametrize(("text", "error", "match"), TOML_ERRORS)
 def test_toml_errors(tmp_path: Path, text: str, error: type[Exception], match: str) -> None:
     with pytest.raises(error, match=match):
-        load_manifest(write(tmp_path, "m.toml", text))
+        load_and_look(write(tmp_path, "m.toml", text))
 
 
 CSV_ERRORS = [
@@ -308,26 +314,59 @@ CSV_ERRORS = [
 @pytest.mark.parametrize(("text", "error", "match"), CSV_ERRORS)
 def test_csv_errors(tmp_path: Path, text: str, error: type[Exception], match: str) -> None:
     with pytest.raises(error, match=match):
-        load_manifest(write(tmp_path, "m.csv", text))
+        load_and_look(write(tmp_path, "m.csv", text))
+
+
+def test_one_bad_entry_does_not_reject_the_others(tmp_path: Path) -> None:
+    text = (
+        '[[recording]]\nrecording = "good1"\nsample_id = "s1"\nenvironment = "pull"\n'
+        '[[recording]]\nrecording = "bad"\nsample_id = "s2"\nenvironment = "bandge"\n'
+        '[[recording]]\nrecording = "odd"\nsample_id = "s3"\nenvironment = "pull"\ncolour = 1\n'
+        '[[recording]]\nsample_id = "s4"\nenvironment = "pull"\n'
+        '[[recording]]\nrecording = "good2"\nsample_id = "s5"\nenvironment = "lift"\n'
+    )
+    m = load_manifest(write(tmp_path, "m.toml", text))
+    assert lookup(m, tmp_path / "good1").sample_id == "s1"
+    assert lookup(m, tmp_path / "good2").sample_id == "s5"
+    with pytest.raises(
+        ConfigError,
+        match=r"m\.toml, \[\[recording\]\] entry 2 \('bad'\): the environment 'bandge' is not "
+        r"one of pull, lift, bandage\. Did you mean 'bandage'\?.* Fix that entry of the manifest",
+    ):
+        lookup(m, tmp_path / "bad")
+    with pytest.raises(ConfigError, match=r"entry 3 \('odd'\): unknown key\(s\) 'colour'"):
+        lookup(m, tmp_path / "odd")
+    with pytest.raises(
+        ConfigError, match=r"Entries that could not be read: .*entry 4: the 'recording' is missing"
+    ):
+        lookup(m, tmp_path / "other")
+
+
+def test_a_sample_id_with_a_trailing_newline_is_refused(tmp_path: Path) -> None:
+    text = '[[recording]]\nrecording = "r"\nsample_id = "t01\\n"\nenvironment = "pull"\n'
+    with pytest.raises(
+        UnsafeNameError, match=r"entry 1 \('r'\): The sample id 't01\\n' is not allowed.*newline"
+    ):
+        load_and_look(write(tmp_path, "m.toml", text))
 
 
 def test_duplicates(tmp_path: Path) -> None:
     same_recording = "recording,sample_id,environment\nr1,s1,pull\n./r1,s2,pull\n"
     with pytest.raises(ConfigError, match=r"line 3: the recording 'r1' is listed a second time"):
-        load_manifest(write(tmp_path, "m.csv", same_recording))
+        load_and_look(write(tmp_path, "m.csv", same_recording), "r1")
     same_sample = "recording,sample_id,environment\nr1,s1,pull\nr2,s1,lift\nr3,s1,pull\n"
     with pytest.raises(
         DuplicateSampleError,
         match=r"recordings 'r1' \(.*m\.csv, line 2\) and 'r3' \(.*line 4\) both claim "
         r"sample 's1' in environment 'pull'",
     ):
-        load_manifest(write(tmp_path, "m.csv", same_sample))
+        load_and_look(write(tmp_path, "m.csv", same_sample), "r3")
     toml = (
         '[[recording]]\nrecording = "a"\nsample_id = "s"\nenvironment = "lift"\n'
         '[[recording]]\nrecording = "b"\nsample_id = "s"\nenvironment = "lift"\n'
     )
     with pytest.raises(DuplicateSampleError, match=r"'a' \(.*entry 1 .*'b' \(.*entry 2"):
-        load_manifest(write(tmp_path, "m.toml", toml))
+        load_and_look(write(tmp_path, "m.toml", toml), "b")
 
 
 def test_files_that_cannot_be_manifests(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

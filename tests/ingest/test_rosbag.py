@@ -647,7 +647,7 @@ def test_truncated_bare_mcap_salvage(tmp_path: Path) -> None:
     _, mcap, _ = truncated_bag(tmp_path, 0.8)
     report, out = convert(convert_ros2_mcap, mcap, tmp_path, salvage=True)
     assert len(report.losses) == 1 and report.losses[0].unknown_tail
-    assert "lost 0 message(s) or more" in report.losses[0].describe()
+    assert "lost an unknown number of messages" in report.losses[0].describe()
     assert report.clouds == len(read(out)[0]) >= 1
 
 

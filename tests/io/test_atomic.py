@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -55,31 +56,77 @@ def test_sync_flushes_what_it_says(
     assert (tmp_path / "x").read_bytes() == b"1"
 
 
+HOLD = (
+    "import sys, time; from pathlib import Path; from edopipe.io.atomic import store_lock\n"
+    "with store_lock(Path(sys.argv[1])):\n"
+    "    print('held', flush=True); time.sleep(30)\n"
+)
+
+
+def hold(directory: Path) -> subprocess.Popen[str]:
+    """A process that holds the store lock of ``directory`` until killed."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(directory)], stdout=subprocess.PIPE, text=True
+    )
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+    return holder
+
+
 def test_a_store_held_by_a_live_process_is_refused(tmp_path: Path) -> None:
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    holder = hold(tmp_path)
     try:
-        (tmp_path / ".edopipe.lock").write_text(str(holder.pid))
         with pytest.raises(
-            LockedError, match=rf"is locked by a running edopipe process \(pid {holder.pid}\)"
+            LockedError, match=rf"is locked by a running edopipe process \(pid {holder.pid}\); wait"
         ):
             with store_lock(tmp_path):
                 pass
     finally:
         holder.kill()
         holder.wait()
-
-
-def test_a_stale_lock_is_cleared_and_the_lock_released(tmp_path: Path) -> None:
-    dead = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.getpid())"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    (tmp_path / ".edopipe.lock").write_text(dead.stdout.strip())
+    # killed, it holds nothing: the kernel released its lock
     with store_lock(tmp_path) as lock:
         assert lock.read_text() == str(os.getpid())
-    assert not lock.exists()
+    assert not lock.exists()  # released: no pid left to mislead a reader
+
+
+def test_a_lock_file_with_a_dead_pid_is_not_a_lock(tmp_path: Path) -> None:
+    (tmp_path / ".edopipe.lock").write_text("999999999")
+    with store_lock(tmp_path) as lock:
+        assert lock.read_text() == str(os.getpid())
+
+
+def _race(folder: Path) -> int:
+    """Two threads take the lock of ``folder`` at once; the most that were inside together."""
+    import threading
+
+    count = threading.Lock()
+    inside = [0, 0]  # now, most at once
+    start = threading.Barrier(2)
+
+    def take() -> None:
+        start.wait()
+        try:
+            with store_lock(folder):
+                with count:
+                    inside[0] += 1
+                    inside[1] = max(inside)
+                time.sleep(0.001)
+                with count:
+                    inside[0] -= 1
+        except LockedError:
+            pass
+
+    threads = [threading.Thread(target=take) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return inside[1]
+
+
+def test_the_lock_is_never_held_twice(tmp_path: Path) -> None:
+    """Two takers racing: never both inside (the old two-step lock let both in 16 of 200)."""
+    assert all(_race(tmp_path / str(trial)) == 1 for trial in range(200))
 
 
 def test_stale_temps_of_gone_processes_are_cleared_and_the_rest_kept(tmp_path: Path) -> None:

@@ -1,0 +1,113 @@
+"""One tree's side of ``bench_store``: run in a subprocess whose ``sys.path`` starts at a tree.
+
+Usage: ``python store_workload.py TREE WORK_DIR GRID OUT.json``. Runs `sim-paper-subset`'s
+stages up to export (simulate, extract-graphs, smooth-forces, split, export) on ``GRID`` with
+one worker, then reads light channels and whole episodes, and writes the timings as JSON. It
+uses only what both the old and the new episode store offer.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def _timed(fn: object) -> float:
+    t0 = time.perf_counter()
+    fn()  # type: ignore[operator]
+    return time.perf_counter() - t0
+
+
+def main(tree: str, work: str, grid: str, out: str) -> None:
+    sys.path.insert(0, tree)
+    import numpy as np
+
+    import edopipe
+    from edopipe import episodes
+    from edopipe.datasets.export import export
+    from edopipe.datasets.split import split
+    from edopipe.process import ExtractParams, SmoothParams, run_stage
+    from edopipe.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
+    from edopipe.runtime import tune_allocator
+    from edopipe.simulate import simulate
+
+    assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__
+    tune_allocator()
+    root = Path(work)
+    sim, graphs, smooth = root / "sim", root / "graphs", root / "smooth"
+    times: dict[str, float] = {}
+    envs = ["pull", "lift", "bandage"]
+    times["simulate"] = _timed(
+        lambda: simulate(envs, grid, sim, workers=1, executor="serial", progress=False)
+    )
+    n = len(list(sim.glob("*.mcap")))
+    times["extract-graphs"] = _timed(
+        lambda: run_stage("extract-graphs", [sim], graphs, ExtractParams(), executor="serial")
+    )
+    times["smooth-forces"] = _timed(
+        lambda: run_stage("smooth-forces", [graphs], smooth, SmoothParams(), executor="serial")
+    )
+    times["split"] = _timed(
+        lambda: split([smooth], root / "split.json", ratios=[0.6, 0.2, 0.2], stratify=True)
+    )
+    times["export"] = _timed(
+        lambda: export(
+            [smooth],
+            root / "split.json",
+            root / "export",
+            interaction_envs=("lift", "bandage"),
+        )
+    )
+
+    def light(paths: list[Path]) -> None:
+        for p in paths:
+            with episodes.open(p) as ep:
+                ep.wrenches()
+                ep.transforms()
+                ep.actions()
+
+    def whole(paths: list[Path]) -> None:
+        for p in paths:
+            with episodes.open(p) as ep:
+                for topic, c in ep.topics.items():
+                    if c.schema_name == "foxglove.PointCloud":
+                        list(ep.clouds(topic))
+                    elif c.schema_name == "edopipe.ClothGraph":
+                        ep.graphs(topic)
+                ep.wrenches()
+                ep.wrenches("/wrench_smoothed/")
+                ep.wrenches("/wrench_paired/")
+                ep.transforms()
+                ep.actions()
+
+    # A real-style episode: 30 clouds of 300k points and two 1 kHz wrenches over 1 s.
+    rng = np.random.default_rng(0)
+    t = np.arange(1000, dtype=np.int64) * 1_000_000 + 1
+    cloud_ep = root / "cloud.mcap"
+    episodes.write(
+        cloud_ep,
+        EpisodeMeta("real1", "real", "bandage"),  # type: ignore[arg-type]
+        clouds=[
+            PointCloud(int(t[i * 33]), "camera", rng.normal(size=(300_000, 3)), {})
+            for i in range(30)
+        ],
+        wrenches=[
+            WrenchSeries(s, "ft", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 3)))
+            for s in ("a", "b")
+        ],
+        transforms=[
+            TransformSeries("world", "g", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 4)))
+        ],
+    )
+    sims = sorted(smooth.glob("*.mcap"))
+    reads: dict[str, float] = {}
+    for name, paths, rounds in (("sim", sims, 3), ("cloud", [cloud_ep], 3)):
+        reads[f"{name}-light"] = min(_timed(lambda p=paths: light(p)) for _ in range(rounds))
+        reads[f"{name}-whole"] = min(_timed(lambda p=paths: whole(p)) for _ in range(rounds))
+    Path(out).write_text(json.dumps({"episodes": n, "stages": times, "reads": reads}))
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:5])
