@@ -801,9 +801,13 @@ def _split_rows(card: DatasetCard, split: str, env: str | None) -> int:
 def _check_env(card: DatasetCard, env: str | None) -> None:
     envs = list(card.data.get("params", {}).get("interaction_envs", []))
     if env is not None and env not in envs:
+        from edopipe.errors import did_you_mean
+
+        hint = did_you_mean(env, envs)
         raise UsageError(
             f"{card.path} has no {env!r} datapoints: its interaction environments are "
-            f"{', '.join(envs) or 'none'}. Choose one of them, or re-export with {env!r}."
+            f"{', '.join(envs) or 'none'}.{hint} Choose one of them"
+            + ("." if hint else f", or re-export with {env!r} among interaction_envs.")
         )
 
 
@@ -1089,8 +1093,8 @@ def _resume_point(plan: _Plan, resume: bool) -> tuple[_Plan, Checkpoint | None]:
     if not resume:
         if any((out_dir / n).exists() for n in (RUN_CARD_NAME, LAST_CHECKPOINT)):
             raise OutputExistsError(
-                f"{out_dir} already holds a training run; pass resume=True to continue it, or "
-                "choose another output folder."
+                f"{out_dir} already holds a training run; resume it (`edopipe train --resume`, "
+                "or resume=True from Python), or choose another output folder."
             )
         return plan, None
     if not last.is_file():

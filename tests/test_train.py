@@ -373,8 +373,10 @@ def test_resuming_on_another_dataset_version_is_refused(
 
 
 def test_other_bad_inputs(clean: Path, short_run: Path, tmp_path: Path) -> None:
-    with pytest.raises(OutputExistsError, match="already holds a training run"):
+    with pytest.raises(OutputExistsError, match=r"already holds a training run; resume it \("):
         train(clean, short_run, T=4, epochs=4, progress=False)
+    with pytest.raises(UsageError, match="Did you mean 'bandage'"):
+        train(clean, tmp_path / "r", env="bandge", epochs=1, progress=False)
     with pytest.raises(UsageError, match="another config .*lr"):
         train(clean, short_run, T=4, lr=1e-2, epochs=5, resume=True, progress=False)
     with pytest.raises(UsageError, match="no last.pt to resume from"):

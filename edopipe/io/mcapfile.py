@@ -159,7 +159,9 @@ class McapFile:
         try:
             self._file = open(self.path, "rb")
         except OSError as err:
-            raise InputError(f"Cannot open {self.path}: {err.strerror}.") from err
+            raise InputError(
+                f"Cannot open {self.path}: {err.strerror}. Check the path and its permissions."
+            ) from err
         try:
             self.size = self._file.seek(0, io.SEEK_END)
             if self.size < MAGIC_SIZE:
