@@ -319,15 +319,7 @@ class McapFile:
         current: _ChunkInfo | None = None
         end, finished = 0, False
         try:
-            for off, stop, rec in records(
-                self._mm,
-                0,
-                self.size,
-                DATA_OPS | {Opcode.HEADER},
-                "the data section",
-                self.limits,
-                data_section=True,
-            ):
+            for off, stop, rec in self._data_records():
                 end = stop
                 if isinstance(rec, mr.Header):
                     if off != MAGIC_SIZE:
@@ -490,6 +482,18 @@ class McapFile:
             if not info.index or wanted & set(info.index)
         ]
 
+    def _data_records(self) -> Iterator[tuple[int, int, Any]]:
+        """(offset, end, record) of the data section, from the magic on, header included."""
+        return records(
+            self._mm,
+            0,
+            self.size,
+            DATA_OPS | {Opcode.HEADER},
+            "the data section",
+            self.limits,
+            data_section=True,
+        )
+
     def iter_chunks(self, channel_id: int) -> Iterator[list[RawMessage]]:
         """The messages of one channel chunk by chunk (one chunk in memory at a time)."""
         self.check()
@@ -511,15 +515,7 @@ class McapFile:
         if self.has_summary:
             return names, encodings
         with contextlib.suppress(Bad):
-            for _o, _s, rec in records(
-                self._mm,
-                0,
-                self.size,
-                DATA_OPS | {Opcode.HEADER},
-                "the data section",
-                self.limits,
-                data_section=True,
-            ):
+            for _o, _s, rec in self._data_records():
                 if isinstance(rec, mr.Metadata):
                     names.append(rec.name)
                 elif isinstance(rec, mr.Channel):
@@ -540,15 +536,7 @@ class McapFile:
         """
         found: list[Loss] = []
         kept: dict[int, int] = {}
-        walker = records(
-            self._mm,
-            0,
-            self.size,
-            DATA_OPS | {Opcode.HEADER},
-            "the data section",
-            self.limits,
-            data_section=True,
-        )
+        walker = self._data_records()
         dropped: Loss | None = None
         pos, finished = MAGIC_SIZE, False
         try:
