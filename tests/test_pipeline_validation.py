@@ -23,13 +23,14 @@ def toy() -> Iterator[list[str]]:
 
 
 def test_a_name_that_is_a_path_is_refused(toy: list[str], tmp_path: Path) -> None:
-    for name in ("../../../x", "/tmp/x", "a/b", "x\n"):
+    for name in ("../../../x", str(tmp_path / "abs" / "x"), "a/b", "x\n"):
         p = toml(tmp_path / "p.toml", [("gen", {})], name=name.replace("\n", "\\n"))
         with pytest.raises(
             ConfigError, match=r"p\.toml, \[pipeline\]: the pipeline name .* is not allowed"
         ):
             run(p)
     assert toy == [] and not (tmp_path / "x.json").exists()
+    assert not (tmp_path / "abs").exists()
     assert not list(tmp_path.parent.glob("x.json"))
 
 
