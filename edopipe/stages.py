@@ -428,7 +428,7 @@ def _drop_wall_clock(run_dir: Path) -> None:
     machine and executor. The files as train wrote them are kept beside them as ``.train.log``
     and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
     """
-    from edopipe.train import LOG_NAME, display_name, read_run_card
+    from edopipe.train import LOG_NAME, loss_curve_title, read_run_card
 
     log = run_dir / LOG_NAME
     if not log.is_file():
@@ -449,9 +449,14 @@ def _drop_wall_clock(run_dir: Path) -> None:
         best_epoch=int(card["metrics"]["best_epoch"]),
         selection=str(card["selection"]["split"]),
         metric=str(card["selection"]["metric"]),
-        title=f"{run_dir.name}: {display_name(cfg['variant'])}"
-        f"{' inverse' * bool(cfg['inverse'])} {cfg['env'] or 'all'}, batch {cfg['batch_size']}, "
-        f"{cfg.get('schedule', 'constant')} lr",
+        title=loss_curve_title(
+            run_dir.name,
+            str(cfg["variant"]),
+            bool(cfg["inverse"]),
+            cfg["env"],
+            int(cfg["batch_size"]),
+            str(cfg.get("schedule", "constant")),
+        ),
     )
 
 

@@ -1403,6 +1403,19 @@ def _write_run_card(
     return run_id, path
 
 
+def loss_curve_title(
+    run_name: str,
+    variant: Variant | str,
+    inverse: bool,
+    env: str | None,
+    batch_size: int,
+    schedule: str,
+) -> str:
+    """The title of a run's loss curve: train draws it, the train stage redraws it untimed."""
+    model = display_name(variant) + (" inverse" if inverse else "")
+    return f"{run_name}: {model} {env or 'all'}, batch {batch_size}, {schedule} lr"
+
+
 def train(
     dataset_dir: Path,
     out_dir: Path,
@@ -1469,14 +1482,14 @@ def train(
     info = {"init_rel": plan.init_rel, "init_loaded": loaded}
     res = _loop(plan, model, data, start, info, progress)
     cfg = plan.config
-    model_name = display_name(cfg.variant) + (" inverse" if cfg.inverse else "")
     write_loss_curve(
         plan.out_dir,
         best_epoch=res.best_epoch,
         selection=plan.selection,
         metric="MSE of the normalised action" if cfg.inverse else "MSE of normalised δG",
-        title=f"{plan.out_dir.name}: {model_name} {cfg.env or 'all'}, batch {cfg.batch_size}, "
-        f"{cfg.schedule} lr",
+        title=loss_curve_title(
+            plan.out_dir.name, cfg.variant, cfg.inverse, cfg.env, cfg.batch_size, cfg.schedule
+        ),
     )
     run_id, card_path = _write_run_card(plan, model, res, loaded)
     out = plan.out_dir
