@@ -1,10 +1,17 @@
 """Checked reading of untrusted MCAP files, on the stock ``mcap`` library.
 
-Every record is parsed by ``mcap``'s :class:`~mcap.stream_reader.StreamReader`, with CRC
-validation on (it checks the data-section CRC) and a record size limit from :class:`Limits`.
-The stock reader is subclassed only to see each record's opcode, offset and declared length.
-Our own code stays where the stock library lacks something, each for the reason given:
+Records are parsed by ``mcap``'s :class:`~mcap.stream_reader.StreamReader`, with a record size
+limit from :class:`Limits`; the stock reader is subclassed only to see each record's opcode,
+offset and declared length. Our own code stays where the stock library lacks something, each
+for the reason given:
 
+* **Message records inside chunks and message-index entries** (:func:`chunk_records`,
+  ``_message_index``). The stock reader parses each field through a Python stream, about
+  3.4 µs a message; a 1 kHz wrench is a thousand messages and a thousand index entries a
+  second. These two are parsed with ``struct`` into the same records, checked
+  against the stock reader in the tests; every other record and field is the stock reader's.
+* **CRCs** with ISA-L's ``crc32`` (about 3x ``zlib``'s here), one pass each over the data
+  section, the summary and every chunk read.
 * **Bounded chunk decompression** (:func:`decompress_chunk`). The stock reader decompresses lz4
   chunks with an unbounded ``lz4.frame.decompress`` and zstd chunks into the size they declare,
   so a few kilobytes can claim gigabytes. Here the declared size is capped by
@@ -32,7 +39,7 @@ import mmap
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 from isal.isal_zlib import crc32
 from mcap import records as mr
@@ -41,7 +48,6 @@ from mcap.stream_reader import MAGIC_SIZE
 
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.io.mcaprecords import (
-    CHUNK_OPS,
     DATA_OPS,
     DEFAULT_LIMITS,
     FOOTER_LEN,
@@ -50,7 +56,9 @@ from edopipe.io.mcaprecords import (
     SUMMARY_OPS,
     Bad,
     Limits,
+    RawMessage,
     View,
+    chunk_records,
     decompress_chunk,
     records,
 )
@@ -69,16 +77,6 @@ class Channel:
     schema_encoding: str
     schema_data: bytes
     metadata: dict[str, str] = field(default_factory=dict)
-
-
-class RawMessage(NamedTuple):
-    """One message as stored: channel id, sequence, log and publish time [ns], payload."""
-
-    channel_id: int
-    sequence: int
-    log_time: int
-    publish_time: int
-    data: bytes
 
 
 @dataclass
@@ -433,11 +431,9 @@ class McapFile:
             out: list[RawMessage] = []
             found: dict[int, list[tuple[int, int]]] = {}
             try:
-                for off, _stop, rec in records(
-                    data, 0, len(data), CHUNK_OPS, "a chunk", self.limits
-                ):
-                    if isinstance(rec, mr.Message):
-                        out.append(_message(rec))
+                for off, _stop, rec in chunk_records(data, self.limits):
+                    if isinstance(rec, RawMessage):
+                        out.append(rec)
                         found.setdefault(rec.channel_id, []).append((rec.log_time, off))
                     elif isinstance(rec, mr.Schema):
                         known = self.schemas.get(rec.id)
@@ -598,8 +594,10 @@ class McapFile:
             losses.extend(found)
 
     def _chunk_items(self, data: bytes, chunk_at: int) -> Iterator[tuple[str, Any]]:
-        for off, _stop, rec in records(data, 0, len(data), CHUNK_OPS, "a chunk", self.limits):
-            if isinstance(rec, mr.Schema):
+        for off, _stop, rec in chunk_records(data, self.limits):
+            if isinstance(rec, RawMessage):
+                yield "message", rec
+            elif isinstance(rec, mr.Schema):
                 self.schemas[rec.id] = rec
             elif isinstance(rec, mr.Channel):
                 if rec.id not in self.channels:
@@ -607,8 +605,6 @@ class McapFile:
                     yield "channel", self._add_channel(rec, chunk_at)
                 elif self._raw_channels.get(rec.id) != rec:
                     raise Bad(off, f"channel {rec.id} is defined twice, differently")
-            elif isinstance(rec, mr.Message):
-                yield "message", _message(rec)
 
     def _count_lost(self, loss: Loss, channel_id: int, n: int) -> None:
         c = self.channels.get(channel_id)

@@ -1,10 +1,20 @@
 """MCAP records parsed by the stock ``mcap`` reader, kept inside their declared lengths, and
 bounded chunk decompression. See :mod:`edopipe.io.mcapfile` for why each piece is ours.
+
+Two record types are parsed here, not by the stock reader: Message records inside a chunk
+(:func:`chunk_records`) and the entries of MessageIndex records. They are most of the records
+of an episode (a 1 kHz wrench is a thousand messages and a thousand index entries a second),
+and the stock reader parses every field through a Python stream, at about 3.4 µs a message;
+here a message is one ``struct.unpack_from`` and an index one ``struct.iter_unpack``. Every other
+record, and every other field, is the stock reader's. Both parsers are checked against the
+stock reader on random and damaged records in ``tests/io/test_mcaprecords.py``.
 """
 
 from __future__ import annotations
 
+import io
 import mmap
+import struct
 from collections.abc import Iterator
 from typing import Any, NamedTuple
 
@@ -12,6 +22,7 @@ import lz4.frame
 import zstandard
 from isal.isal_zlib import crc32
 from mcap import records as mr
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
 from mcap.stream_reader import StreamReader
@@ -53,10 +64,21 @@ PARSE_ERRORS = (
     OverflowError,
     UnicodeDecodeError,
     McapError,
+    struct.error,
     zstandard.ZstdError,
     RuntimeError,
     MemoryError,
 )
+
+
+class RawMessage(NamedTuple):
+    """One message as stored: channel id, sequence, log and publish time [ns], payload."""
+
+    channel_id: int
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
 
 
 class Limits(NamedTuple):
@@ -130,50 +152,173 @@ class _Checked(StreamReader):
     at about 3 GB/s here; :func:`records` checks the data-section CRC in one pass of ISA-L's
     ``crc32`` (same polynomial, about 10 GB/s) over the mapped bytes instead, and
     :func:`decompress_chunk` checks chunk CRCs with it too.
+
+    The stock record classes read their fields from a stream one ``read`` at a time. Records
+    in memory (a chunk's records) are read from an ``io.BytesIO`` over the buffer, whose reads
+    are C calls; in a file's map, each record's body is read once, inside its declared length,
+    and its fields from a ``BytesIO`` over that body. Only chunk and attachment records are
+    parsed from the map itself, through :class:`View`, so that their data stays a view.
+    Either way the record must fill exactly the length it declares.
     """
 
     def __init__(
         self,
-        view: View,
+        buf: Any,
+        start: int,
+        end: int,
         allowed: frozenset[int],
         where: str,
         limits: Limits,
         *,
         data_section: bool = False,
     ) -> None:
+        self.mapped = isinstance(buf, mmap.mmap)
+        self.end = end
+        source: Any
+        if self.mapped:
+            self.view: View | None = View(buf, start, end)
+            source = self.view
+        else:
+            self.view = None
+            source = io.BytesIO(buf if isinstance(buf, bytes) else bytes(buf))
+            source.seek(start)
+        self.source = source
         super().__init__(
-            view,  # type: ignore[arg-type]
+            source,
             skip_magic=not data_section,
             emit_chunks=True,
             validate_crcs=False,
             record_size_limit=limits.record_bytes,
         )
-        self.view, self.allowed, self.where = view, allowed, where
+        self.allowed, self.where = allowed, where
         self.opcode = 0
+        self.record = start
+
+    @property
+    def pos(self) -> int:
+        """Where the next record starts (or the current one's fields have got to)."""
+        return self.view.pos if self.view is not None else int(self.source.tell())
 
     def _read_record(self, opcode: int, length: int) -> Any:
-        v = self.view
-        start = v.pos - 9
-        v.record, self.opcode = start, opcode
+        pos = self.pos
+        start = pos - 9
+        self.record, self.opcode = start, opcode
         if opcode not in self.allowed and opcode < _APPLICATION:
             raise Bad(start, f"record type {_op_name(opcode)} is not allowed in {self.where}")
-        if length > v.end - v.pos:
+        if length > self.end - pos:
             raise Bad(
                 start,
                 f"a {_op_name(opcode)} record declares {length} bytes but only "
-                f"{v.end - v.pos} remain (the file is cut, or the length lies)",
+                f"{self.end - pos} remain (the file is cut, or the length lies)",
                 cut=True,
             )
-        v.limit = v.pos + length
-        rec = super()._read_record(opcode, length)
-        if v.pos != v.limit:
+        rec: Any
+        if opcode == Opcode.MESSAGE_INDEX:
+            rec, filled = _message_index(self._stream.read(length)), length
+        elif self.view is None:
+            rec = super()._read_record(opcode, length)
+            filled = self.pos - pos
+        elif opcode in _VIEWED:
+            v = self.view
+            v.record, v.limit = start, pos + length
+            rec = super()._read_record(opcode, length)
+            filled = v.pos - pos
+            v.limit = v.end
+        else:
+            outer = self._stream
+            self._stream = ReadDataStream(io.BytesIO(outer.read(length)))
+            try:
+                rec = super()._read_record(opcode, length)
+                filled = self._stream.count
+            finally:
+                self._stream = outer
+        if filled != length:
             raise Bad(
                 start,
-                f"a {_op_name(opcode)} record declares {length} bytes but its fields fill "
-                f"{v.pos - start - 9}",
+                f"a {_op_name(opcode)} record declares {length} bytes but its fields fill {filled}",
             )
-        v.limit = v.end
         return rec
+
+
+_VIEWED = frozenset({Opcode.CHUNK, Opcode.ATTACHMENT})  # records parsed from the map itself
+_INDEX_HEAD = struct.Struct("<HI")  # channel id, byte length of the entries
+_INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset of the message in the chunk
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish time
+_MESSAGE_FIELDS = _MESSAGE_HEAD.size - 9
+_MESSAGE = int(Opcode.MESSAGE)
+
+
+def _message_index(body: Any) -> mr.MessageIndex:
+    """A MessageIndex record from its body: u16 channel, u32 length, (u64 time, u64 offset)s.
+
+    The stock reader reads each entry as two ``read8`` calls; here all are one ``iter_unpack``.
+    The entries must fill the body exactly.
+    """
+    if len(body) < _INDEX_HEAD.size:
+        raise ValueError(f"its body is {len(body)} bytes, shorter than its 6 bytes of fields")
+    channel_id, n = _INDEX_HEAD.unpack_from(body)
+    if n % 16 or _INDEX_HEAD.size + n != len(body):
+        raise ValueError(
+            f"its entries declare {n} bytes, but {len(body) - _INDEX_HEAD.size} follow and an "
+            "entry is 16"
+        )
+    return mr.MessageIndex(channel_id, list(_INDEX_ENTRY.iter_unpack(body[_INDEX_HEAD.size :])))
+
+
+def chunk_records(data: bytes, limits: Limits) -> Iterator[tuple[int, int, Any]]:
+    """(offset, end, record) of a chunk's decompressed records; messages as :class:`RawMessage`.
+
+    A Message record (opcode, u64 length, u16 channel, u32 sequence, u64 log time, u64 publish
+    time, then the payload up to the declared length) is read with one ``struct.unpack_from``.
+    Schema and Channel records go to the stock reader, application opcodes (0x80-0xFF) are
+    skipped, and any other opcode is an error, as in :func:`records`. Raises :class:`Bad`, with
+    ``cut`` when the bytes end inside a record (salvage of a cut chunk stops there).
+    """
+    unpack = _MESSAGE_HEAD.unpack_from
+    pos, end = 0, len(data)
+    while pos < end:
+        if end - pos < 9:
+            raise Bad(pos, "the bytes end inside a record (cut?)", cut=True)
+        opcode = data[pos]
+        if opcode != _MESSAGE:
+            length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+            stop = pos + 9 + length
+            if opcode >= _APPLICATION and stop <= end:
+                pos = stop
+                continue
+            one = records(data, pos, min(stop, end), CHUNK_OPS, "a chunk", limits)
+            for _o, done, rec in one:
+                yield pos, done, rec
+            pos = stop
+            continue
+        if end - pos < _MESSAGE_HEAD.size:
+            length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+            if length >= _MESSAGE_FIELDS:
+                raise Bad(pos, "the bytes end inside a record (cut?)", cut=True)
+        else:
+            _op, length, channel_id, sequence, log_time, publish_time = unpack(data, pos)
+        stop = pos + 9 + length
+        if length < _MESSAGE_FIELDS:
+            raise Bad(
+                pos,
+                f"a 0x05 (MESSAGE) record declares {length} bytes but its fields fill "
+                f"{_MESSAGE_FIELDS} before its payload",
+            )
+        if stop > end:
+            raise Bad(
+                pos,
+                f"a 0x05 (MESSAGE) record declares {length} bytes but only {end - pos - 9} "
+                "remain (the file is cut, or the length lies)",
+                cut=True,
+            )
+        yield (
+            pos,
+            stop,
+            RawMessage(
+                channel_id, sequence, log_time, publish_time, data[pos + _MESSAGE_HEAD.size : stop]
+            ),
+        )
+        pos = stop
 
 
 def records(
@@ -192,11 +337,17 @@ def records(
     its DataEnd record, whose CRC (when not zero) must be that of every byte before it; other
     ranges end at ``end``.
     """
-    view = View(buf, start, end)
-    reader = _Checked(view, allowed, where, limits, data_section=data_section)
+    reader = _Checked(buf, start, end, allowed, where, limits, data_section=data_section)
     it = reader.records
-    while data_section or view.pos < end:
-        view.record = view.pos
+    while True:
+        at = reader.pos
+        if not data_section and at >= end:
+            return
+        reader.record = at
+        if reader.view is not None:
+            reader.view.record = at
+        elif end - at < 9:
+            raise Bad(at, "the bytes end inside a record (cut?)", cut=True)
         try:
             rec = next(it)
         except StopIteration:
@@ -204,19 +355,19 @@ def records(
         except Bad:
             raise
         except RecordLengthLimitExceeded as err:
-            raise Bad(view.record, f"{err}, the record size limit of Limits") from err
+            raise Bad(reader.record, f"{err}, the record size limit of Limits") from err
         except PARSE_ERRORS as err:
             what = str(err) or type(err).__name__
             bad = f"a {_op_name(reader.opcode)} record is malformed ({what})"
-            raise Bad(view.record, bad) from err
+            raise Bad(reader.record, bad) from err
         if (
             data_section
             and isinstance(rec, mr.DataEnd)
             and rec.data_section_crc
-            and rec.data_section_crc != crc32(memoryview(buf)[start : view.record])
+            and rec.data_section_crc != crc32(memoryview(buf)[start : reader.record])
         ):
-            raise Bad(view.record, "the data-section CRC does not match")
-        yield view.record, view.pos, rec
+            raise Bad(reader.record, "the data-section CRC does not match")
+        yield reader.record, reader.pos, rec
         if isinstance(rec, mr.DataEnd):
             return
 

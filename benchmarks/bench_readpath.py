@@ -1,0 +1,162 @@
+"""The one hand-written read path, against the commit before it, on the job it is for.
+
+``edopipe.io.mcaprecords`` parses two kinds of record without the stock ``mcap`` reader:
+Message records inside chunks and the entries of MessageIndex records, most of an episode's
+records. A hand-written path must earn 1.5x on a whole job, so this measures the job a user
+re-runs after changing a graph or smoothing parameter: every stage after simulation
+(extract-graphs, smooth-forces, split, export) with one worker, on episodes simulated once
+with the paper-subset settings. The same job runs in a ``git worktree`` of :data:`BASE_COMMIT`
+(every record through the stock reader) and in the working tree, at the same time, one process
+each, so that load hits both alike. Both then read the light channels and the whole of a
+real-style episode (30 clouds of 300k points, two 1 kHz wrenches, 1 kHz tf).
+
+``EDOPIPE_BENCH_READPATH_GRID`` is a grid TOML to simulate instead of the default six cloths
+(18 episodes, about 5 min here); ``EDOPIPE_BENCH_BASE`` an existing tree of the old commit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from benchmarks.common import Row
+
+BASE_COMMIT = "4017feac6583ce4be69c931c1b2c066fa0c29537"  # every record through the stock reader
+REPO = Path(__file__).resolve().parent.parent
+STAGES = ("extract-graphs", "smooth-forces", "split", "export")
+
+
+def _grid(root: Path) -> Path:
+    given = os.environ.get("EDOPIPE_BENCH_READPATH_GRID")
+    if given:
+        return Path(given)
+    text = (REPO / "pipelines" / "grids" / "paper-subset.toml").read_text()
+    lines = []
+    for line in text.splitlines():
+        if line.startswith("elastic_stiffness"):
+            line = "elastic_stiffness = [10.0, 40.0]"
+        elif line.startswith("bending_stiffness"):
+            line = "bending_stiffness = [0.01, 2.01, 5.01]"
+        elif line.startswith("name ="):
+            line = 'name = "readpath"'
+        lines.append(line)
+    path = root / "readpath.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _inputs(root: Path) -> tuple[Path, Path]:
+    """Simulated episodes and a real-style cloud episode, written by the working tree."""
+    import numpy as np
+
+    from edopipe import episodes
+    from edopipe.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
+    from edopipe.simulate import simulate
+
+    sim = root / "sim"
+    simulate(
+        ["pull", "lift", "bandage"],
+        str(_grid(root)),
+        sim,
+        workers=1,
+        executor="serial",
+        progress=False,
+    )
+    rng = np.random.default_rng(0)
+    t = np.arange(1000, dtype=np.int64) * 1_000_000 + 1
+    cloud = root / "cloud.mcap"
+    episodes.write(
+        cloud,
+        EpisodeMeta("real1", "real", "bandage"),  # type: ignore[arg-type]
+        clouds=[
+            PointCloud(int(t[i * 33]), "camera", rng.normal(size=(300_000, 3)), {})
+            for i in range(30)
+        ],
+        wrenches=[
+            WrenchSeries(s, "ft", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 3)))
+            for s in ("a", "b")
+        ],
+        transforms=[
+            TransformSeries("world", "g", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 4)))
+        ],
+    )
+    return sim, cloud
+
+
+def _workloads(trees: dict[str, Path], root: Path, sim: Path, cloud: Path) -> dict[str, dict]:
+    procs = {}
+    for name, tree in trees.items():
+        work = root / name
+        work.mkdir()
+        script = REPO / "benchmarks" / "readpath_workload.py"
+        args = [str(tree), str(sim), str(cloud), str(work), str(work / "result.json")]
+        procs[name] = subprocess.Popen([sys.executable, str(script), *args], cwd=work)
+    failed = [name for name, proc in procs.items() if proc.wait() != 0]
+    if failed:
+        raise RuntimeError(f"the read-path workload failed in the {', '.join(failed)} tree")
+    return {name: json.loads((root / name / "result.json").read_text()) for name in trees}
+
+
+def run() -> list[Row]:
+    """Measure and return the rows."""
+    with tempfile.TemporaryDirectory(prefix="edopipe-bench-readpath-") as tmp:
+        root = Path(tmp)
+        sim, cloud = _inputs(root)
+        given = os.environ.get("EDOPIPE_BENCH_BASE")
+        base = Path(given) if given else root / "base"
+        if not given:
+            subprocess.run(
+                ["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), BASE_COMMIT],
+                check=True,
+                capture_output=True,
+            )
+        try:
+            got = _workloads({"old": base, "new": REPO}, root, sim, cloud)
+        finally:
+            if not given:
+                subprocess.run(
+                    ["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)],
+                    check=False,
+                    capture_output=True,
+                )
+    old, new = got["old"], got["new"]
+    n, short = new["episodes"], BASE_COMMIT[:7]
+    rows = [
+        Row(
+            "stages after simulation (extract-graphs to export), 1 worker",
+            sum(new["stages"].values()),
+            sum(old["stages"].values()),
+            "s",
+            "<= 0.67x (1.5x faster)",
+            lower_is_better=True,
+            note=f"vs {short} (stock parse of every record); {n} paper-subset episodes",
+        )
+    ]
+    for stage in STAGES:
+        rows.append(
+            Row(
+                f"{stage}, 1 worker",
+                n / new["stages"][stage],
+                n / old["stages"][stage],
+                "episodes/s",
+                "reported",
+                note=f"vs {short}",
+            )
+        )
+    for tree, res in (("new", new), ("old", old)):
+        rows.append(
+            Row(
+                f"read wrench+tf+action vs whole real-style episode, {tree} tree",
+                res["reads"]["light"] * 1e3,
+                res["reads"]["whole"] * 1e3,
+                "ms",
+                "<= 0.1x" if tree == "new" else "reported",
+                lower_is_better=True,
+                note="open (integrity checks included) and decode",
+            )
+        )
+    return rows
