@@ -16,17 +16,14 @@ real-style episode (30 clouds of 300k points, two 1 kHz wrenches, 1 kHz tf).
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import Row
+from benchmarks.cloud_episode import write_cloud_episode
+from benchmarks.common import REPO, Row, run_in_trees, tree_at
 
 BASE_COMMIT = "4017feac6583ce4be69c931c1b2c066fa0c29537"  # every record through the stock reader
-REPO = Path(__file__).resolve().parent.parent
 STAGES = ("extract-graphs", "smooth-forces", "split", "export")
 
 
@@ -51,10 +48,6 @@ def _grid(root: Path) -> Path:
 
 def _inputs(root: Path) -> tuple[Path, Path]:
     """Simulated episodes and a real-style cloud episode, written by the working tree."""
-    import numpy as np
-
-    from edopipe import episodes
-    from edopipe.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
     from edopipe.simulate import simulate
 
     sim = root / "sim"
@@ -66,39 +59,8 @@ def _inputs(root: Path) -> tuple[Path, Path]:
         executor="serial",
         progress=False,
     )
-    rng = np.random.default_rng(0)
-    t = np.arange(1000, dtype=np.int64) * 1_000_000 + 1
-    cloud = root / "cloud.mcap"
-    episodes.write(
-        cloud,
-        EpisodeMeta("real1", "real", "bandage"),  # type: ignore[arg-type]
-        clouds=[
-            PointCloud(int(t[i * 33]), "camera", rng.normal(size=(300_000, 3)), {})
-            for i in range(30)
-        ],
-        wrenches=[
-            WrenchSeries(s, "ft", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 3)))
-            for s in ("a", "b")
-        ],
-        transforms=[
-            TransformSeries("world", "g", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 4)))
-        ],
-    )
+    cloud = write_cloud_episode(root / "cloud.mcap")
     return sim, cloud
-
-
-def _workloads(trees: dict[str, Path], root: Path, sim: Path, cloud: Path) -> dict[str, dict]:
-    procs = {}
-    for name, tree in trees.items():
-        work = root / name
-        work.mkdir()
-        script = REPO / "benchmarks" / "readpath_workload.py"
-        args = [str(tree), str(sim), str(cloud), str(work), str(work / "result.json")]
-        procs[name] = subprocess.Popen([sys.executable, str(script), *args], cwd=work)
-    failed = [name for name, proc in procs.items() if proc.wait() != 0]
-    if failed:
-        raise RuntimeError(f"the read-path workload failed in the {', '.join(failed)} tree")
-    return {name: json.loads((root / name / "result.json").read_text()) for name in trees}
 
 
 def run() -> list[Row]:
@@ -106,23 +68,9 @@ def run() -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="edopipe-bench-readpath-") as tmp:
         root = Path(tmp)
         sim, cloud = _inputs(root)
-        given = os.environ.get("EDOPIPE_BENCH_BASE")
-        base = Path(given) if given else root / "base"
-        if not given:
-            subprocess.run(
-                ["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), BASE_COMMIT],
-                check=True,
-                capture_output=True,
-            )
-        try:
-            got = _workloads({"old": base, "new": REPO}, root, sim, cloud)
-        finally:
-            if not given:
-                subprocess.run(
-                    ["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)],
-                    check=False,
-                    capture_output=True,
-                )
+        with tree_at(BASE_COMMIT, root) as base:
+            trees = {"old": base, "new": REPO}
+            got = run_in_trees("readpath_workload.py", trees, root, str(sim), str(cloud))
     old, new = got["old"], got["new"]
     n, short = new["episodes"], BASE_COMMIT[:7]
     rows = [
@@ -133,7 +81,7 @@ def run() -> list[Row]:
             "s",
             "<= 0.67x (1.5x faster)",
             lower_is_better=True,
-            note=f"vs {short} (stock parse of every record); {n} paper-subset episodes",
+            note=f"vs {short} (stock parse of every record); {n} episodes",
         )
     ]
     for stage in STAGES:

@@ -14,17 +14,13 @@ afterwards (``EDOPIPE_BENCH_BASE=/path/to/tree`` uses an existing one instead).
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import Row
+from benchmarks.common import REPO, Row, run_in_trees, tree_at
 
 BASE_COMMIT = "03f7db6935c4ab87b7b8ceddfbddd365deb28924"  # HEAD when issue 15 was started
-REPO = Path(__file__).resolve().parent.parent
 STAGES = ("simulate", "extract-graphs", "smooth-forces", "split", "export")
 
 TINY_GRID = """name = "tiny"
@@ -56,53 +52,14 @@ def _grid(root: Path) -> tuple[str, str]:
     return choice, Path(choice).name
 
 
-def _start(tree: Path, work: Path, grid: str) -> subprocess.Popen[bytes]:
-    work.mkdir(parents=True)
-    return subprocess.Popen(
-        [
-            sys.executable,
-            str(REPO / "benchmarks" / "store_workload.py"),
-            str(tree),
-            str(work),
-            grid,
-            str(work / "result.json"),
-        ],
-        cwd=work,
-    )
-
-
-def _workloads(trees: dict[str, Path], root: Path, grid: str) -> dict[str, dict]:
-    """Run the workload in every tree at once; their timings by name."""
-    procs = {name: _start(tree, root / name, grid) for name, tree in trees.items()}
-    failed = [name for name, proc in procs.items() if proc.wait() != 0]
-    if failed:
-        raise RuntimeError(f"the store workload failed in the {', '.join(failed)} tree")
-    return {name: json.loads((root / name / "result.json").read_text()) for name in trees}
-
-
 def run() -> list[Row]:
     """Measure and return the rows."""
     with tempfile.TemporaryDirectory(prefix="edopipe-bench-store-") as tmp:
         root = Path(tmp)
         grid, label = _grid(root)
-        given = os.environ.get("EDOPIPE_BENCH_BASE")
-        base = Path(given) if given else root / "base"
-        if not given:
-            subprocess.run(
-                ["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), BASE_COMMIT],
-                check=True,
-                capture_output=True,
-            )
-        try:
-            got = _workloads({"old": base, "new": REPO}, root, grid)
-            old, new = got["old"], got["new"]
-        finally:
-            if not given:
-                subprocess.run(
-                    ["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)],
-                    check=False,
-                    capture_output=True,
-                )
+        with tree_at(BASE_COMMIT, root) as base:
+            got = run_in_trees("store_workload.py", {"old": base, "new": REPO}, root, grid)
+    old, new = got["old"], got["new"]
     n = new["episodes"]
     rows = [
         Row(

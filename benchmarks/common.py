@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -65,3 +71,38 @@ def interleaved_all(
             fn()
             best[i] = min(best[i], time.perf_counter() - t0)
     return best
+
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@contextmanager
+def tree_at(commit: str, root: Path) -> Iterator[Path]:
+    """A source tree of ``commit``: ``EDOPIPE_BENCH_BASE`` when set, else a ``git worktree``
+    made under ``root`` and removed afterwards."""
+    given = os.environ.get("EDOPIPE_BENCH_BASE")
+    if given:
+        yield Path(given)
+        return
+    base = root / "base"
+    git = ["git", "-C", str(REPO), "worktree"]
+    subprocess.run([*git, "add", "--detach", str(base), commit], check=True, capture_output=True)
+    try:
+        yield base
+    finally:
+        subprocess.run([*git, "remove", "--force", str(base)], check=False, capture_output=True)
+
+
+def run_in_trees(script: str, trees: dict[str, Path], root: Path, *args: str) -> dict[str, dict]:
+    """Run ``benchmarks/<script> TREE *ARGS WORK OUT.json`` for every tree at once, one process
+    each (so that load hits all alike); the JSON each writes, by tree name."""
+    procs = {}
+    for name, tree in trees.items():
+        work = root / name
+        work.mkdir(parents=True)
+        cmd = [sys.executable, str(REPO / "benchmarks" / script), str(tree), *args]
+        procs[name] = subprocess.Popen([*cmd, str(work), str(work / "result.json")], cwd=work)
+    failed = [name for name, proc in procs.items() if proc.wait() != 0]
+    if failed:
+        raise RuntimeError(f"{script} failed in the {', '.join(failed)} tree")
+    return {name: json.loads((root / name / "result.json").read_text()) for name in trees}

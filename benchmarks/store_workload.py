@@ -1,6 +1,6 @@
 """One tree's side of ``bench_store``: run in a subprocess whose ``sys.path`` starts at a tree.
 
-Usage: ``python store_workload.py TREE WORK_DIR GRID OUT.json``. Runs `sim-paper-subset`'s
+Usage: ``python store_workload.py TREE GRID WORK_DIR OUT.json``. Runs `sim-paper-subset`'s
 stages up to export (simulate, extract-graphs, smooth-forces, split, export) on ``GRID`` with
 one worker, then reads light channels and whole episodes, and writes the timings as JSON. It
 uses only what both the old and the new episode store offer.
@@ -20,15 +20,14 @@ def _timed(fn: object) -> float:
     return time.perf_counter() - t0
 
 
-def main(tree: str, work: str, grid: str, out: str) -> None:
+def main(tree: str, grid: str, work: str, out: str) -> None:
     sys.path.insert(0, tree)
-    import numpy as np
+    from cloud_episode import write_cloud_episode  # beside this script, on sys.path
 
     import edopipe
     from edopipe import episodes
     from edopipe.datasets import export, split
     from edopipe.process import ExtractParams, SmoothParams, run_stage
-    from edopipe.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
     from edopipe.runtime import tune_allocator
     from edopipe.simulate import simulate
 
@@ -81,25 +80,7 @@ def main(tree: str, work: str, grid: str, out: str) -> None:
                 ep.transforms()
                 ep.actions()
 
-    # A real-style episode: 30 clouds of 300k points and two 1 kHz wrenches over 1 s.
-    rng = np.random.default_rng(0)
-    t = np.arange(1000, dtype=np.int64) * 1_000_000 + 1
-    cloud_ep = root / "cloud.mcap"
-    episodes.write(
-        cloud_ep,
-        EpisodeMeta("real1", "real", "bandage"),  # type: ignore[arg-type]
-        clouds=[
-            PointCloud(int(t[i * 33]), "camera", rng.normal(size=(300_000, 3)), {})
-            for i in range(30)
-        ],
-        wrenches=[
-            WrenchSeries(s, "ft", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 3)))
-            for s in ("a", "b")
-        ],
-        transforms=[
-            TransformSeries("world", "g", t, rng.normal(size=(1000, 3)), rng.normal(size=(1000, 4)))
-        ],
-    )
+    cloud_ep = write_cloud_episode(root / "cloud.mcap")
     sims = sorted(smooth.glob("*.mcap"))
     reads: dict[str, float] = {}
     for name, paths, rounds in (("sim", sims, 3), ("cloud", [cloud_ep], 3)):

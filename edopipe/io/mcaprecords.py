@@ -172,10 +172,9 @@ class _Checked(StreamReader):
         *,
         data_section: bool = False,
     ) -> None:
-        self.mapped = isinstance(buf, mmap.mmap)
         self.end = end
         source: Any
-        if self.mapped:
+        if isinstance(buf, mmap.mmap):
             self.view: View | None = View(buf, start, end)
             source = self.view
         else:
