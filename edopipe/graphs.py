@@ -16,6 +16,7 @@ corresponding jaw nodes, a 5th-degree polynomial fitted to the slab, and that cu
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -272,8 +273,9 @@ def graph_from_cloud(
     (axis: principal direction; extent: the 5 % and 95 % quantiles, scaled to the full width of
     a uniform strip) and ``estimated_jaw`` is set. ``slab`` is the thickness [m] of the slab
     around the plane through each jaw-node pair (default: half the column spacing); a slab with
-    fewer than ``min_points`` points after trimming leaves its interior nodes invalid (placed on
-    the straight line between the pair), and so does a gap in the slab's points wider than
+    fewer than ``min_points`` points after trimming leaves its interior nodes invalid, placed on
+    the curve of its neighbouring slabs (interpolated between the nearest fitted slab on each
+    side, or copied from the nearest), and so does a gap in the slab's points wider than
     ``max_gap`` (a fraction of the pair distance) for the nodes inside it. The curve in each
     slab is the in-plane offset from the line between the pair as a polynomial of ``degree`` in
     the position along that line, anchored to pass through both jaw nodes and refitted without
@@ -612,6 +614,7 @@ def _fit_slabs(
     valid = np.ones((rows, cols), np.bool_)
     counts: list[int] = []
     rms: list[float] = []
+    coefs: list[NDArray[np.float64] | None] = []
     for j in range(cols):
         m = in_slab[:, j]
         tj, hj = t[m, j], h[m, j]
@@ -620,25 +623,73 @@ def _fit_slabs(
         counts.append(n_in)
         if n_in < max(min_points, n_coef + 1):
             rms.append(float("nan"))
-            grid[:, j] = nodes_a[j] + frac[:, None] * d[j]
+            coefs.append(None)
             valid[1:-1, j] = False
             continue
         resid = hj[keep] - _basis(tj[keep], n_coef) @ coef
         rms.append(float(np.sqrt(np.mean(resid**2))))
-        curve = nodes_a[j] + tg[:, None] * d[j] + (basis_g @ coef)[:, None] * across[j]
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
-        tk = np.interp(frac * s[-1], s, tg)
-        grid[:, j] = (
-            nodes_a[j] + tk[:, None] * d[j] + (_basis(tk, n_coef) @ coef)[:, None] * (across[j])
-        )
-        grid[0, j], grid[-1, j] = nodes_a[j], nodes_b[j]
+        coefs.append(coef)
+        tk = _place(grid, j, coef, nodes_a, d, across, frac, tg, basis_g, n_coef)
         support = np.concatenate([[0.0], np.sort(tj[keep]), [1.0]])
         gaps = np.flatnonzero(np.diff(support) > max_gap)
         for g in gaps:
             inside = (tk > support[g]) & (tk < support[g + 1])
             valid[inside, j] = False
         valid[0, j] = valid[-1, j] = True
+    for j, borrowed in enumerate(_borrowed_curves(coefs)):
+        if coefs[j] is None:
+            _place(grid, j, borrowed, nodes_a, d, across, frac, tg, basis_g, n_coef)
     return grid, valid, counts, rms
+
+
+def _borrowed_curves(
+    coefs: Sequence[NDArray[np.float64] | None],
+) -> list[NDArray[np.float64] | None]:
+    """For each slab, its own curve, or for a slab without one the curve of its neighbours:
+    interpolated linearly across the slab index between the nearest fitted slab on each side,
+    or copied from the nearest where only one side has one (the cloth is continuous across
+    the jaw, so a neighbour's sag is a far better guess than the straight line). None when no
+    slab has a curve."""
+    fitted = [j for j, c in enumerate(coefs) if c is not None]
+    out: list[NDArray[np.float64] | None] = []
+    for j, c in enumerate(coefs):
+        if c is not None or not fitted:
+            out.append(c)
+            continue
+        left = [i for i in fitted if i < j]
+        right = [i for i in fitted if i > j]
+        if left and right:
+            lo, hi = left[-1], right[0]
+            w = (j - lo) / (hi - lo)
+            out.append((1 - w) * coefs[lo] + w * coefs[hi])  # type: ignore[operator]
+        else:
+            out.append(coefs[left[-1] if left else right[0]])
+    return out
+
+
+def _place(
+    grid: NDArray[np.float64],
+    j: int,
+    coef: NDArray[np.float64] | None,
+    nodes_a: NDArray[np.float64],
+    d: NDArray[np.float64],
+    across: NDArray[np.float64],
+    frac: NDArray[np.float64],
+    tg: NDArray[np.float64],
+    basis_g: NDArray[np.float64],
+    n_coef: int,
+) -> NDArray[np.float64]:
+    """Place slab j's nodes at equal arc length along its curve (the straight line between its
+    jaw nodes when ``coef`` is None); returns their positions along the line, in [0, 1]."""
+    if coef is None:
+        grid[:, j] = nodes_a[j] + frac[:, None] * d[j]
+        return frac
+    curve = nodes_a[j] + tg[:, None] * d[j] + (basis_g @ coef)[:, None] * across[j]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+    tk = np.interp(frac * s[-1], s, tg)
+    grid[:, j] = nodes_a[j] + tk[:, None] * d[j] + (_basis(tk, n_coef) @ coef)[:, None] * across[j]
+    grid[0, j], grid[-1, j] = nodes_a[j], nodes_a[j] + d[j]
+    return tk
 
 
 def _basis(t: NDArray[np.float64], n_coef: int) -> NDArray[np.float64]:

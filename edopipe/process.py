@@ -177,9 +177,14 @@ class StageReport:
             return [head + f"no valid node in any ({invalid} nodes invalid)."]
         mean = sum(e["mean"] * e["nodes"] for e in measured.values()) / nodes
         name = max(measured, key=lambda n: measured[n]["max"])
+        placed = [e for e in self.graph_errors.values() if e.get("invalid_mean") is not None]
+        off = ""
+        if placed and invalid:
+            placed_mean = sum(e["invalid_mean"] * e["invalid_nodes"] for e in placed) / invalid
+            off = f" (placed from their neighbouring slabs, mean {placed_mean:.2f} mm off)"
         return [
             head + f"mean {mean:.2f} mm, max {measured[name]['max']:.1f} mm ({name}); "
-            f"{invalid} of {nodes + invalid} nodes invalid."
+            f"{invalid} of {nodes + invalid} nodes invalid{off}."
         ]
 
 
@@ -460,6 +465,8 @@ def _graphs_from_camera(
         "max": round(float(err[ok].max()), 4) if ok.any() else None,
         "nodes": int(ok.sum()),
         "invalid_nodes": int((~ok).sum()),
+        # the nodes placed from their neighbours' curves, which the models read too
+        "invalid_mean": round(float(err[~ok].mean()), 4) if (~ok).any() else None,
     }
     notes = {
         "from": "simulated depth camera",

@@ -370,8 +370,20 @@ def test_slab_with_too_few_points_marks_its_interior_nodes_invalid() -> None:
     assert not valid[1:-1, 7].any() and valid[:, :7].all() and valid[[0, -1], 7].all()
     assert graph.stats.slab_points[7] == 0 and math.isnan(graph.stats.slab_rms_m[7])
     assert np.isfinite(graph.positions).all()
-    line = np.linspace(graph.positions[7], graph.positions[63], 8)
-    np.testing.assert_allclose(graph.positions.reshape(8, 8, 3)[:, 7], line, atol=1e-6)
+    # its nodes follow the sag of column 6 (the cloth sags alike across the jaw), not the line
+    err = np.linalg.norm(graph.positions - scene.truth, axis=1).reshape(8, 8)
+    line = np.linspace(scene.truth[7], scene.truth[63], 8)
+    sag = np.linalg.norm(line - scene.truth.reshape(8, 8, 3)[:, 7], axis=1)
+    assert sag.max() > 0.03 and err[:, 7].max() < MAX_LIMIT, (sag, err[:, 7])
+
+
+def test_a_slab_without_points_borrows_the_curves_of_both_neighbours() -> None:
+    from edopipe.graphs import _borrowed_curves
+
+    a, b = np.array([1.0, 0.0]), np.array([3.0, 2.0])
+    out = _borrowed_curves([None, a, None, None, b, None])
+    np.testing.assert_allclose(np.stack(out), [a, a, a + (b - a) / 3, a + 2 * (b - a) / 3, b, b])  # type: ignore[arg-type]
+    assert _borrowed_curves([None, None]) == [None, None]
 
 
 def test_nodes_inside_a_wide_gap_are_invalid() -> None:
