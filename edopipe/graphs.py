@@ -650,7 +650,7 @@ def _borrowed_curves(
     or copied from the nearest where only one side has one (the cloth is continuous across
     the jaw, so a neighbour's sag is a far better guess than the straight line). None when no
     slab has a curve."""
-    fitted = [j for j, c in enumerate(coefs) if c is not None]
+    fitted = {j: c for j, c in enumerate(coefs) if c is not None}
     out: list[NDArray[np.float64] | None] = []
     for j, c in enumerate(coefs):
         if c is not None or not fitted:
@@ -661,9 +661,9 @@ def _borrowed_curves(
         if left and right:
             lo, hi = left[-1], right[0]
             w = (j - lo) / (hi - lo)
-            out.append((1 - w) * coefs[lo] + w * coefs[hi])  # type: ignore[operator]
+            out.append((1 - w) * fitted[lo] + w * fitted[hi])
         else:
-            out.append(coefs[left[-1] if left else right[0]])
+            out.append(fitted[left[-1] if left else right[0]])
     return out
 
 
