@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test lint typecheck pytest bench schemas sysdeps clean
+.PHONY: demo test check lint typecheck pytest bench schemas sysdeps clean
 
 # System libraries the Python wheels need (open3d links libusb-1.0 and libgomp), and g++ for
 # the CPU edge kernels (without it training runs on plain autograd).
@@ -50,6 +50,11 @@ pytest: install
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
+
+# The inner loop: lint, types and every test not marked slow (the integrity campaigns, real
+# pybullet grids, Ray clusters); `make test` runs them all.
+check: lint typecheck install
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
 	$(BIN)/python -m benchmarks

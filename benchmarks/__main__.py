@@ -14,7 +14,7 @@ import pkgutil
 import sys
 from pathlib import Path
 
-from edopipe.runtime import tune_allocator
+from edopipe.runtime.allocator import tune_allocator
 
 from .common import Row
 

@@ -1,4 +1,4 @@
-"""Issue-5 benchmarks: random batches through edopipe.data; export throughput.
+"""Issue-5 benchmarks: random batches through edopipe.datasets.torchdata; export throughput.
 
 Batches are timed with one intra-op thread on both sides. The data set is the paper's size:
 143 synthetic samples (tests/datasets/fixtures.py), each with pull, lift and bandage episodes
@@ -13,9 +13,10 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import Row, interleaved
-from edopipe import data, episodes
 from edopipe.datasets import export, split
+from edopipe.datasets import torchdata as data
 from edopipe.datasets.export_validate import PAIRED_PREFIX
+from edopipe.io import episodes
 from tests.datasets.fixtures import write_samples
 
 SAMPLES = 143

@@ -11,8 +11,8 @@ from mcap.writer import CompressionType, Writer
 
 from benchmarks.common import Row, interleaved
 from benchmarks.sample_bag import SampleSpec, write_sample_bag
-from edopipe import episodes
 from edopipe.ingest import IngestOptions, SampleInfo, ingest_one
+from edopipe.io import episodes
 
 SPEC = SampleSpec(seconds=1.0, cloud_hz=30, wrench_hz=1000, points=300_000, seed=1)
 

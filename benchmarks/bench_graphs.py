@@ -59,9 +59,9 @@ def _measure() -> dict[str, float]:
     import open3d as o3d
     from scipy.signal import savgol_filter
 
-    from edopipe.forces import smooth
-    from edopipe.graphs import GripperPose, graph_from_cloud
-    from edopipe.records import WrenchSeries
+    from edopipe.core.records import WrenchSeries
+    from edopipe.preprocess.forces import smooth
+    from edopipe.preprocess.graphs import GripperPose, graph_from_cloud
 
     cloud, a, b, truth, box = _cloud()
     pa, pb = GripperPose(a), GripperPose(b)

@@ -16,9 +16,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from benchmarks.common import Row, interleaved_all
-from edopipe import episodes
-from edopipe.process import ExtractParams, SmoothParams, run_stage
-from tests.test_process import sim_episode
+from edopipe.io import episodes
+from edopipe.preprocess.run import ExtractParams, SmoothParams, run_stage
+from tests.preprocess.test_run import sim_episode
 
 N_EPISODES = 32  # enough that the fixed cost of a run (lock, progress bar, final fsyncs) is ~1%
 

@@ -48,7 +48,7 @@ def _grid(root: Path) -> Path:
 
 def _inputs(root: Path) -> tuple[Path, Path]:
     """Simulated episodes and a real-style cloud episode, written by the working tree."""
-    from edopipe.simulate import simulate
+    from edopipe.sim.run import simulate
 
     sim = root / "sim"
     simulate(

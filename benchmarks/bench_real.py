@@ -1,9 +1,9 @@
 """The real path: ingest + extract-graphs of a recording set, against reading it with rosbags.
 
-The set is written by ``edopipe.samples.write_real_samples`` (``small=True``: 2000 cloth points
-per cloud of some 5000, 30 bandage levels of 0.2 s, a 3.5 s pull; wrenches at 500 Hz, tf at
-100 Hz). Ours is what a user runs on it: ``edopipe.ingest.ingest`` with the set's manifest
-(which names the frames and the actions), then the extract-graphs stage, 1 worker. The
+The set is written by ``edopipe.ingest.synthetic.write_real_samples`` (``small=True``: 2000
+cloth points per cloud of some 5000, 30 bandage levels of 0.2 s, a 3.5 s pull; wrenches at
+500 Hz, tf at 100 Hz). Ours is what a user runs on it: ``edopipe.ingest.ingest`` with the
+set's manifest (which names the frames and the actions), then extract-graphs, 1 worker. The
 reference is the peer a user would pick instead: ``rosbags.rosbag2.Reader`` and rosbags'
 deserialiser over every message of the same topics, each cloud's x, y, z viewed as an array.
 Both read the same bags from the page cache; ours also validates, converts, writes and hashes
@@ -24,8 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from benchmarks.common import Row, interleaved_all
 from edopipe.ingest import IngestOptions, ingest
 from edopipe.ingest.manifest import load_manifest, lookup
-from edopipe.process import ExtractParams, run_stage
-from edopipe.samples import write_real_samples
+from edopipe.ingest.synthetic import write_real_samples
+from edopipe.preprocess.run import ExtractParams, run_stage
 
 TEXTILES = 4  # 8 recordings: a pull and a bandage each
 WRENCH_TOPICS = {"/ft_a/wrench": "a", "/ft_b/wrench": "b"}  # as pipelines/real-bandage.toml

@@ -41,10 +41,10 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import Row
-from edopipe.curves import epoch_seconds
-from edopipe.data import load_split
-from edopipe.schedule import SCHEDULES, default_warmup
+from edopipe.datasets.torchdata import load_split
 from edopipe.train import LOG_NAME, Trainer, load_run, prepare_data, train
+from edopipe.train.curves import epoch_seconds
+from edopipe.train.schedule import SCHEDULES, default_warmup
 
 ROOT = Path(__file__).resolve().parent.parent
 PIPELINE = ROOT / "pipelines" / "sim-quick.toml"
@@ -101,7 +101,7 @@ def _export(tmp: Path) -> tuple[Path, str]:
     if data and data != "synthetic":
         return Path(data), f"export {Path(data).name} (given)"
     if data != "synthetic":
-        from edopipe.pipeline import run
+        from edopipe.pipeline.runner import run
 
         t0 = time.perf_counter()
         report = run(PIPELINE, until="export")

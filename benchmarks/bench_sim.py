@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 
 from benchmarks.common import Row, interleaved
-from edopipe.records import Environment
+from edopipe.core.records import Environment
 from edopipe.sim.cloth import Obstacle, Scene
 from edopipe.sim.grid import Grid, Sample, SimConfig, load_grid
-from edopipe.simulate import simulate
+from edopipe.sim.run import simulate
 
 SAMPLE = Sample(28.0, 2.51)  # the middle of the paper grid
 

@@ -11,8 +11,8 @@ def write_cloud_episode(path: Path) -> Path:
     """Write the episode to ``path`` (seed 0) and return the path."""
     import numpy as np
 
-    from edopipe import episodes
-    from edopipe.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
+    from edopipe.core.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
+    from edopipe.io import episodes
 
     rng = np.random.default_rng(0)
     t = np.arange(1000, dtype=np.int64) * 1_000_000 + 1

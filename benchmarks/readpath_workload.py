@@ -23,10 +23,10 @@ def _timed(fn: object) -> float:
 def main(tree: str, sim_dir: str, cloud: str, work: str, out: str) -> None:
     sys.path.insert(0, tree)
     import edopipe
-    from edopipe import episodes
     from edopipe.datasets import export, split
-    from edopipe.process import ExtractParams, SmoothParams, run_stage
-    from edopipe.runtime import tune_allocator
+    from edopipe.io import episodes
+    from edopipe.preprocess.run import ExtractParams, SmoothParams, run_stage
+    from edopipe.runtime.allocator import tune_allocator
 
     assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__
     tune_allocator()

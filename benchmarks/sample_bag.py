@@ -2,7 +2,7 @@
 
 ``/camera/points`` (a sagging cloth surface with noise), ``/ft_a/wrench``, ``/ft_b/wrench`` and
 ``/tf``: sized by :class:`SampleSpec` (300k-point clouds at 30 Hz in ``bench_episodes``), not
-realistic. ``edopipe samples real`` (:func:`edopipe.samples.write_real_samples`) writes the
+realistic. ``edopipe samples real`` (:func:`edopipe.ingest.synthetic.write_real_samples`) writes the
 realistic sets users try edopipe with; this file shares its message helpers.
 """
 
@@ -18,7 +18,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from edopipe.errors import OutputExistsError
-from edopipe.samples import _CLOUD, _TF, _WRENCH, _header, _tf_msg
+from edopipe.ingest.synthetic import _CLOUD, _TF, _WRENCH, _header, _tf_msg
 
 
 @dataclass(frozen=True)

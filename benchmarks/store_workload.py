@@ -25,11 +25,11 @@ def main(tree: str, grid: str, work: str, out: str) -> None:
     from cloud_episode import write_cloud_episode  # beside this script, on sys.path
 
     import edopipe
-    from edopipe import episodes
     from edopipe.datasets import export, split
-    from edopipe.process import ExtractParams, SmoothParams, run_stage
-    from edopipe.runtime import tune_allocator
-    from edopipe.simulate import simulate
+    from edopipe.io import episodes
+    from edopipe.preprocess.run import ExtractParams, SmoothParams, run_stage
+    from edopipe.runtime.allocator import tune_allocator
+    from edopipe.sim.run import simulate
 
     assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__
     tune_allocator()

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edopipe import episodes
-from edopipe.records import (
+from edopipe.core.records import (
     ActionSeries,
     EpisodeMeta,
     GraphSeries,
@@ -17,6 +16,7 @@ from edopipe.records import (
     TransformSeries,
     WrenchSeries,
 )
+from edopipe.io import episodes
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -100,3 +100,22 @@ def write_episode(path: Path, *, clouds: int = 4, points: int = 500, seed: int =
 def episode(tmp_path: Path) -> Path:
     """Path of a freshly written episode."""
     return write_episode(tmp_path / "s001.bandage.mcap")
+
+
+@pytest.fixture(scope="session")
+def sim_episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """20 simulated samples, each with a pull, lift and bandage episode (read-only)."""
+    from tests.datasets.fixtures import write_samples
+
+    d = tmp_path_factory.mktemp("sim") / "episodes"
+    write_samples(d, 20)
+    return d
+
+
+@pytest.fixture(scope="session")
+def sim_export(sim_episodes: Path) -> Path:
+    """The export of ``sim_episodes`` split with seed 0 (read-only), shared by every test
+    that only reads an export."""
+    from tests.datasets.fixtures import make_export
+
+    return make_export(sim_episodes.parent)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from edopipe.cli import main
+from edopipe.cli.app import main
 
 GRID = """
 name = "tiny"

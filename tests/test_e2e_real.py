@@ -7,8 +7,8 @@ import json
 import re
 from pathlib import Path
 
-from edopipe.cli import main
-from edopipe.samples import RealSpec, write_real_samples
+from edopipe.cli.app import main
+from edopipe.ingest.synthetic import RealSpec, write_real_samples
 
 REPO = Path(__file__).resolve().parents[1]
 

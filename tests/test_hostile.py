@@ -30,7 +30,7 @@ MAX_CPU_SECONDS = 30.0
 _CHILD = """
 import json, resource, sys
 resource.setrlimit(resource.RLIMIT_AS, ({cap}, {cap}))
-from edopipe.cli import main
+from edopipe.cli.app import main
 rc = main(sys.argv[2:])
 use = resource.getrusage(resource.RUSAGE_SELF)
 # VmHWM: this process's own peak RSS (ru_maxrss would carry the parent's over fork + exec)

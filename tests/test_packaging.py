@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 import edopipe
-from edopipe.builtin import grids_dir, pipeline_file, pipeline_names, pipelines_dir
 from edopipe.errors import InputError, UnknownChoiceError
+from edopipe.runtime.builtin import grids_dir, pipeline_file, pipeline_names, pipelines_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,7 @@ def test_the_wheel_installs_and_runs_outside_the_repository(tmp_path: Path) -> N
 
     work = tmp_path / "elsewhere"
     work.mkdir()
-    where = run([str(py), "-c", "import edopipe.builtin as b; print(b.__file__); "
+    where = run([str(py), "-c", "import edopipe.runtime.builtin as b; print(b.__file__); "
                  "print(b.grids_dir())"], work).stdout.split()  # fmt: skip
     assert all(Path(w).is_relative_to(venv) for w in where), where
     exe = str(venv / "bin" / "edopipe")

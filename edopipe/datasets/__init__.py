@@ -15,7 +15,7 @@ from this package, whose names include the writers. The writers are :mod:`.split
 :mod:`.export_write` and :mod:`.export_card`); store versions, verify, diff and lineage are
 :mod:`.versioning`. The names here are loaded on first use, so importing the read side does
 not load the writers.
-The PyTorch side is :mod:`edopipe.data`; pipelines are :mod:`edopipe.pipeline`.
+The PyTorch side is :mod:`edopipe.datasets.torchdata`; pipelines are :mod:`edopipe.pipeline.runner`.
 """
 
 from __future__ import annotations
@@ -25,18 +25,12 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from edopipe.datasets.card import DatasetCard, read_card
     from edopipe.datasets.exporter import ExportResult, export
-    from edopipe.datasets.jsonio import version_id
     from edopipe.datasets.provenance import Lineage, LineageStep
     from edopipe.datasets.splitfile import SplitFile, read_split
     from edopipe.datasets.splitter import SplitResult, split
-    from edopipe.datasets.versioning import (
-        DatasetDiff,
-        Manifest,
-        diff,
-        lineage,
-        verify,
-        write_manifest,
-    )
+    from edopipe.datasets.versions import DatasetDiff, diff, lineage, verify
+    from edopipe.store.ids import version_id
+    from edopipe.store.manifest import Manifest, write_manifest
 
 __all__ = [
     "DatasetCard",
@@ -78,15 +72,15 @@ def __getattr__(name: str) -> Any:
 
         return _keep(name, getattr(splitter, name))
     if name == "version_id":
-        from edopipe.datasets import jsonio
+        from edopipe.store import ids
 
-        return _keep(name, jsonio.version_id)
+        return _keep(name, ids.version_id)
     if name in ("Lineage", "LineageStep"):
         from edopipe.datasets import provenance
 
         return _keep(name, getattr(provenance, name))
     if name in __all__:
-        from edopipe.datasets import versioning
+        from edopipe.datasets import versions as versioning
 
         return _keep(name, getattr(versioning, name))
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -22,7 +22,7 @@ A card names two ids (each described in the card's ``id_descriptions``):
   it covers the inputs, the parameters and the code of the stages that made the export.
 
 This module imports nothing of the episode store: the trainer and evaluation read exports
-through it (and :mod:`edopipe.data`) only.
+through it (and :mod:`edopipe.datasets.torchdata`) only.
 """
 
 from __future__ import annotations
@@ -34,18 +34,16 @@ from typing import Any
 
 import pyarrow as pa
 
-from edopipe.datasets.files import FileEntry, sha256_file
-from edopipe.datasets.jsonio import check_major, content_id, digest, major, read_json
+from edopipe.core.choices import ENVIRONMENTS  # codes of the environment column index into it
 from edopipe.errors import CorruptFileError, DuplicateSampleError, InputError, UsageError, choice
-from edopipe.records import Environment
+from edopipe.io.jsonio import check_major, content_id, digest, major, read_json
+from edopipe.store.files import FileEntry, sha256_file
 
 CARD_NAME = "dataset.json"
 CARD_SCHEMA = "edopipe.dataset"
 CARD_SCHEMA_VERSION = "2.0"  # 2: Arrow IPC stream shards, content-based version ids
 SHARD_SCHEMA_VERSION = "2.0"  # 2: the Arrow IPC stream format (1: the file format)
 SHARD_KINDS = ("interactions", "exploration", "params")
-ENVIRONMENTS: tuple[str, ...] = tuple(e.value for e in Environment)
-"""Codes of the ``environment`` column: index into this tuple."""
 INTERACTION_ENVS = ("lift", "bandage")
 EXPLORATION_ENV = "pull"
 WRENCH_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")

@@ -9,9 +9,10 @@ from typing import Any
 import pyarrow as pa
 
 from edopipe.datasets.card import CARD_NAME, dataset_id, read_card, read_shard
-from edopipe.datasets.files import MANIFEST_NAME, FileEntry, check_files
-from edopipe.datasets.jsonio import is_id, read_json
 from edopipe.errors import InputError
+from edopipe.io.jsonio import read_json
+from edopipe.store.files import MANIFEST_NAME, FileEntry, check_files
+from edopipe.store.ids import is_id
 
 
 def verify_export(path: Path) -> list[str]:

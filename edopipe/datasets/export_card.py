@@ -29,10 +29,10 @@ from edopipe.datasets.card import (
     dataset_id,
 )
 from edopipe.datasets.export_validate import EpisodeData, ExportOptions, has_mesh
-from edopipe.datasets.files import file_entry
-from edopipe.datasets.jsonio import STORE_KEY_ABOUT, digest, dump_json, episode_stages
 from edopipe.datasets.splitfile import SplitFile
 from edopipe.io.atomic import write_bytes_atomic
+from edopipe.io.jsonio import STORE_KEY_ABOUT, digest, dump_json, episode_stages
+from edopipe.store.files import file_entry
 
 
 def shapes(opts: ExportOptions, keys: Sequence[str], mesh: bool = False) -> dict[str, Any]:

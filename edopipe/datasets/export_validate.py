@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe import episodes as ep_mod
+from edopipe.core.records import NodeOrder
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV, INTERACTION_ENVS
 from edopipe.datasets.splitfile import SplitFile
 from edopipe.datasets.splitter import expand_inputs
 from edopipe.errors import DuplicateSampleError, InputError, UsageError
-from edopipe.records import NodeOrder
+from edopipe.io import episodes as ep_mod
 
 PAIRED_PREFIX = "/wrench_paired/"
 

@@ -17,6 +17,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
+from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, DEFAULT_DATAPOINTS
 from edopipe.datasets.card import CARD_NAME, INTERACTION_ENVS
 from edopipe.datasets.export_build import build_split, statistics
 from edopipe.datasets.export_card import write_card
@@ -24,7 +25,6 @@ from edopipe.datasets.export_validate import check_options, read_inputs
 from edopipe.datasets.export_write import remove_stale, write_split
 from edopipe.datasets.splitfile import SPLIT_NAME, read_split
 from edopipe.errors import OutputExistsError
-from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, DEFAULT_DATAPOINTS
 
 DEFAULT_SHARD_ROWS = 1 << 18
 

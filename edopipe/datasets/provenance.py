@@ -2,7 +2,7 @@
 
 A card carries its lineage (the stages that made its episodes, the split, the export), so the
 steps behind an export, or a model trained on it, are read from the card alone, without the
-store or the episodes. :func:`edopipe.datasets.versioning.lineage` adds what manifests and
+store or the episodes. :func:`edopipe.datasets.versions.lineage` adds what manifests and
 episode metadata say.
 """
 
@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+from edopipe.core.records import canonical_json
 from edopipe.datasets.card import DatasetCard
-from edopipe.datasets.jsonio import jsonable
-from edopipe.records import canonical_json
+from edopipe.io.jsonio import jsonable
 
 
 class Origin(Enum):

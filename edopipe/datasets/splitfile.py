@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from edopipe import __version__
-from edopipe.datasets.jsonio import content_id, digest, major, read_json
 from edopipe.errors import CorruptFileError, DuplicateSampleError, InputError
+from edopipe.io.jsonio import content_id, digest, major, read_json
 
 SPLIT_NAME = "split.json"
 SPLIT_SCHEMA = "edopipe.split"

@@ -26,8 +26,7 @@ from typing import Any
 import numpy as np
 
 from edopipe import __version__
-from edopipe import episodes as ep_mod
-from edopipe.datasets.jsonio import STORE_KEY_ABOUT, digest, dump_json, episode_stages
+from edopipe.core.records import EpisodeMeta, Source
 from edopipe.datasets.splitfile import (
     SPLIT_ID_ABOUT,
     SPLIT_SCHEMA,
@@ -39,8 +38,9 @@ from edopipe.datasets.splitfile import (
     split_id,
 )
 from edopipe.errors import DuplicateSampleError, InputError, OutputExistsError, UsageError
+from edopipe.io import episodes as ep_mod
 from edopipe.io.atomic import write_bytes_atomic
-from edopipe.records import EpisodeMeta, Source
+from edopipe.io.jsonio import STORE_KEY_ABOUT, digest, dump_json, episode_stages
 
 DEFAULT_RATIOS: dict[Source, tuple[float, ...]] = {
     Source.SIM: (0.8, 0.1, 0.1),

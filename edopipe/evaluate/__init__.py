@@ -22,11 +22,11 @@ and sorted by its card into the experiments of Section VI:
 5. **Qualitative figure**: for two test cloths with the most different parameters, the initial,
    true and predicted graphs (at the largest action) of EDO-Net and NC side by side.
 
-Models that need physical properties (OF, OI, a forward OS, see :mod:`edopipe.groundtruth`)
+Models that need physical properties (OF, OI, a forward OS, see :mod:`edopipe.train.groundtruth`)
 are scored on the test cloths that have them all; their cells then say ``(n = k of N)``.
 
 **Reference floors.** Every δG table (generalisation, Bandage2Lifting) and the inverse table
-also carry rows ``floor: ...``: predictors that learn nothing (:mod:`edopipe.floors`: the
+also carry rows ``floor: ...``: predictors that learn nothing (:mod:`edopipe.evaluate.floors`: the
 per-level mean of the training δG, the nearest training cloth by G0 and by true parameters; for
 inverse models the train mean action and the nearest cloths' actions), computed from the train
 split of the export the column's runs were trained on and scored exactly like the models: the
@@ -62,10 +62,18 @@ from typing import Any
 
 import torch
 
-from edopipe.data import model_param_names
+from edopipe.datasets.torchdata import model_param_names
 from edopipe.errors import UsageError
 from edopipe.evaluate.probe import probe_run
 from edopipe.evaluate.qualitative import pick_samples, qualitative
+from edopipe.evaluate.report import (
+    ProbeRow,
+    csv_bytes,
+    markdown_table,
+    plot_bars,
+    write_probe,
+    write_text,
+)
 from edopipe.evaluate.scoring import Data, Run, find_dataset, run_role, score, spread
 from edopipe.evaluate.tables import (
     CSV_HEADER,
@@ -83,10 +91,9 @@ from edopipe.evaluate.tables import (
     ordered,
     seed_lines,
 )
-from edopipe.groundtruth import not_probed, used_in_run
-from edopipe.report import ProbeRow, csv_bytes, markdown_table, plot_bars, write_probe, write_text
-from edopipe.runtime import log_console
+from edopipe.runtime.allocator import log_console
 from edopipe.train import display_name, load_run, resolve_device
+from edopipe.train.groundtruth import not_probed, used_in_run
 
 __all__ = [
     "DEFAULT_PROBE_T",
@@ -368,7 +375,7 @@ def evaluate(
     """Evaluate finished runs on unseen samples; write Markdown/CSV tables and PNG figures.
 
     ``not_trained`` lists runs a pipeline's train stage skipped (``name``, ``label`` and
-    ``reason``, see :func:`edopipe.groundtruth.write_not_trained`); the report names them.
+    ``reason``, see :func:`edopipe.train.groundtruth.write_not_trained`); the report names them.
     ``progress`` draws a bar on stderr: one step per run scored, per table and per figure.
     """
     if not runs:

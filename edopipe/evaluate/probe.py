@@ -14,10 +14,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from edopipe.evaluate.report import ProbeRow
 from edopipe.evaluate.scoring import Data, Run
-from edopipe.groundtruth import complete
 from edopipe.model import Variant
-from edopipe.report import ProbeRow
 from edopipe.train import (
     DeviceData,
     display_name,
@@ -25,6 +24,7 @@ from edopipe.train import (
     param_statistics,
     prepare_data,
 )
+from edopipe.train.groundtruth import complete
 
 __all__ = ["probe_run"]
 

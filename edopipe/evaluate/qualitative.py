@@ -15,11 +15,11 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from edopipe.data import statistics
+from edopipe.datasets.torchdata import statistics
+from edopipe.evaluate.floors import varies
+from edopipe.evaluate.report import GraphPanel, plot_graphs
 from edopipe.evaluate.scoring import Data, Run, predict
-from edopipe.floors import varies
 from edopipe.model import Variant
-from edopipe.report import GraphPanel, plot_graphs
 from edopipe.train import display_name
 
 __all__ = ["pick_samples", "qualitative"]

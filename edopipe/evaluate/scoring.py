@@ -17,11 +17,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from edopipe.data import SplitTensors, load_split, model_param_names
 from edopipe.datasets.card import CARD_NAME, DatasetCard, read_card
+from edopipe.datasets.torchdata import SplitTensors, load_split, model_param_names
 from edopipe.errors import InputError
-from edopipe.floors import FloorData, FloorPrediction, forward_floors, inverse_floors
-from edopipe.groundtruth import needs_ground_truth, no_cloths_error, restrict
+from edopipe.evaluate.floors import FloorData, FloorPrediction, forward_floors, inverse_floors
 from edopipe.train import (
     EVAL_CHUNK,
     DeviceData,
@@ -33,6 +32,7 @@ from edopipe.train import (
     param_statistics,
     prepare_data,
 )
+from edopipe.train.groundtruth import needs_ground_truth, no_cloths_error, restrict
 
 __all__ = [
     "Data",

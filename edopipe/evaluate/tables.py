@@ -16,9 +16,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from edopipe.evaluate.report import csv_bytes, markdown_table, mean_std, seed_spread, write_text
 from edopipe.evaluate.scoring import Data, Floor, Run, score_floors, spread
 from edopipe.model import Variant
-from edopipe.report import csv_bytes, markdown_table, mean_std, seed_spread, write_text
 from edopipe.train import display_name
 
 __all__ = [

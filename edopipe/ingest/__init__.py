@@ -9,22 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from edopipe.episodes import TOPIC_ACTION, TOPIC_CLOUD, TOPIC_TF, EpisodeWriter, episode_filename
-from edopipe.errors import (
-    ConfigError,
-    DuplicateSampleError,
-    EdopipeError,
-    InputError,
-    UsageError,
-    choice,
-)
-from edopipe.frames import TransformTree
-from edopipe.ingest.actions import check_coverage, derive_action
-from edopipe.ingest.base import Converter, ConvertReport, IngestOptions, SampleInfo, SourceKind
-from edopipe.ingest.manifest import ENVIRONMENTS, check_name
-from edopipe.io.atomic import store_lock
-from edopipe.io.mcapfile import McapFile
-from edopipe.records import (
+from edopipe.core.frames import TransformTree
+from edopipe.core.records import (
     METADATA_NAME,
     ActionSeries,
     Environment,
@@ -33,7 +19,21 @@ from edopipe.records import (
     TransformSeries,
     WrenchSeries,
 )
-from edopipe.rig import ActionFrom, ActionSpec, SensorConfig
+from edopipe.core.rig import ActionFrom, ActionSpec, SensorConfig
+from edopipe.errors import (
+    ConfigError,
+    DuplicateSampleError,
+    EdopipeError,
+    InputError,
+    UsageError,
+    choice,
+)
+from edopipe.ingest.actions import check_coverage, derive_action
+from edopipe.ingest.base import Converter, ConvertReport, IngestOptions, SampleInfo, SourceKind
+from edopipe.ingest.manifest import ENVIRONMENTS, check_name
+from edopipe.io.atomic import store_lock
+from edopipe.io.episodes import TOPIC_ACTION, TOPIC_CLOUD, TOPIC_TF, EpisodeWriter, episode_filename
+from edopipe.io.mcapfile import McapFile
 
 __all__ = [
     "IngestOptions",

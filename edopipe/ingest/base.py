@@ -11,9 +11,9 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 from edopipe.errors import InputError
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits, Loss
-from edopipe.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 
 
 class SourceKind(StrEnum):

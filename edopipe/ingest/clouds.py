@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.records import PointCloud
 from edopipe.errors import InputError
 from edopipe.io.mcapfile import Limits
-from edopipe.records import PointCloud
 
 MAX_HEADER_BYTES = 1 << 16
 """Longest PLY or PCD header read [bytes]."""

@@ -90,6 +90,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edopipe.core.records import TransformSeries, WrenchSeries
 from edopipe.errors import ConfigError, InputError, UnsafeNameError
 from edopipe.ingest.base import (
     ConvertReport,
@@ -105,7 +106,6 @@ from edopipe.ingest.clouds import (
     read_cloud,
 )
 from edopipe.ingest.manifest import check_name, iter_csv
-from edopipe.records import TransformSeries, WrenchSeries
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
 LAYOUT_FILE = "folder.toml"

@@ -49,7 +49,7 @@ Both formats share the rules:
   CSV cell), kept as a unit vector; ``world_frame``, ``cloud_frame``, ``gripper_a_frame``,
   ``gripper_b_frame`` (frame names); ``camera`` and ``ft_sensor`` (model names, free text);
 - ``action`` says where the action of the recording comes from (see
-  :class:`edopipe.rig.ActionSpec`): a command topic, ``{ topic = "/bandage/force_cmd",
+  :class:`edopipe.core.rig.ActionSpec`): a command topic, ``{ topic = "/bandage/force_cmd",
   field = "data", unit = "N" }`` (``field`` a dotted path into the message, default ``data``),
   or derived from what was recorded, ``{ from = "tf", measure = "separation" }`` (the change of
   the grippers' distance [m], for the pull), ``{ from = "tf", measure = "height" }`` (their
@@ -78,6 +78,9 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from edopipe.core.choices import ENVIRONMENTS
+from edopipe.core.records import check_name as _records_check_name
+from edopipe.core.rig import ActionSpec, SensorConfig, number, text
 from edopipe.errors import (
     ConfigError,
     DuplicateSampleError,
@@ -86,17 +89,12 @@ from edopipe.errors import (
     did_you_mean,
 )
 from edopipe.ingest.base import SampleInfo
-from edopipe.records import Environment
-from edopipe.records import check_name as _records_check_name
-from edopipe.rig import ActionSpec, SensorConfig, number, text
 
 MAX_MANIFEST_BYTES = 16 << 20
 """Largest manifest file read [bytes]."""
 
 MAX_CSV_LINE = 1 << 16
 """Longest CSV line read, in characters, for manifests and the CSVs of cloud folders."""
-
-ENVIRONMENTS = tuple(e.value for e in Environment)
 
 
 _PROPERTY_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_\-]{0,63}")

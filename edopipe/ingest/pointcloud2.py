@@ -1,4 +1,4 @@
-"""``sensor_msgs/msg/PointCloud2`` to :class:`~edopipe.records.PointCloud`, of any field layout.
+"""``sensor_msgs/msg/PointCloud2`` to :class:`~edopipe.core.records.PointCloud`, any field layout.
 
 The layout (fields, steps, sizes) is checked against the message's bytes before any view is made.
 """
@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.records import PointCloud
 from edopipe.errors import CorruptFileError, InputError
-from edopipe.records import PointCloud
 
 __all__ = ["CloudConversion", "cloud_from_pointcloud2"]
 

@@ -25,13 +25,13 @@ from typing import Any
 import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from edopipe.core.records import TransformSeries, WrenchSeries
+from edopipe.core.rig import ActionFrom
 from edopipe.errors import CorruptFileError, EdopipeError, InputError, UnsafeNameError
 from edopipe.ingest.actions import ACTION_TYPES, action_series, field_value
 from edopipe.ingest.base import ConvertReport, IngestOptions, Sink, check_finite, check_times
 from edopipe.ingest.manifest import check_name  # the strict (fullmatch) name check
 from edopipe.ingest.pointcloud2 import cloud_from_pointcloud2
-from edopipe.records import TransformSeries, WrenchSeries
-from edopipe.rig import ActionFrom
 
 __all__ = [
     "CLOUD_TYPE",

@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.records import ActionKind, Environment
 from edopipe.errors import SimulationError
-from edopipe.records import ActionKind, Environment
 from edopipe.sim.cloth import Obstacle, Scene, gantry_wrench
 from edopipe.sim.grid import Sample, SimConfig
 

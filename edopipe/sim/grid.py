@@ -3,7 +3,7 @@
 A *sample* is one cloth: an elastic (spring) stiffness and a bending stiffness. Everything else
 (mass, size, mesh resolution, scene geometry, step counts) is fixed per grid in a
 :class:`SimConfig`. Grids are TOML files: the built-in ``paper`` and ``quick`` grids live in
-``pipelines/grids/`` and ship as package data (found with :func:`edopipe.builtin.grids_dir`,
+``pipelines/grids/`` and ship as package data (found with :func:`edopipe.runtime.builtin.grids_dir`,
 from any directory); any other path is read as a user grid.
 
 Units: every length, mass, force and time in :class:`SimConfig` is unscaled SI (m, kg, N, s).
@@ -46,12 +46,13 @@ from typing import Any
 
 import numpy as np
 
-from edopipe.builtin import grids_dir
+from edopipe.core.records import check_name
 from edopipe.errors import ConfigError
-from edopipe.records import check_name
+from edopipe.runtime.builtin import grids_dir
 
 BUILTIN_GRIDS = ("paper", "quick")
-"""Names of the grids shipped in ``pipelines/grids/`` (package data, see :mod:`edopipe.builtin`)."""
+"""Names of the grids shipped in ``pipelines/grids/`` (package data, see
+:mod:`edopipe.runtime.builtin`)."""
 
 
 @dataclass(frozen=True)

@@ -9,13 +9,14 @@ finished run), :mod:`~edopipe.train.lineage` (a run's lineage, from the dataset 
 ``edopipe.train``.
 
 The trainer reads only an export (``dataset.json`` plus Arrow shards, through
-:mod:`edopipe.data`), keeps every datapoint of the train and val splits resident on the device,
+:mod:`edopipe.datasets.torchdata`), keeps every datapoint of the train and val splits resident on
+the device,
 and runs the paper's recipe (Section V-B): Adam, lr 1e-3, weight decay 1e-5, batch 8, data
 normalised with the train statistics of the card, MSE on the normalised displacement δG
 (plus, for OS, ``os_weight`` times the MSE of the predicted against the normalised ground-truth
 parameters; for inverse models the MSE of the normalised action).
 
-Ground truth is optional (:mod:`edopipe.groundtruth`): NC, EDO-Net and EDO1 read no physical
+Ground truth is optional (:mod:`edopipe.train.groundtruth`): NC, EDO-Net and EDO1 read no physical
 properties. OF, OI and a forward OS train, validate and are tested on the samples that have every
 property of the card's ``param_names``; the run says how many (train.log, the progress bar's
 console and ``ground_truth`` in run.json), and is refused on an export that records none.
@@ -34,11 +35,11 @@ A run folder holds::
     last.pt         the latest epoch, with the optimizer state, for ``resume=True``
     metrics.jsonl   one JSON line per epoch: epoch, train_loss, val_loss, best (no timings)
     train.log       human-readable progress with wall-clock timings (the only place they go)
-    loss_curve.png  train and val loss against epoch and wall time (:mod:`edopipe.curves`)
+    loss_curve.png  train and val loss against epoch and wall time (:mod:`edopipe.train.curves`)
     run.json        the run card, written last: config, dataset version and lineage, metrics
 
 The learning rate follows ``schedule`` (constant, cosine or onecycle with a linear warm-up,
-:mod:`edopipe.schedule`), stepped after every optimiser step; the last checkpoint carries the
+:mod:`edopipe.train.schedule`), stepped after every optimiser step; the last checkpoint carries the
 scheduler's state, so a resumed run continues it.
 
 Checkpoints are ``torch.save`` files of plain data and tensors only, read back with

@@ -16,11 +16,11 @@ from typing import Any
 
 import torch
 
-from edopipe.datasets.jsonio import jsonable
 from edopipe.errors import ConfigError, UsageError, choice
-from edopipe.groundtruth import needs_ground_truth
+from edopipe.io.jsonio import jsonable
 from edopipe.model import ModelConfig, Variant
-from edopipe.schedule import DEFAULT_SCHEDULE, check_schedule, check_warmup
+from edopipe.train.groundtruth import needs_ground_truth
+from edopipe.train.schedule import DEFAULT_SCHEDULE, check_schedule, check_warmup
 
 __all__ = [
     "DEFAULT_T",
@@ -141,7 +141,7 @@ class TrainConfig:
     batch_size: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-5
-    schedule: str = DEFAULT_SCHEDULE  # constant | cosine | onecycle (edopipe.schedule)
+    schedule: str = DEFAULT_SCHEDULE  # constant | cosine | onecycle (edopipe.train.schedule)
     warmup_epochs: int = 0
     seed: int = 0
     inverse: bool = False

@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.datasets.card import DatasetCard
-from edopipe.datasets.jsonio import jsonable
 from edopipe.datasets.provenance import Lineage, LineageStep, Origin, card_steps
-from edopipe.schedule import DEFAULT_SCHEDULE
+from edopipe.io.jsonio import jsonable
 from edopipe.train.runs import RUN_CARD_NAME, read_run_card
+from edopipe.train.schedule import DEFAULT_SCHEDULE
 
 __all__ = ["dataset_lineage", "run_lineage"]
 

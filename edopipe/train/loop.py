@@ -20,15 +20,13 @@ import torch
 from torch import Tensor, nn
 
 from edopipe import __version__
-from edopipe.curves import LOSS_CURVE_NAME, write_loss_curve
-from edopipe.data import load_split
-from edopipe.datasets.jsonio import dump_json, jsonable, version_id
+from edopipe.datasets.torchdata import load_split
 from edopipe.errors import CorruptFileError, EdopipeError, UsageError
-from edopipe.groundtruth import Coverage, restrict
 from edopipe.io.atomic import write_bytes_atomic
+from edopipe.io.jsonio import dump_json, jsonable
 from edopipe.model import Variant, count_parameters
-from edopipe.runtime import log_console
-from edopipe.schedule import DEFAULT_SCHEDULE, describe
+from edopipe.runtime.allocator import log_console
+from edopipe.store.ids import version_id
 from edopipe.train.config import (
     DEFAULT_T_SAMPLING,
     EXPLORE_SAMPLING,
@@ -38,7 +36,9 @@ from edopipe.train.config import (
     TSampling,
     display_name,
 )
+from edopipe.train.curves import LOSS_CURVE_NAME, write_loss_curve
 from edopipe.train.device import DeviceData, param_statistics, prepare_data
+from edopipe.train.groundtruth import Coverage, restrict
 from edopipe.train.lineage import dataset_lineage
 from edopipe.train.plan import Plan, apply_init, plan_run, resume_point
 from edopipe.train.runs import (
@@ -52,6 +52,7 @@ from edopipe.train.runs import (
     Checkpoint,
     save_checkpoint,
 )
+from edopipe.train.schedule import DEFAULT_SCHEDULE, describe
 from edopipe.train.trainer import Trainer, build_model, deterministic
 
 __all__ = ["TrainResult", "loss_curve_title", "train"]
@@ -449,7 +450,7 @@ def train(
     "val" when the export has a non-empty one, else the train loss) selects the best checkpoint.
     ``checkpoint_every`` epochs (and after the last) best.pt and last.pt are written.
     ``schedule`` (constant, cosine or onecycle) shapes the lr after a linear warm-up of
-    ``warmup_epochs`` (None: 0, 5 % or 30 % of the epochs, :mod:`edopipe.schedule`).
+    ``warmup_epochs`` (None: 0, 5 % or 30 % of the epochs, :mod:`edopipe.train.schedule`).
     """
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise UsageError(f"checkpoint_every must be a positive integer, not {checkpoint_every!r}.")

@@ -19,13 +19,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from edopipe.data import model_param_names
 from edopipe.datasets.card import CARD_NAME, DatasetCard, read_card
+from edopipe.datasets.torchdata import model_param_names
 from edopipe.errors import InputError, OutputExistsError, UsageError
-from edopipe.groundtruth import Coverage, require
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.model import ModelConfig, Variant
-from edopipe.schedule import check_schedule, default_warmup, has_horizon
 from edopipe.train.config import (
     DEFAULT_T,
     DEFAULT_T_SAMPLING,
@@ -40,6 +38,7 @@ from edopipe.train.config import (
     parse_variant,
     resolve_device,
 )
+from edopipe.train.groundtruth import Coverage, require
 from edopipe.train.runs import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
@@ -48,6 +47,7 @@ from edopipe.train.runs import (
     load_checkpoint,
     read_run_card,
 )
+from edopipe.train.schedule import check_schedule, default_warmup, has_horizon
 
 __all__ = [
     "VERIFIED_DIR",

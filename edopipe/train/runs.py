@@ -18,9 +18,9 @@ import torch
 from torch import Tensor
 
 from edopipe import __version__
-from edopipe.datasets.jsonio import jsonable, read_json
 from edopipe.errors import ConfigError, CorruptFileError, InputError, SchemaVersionError
 from edopipe.io.atomic import atomic_output
+from edopipe.io.jsonio import jsonable, read_json
 from edopipe.model import EdoNet, InverseModel
 from edopipe.train.config import TrainConfig
 from edopipe.train.trainer import build_model

@@ -11,12 +11,12 @@ import pyarrow as pa
 import pytest
 import torch
 
-from edopipe import episodes
-from edopipe.data import load_split
 from edopipe.datasets import read_split, split
 from edopipe.datasets.card import VERSION_ID_ABOUT, dataset_id, read_card
-from edopipe.datasets.jsonio import STORE_KEY_ABOUT
+from edopipe.datasets.torchdata import load_split
 from edopipe.errors import DuplicateSampleError, InputError, OutputExistsError
+from edopipe.io import episodes
+from edopipe.io.jsonio import STORE_KEY_ABOUT
 from tests.datasets.fixtures import make_export, write_processed, write_samples
 
 

@@ -9,10 +9,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from edopipe import episodes
+from edopipe.core.records import ActionKind, ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
 from edopipe.datasets import export, read_card, split
 from edopipe.errors import InputError
-from edopipe.records import ActionKind, ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
+from edopipe.io import episodes
 
 from .fixtures import grid
 

@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edopipe import episodes
 from edopipe.datasets import SplitFile, read_split, split
 from edopipe.datasets.splitter import split_counts
 from edopipe.errors import CorruptFileError, DuplicateSampleError, InputError, UsageError
+from edopipe.io import episodes
 from tests.datasets.fixtures import param_grid, write_processed, write_samples
 
 
@@ -223,7 +223,7 @@ def test_no_inputs(tmp_path: Path) -> None:
 def test_a_redigested_edit_and_an_old_split_file_are_refused(
     sim_episodes: Path, tmp_path: Path
 ) -> None:
-    from edopipe.datasets.jsonio import digest
+    from edopipe.io.jsonio import digest
 
     split([sim_episodes], tmp_path / "s.json")
     data = json.loads((tmp_path / "s.json").read_text())

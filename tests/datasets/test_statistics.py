@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edopipe import data
 from edopipe.datasets import export, read_card, split
+from edopipe.datasets import torchdata as data
 from edopipe.datasets.export_build import _scales
 from edopipe.train import param_statistics
 

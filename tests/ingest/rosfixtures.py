@@ -12,8 +12,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from edopipe import episodes
-from edopipe.episodes import EpisodeWriter
+from edopipe.core.records import Environment, EpisodeMeta, Source
 from edopipe.ingest.base import ConvertReport, IngestOptions
 from edopipe.ingest.ros import (
     CLOUD_TYPE,
@@ -22,7 +21,8 @@ from edopipe.ingest.ros import (
     ros1_typestore,
     ros2_typestore,
 )
-from edopipe.records import Environment, EpisodeMeta, Source
+from edopipe.io import episodes
+from edopipe.io.episodes import EpisodeWriter
 
 NS = 1_000_000_000
 FLOAT32, FLOAT64, UINT8, UINT16, UINT32 = 7, 8, 2, 4, 6

@@ -10,13 +10,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edopipe import episodes
+from edopipe.core.records import ActionKind
+from edopipe.core.rig import (
+    ActionFrom,
+    ActionSpec,
+    SensorConfig,
+    TfMeasure,
+    Unit,
+    parse_action_option,
+)
 from edopipe.errors import ConfigError, InputError
 from edopipe.ingest import IngestOptions, SampleInfo, ingest, ingest_one
 from edopipe.ingest.actions import action_series
 from edopipe.ingest.manifest import load_manifest, lookup
-from edopipe.records import ActionKind
-from edopipe.rig import ActionFrom, ActionSpec, SensorConfig, TfMeasure, Unit, parse_action_option
+from edopipe.io import episodes
 
 from . import rosfixtures as fx
 

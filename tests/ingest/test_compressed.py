@@ -16,12 +16,12 @@ import zstandard
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from edopipe import episodes
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.ingest import IngestOptions, SampleInfo, ingest_one
 from edopipe.ingest import compression as comp
 from edopipe.ingest.base import ConvertReport
 from edopipe.ingest.ros import CLOUD_TYPE, ros2_typestore
+from edopipe.io import episodes
 from edopipe.io.mcapfile import Limits
 
 from . import rosfixtures as fx

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from edopipe import episodes
-from edopipe.cli import main
-from edopipe.inspect import validate
+from edopipe.cli.app import main
+from edopipe.io import episodes
 from edopipe.io.mcapfile import McapFile
+from edopipe.io.mcapinfo import validate
 from tests.conftest import write_episode
 
 

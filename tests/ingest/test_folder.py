@@ -13,8 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from edopipe import episodes
-from edopipe.episodes import EpisodeWriter
 from edopipe.errors import ConfigError, InputError, UnsafeNameError
 from edopipe.ingest.base import ConvertReport, IngestOptions
 from edopipe.ingest.folder import (
@@ -25,6 +23,8 @@ from edopipe.ingest.folder import (
     parse_stamp_s,
     read_wrench_csv,
 )
+from edopipe.io import episodes
+from edopipe.io.episodes import EpisodeWriter
 from edopipe.io.mcapfile import Limits
 from tests.conftest import make_meta
 
@@ -483,7 +483,7 @@ def test_wrench_csv_roundtrip(tmp_path_factory: pytest.TempPathFactory, data: li
 def test_cli_ingests_folders_with_a_manifest(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from edopipe.cli import main
+    from edopipe.cli.app import main
 
     good = make_folder(tmp_path / "day1" / "run_001")
     bad = make_folder(tmp_path / "day1" / "run_002")

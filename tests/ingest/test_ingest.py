@@ -6,11 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from edopipe import episodes
-from edopipe.cli import main
+from edopipe.cli.app import main
 from edopipe.errors import InputError
 from edopipe.ingest import IngestOptions, SampleInfo, SourceKind, detect, ingest
-from edopipe.inspect import validate
+from edopipe.io import episodes
+from edopipe.io.mcapinfo import validate
 from tests.conftest import write_episode
 
 

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from edopipe.core.rig import ActionFrom, ActionSpec, SensorConfig, TfMeasure, Unit
 from edopipe.errors import ConfigError, DuplicateSampleError, UnsafeNameError
 from edopipe.ingest import manifest as manifest_mod
 from edopipe.ingest.base import SampleInfo
 from edopipe.ingest.manifest import load_manifest, lookup, recording_key
-from edopipe.rig import ActionFrom, ActionSpec, SensorConfig, TfMeasure, Unit
 
 
 def doc_blocks() -> list[str]:

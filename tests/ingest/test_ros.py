@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from edopipe.core.records import check_name
 from edopipe.errors import CorruptFileError, EdopipeError, InputError, UnsafeNameError
 from edopipe.ingest.base import IngestOptions
 from edopipe.ingest.ros import (
@@ -23,7 +24,6 @@ from edopipe.ingest.ros import (
 )
 from edopipe.ingest.ros1 import convert_ros1_bag
 from edopipe.ingest.rosbag2 import convert_ros2_bag
-from edopipe.records import check_name
 
 from . import rosfixtures as fx
 from .rosfixtures import T0, TS1, TS2, convert, minimal, read, ros2_bag

@@ -11,9 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
 
-from edopipe import episodes
 from edopipe.errors import CorruptFileError
-from edopipe.io import mcapfile
+from edopipe.io import episodes, mcapfile
 from edopipe.io.mcapfile import MAGIC, Limits, McapFile
 from tests.conftest import write_episode
 from tests.io.test_mcapfile_campaign import reseal

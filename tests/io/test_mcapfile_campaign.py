@@ -1,6 +1,6 @@
 """The integrity campaign: damaged episodes, ours and stock-written, against every reader.
 
-Each case makes ``validate``, the stage reader (:class:`edopipe.episodes.Episode`), the ingest
+Each case makes ``validate``, the stage reader (:class:`edopipe.io.episodes.Episode`), the ingest
 reader (:meth:`McapFile.walk`) and ``info`` either fail with an EdopipeError naming the file
 and a byte offset, or read exactly the original messages: every single-bit flip outside chunk
 data, random flips inside chunk data, truncations, decompression bombs (peak memory measured
@@ -29,12 +29,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from edopipe import episodes
-from edopipe.errors import EdopipeError
-from edopipe.inspect import info, validate
-from edopipe.io.descriptors import file_descriptor_set
-from edopipe.io.mcapfile import McapFile
-from edopipe.records import (
+from edopipe.core.records import (
     METADATA_NAME,
     ActionSeries,
     Environment,
@@ -42,6 +37,13 @@ from edopipe.records import (
     Source,
     WrenchSeries,
 )
+from edopipe.errors import EdopipeError
+from edopipe.io import episodes
+from edopipe.io.descriptors import file_descriptor_set
+from edopipe.io.mcapfile import McapFile
+from edopipe.io.mcapinfo import info, validate
+
+pytestmark = pytest.mark.slow  # the integrity campaign: `make check` leaves it to `make test`
 
 Messages = dict[str, list[tuple[int, bytes]]]
 _T = np.arange(1, 6, dtype=np.int64) * 1_000_000
@@ -407,9 +409,9 @@ def _lz4_tail(mb: int) -> bytes:
 _PROBE = r"""
 import sys, tracemalloc
 from pathlib import Path
-from edopipe import episodes
+from edopipe.io import episodes
 from edopipe.errors import EdopipeError
-from edopipe.inspect import info, validate
+from edopipe.io.mcapinfo import info, validate
 from edopipe.io.mcapfile import McapFile
 tracemalloc.start()
 for name in sys.argv[1:]:

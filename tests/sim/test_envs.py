@@ -8,8 +8,8 @@ from functools import cache
 import numpy as np
 import pytest
 
+from edopipe.core.records import ActionKind, Environment
 from edopipe.errors import SimulationError
-from edopipe.records import ActionKind, Environment
 from edopipe.sim.cloth import Scene
 from edopipe.sim.envs import EnvResult, levels, run_env, run_pull
 from edopipe.sim.grid import Sample, SimConfig, load_grid

@@ -1,0 +1,1 @@
+"""The command line: one typer app, its options, checks and output."""

@@ -1,0 +1,1 @@
+"""The rig's vocabulary: typed records, the rig's frames and transforms, the closed sets."""

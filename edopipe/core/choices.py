@@ -1,0 +1,47 @@
+"""The closed sets of edopipe, each declared once: an Enum, and the choices derived from it.
+
+An option, a pipeline key or a manifest field that takes one of a closed set of names checks
+it against the tuples here (with :func:`edopipe.errors.choice`, which suggests the nearest), so
+the command line, the pipeline files and the library accept and list the same names. The
+environments are :class:`edopipe.core.records.Environment`; the model variants are
+:class:`edopipe.model.config.Variant`, beside the models; the observation rules and T
+sampling are :class:`edopipe.train.config.ObservationRule` and ``TSampling``; the sensor
+presets and graph sources are in :mod:`edopipe.sim.sensors`.
+"""
+
+from __future__ import annotations
+
+from enum import Enum, StrEnum
+
+from edopipe.core.records import Environment
+
+
+class ExecutorKind(StrEnum):
+    """Where a stage's tasks run (:mod:`edopipe.runtime.executors`)."""
+
+    PROCESS = "process"
+    RAY = "ray"
+    SERIAL = "serial"
+
+
+class Schedule(StrEnum):
+    """The learning-rate schedules (:mod:`edopipe.train.schedule`)."""
+
+    CONSTANT = "constant"
+    COSINE = "cosine"
+    ONECYCLE = "onecycle"
+
+
+def values(kind: type[Enum]) -> tuple[str, ...]:
+    """The names a closed set accepts, in the order it declares them."""
+    return tuple(str(member.value) for member in kind)
+
+
+ENVIRONMENTS = values(Environment)
+"""Every environment an episode can record: pull (the exploratory action), lift, bandage."""
+INTERACTIONS = (Environment.BANDAGE.value, Environment.LIFT.value)
+"""The environments a model trains on (the interactions; pull is the exploratory action)."""
+EXECUTORS = values(ExecutorKind)
+SCHEDULES = values(Schedule)
+DEVICES = ("auto", "cpu", "cuda")
+"""The devices a run names (besides ``cuda:N``)."""

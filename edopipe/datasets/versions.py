@@ -1,0 +1,330 @@
+"""Checking and describing any version in a store: verify, lineage and diff.
+
+Every stage output in a store is identified by its version id (:mod:`edopipe.store.ids`) and
+holds, written last, ``manifest.json`` with every file's record (:mod:`edopipe.store.manifest`).
+These functions read every kind of version, which is why they sit above the store, beside the
+dataset formats they need: :func:`verify` rehashes everything and names what changed; it also
+checks an export by its
+dataset card, a split file, and a folder of episodes by their hash records. Datasets and
+splits carry their own content ids besides (:mod:`edopipe.datasets.card`,
+:mod:`edopipe.datasets.splitfile`).
+
+Store layout (see docs/datasets.md): ``<store>/<stage>/<version-id>/...``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from edopipe.datasets.card import CARD_NAME, read_card
+from edopipe.datasets.cardcheck import verify_export
+from edopipe.datasets.provenance import Lineage, LineageStep, Origin, card_steps
+from edopipe.datasets.splitfile import SPLIT_NAME, check_split_file, read_split
+from edopipe.errors import CorruptFileError, InputError
+from edopipe.io import episodes as ep_mod
+from edopipe.io.jsonio import (
+    episode_stages,
+    jsonable,
+)
+from edopipe.store.files import (
+    MANIFEST_NAME,
+    check_files,
+)
+from edopipe.store.manifest import Manifest
+
+__all__ = ["DatasetDiff", "ParamChange", "diff", "lineage", "verify"]
+
+
+def verify(path: Path) -> list[str]:
+    """Rehash a versioned output and return one message per problem; empty when intact.
+
+    ``path`` is a stage output or export directory (with ``manifest.json`` or ``dataset.json``),
+    a split file, or a folder of episodes with their hash records (``<episode>.sha256``).
+    Messages name the file and the first changed byte, or the episode whose content changed.
+    """
+    path = Path(path)
+    if path.is_file():
+        if path.name == CARD_NAME or path.name == MANIFEST_NAME:
+            return verify(path.parent)
+        return check_split_file(path)
+    if not path.is_dir():
+        raise InputError(f"{path} does not exist; give a stage output directory or a split file.")
+    if (path / MANIFEST_NAME).is_file():
+        try:
+            m = Manifest.read(path / MANIFEST_NAME)
+        except CorruptFileError as err:
+            return [str(err)]
+        return check_files(path, m.files, allowed=(MANIFEST_NAME, CARD_NAME))
+    if (path / CARD_NAME).is_file():
+        return verify_export(path)
+    episodes = sorted(path.glob("*" + ep_mod.EPISODE_SUFFIX))
+    if episodes:
+        return _verify_episodes(episodes)
+    raise InputError(
+        f"{path} has no {MANIFEST_NAME}, {CARD_NAME} or episodes, so there is nothing to verify "
+        "(an interrupted stage writes its manifest last); give a stage output, an export, a "
+        "split file or a folder of episodes."
+    )
+
+
+def _verify_episodes(paths: Sequence[Path]) -> list[str]:
+    """Each episode's content hash against its hash record, written after the episode."""
+    problems: list[str] = []
+    for p in paths:
+        want = ep_mod.read_hash_record(p)
+        record = ep_mod.hash_record_path(p).name
+        if want is None:
+            there = (p.parent / record).exists()
+            why = "is unreadable or of another hash definition" if there else "is missing"
+            problems.append(
+                f"{p.name}: its hash record {record} {why}, so the episode cannot be checked; "
+                "re-run the command that wrote it."
+            )
+            continue
+        try:
+            with ep_mod.open(p) as ep:
+                got = ep.content_hash()
+        except InputError as err:
+            problems.append(f"{p.name} does not read: {err}")
+            continue
+        if got != want:
+            problems.append(
+                f"{p.name}: its content hash {got[:16]} differs from {want[:16]} in {record}; "
+                "the episode changed after it was written. Re-run the command that wrote it."
+            )
+    return problems
+
+
+# --------------------------------------------------------------------------------------------
+# Describing versions: lineage and diff
+
+
+# --------------------------------------------------------------------------------------------
+# Describing versions: lineage and diff
+
+
+def lineage(path: Path) -> Lineage:
+    """The chain of inputs and stages behind ``path``: a store output, export, split or episodes."""
+    path = Path(path)
+    if path.is_file() and path.name in (CARD_NAME, MANIFEST_NAME):
+        path = path.parent
+    steps: list[LineageStep] = []
+    done: set[tuple[str, str | None]] = set()
+    _lineage_into(path, steps, done)
+    return Lineage(path.name, tuple(steps))
+
+
+def _lineage_into(path: Path, steps: list[LineageStep], done: set[tuple[str, str | None]]) -> None:
+    if path.is_dir() and (path / MANIFEST_NAME).is_file():
+        m = Manifest.read(path / MANIFEST_NAME)
+        if (m.stage, m.version_id) in done:
+            return
+        done.add((m.stage, m.version_id))
+        store = path.parent.parent
+        seen_up: set[tuple[str, str]] = set()
+        for ref in m.inputs:
+            if ref.stage is None or ref.version_id is None:
+                continue
+            if (ref.stage, ref.version_id) in seen_up:
+                continue
+            seen_up.add((ref.stage, ref.version_id))
+            up = store / ref.stage / ref.version_id
+            if up.is_dir() and (up / MANIFEST_NAME).is_file():
+                _lineage_into(up, steps, done)
+            elif (ref.stage, ref.version_id) not in done:
+                done.add((ref.stage, ref.version_id))
+                steps.append(
+                    LineageStep(ref.stage, ref.version_id, {}, note="not in the store any more")
+                )
+        if not seen_up and (path / CARD_NAME).is_file():
+            _card_lineage(path, steps, done, include_self=False)
+        sources = tuple(r.path or r.name for r in m.inputs if r.stage is None)
+        names = tuple(r.name for r in m.inputs)
+        note = f"sources: {', '.join(sources)}" if sources else ""
+        steps.append(LineageStep(m.stage, m.version_id, m.params, names, Origin.MANIFEST, note))
+        return
+    if path.is_dir() and (path / CARD_NAME).is_file():
+        _card_lineage(path, steps, done, include_self=True)
+        return
+    if path.is_file() and path.suffix == ".json":
+        sf = read_split(path)
+        for s in sf.upstream:
+            steps.append(LineageStep(s["stage"], None, s["params"], (), Origin.EPISODES))
+        steps.append(
+            LineageStep(
+                "split",
+                sf.id,
+                sf.params(),
+                tuple(e.file for e in sf.episodes),
+                Origin.SPLIT,
+            )
+        )
+        return
+    if path.is_dir():
+        eps = sorted(path.glob("*" + ep_mod.EPISODE_SUFFIX))
+        if not eps:
+            raise InputError(
+                f"{path} holds no manifest, dataset card, split file or episodes; nothing to trace."
+            )
+        chains = []
+        for p in eps:
+            with ep_mod.open(p) as ep:
+                chains.append(list(ep.meta.lineage))
+        for s in episode_stages(chains):
+            steps.append(
+                LineageStep(
+                    s["stage"], None, s["params"], (), Origin.EPISODES, f"{s['episodes']} episodes"
+                )
+            )
+        return
+    raise InputError(f"{path} does not exist; give a store output, export, split file or folder.")
+
+
+def _card_lineage(
+    path: Path, steps: list[LineageStep], done: set[tuple[str, str | None]], *, include_self: bool
+) -> None:
+    steps.extend(card_steps(read_card(path, check=False), done, include_self=include_self))
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """A parameter that differs between two versions (None where one side lacks it)."""
+
+    key: str
+    a: Any
+    b: Any
+
+
+@dataclass(frozen=True)
+class DatasetDiff:
+    """What differs between two dataset versions (exports or split files)."""
+
+    a: str
+    b: str
+    episodes_added: tuple[str, ...] = ()
+    episodes_removed: tuple[str, ...] = ()
+    episodes_changed: tuple[str, ...] = ()
+    params: tuple[ParamChange, ...] = ()
+    moved: tuple[tuple[str, str, str], ...] = ()
+    samples_added: tuple[tuple[str, str], ...] = ()
+    samples_removed: tuple[tuple[str, str], ...] = ()
+    statistics_changed: tuple[str, ...] = field(default=())
+
+    @property
+    def identical(self) -> bool:
+        """Whether nothing differs."""
+        return not (
+            self.episodes_added
+            or self.episodes_removed
+            or self.episodes_changed
+            or self.params
+            or self.moved
+            or self.samples_added
+            or self.samples_removed
+            or self.statistics_changed
+        )
+
+    def lines(self) -> list[str]:
+        """Human-readable lines."""
+        if self.identical:
+            return [f"{self.a} and {self.b} hold the same data."]
+        out = [f"{self.a} -> {self.b}:"]
+        out += [f"+ episode {e}" for e in self.episodes_added]
+        out += [f"- episode {e}" for e in self.episodes_removed]
+        out += [f"~ episode {e} (content changed)" for e in self.episodes_changed]
+        out += [f"~ {p.key}: {json.dumps(p.a)} -> {json.dumps(p.b)}" for p in self.params]
+        out += [f"~ sample {s}: {x} -> {y}" for s, x, y in self.moved]
+        out += [f"+ sample {s} in {x}" for s, x in self.samples_added]
+        out += [f"- sample {s} from {x}" for s, x in self.samples_removed]
+        out += [f"~ statistics {k}" for k in self.statistics_changed]
+        return out
+
+
+def _flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
+    if isinstance(value, Mapping) and value:
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = jsonable(value)
+
+
+@dataclass(frozen=True)
+class _Described:
+    name: str
+    episodes: dict[str, str]
+    params: dict[str, Any]
+    membership: dict[str, str]
+    statistics: dict[str, Any]
+
+
+def _describe(path: Path) -> _Described:
+    path = Path(path)
+    if path.is_dir() and (path / CARD_NAME).is_file():
+        card = read_card(path, check=False)
+        lin = card.data["lineage"]
+        episodes = {e["file"]: e["content_hash"] for e in lin["episodes"]}
+        params: dict[str, Any] = {}
+        _flatten("export", card.data["params"], params)
+        sp = lin["split"]
+        _flatten("split", {k: sp[k] for k in ("ratios", "seed", "options") if k in sp}, params)
+        for s in lin.get("stages", []):
+            _flatten(str(s["stage"]), s["params"], params)
+        membership = {sid: name for name, sp_ in card.splits.items() for sid in sp_["samples"]}
+        stats: dict[str, Any] = {}
+        _flatten("", card.data["statistics"], stats)
+        name = f"{path.name} ({card.version_id})"
+        return _Described(name, episodes, params, membership, stats)
+    if path.is_file():
+        sf = read_split(path)
+        params = {}
+        _flatten("split", sf.params(), params)
+        for s in sf.upstream:
+            _flatten(str(s["stage"]), s["params"], params)
+        membership = {sid: name for name, ids in sf.splits.items() for sid in ids}
+        episodes = {e.file: e.content_hash for e in sf.episodes}
+        return _Described(f"{path.name} ({sf.id})", episodes, params, membership, {})
+    if path.is_dir() and (path / SPLIT_NAME).is_file():
+        return _describe(path / SPLIT_NAME)
+    raise InputError(
+        f"{path} is neither an export (with {CARD_NAME}) nor a split file; diff compares two "
+        "of those."
+    )
+
+
+def diff(a: Path, b: Path) -> DatasetDiff:
+    """What differs between dataset versions ``a`` and ``b``: episodes, parameters, splits."""
+    da, db = _describe(Path(a)), _describe(Path(b))
+    ea, eb = da.episodes, db.episodes
+    keys = sorted(set(da.params) | set(db.params))
+    changes = tuple(
+        ParamChange(k, da.params.get(k), db.params.get(k))
+        for k in keys
+        if da.params.get(k) != db.params.get(k)
+    )
+    ma, mb = da.membership, db.membership
+    moved = tuple((s, ma[s], mb[s]) for s in sorted(set(ma) & set(mb)) if ma[s] != mb[s])
+    stats_changed = tuple(
+        sorted(
+            {
+                k.rsplit(".", 1)[0]
+                for k in set(da.statistics) | set(db.statistics)
+                if da.statistics.get(k) != db.statistics.get(k)
+            }
+        )
+    )
+    return DatasetDiff(
+        a=da.name,
+        b=db.name,
+        episodes_added=tuple(sorted(set(eb) - set(ea))),
+        episodes_removed=tuple(sorted(set(ea) - set(eb))),
+        episodes_changed=tuple(sorted(k for k in set(ea) & set(eb) if ea[k] != eb[k])),
+        params=changes,
+        moved=moved,
+        samples_added=tuple((s, mb[s]) for s in sorted(set(mb) - set(ma))),
+        samples_removed=tuple((s, ma[s]) for s in sorted(set(ma) - set(mb))),
+        statistics_changed=stats_changed,
+    )

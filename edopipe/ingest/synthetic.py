@@ -1,0 +1,580 @@
+"""Sample recordings shaped like the lab's real ones, for trying the real path without a robot.
+
+:func:`write_real_samples`, behind ``edopipe samples real DIR``, writes a set of realistic
+recordings of several textiles, a pulling exploratory action and a partial bandage each, with
+the manifest ``edopipe ingest`` reads; its docstring documents the layout, topics, frames and
+the analytic cloth model behind them. Its depth camera and force/torque sensors are the rig's
+sensor model (:mod:`edopipe.sim.sensors`, the camera rendered by :mod:`edopipe.sim.depthcam`), the
+same one that extract-graphs and smooth-forces put on simulated episodes. (The benchmarks'
+simple synthetic bag is ``benchmarks/sample_bag.py``.)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from bisect import bisect_right
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
+from rosbags.interfaces import QosTime as _QT
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from edopipe.core.records import WrenchSeries
+from edopipe.errors import OutputExistsError, UsageError
+from edopipe.sim.cloth import grid_mesh
+from edopipe.sim.depthcam import (
+    ARM,
+    TABLE,
+    Body,
+    CameraView,
+    box,
+    cylinder_x,
+    gripper_bodies,
+    render,
+)
+from edopipe.sim.depthcam import CLOTH as CLOTH_LABEL
+from edopipe.sim.sensors import Preset, add_force_noise, sensor_model, stream_rng
+
+
+def _header(ts: Any, t_ns: int, frame: str) -> Any:
+    types = ts.types
+    stamp = types["builtin_interfaces/msg/Time"](
+        sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000
+    )
+    return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+
+BASE_STAMP_NS = 1_714_550_400_000_000_000  # 2024-05-01 08:00 UTC: fixed, never the wall clock
+CLOTH = 0.2  # m: square cloth, rest length from jaw to jaw and width along the jaw
+JAW_WIDTH, JAW_AXIS = 0.18, "x"  # m of each cloth edge held; the jaws run along base_link x
+X_C = 0.55  # m: the cloth's centre, in front of the robot
+PULL_Z, PULL_S0 = 0.42, 0.196  # m: gripper height and initial separation in the pull
+ARM_R, ARM_Z, ARM_X = 0.04, 0.30, (0.28, 0.82)  # m: forearm radius, axis height, x extent
+BANDAGE_Y = 0.075  # m: |y| of each gripper in the bandage
+TENSION0 = 0.08  # N: pretension of a held cloth
+IMAGE = (640, 480)  # depth sensor pixels; the camera streams a region of interest of them
+CAMERA_TARGET = (0.55, 0.0, 0.36)  # seen from the rig camera's offset: 36 deg from vertical
+CLOTH_NODES = 61  # per side of the cloth's triangle mesh, 3.3 mm apart
+FT_LEVER = 0.05  # m: the tool point lies this far along +z of its F/T sensor's frame
+_MATERIALS = (
+    ("cotton", "woven", (196, 62, 58)), ("wool", "knitted", (88, 108, 168)),
+    ("polyester", "woven", (62, 148, 92)), ("linen", "woven", (212, 200, 168)),
+    ("viscose", "knitted", (168, 92, 158)), ("silk", "woven", (228, 206, 118)),
+    ("nylon", "knitted", (72, 74, 84)), ("denim", "woven", (52, 82, 128)),
+    ("elastane blend", "knitted", (228, 128, 62)), ("acrylic", "knitted", (118, 186, 198)),
+)  # fmt: skip
+# Tool frames: x along the jaw, z towards the other gripper (A = left at +y, B = right at -y).
+_ROT_A = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+_ROT_B = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+_PALETTE = np.array([(0, 0, 0), (166, 150, 126), (226, 180, 150), (44, 44, 50), (232, 232, 236)])
+_POINT = np.dtype(  # PCL's PointXYZRGB: x y z, 4 bytes of padding, rgb, 12 more bytes
+    {"names": ["x", "y", "z", "rgb"], "formats": ["<f4", "<f4", "<f4", "<u4"],
+     "offsets": [0, 4, 8, 16], "itemsize": 32}
+)  # fmt: skip
+_FIELDS = (("x", 0), ("y", 4), ("z", 8), ("rgb", 16))  # all FLOAT32 (rgb packed, as PCL does)
+_CLOUD, _WRENCH = "sensor_msgs/msg/PointCloud2", "geometry_msgs/msg/WrenchStamped"
+_TF, _F64 = "tf2_msgs/msg/TFMessage", "std_msgs/msg/Float64"
+F64 = NDArray[np.float64]
+_MIRROR = np.array([1.0, -1.0, 1.0])  # gripper B mirrors gripper A across y = 0
+
+
+@dataclass(frozen=True)
+class Textile:
+    """One textile of a set; ``elastic_stiffness`` in N per unit strain, bending 0.01..5.01."""
+
+    sample_id: str
+    material: str
+    construction: str
+    elastic_stiffness: float
+    bending: float
+    mass: float  # kg
+    colour: tuple[int, int, int]
+    labelled: bool  # the manifest gives its physical properties
+
+
+@dataclass(frozen=True)
+class RealSpec:
+    """What :func:`write_real_samples` writes; ``points``: the pulled cloth's points per cloud."""
+
+    textiles: int = 4
+    seed: int = 0
+    levels: int = 30
+    level_seconds: float = 0.5
+    max_force: float = 1.0  # N, per gripper
+    pull_seconds: float = 4.0
+    pull_distance: float = 0.02  # m, growth of the grippers' separation
+    cloud_hz: float = 10.0
+    wrench_hz: float = 500.0
+    tf_hz: float = 100.0
+    command_hz: float = 20.0
+    points: int = 9000
+    storage: str = "mcap"  # or "sqlite3"
+    compress: bool = True  # zstd MCAP chunks, as rosbag2's MCAP storage writes by default
+    without_properties: tuple[str, ...] | None = None  # None: the last textile
+
+
+SMALL = {"points": 2000, "level_seconds": 0.2, "pull_seconds": 3.5}
+"""What ``small=True`` changes in a :class:`RealSpec`: 5 textiles are written in seconds."""
+
+
+@dataclass(frozen=True)
+class RealSampleSet:
+    """What :func:`write_real_samples` wrote: folders, manifest, textiles, total bytes."""
+
+    root: Path
+    manifest: Path
+    recordings: tuple[Path, ...]
+    textiles: tuple[Textile, ...]
+    spec: RealSpec
+    bytes: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class _Camera:
+    view: CameraView  # the rig's depth camera, its optical frame in base_link
+    link: F64  # 4x4 base_link -> camera_link
+    optical_in_link: F64  # 4x4 camera_link -> camera_depth_optical_frame
+
+
+@dataclass(frozen=True, eq=False)
+class _Motion:
+    """Gripper A's jaw centre (n, 3), cloth tension [N], the cloth's pull on A (n, 3), shape.
+
+    Gripper B and its pull mirror A's across y = 0 (:data:`_MIRROR`).
+    """
+
+    ga: F64
+    tension: F64
+    dir_a: F64
+    shape: F64  # pull: mid-span sag [m]; bandage: angle of the arc's ends [rad]
+    radius: float = 0.0  # bandage: radius and centre height of the arc over the arm [m]
+    centre_z: float = 0.0
+
+
+def _unit(v: F64) -> F64:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _camera(points: int) -> _Camera:
+    """The rig's depth camera (:data:`edopipe.sim.sensors.D435`'s figures and pose) streaming a
+    region of interest of a 640 x 480 image whose focal length puts about ``points`` pixels on
+    the pulled cloth."""
+    rig = sensor_model(Preset.RIG).camera
+    optical = CameraView.looking_at(rig, CAMERA_TARGET).pose
+
+    def project(p: F64) -> F64:
+        q = (p - optical[:3, 3]) @ optical[:3, :3]
+        return q[:, :2] / q[:, 2:]
+
+    c = project(np.array([[X_C + a * CLOTH / 2, a * b * CLOTH / 2, PULL_Z] for a in (-1, 1)
+                          for b in (-1, 1)]))  # fmt: skip
+    (p, q), (r, s) = c[2] - c[0], c[3] - c[1]
+    area = 0.5 * abs(float(p * s - q * r))  # of the pulled cloth's image at f = 1
+    f = math.sqrt(points / area)
+    camera = replace(
+        rig, width=IMAGE[0], height=IMAGE[1], hfov_deg=math.degrees(2 * math.atan(IMAGE[0] / 2 / f))
+    )
+    box = [[X_C + a * 0.108, b * 0.125, z] for a in (-1, 1) for b in (-1, 1) for z in (0.255, 0.43)]
+    uv = project(np.array(box)) * camera.focal + (np.array(IMAGE) - 1) / 2
+    u0, v0 = (max(0, math.floor(m)) for m in uv.min(axis=0))
+    u1, v1 = (min(n - 1, math.ceil(m)) for m, n in zip(uv.max(axis=0), IMAGE, strict=True))
+    view = CameraView(camera, optical, (u0, v0, u1 - u0 + 1, v1 - v0 + 1))
+    opt = np.eye(4)  # the depth optical frame in camera_link (x forward, z up), 15 mm left
+    opt[:3, :3], opt[:3, 3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], (0.0, 0.015, 0.0)
+    return _Camera(view, optical @ np.linalg.inv(opt), opt)
+
+
+def _textiles(spec: RealSpec) -> tuple[Textile, ...]:
+    rng = np.random.default_rng([spec.seed, 7919])
+    stiffness = 10.0 + 3.0 * rng.permutation(13)  # the paper grid: 10 .. 46, step 3
+    bending = 0.01 + 0.5 * rng.integers(0, 11, spec.textiles)  # 0.01 .. 5.01, step 0.5
+    kinds = rng.permutation(len(_MATERIALS))
+    ids = [f"t{i + 1:02d}" for i in range(spec.textiles)]
+    unlabelled = set(ids[-1:] if spec.without_properties is None else spec.without_properties)
+    out = []
+    for i, sid in enumerate(ids):
+        material, construction, colour = _MATERIALS[int(kinds[i % len(kinds)])]
+        k, b = float(stiffness[i % 13]), round(float(bending[i]), 2)
+        mass = round(float(rng.uniform(0.004, 0.010)), 4)
+        out.append(Textile(sid, material, construction, k, b, mass, colour, sid not in unlabelled))
+    return tuple(out)
+
+
+def _pull_motion(tex: Textile, spec: RealSpec, t: F64) -> _Motion:
+    """The separation ramps up smoothly; tension = stiffness x strain past the rest length."""
+    x = np.clip((t - 0.5) / max(0.5, spec.pull_seconds - 1.0), 0.0, 1.0)
+    s = PULL_S0 + spec.pull_distance * x * x * (3 - 2 * x)
+    strain = 0.004 * np.logaddexp(0.0, (s / CLOTH - 1.0) / 0.004)  # a soft onset at 0.2 m
+    tension = tex.elastic_stiffness * strain + TENSION0
+    sag = (0.012 + 0.02 / (1.0 + tex.bending)) / (1.0 + tension / 0.4)
+    slope = 4 * sag / s / (1.0 + tex.bending)  # a cable's ends when limp, a beam's when stiff
+    one = np.ones(len(t))
+    ga = np.stack([X_C * one, s / 2, PULL_Z * one], axis=1)
+    dir_a = _unit(np.stack([0 * one, -one, -slope], axis=1))
+    return _Motion(ga, tension, dir_a, sag)
+
+
+def _drape(length: F64, r: float, zc: float) -> tuple[F64, F64]:
+    """Gripper height and arc end angle at which taut cloth of ``length`` wraps the arm."""
+
+    def path(zg: F64) -> tuple[F64, F64]:
+        d = np.hypot(BANDAGE_Y, zg - zc)
+        theta = np.minimum(np.arctan2(zg - zc, BANDAGE_Y) + np.arccos(r / d), np.pi / 2)
+        return 2 * np.sqrt(d * d - r * r) + r * (np.pi - 2 * theta), theta
+
+    lo, hi = np.full(len(length), zc - 0.3), np.full(len(length), zc + 0.05)
+    for _ in range(48):  # bisection: the path shortens as the grippers rise
+        mid = 0.5 * (lo + hi)
+        longer = path(mid)[0] > length
+        lo, hi = np.where(longer, mid, lo), np.where(longer, hi, mid)
+    return 0.5 * (lo + hi), path(0.5 * (lo + hi))[1]
+
+
+def _level_of(spec: RealSpec, t: F64) -> tuple[F64, NDArray[np.int64]]:
+    """The commanded levels (0 .. max_force, fixed step) and the one in force at ``t``."""
+    j = np.clip(np.floor(t / spec.level_seconds), 0, spec.levels - 1).astype(np.int64)
+    return np.linspace(0.0, spec.max_force, spec.levels), j
+
+
+def _bandage_motion(tex: Textile, spec: RealSpec, t: F64) -> _Motion:
+    """Each level pulls both grippers down; strain = tension / stiffness sets the drape."""
+    f, j = _level_of(spec, t)
+    tau = min(0.06, spec.level_seconds / 6)  # the force loop settles well within a level
+    force = f[j] + (f[np.maximum(j - 1, 0)] - f[j]) * np.exp(-(t - j * spec.level_seconds) / tau)
+    tension = force + TENSION0
+    r = ARM_R + 0.004 * tex.bending  # a stiffer cloth bends wider, off the arm's sides
+    zc = ARM_Z + ARM_R - r  # and still touches the arm's top
+    zg, theta = _drape(CLOTH * (1.0 + tension / tex.elastic_stiffness), r, zc)
+    one = np.ones(len(t))
+    ga = np.stack([X_C * one, BANDAGE_Y * one, zg], axis=1)
+    dir_a = _unit(
+        np.stack([0 * one, r * np.cos(theta), zc + r * np.sin(theta)], axis=1) - ga * [0, 1, 1]
+    )
+    return _Motion(ga, tension, dir_a, theta, r, zc)
+
+
+def _cloth(env: str, tex: Textile, m: _Motion, i: int, n: int, phase: float) -> F64:
+    """(n * n, 3) points of the cloth at motion sample ``i``, on a regular material grid."""
+    u, v = np.linspace(0.0, 1.0, n)[:, None], np.linspace(0.0, 1.0, n)[None, :]
+    x = X_C + (v - 0.5) * CLOTH + 0 * u
+    amp = 0.0006 / (1.0 + float(m.tension[i]))  # slight ripples that tension smooths out
+    ripple = amp * (0.5 + 0.5 * np.sin(2 * np.pi * (2.3 * u + 1.7 * v) + phase))
+    ya, zg = float(m.ga[i, 1]), float(m.ga[i, 2])
+    if env == "pull":
+        a = tex.bending / (1.0 + tex.bending)
+        shape = (1 - a) * 4 * u * (1 - u) + a * 16 * (u * (1 - u)) ** 2
+        loose = np.maximum(np.abs(x - X_C) - JAW_WIDTH / 2, 0.0)  # corners beyond the jaws
+        y = ya * (1 - 2 * u) + 0 * v
+        z = zg - float(m.shape[i]) * shape - 0.3 * loose * (0.5 + 0.5 * np.sin(np.pi * u))
+    else:  # straight from gripper A to the arm, an arc over its top, straight down to B
+        r, zc, th = m.radius, m.centre_z, float(m.shape[i])
+        py, pz = r * math.cos(th), zc + r * math.sin(th)
+        seg, arc = math.hypot(ya - py, zg - pz), r * (math.pi - 2 * th)
+        s = u * (2 * seg + arc) + 0 * v
+        q1, q3 = np.clip(s / seg, 0, 1), np.clip((s - seg - arc) / seg, 0, 1)
+        phi = th + np.clip(s - seg, 0, arc) / r
+        first, last = s < seg, s > seg + arc
+        y = np.where(
+            first, ya + (py - ya) * q1, np.where(last, (py - ya) * q3 - py, r * np.cos(phi))
+        )
+        z = np.where(
+            first, zg + (pz - zg) * q1, np.where(last, pz + (zg - pz) * q3, zc + r * np.sin(phi))
+        )
+    return np.stack([x, y, z + ripple], axis=-1).reshape(-1, 3)
+
+
+def _render(
+    cam: _Camera,
+    cloth: F64,
+    m: _Motion,
+    i: int,
+    arm: bool,
+    tex: Textile,
+    rng: Any,
+    noise: np.random.Generator,
+) -> tuple[NDArray[np.float32], NDArray[np.uint32]]:
+    """The camera's view of table, arm, grippers and cloth (:func:`edopipe.sim.depthcam.render`,
+    its draws from ``noise``); points in the optical frame (NaN: no depth), packed colours."""
+    faces = grid_mesh(CLOTH_NODES, CLOTH_NODES, CLOTH, CLOTH).faces
+    bodies = [
+        box((0.0, -0.6, -0.05), (1.2, 0.6, 0.0), np.eye(4), TABLE),  # the table top, z = 0
+        *gripper_bodies(m.ga[i], _ROT_A, JAW_WIDTH),
+        *gripper_bodies(m.ga[i] * _MIRROR, _ROT_B, JAW_WIDTH),
+        Body(cloth, faces, CLOTH_LABEL),
+    ]
+    if arm:
+        length = ARM_X[1] - ARM_X[0]
+        bodies.append(cylinder_x(ARM_R, length, (sum(ARM_X) / 2, 0.0, ARM_Z), ARM))
+    frame = render(cam.view, bodies, noise)
+    pts, label = frame.points.reshape(-1, 3), frame.labels.ravel()
+    bad = np.isnan(pts).any(axis=1)
+    base = np.where(
+        label[:, None] == CLOTH_LABEL, np.array(tex.colour), _PALETTE[np.minimum(label, 4)]
+    )
+    c = np.clip(base * (1.0 + 0.04 * rng.standard_normal(len(pts)))[:, None], 0, 255)
+    c = c.astype(np.uint32)
+    return pts, np.where(bad, 0, (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype(np.uint32)
+
+
+def _quat(rot: F64) -> F64:
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(Rotation.from_matrix(rot).as_quat(), np.float64)  # x, y, z, w
+
+
+def _tf_msg(ts: Any, t_ns: int, items: Sequence[tuple[str, str, Any, Any]]) -> bytes:
+    """A TFMessage of (parent, child, translation, rotation xyzw) items, serialised."""
+    T = ts.types
+    vec, rot = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    tf, stamped = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/TransformStamped"]
+    tfs = [
+        stamped(_header(ts, t_ns, parent), child, tf(vec(*map(float, p)), rot(*map(float, q))))
+        for parent, child, p, q in items
+    ]
+    return bytes(ts.serialize_cdr(T[_TF](transforms=tfs), _TF))
+
+
+def _stamps(t0: int, start: float, hz: float, duration: float) -> NDArray[np.int64]:
+    k = np.arange(math.floor((duration - start) * hz))
+    return t0 + np.round((start + k / hz) * 1e9).astype(np.int64)
+
+
+def _write_bag(
+    path: Path, env: str, tex: Textile, spec: RealSpec, cam: _Camera, t0: int, rng: Any
+) -> None:
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    motion = _pull_motion if env == "pull" else _bandage_motion
+    duration = spec.pull_seconds if env == "pull" else spec.levels * spec.level_seconds
+    ident = (0.0, 0.0, 0.0, 1.0)
+    static = [
+        ("base_link", "camera_link", cam.link[:3, 3], _quat(cam.link[:3, :3])),
+        ("camera_link", "camera_depth_optical_frame", cam.optical_in_link[:3, 3],
+         _quat(cam.optical_in_link[:3, :3])),
+        ("left_tool", "ft_a", (0.0, 0.0, -FT_LEVER), ident),
+        ("right_tool", "ft_b", (0.0, 0.0, -FT_LEVER), ident),
+    ]  # fmt: skip
+    events = [(t0, 4, _tf_msg(ts, t0, static))]  # (log time, topic index, CDR bytes)
+    st = _stamps(t0, 0.0, spec.tf_hz, duration)
+    m = motion(tex, spec, (st - t0) / 1e9)
+    ga, gb = (g + rng.normal(0.0, 3e-5, g.shape) for g in (m.ga, m.ga * _MIRROR))  # tracking
+    qa, qb = _quat(_ROT_A), _quat(_ROT_B)
+    for k, t in enumerate(st.tolist()):
+        pair = [("base_link", "left_tool", ga[k], qa), ("base_link", "right_tool", gb[k], qb)]
+        events.append((t + 200_000, 3, _tf_msg(ts, t, pair)))
+    vec = T["geometry_msgs/msg/Vector3"]
+    for topic, frame, start, rot in ((1, "ft_a", 0.0, _ROT_A), (2, "ft_b", 7e-4, _ROT_B)):
+        st = _stamps(t0, start, spec.wrench_hz, duration)
+        m = motion(tex, spec, (st - t0) / 1e9)
+        pull = m.dir_a * (_MIRROR if topic == 2 else 1.0) * m.tension[:, None]
+        force = (pull + np.array([0, 0, -4.905 * tex.mass])) @ rot  # sensor frame: tool's axes
+        exact = WrenchSeries(frame, frame, st, force, np.cross([0.0, 0.0, FT_LEVER], force))
+        ft_rng = stream_rng(spec.seed, tex.sample_id, env, f"force/{frame}")
+        read = add_force_noise(exact, sensor_model(Preset.RIG).force, ft_rng)  # bias and noise
+        ft = np.hstack([read.force, read.torque])
+        logs = st + np.round(rng.uniform(3e-4, 6e-4, len(st)) * 1e9).astype(np.int64)
+        # rosbags serialises a template; the messages differ only in the stamp (bytes 4..12,
+        # after the CDR header) and in the six doubles that end the message.
+        zero = vec(0.0, 0.0, 0.0)
+        tpl = T[_WRENCH](_header(ts, 0, frame), T["geometry_msgs/msg/Wrench"](zero, zero))
+        rows = np.tile(np.frombuffer(ts.serialize_cdr(tpl, _WRENCH), np.uint8), (len(st), 1))
+        stamp = np.stack([st // 10**9, st % 10**9], axis=1).astype("<u4")
+        rows[:, 4:12], rows[:, -48:] = stamp.view(np.uint8), ft.astype("<f8").view(np.uint8)
+        events += zip(logs.tolist(), [topic] * len(st), map(bytes, rows), strict=True)
+    if env == "bandage":
+        st = _stamps(t0, 0.0, spec.command_hz, duration)
+        f, j = _level_of(spec, (st - t0) / 1e9)
+        for t, level in zip(st.tolist(), f[j].tolist(), strict=True):
+            events.append((t, 5, bytes(ts.serialize_cdr(T[_F64](data=level), _F64))))
+    events.sort(key=lambda e: (e[0], e[1]))
+    clouds = _stamps(t0, 0.033, spec.cloud_hz, duration)
+    logs = clouds + np.round(rng.uniform(0.030, 0.038, len(clouds)) * 1e9).astype(np.int64)
+    m = motion(tex, spec, (clouds - t0) / 1e9)
+    phase = float(rng.uniform(0, 2 * np.pi))
+    noise = stream_rng(spec.seed, tex.sample_id, env, "camera")
+    pf = T["sensor_msgs/msg/PointField"]
+    fields = [pf(name=c, offset=o, datatype=7, count=1) for c, o in _FIELDS]
+    keep = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+               _QT(0, 0), _QT(0, 0), QosLiveliness.AUTOMATIC, _QT(0, 0), False)  # fmt: skip
+    topics = [("/camera/depth/points", _CLOUD), ("/ft_a/wrench", _WRENCH),
+              ("/ft_b/wrench", _WRENCH), ("/tf", _TF), ("/tf_static", _TF),
+              ("/bandage/force_cmd", _F64)][: 6 if env == "bandage" else 5]  # fmt: skip
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin[spec.storage.upper()])
+    if spec.compress and spec.storage == "mcap":
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with writer as bag:
+        conns = [
+            bag.add_connection(name, kind, typestore=ts,
+                               offered_qos_profiles=[keep] if name == "/tf_static" else [])
+            for name, kind in topics
+        ]  # fmt: skip
+        pos = 0
+        for k, (stamp_ns, log) in enumerate(zip(clouds.tolist(), logs.tolist(), strict=True)):
+            end = bisect_right(events, (log, 9), pos)  # what was logged before this cloud
+            for t, topic, payload in events[pos:end]:
+                bag.write(conns[topic], t, payload)
+            pos = end
+            cloth = _cloth(env, tex, m, k, CLOTH_NODES, phase)
+            pts, rgb = _render(cam, cloth, m, k, env != "pull", tex, rng, noise)
+            buf = np.zeros(len(pts), _POINT)
+            buf["x"], buf["y"], buf["z"], buf["rgb"] = pts[:, 0], pts[:, 1], pts[:, 2], rgb
+            h, w = cam.view.shape
+            msg = T[_CLOUD](
+                header=_header(ts, stamp_ns, "camera_depth_optical_frame"), height=h, width=w,
+                fields=fields, is_bigendian=False, point_step=32, row_step=32 * w,
+                data=buf.view(np.uint8), is_dense=False,
+            )  # fmt: skip
+            bag.write(conns[0], log, ts.serialize_cdr(msg, _CLOUD))
+        for t, topic, payload in events[pos:]:
+            bag.write(conns[topic], t, payload)
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+    return repr(float(value)) if isinstance(value, float) else '"' + str(value) + '"'
+
+
+def _manifest(textiles: Sequence[Textile], spec: RealSpec) -> str:
+    sensor = {
+        "world_frame": "base_link", "gripper_a_frame": "left_tool",
+        "gripper_b_frame": "right_tool", "jaw_width": JAW_WIDTH, "jaw_axis": JAW_AXIS,
+        "camera": "depth camera 36 deg from vertical, 640x480 with a region of interest",
+        "ft_sensor": "6-axis force/torque sensor at each wrist",
+    }  # fmt: skip
+    actions = {
+        "pull": {"from": "tf", "measure": "separation"},
+        "bandage": {"topic": "/bandage/force_cmd", "field": "data", "unit": "N"},
+    }
+    unlabelled = ", ".join(t.sample_id for t in textiles if not t.labelled) or "none"
+    lines = [
+        f"# {len(textiles)} textiles from edopipe.ingest.synthetic.write_real_samples, "
+        f"seed {spec.seed}:",
+        "# a pulling exploratory action (tNN-pull) and a partial bandage (tNN-bandage) each.",
+        f"# Without physical properties: {unlabelled}.",
+        "",
+        "[defaults]",
+        f"sensor = {_toml(sensor)}",
+    ]
+    for t in textiles:
+        for env, action in actions.items():
+            entry: dict[str, Any] = {"recording": f"{t.sample_id}-{env}", "sample_id": t.sample_id}
+            entry["environment"] = env
+            entry["textile"] = {"material": t.material, "construction": t.construction}
+            if t.labelled:
+                entry["physical"] = {"elastic_stiffness": t.elastic_stiffness, "bending": t.bending}
+            lines += ["", "[[recording]]", *(f"{k} = {_toml(v)}" for k, v in entry.items())]
+            lines.append(f"action = {_toml(action)}")
+    return "\n".join(lines) + "\n"
+
+
+def write_real_samples(
+    out_dir: Path | str,
+    spec: RealSpec | None = None,
+    *,
+    textiles: int | None = None,
+    seed: int | None = None,
+    levels: int | None = None,
+    cloud_hz: float | None = None,
+    points: int | None = None,
+    storage: str | None = None,
+    small: bool = False,
+    without_properties: Sequence[str] | None = None,
+) -> RealSampleSet:
+    """Write realistic robot recordings of ``textiles`` textiles (default 4) into ``out_dir``.
+
+    The keywords override ``spec`` (default :class:`RealSpec`); ``small`` applies
+    :data:`SMALL` (fewer points, 0.2 s levels, a 3.5 s pull) before them. Byte-deterministic
+    for the same arguments: seeded noise, stamps from the fixed ``BASE_STAMP_NS``. Refuses an
+    existing non-empty ``out_dir``; the set is written beside it, then renamed into place.
+
+    Layout: ``out_dir/manifest.toml`` (``[defaults]`` sensor: frames, ``jaw_width``,
+    ``jaw_axis``; one ``[[recording]]`` per bag: ``sample_id = "tNN"``, environment, textile,
+    ``physical`` (elastic_stiffness, bending) unless the textile is in ``without_properties``
+    (default: the last one), ``action``), and per textile ``tNN-pull/`` and ``tNN-bandage/``,
+    rosbag2 folders (metadata.yaml; MCAP with zstd chunks, or sqlite3) with these topics
+    (header stamps are capture times; log times come a realistic latency later):
+
+    - ``/camera/depth/points`` sensor_msgs/PointCloud2 at ``cloud_hz`` (10) in
+      ``camera_depth_optical_frame`` (z forward, x right, y down) of a depth camera 36 deg from
+      vertical: organised (a region of interest of 640x480), PCL's padded layout (x, y, z
+      float32 at 0, 4, 8, packed rgb float32 at 16, point_step 32), ``is_dense`` false with
+      6-9 % NaN (dropouts, depth edges, the second imager's shadows); cloth, table, grippers
+      and arm, as the rig's depth camera sees them (:mod:`edopipe.sim.sensors`, rendered by
+      :mod:`edopipe.sim.depthcam`: 2 mm depth noise at the cloth, 4 mm at the table).
+    - ``/ft_a/wrench``, ``/ft_b/wrench`` geometry_msgs/WrenchStamped at 500 Hz, frames ``ft_a``
+      and ``ft_b`` (tool orientation, 5 cm behind the tool point), with the rig's F/T bias and
+      noise (:data:`edopipe.sim.sensors.HEX_E`).
+    - ``/tf`` at 100 Hz: ``base_link -> left_tool`` (gripper A, +y) and ``-> right_tool`` (B,
+      -y); tool x runs along the jaw (base_link x), z towards the other gripper.
+    - ``/tf_static`` once, TRANSIENT_LOCAL: ``base_link -> camera_link ->
+      camera_depth_optical_frame``, ``left_tool -> ft_a``, ``right_tool -> ft_b``.
+    - bandage only: ``/bandage/force_cmd`` std_msgs/Float64 at 20 Hz, each gripper's commanded
+      pull [N]: ``levels`` steps from 0 to 1 N, 0.5 s each.
+
+    Camera and force noise are drawn from :func:`edopipe.sim.sensors.stream_rng` of the seed, the
+    textile's sample id, the environment and the stream; the rest (tracking noise, latencies,
+    colours) from the recording's own generator.
+
+    Physics (analytic): a 0.2 m x 0.2 m cloth held along two edges by 0.18 m jaws, stiffness
+    k [N per unit strain; 10..46 as the paper grid] and bending b [0.01..5.01]. Pull (4 s):
+    the separation grows from 0.196 m by 2 cm; tension = k x strain past the 0.2 m rest
+    length; the mid-span sag shrinks with tension, its profile a cable's when limp, a clamped
+    beam's when stiff. Bandage: a forearm (radius 4 cm along x, top at 0.34 m) under the
+    cloth; at force F the cloth of length 0.2 (1 + (F + 0.08) / k) runs taut from each gripper
+    (|y| = 7.5 cm) over an arc of radius 4 cm + 4 mm x b on the arm's top, so the grippers
+    sink by about F / k and a cloth that bends less easily drapes wider.
+    """
+    changes: dict[str, Any] = {
+        k: v
+        for k, v in (("textiles", textiles), ("seed", seed), ("levels", levels),
+                     ("cloud_hz", cloud_hz), ("points", points), ("storage", storage))
+        if v is not None
+    }  # fmt: skip
+    if without_properties is not None:
+        changes["without_properties"] = tuple(without_properties)
+    spec = replace(spec or RealSpec(), **{**(SMALL if small else {}), **changes})
+    ids = [f"t{i + 1:02d}" for i in range(spec.textiles)]
+    checks = (
+        ("textiles must be 1..99", 1 <= spec.textiles <= 99),
+        ("levels must be at least 2", spec.levels >= 2),
+        ("cloud_hz must be 1..60", 1 <= spec.cloud_hz <= 60),
+        ("points must be 200..50000", 200 <= spec.points <= 50_000),  # the ROI fits 640x480
+        ("storage must be mcap or sqlite3", spec.storage in ("mcap", "sqlite3")),
+        ("without_properties must name textiles of the set",
+         set(spec.without_properties or ()) <= set(ids)),
+    )  # fmt: skip
+    if problems := [what for what, ok in checks if not ok]:
+        raise UsageError(f"Cannot write the sample set: {'; '.join(problems)}.")
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise OutputExistsError(f"{out} already exists and is not empty; choose a new folder.")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        cam, chosen = _camera(spec.points), _textiles(spec)
+        for i, tex in enumerate(chosen):
+            for e, env in enumerate(("pull", "bandage")):
+                t0 = BASE_STAMP_NS + (600 * i + 120 * e) * 10**9  # 10 minutes per textile
+                rng = np.random.default_rng([spec.seed, i, e])
+                _write_bag(tmp / f"{tex.sample_id}-{env}", env, tex, spec, cam, t0, rng)
+        (tmp / "manifest.toml").write_text(_manifest(chosen, spec), encoding="utf-8")
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    bags = tuple(out / f"{t.sample_id}-{env}" for t in chosen for env in ("pull", "bandage"))
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    return RealSampleSet(out, out / "manifest.toml", bags, chosen, spec, size)

@@ -1,0 +1,105 @@
+"""Progress of the train stage, one bar per run, drawn with rich on stderr.
+
+The train stage's runs may train in pool workers or on Ray, where a bar of their own would
+garble the terminal. The bars are drawn here, in the process that runs the stage, from what
+every run already writes: :func:`edopipe.train.train` appends one line to the run's
+``metrics.jsonl`` at the end of each epoch, so counting its lines gives the epochs done, for
+every executor alike. The bars are hidden when the ``edopipe`` logger is set above INFO (the
+command line's ``-q``).
+
+The bars are drawn on the console the ``edopipe`` log records are printed on
+(:func:`log_console`: the command line's stderr console), so that rich prints a message
+logged while the bars are live above them instead of tearing them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from edopipe.runtime.allocator import log_console
+
+METRICS_NAME = "metrics.jsonl"  # edopipe.train.METRICS_NAME, not imported: torch stays unloaded
+_POLL_S = 0.5
+
+
+def shown() -> bool:
+    """Whether to draw progress: not when the ``edopipe`` logger is set above INFO."""
+    root = logging.getLogger("edopipe")
+    return root.level == logging.NOTSET or root.level <= logging.INFO
+
+
+def _epochs_done(path: Path) -> int:
+    try:
+        with open(path, "rb") as f:
+            return sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 16), b""))
+    except OSError:
+        return 0  # not started yet
+
+
+@contextmanager
+def epoch_bars(runs: Sequence[tuple[str, Path, int]]) -> Iterator[Callable[[int], None]]:
+    """One bar per run ``(name, run folder, epochs)``, advanced as its metrics file grows.
+
+    Yields ``finished(i)``, to call when run ``i`` has returned (its bar is then completed,
+    or left where it stopped when the run failed).
+    """
+    if not runs or not shown():
+        yield lambda i: None
+        return
+    from rich.markup import escape
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    bars = Progress(
+        TextColumn("[bold]train[/bold] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("epochs"),
+        TimeElapsedColumn(),
+        console=log_console(),
+    )
+    ids = [bars.add_task(escape(name), total=epochs, start=False) for name, _, epochs in runs]
+    done: set[int] = set()
+    stop = threading.Event()
+    lock = threading.Lock()
+
+    def poll() -> None:
+        for i, (_, folder, epochs) in enumerate(runs):
+            with lock:
+                if i in done:
+                    continue
+                n = min(_epochs_done(folder / METRICS_NAME), epochs)
+                if n:
+                    bars.start_task(ids[i])
+                bars.update(ids[i], completed=n)
+
+    def loop() -> None:
+        while not stop.wait(_POLL_S):
+            poll()
+
+    def finished(i: int) -> None:
+        with lock:
+            done.add(i)
+            n = min(_epochs_done(runs[i][1] / METRICS_NAME), runs[i][2])
+            bars.start_task(ids[i])
+            bars.update(ids[i], completed=n)
+            bars.stop_task(ids[i])
+
+    thread = threading.Thread(target=loop, name="edopipe-epoch-bars", daemon=True)
+    with bars:
+        thread.start()
+        try:
+            yield finished
+        finally:
+            stop.set()
+            thread.join()
+            poll()

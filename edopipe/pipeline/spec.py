@@ -1,0 +1,176 @@
+"""What a stage is to the runner: its callable, code version, parameter check and the files its
+parameters name; the registry of stages by name, and the checks every stage's parameters share.
+
+Nothing here imports a stage: the built-in stages register themselves through
+:func:`register_stage` when :func:`edopipe.pipeline.stages.register_builtin` runs."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from edopipe.errors import ConfigError, did_you_mean
+
+
+class StageFn(Protocol):
+    """A stage: read ``inputs``, write plain files into the empty ``out_dir``; no return value."""
+
+    def __call__(self, inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None: ...
+
+
+@dataclass(frozen=True)
+class ParamFile:
+    """The file a stage parameter names, found, and the digest of the content that matters.
+
+    ``shown`` names it in the version id, the manifest and ``status`` (``grid:quick``), so it
+    never depends on where the pipeline or the package lies: a built-in's name, or the path as
+    the pipeline file gives it. ``path`` is what the stage is given in place of the value.
+    """
+
+    path: Path
+    shown: str
+    digest: str
+
+
+class FileResolver(Protocol):
+    """Finds the file a parameter's ``value`` names and digests it; raises ConfigError.
+
+    ``base`` is the pipeline file's folder; ``sources`` are the stage's sources (paths).
+    """
+
+    def __call__(self, value: Any, base: Path, sources: Sequence[Path]) -> ParamFile: ...
+
+
+@dataclass(frozen=True)
+class FileParam:
+    """A stage parameter that names a file whose content the stage's output depends on.
+
+    The file's digest (as ``resolve`` computes it: of the parsed content where comments must
+    not count) is part of the stage's version id, under the input name ``<name>:<shown>``.
+    ``default`` is the value when the pipeline file leaves the parameter out (None: no file).
+    """
+
+    name: str
+    resolve: FileResolver
+    default: Any = None
+
+
+class ParamCheck(Protocol):
+    """Checks a stage's declared parameters before anything runs; raises ConfigError.
+
+    ``where`` names the pipeline file and the stage, to start the message with.
+    """
+
+    def __call__(self, params: Mapping[str, Any], where: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A registered stage: its callable, code version, and the kinds of output it reads/writes.
+
+    ``consumes`` names output kinds ("episodes", "split", "dataset", "model"); each is resolved
+    to the latest earlier stage producing it, unless the pipeline file gives ``inputs``.
+    """
+
+    name: str
+    fn: StageFn
+    code_version: str
+    consumes: tuple[str, ...] = ("episodes",)
+    produces: str = "episodes"
+    execution_params: frozenset[str] = frozenset({"workers"})
+    description: str = ""
+    check: ParamCheck | None = None
+    keyed: bool = False
+    file_params: tuple[FileParam, ...] = ()
+
+
+STAGES: dict[str, StageSpec] = {}
+"""The stage registry, by name."""
+
+
+def register_stage(
+    name: str,
+    fn: StageFn,
+    code_version: str,
+    *,
+    consumes: Sequence[str] = ("episodes",),
+    produces: str = "episodes",
+    execution_params: Iterable[str] = ("workers",),
+    description: str = "",
+    replace: bool = True,
+    check: ParamCheck | None = None,
+    keyed: bool = False,
+    file_params: Sequence[FileParam] = (),
+) -> StageSpec:
+    """Register (or with ``replace`` re-register) a stage callable under ``name``.
+
+    ``check`` validates the stage's parameters when a pipeline is loaded, before any stage runs.
+    A ``keyed`` stage is also given the version id of its output, as the keyword ``store_key``
+    (``fn(inputs, out_dir, params, store_key=...)``), to record in what it writes.
+    ``file_params`` are the parameters that name files whose content counts (see
+    :class:`FileParam`); the stage is given each one's path in place of its value.
+    """
+    if not replace and name in STAGES:
+        raise ConfigError(f"A stage named {name!r} is already registered.")
+    spec = StageSpec(
+        name=name,
+        fn=fn,
+        code_version=str(code_version),
+        consumes=tuple(consumes),
+        produces=produces,
+        execution_params=frozenset(execution_params),
+        description=description,
+        check=check,
+        keyed=keyed,
+        file_params=tuple(file_params),
+    )
+    STAGES[name] = spec
+    return spec
+
+
+def unknown_keys(
+    given: Iterable[str], allowed: Iterable[str], what: str, where: str, hint: str = ""
+) -> None:
+    """Raise ConfigError naming the keys of ``given`` not in ``allowed``, the valid keys and a
+    suggestion for the first unknown one."""
+    names = sorted(set(allowed))
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown {what} key(s) {', '.join(map(repr, unknown))}; the valid keys "
+            f"are {', '.join(names)}.{did_you_mean(unknown[0], names)}{hint}"
+        )
+
+
+def check_params(
+    params: Mapping[str, Any], allowed: Iterable[str], stage: str, where: str = ""
+) -> dict[str, Any]:
+    """A copy of a stage's parameters; raise ConfigError naming any the stage does not take,
+    with the valid ones and a suggestion."""
+    taken = set(allowed)
+    names = sorted(taken - {"overwrite"})  # the ones worth listing
+    unknown = sorted(set(params) - taken)
+    if unknown:
+        raise ConfigError(
+            f"{where or 'The pipeline'}: stage {stage!r} has no parameter(s) "
+            f"{', '.join(map(repr, unknown))}; it takes {', '.join(names)}."
+            f"{did_you_mean(unknown[0], names)} Fix [stages.params]."
+        )
+    return dict(params)
+
+
+@contextlib.contextmanager
+def registered(name: str, fn: StageFn, code_version: str, **kw: Any) -> Any:
+    """Register a stage for the duration of a ``with`` block (for tests and scripts)."""
+    previous = STAGES.get(name)
+    register_stage(name, fn, code_version, **kw)
+    try:
+        yield STAGES[name]
+    finally:
+        if previous is None:
+            STAGES.pop(name, None)
+        else:
+            STAGES[name] = previous

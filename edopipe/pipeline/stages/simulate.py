@@ -1,0 +1,104 @@
+"""The simulate stage: a parameter grid (a built-in's name or a grid file) to episodes."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from edopipe.core.choices import ENVIRONMENTS
+from edopipe.errors import ConfigError, choice
+from edopipe.pipeline.spec import FileParam, ParamFile, check_params, register_stage
+from edopipe.pipeline.stages.common import (
+    EXECUTION,
+    checked,
+    stage_version,
+)
+from edopipe.pipeline.stages.train import check_executor
+
+_SIMULATE_KEYS = {"grid", "envs", "seed", "cloud", "workers", "executor"}
+
+
+DEFAULT_GRID = "quick"
+
+
+def _check_simulate(params: Mapping[str, Any], where: str) -> None:
+    p = check_params(params, _SIMULATE_KEYS, "simulate", where)
+    check_executor(p, where)
+    envs = p.get("envs", list(ENVIRONMENTS))
+    if isinstance(envs, str):
+        envs = [e.strip() for e in envs.split(",")]
+    if not isinstance(envs, list) or not envs:
+        raise ConfigError(f"{where}: `envs` must be a list of environments, not {envs!r}.")
+    for env in envs:
+        choice(env, ENVIRONMENTS, "environment", where, ConfigError)
+    if not isinstance(p.get("grid", DEFAULT_GRID), str):
+        raise ConfigError(
+            f"{where}: `grid` must be quick, paper or the path of a grid file, not {p['grid']!r}."
+        )
+
+
+def grid_file(value: Any, base: Path, sources: Sequence[Path]) -> ParamFile:
+    """The grid file simulate's ``grid`` names, and the digest of its parsed parameters.
+
+    A built-in name (``quick``, ``paper``) is the package's grid (:mod:`edopipe.runtime.builtin`);
+    any other value is a source of the stage with that file name (``sources =
+    ["grids/x.toml"]`` with ``grid = "x.toml"``), else a path relative to the pipeline file
+    (``base``). The digest covers what the episodes depend on, every sample and the simulator
+    config, as parsed and validated: an edit of a comment, the name or the description of the
+    grid changes nothing.
+    """
+    from edopipe.core.records import canonical_json
+    from edopipe.runtime.builtin import grids_dir
+    from edopipe.sim.grid import BUILTIN_GRIDS, load_grid
+
+    spec = str(value)
+    if spec in BUILTIN_GRIDS:
+        path, grid = grids_dir() / f"{spec}.toml", load_grid(spec)
+    else:
+        named = [q for q in sources if q.is_file() and q.name == Path(spec).name]
+        path = named[0] if named else base / spec
+        if not path.is_file():
+            raise ConfigError(
+                f"the grid {spec!r} is neither a built-in grid ({', '.join(BUILTIN_GRIDS)}) nor "
+                f"a grid file: {path} does not exist (a path is relative to the pipeline file); "
+                "fix `grid` or create the file."
+            )
+        grid = load_grid(path)
+    content = {"samples": grid.rows(), "config": grid.config.to_dict()}
+    digest = hashlib.sha256(canonical_json(content).encode()).hexdigest()
+    return ParamFile(path, spec, digest)
+
+
+def simulate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `simulate`: a parameter grid (see :func:`grid_file`) -> episodes."""
+    from edopipe.sim.run import simulate
+
+    p = check_params(params, _SIMULATE_KEYS, "simulate")
+    grid = grid_file(p.get("grid", DEFAULT_GRID), Path.cwd(), inputs)
+    report = simulate(
+        p.get("envs", ["pull", "lift", "bandage"]),
+        grid.path,
+        out_dir,
+        workers=p.get("workers"),
+        executor=p.get("executor", "process"),
+        seed=int(p.get("seed", 0)),
+        cloud=bool(p.get("cloud", False)),
+    )
+    report.raise_for_failures()
+
+
+def register() -> None:
+    """Register the simulate stage with the runner."""
+    register_stage(
+        "simulate",
+        simulate_stage,
+        stage_version("edopipe.sim.run"),
+        consumes=(),
+        produces="episodes",
+        execution_params=EXECUTION,
+        description="pybullet cloth episodes over a parameter grid",
+        check=checked(_check_simulate),
+        file_params=(FileParam("grid", grid_file, DEFAULT_GRID),),
+    )

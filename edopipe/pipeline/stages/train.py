@@ -1,0 +1,541 @@
+"""The train stage of a pipeline: one training run per declared model, side by side.
+
+The adapter checks the stage's parameters (every ``runs`` entry), plans the runs (seeds, runs
+started from other runs, models the export cannot train) and trains them through
+:func:`edopipe.runtime.executors.run_graph`. While they train it draws one progress bar per run on
+stderr, advanced from the run's ``metrics.jsonl``, which :func:`edopipe.train.train` appends to
+at the end of every epoch: that works the same for runs in this process, in pool workers or on
+Ray, without a channel from the workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
+from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
+from edopipe.pipeline.progress import epoch_bars
+from edopipe.pipeline.spec import check_params, register_stage, unknown_keys
+from edopipe.pipeline.stages.common import (
+    checked,
+    stage_version,
+)
+from edopipe.store.layout import safe_name
+
+log = logging.getLogger(__name__)
+
+
+def check_executor(p: Mapping[str, Any], where: str) -> None:
+    """Refuse an ``executor`` parameter that is not one of :data:`EXECUTORS`."""
+    if "executor" in p:
+        choice(p["executor"], EXECUTORS, "executor", where, ConfigError)
+
+
+_TRAIN_KEYS = {
+    "T",
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "seed",
+    "device",
+    "inverse",
+    "os_weight",
+    "threads",
+    "schedule",
+    "warmup_epochs",
+    "explore_sampling",
+    "T_sampling",
+    "T_max",
+}
+# How the train stage runs its runs (never what they compute): left out of its version id.
+TRAIN_EXECUTION = ("threads", "device", "workers", "executor")
+_RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation", "seeds"}
+_TRAIN_PARAMS = {
+    *_TRAIN_KEYS,
+    *TRAIN_EXECUTION,
+    "seeds",
+    "variant",
+    "variants",
+    "env",
+    "envs",
+    "runs",
+}
+# The wall-clock time train.log gives at the end of each epoch line.
+_EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
+
+
+def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
+    """The training runs a train stage declares: one per variant x env, or an explicit list."""
+    if "runs" in p:
+        runs = p["runs"]
+        if not isinstance(runs, list) or not all(isinstance(r, dict) for r in runs):
+            raise ConfigError(
+                "The train stage's `runs` must be a list of tables, e.g. "
+                '[{ variant = "EDO", env = "bandage" }].'
+            )
+        return [dict(r) for r in runs]
+    variants = p.get("variants", [p.get("variant", "EDO")])
+    envs = p.get("envs", [p.get("env", "bandage")])
+    return [{"variant": v, "env": e} for e in envs for v in variants]
+
+
+def _run_entry(run: dict[str, Any], i: int) -> str:
+    """Check one declared run (entry ``i`` of ``runs``, 1-based); its base name."""
+    where = f"The train stage's run {i}"
+    unknown_keys(run, _TRAIN_KEYS | _RUN_KEYS, "run", where)
+    for key in ("variant", "env"):
+        if key not in run:
+            raise ConfigError(
+                f"{where} ({run.get('name', 'unnamed')}) has no `{key}`; give every run a "
+                "variant (EDO, NC, EDO1, OF, OS or OI) and an env (bandage or lift)."
+            )
+    variant = run["variant"]
+    choice(
+        variant.upper() if isinstance(variant, str) else variant,
+        _variants(),
+        "variant",
+        where,
+        ConfigError,
+    )
+    choice(run["env"], INTERACTIONS, "env", where, ConfigError)
+    if "schedule" in run:
+        _schedule(run["schedule"], where)
+    _observations(run, where)
+    base = run.get("name") or f"{variant}-{run['env']}".lower()
+    return safe_name(base, "run name", where)
+
+
+def _variants() -> tuple[str, ...]:
+    from edopipe.model.config import Variant
+
+    return tuple(v.value for v in Variant)
+
+
+def _schedule(value: Any, where: str) -> None:
+
+    choice(value, SCHEDULES, "lr schedule", where, ConfigError)
+
+
+def _observations(p: Mapping[str, Any], where: str) -> None:
+    """Refuse an observation rule or T sampling that is not one of the known names."""
+    from edopipe.train.config import ObservationRule, TSampling
+
+    if "explore_sampling" in p:
+        rules = tuple(r.value for r in ObservationRule)
+        choice(p["explore_sampling"], rules, "explore_sampling", where, ConfigError)
+    if "T_sampling" in p:
+        modes = tuple(m.value for m in TSampling)
+        choice(p["T_sampling"], modes, "T_sampling", where, ConfigError)
+
+
+def _plan(
+    p: dict[str, Any], seeds: list[int] | None
+) -> tuple[list[dict[str, Any]], list[str], list[list[int]]]:
+    """The declared runs, their base names and the seeds each trains, checked."""
+    declared = _runs_spec(p)
+    bases: list[str] = []
+    run_seeds: list[list[int]] = []  # the seeds each declared run trains, in order
+    for i, run in enumerate(declared, 1):
+        base = _run_entry(run, i)
+        init = run.get("init_from")
+        if init is not None and str(init) not in bases:
+            raise ConfigError(f"Run {base} starts from {init!r}, which is not an earlier run.")
+        if seeds is not None and ("seed" in run or "seeds" in run):
+            raise ConfigError(
+                f"Run {base} gives its own seed(s), but the train stage lists `seeds`; drop one."
+            )
+        own = _seeds(run, f"Run {base}")
+        fallback = [int(run.get("seed", p.get("seed", 0)))]
+        plan = own or seeds or fallback
+        if init is not None:
+            parent = run_seeds[bases.index(str(init))]
+            if parent[: len(plan)] != plan:
+                raise ConfigError(
+                    f"Run {base} trains seed(s) {plan} but starts from run {init}, which trains "
+                    f"{parent}; a run that starts from another trains its seeds, or the first "
+                    "of them, in the same order."
+                )
+        run_seeds.append(plan)
+        bases.append(base)
+    return declared, bases, run_seeds
+
+
+def check_train(params: Mapping[str, Any], where: str) -> None:
+    p = check_params(params, _TRAIN_PARAMS, "train", where)
+    check_executor(p, where)
+    if "schedule" in p:
+        _schedule(p["schedule"], "The train stage")
+    _observations(p, "The train stage")
+    for key in ("threads", "workers", "epochs", "batch_size", "T", "T_max"):
+        _positive(p, key)
+    _plan(p, _seeds(p))
+
+
+def _positive(p: dict[str, Any], key: str) -> int | None:
+    value = p.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"The train stage's `{key}` must be a positive integer, not {value!r}.")
+    return value
+
+
+def _seeds(p: dict[str, Any], where: str = "The train stage") -> list[int] | None:
+    """The `seeds` of the stage (or of one run, `where`), checked; None when it gives none."""
+    if "seeds" not in p:
+        return None
+    seeds = p["seeds"]
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
+        raise ConfigError(f"{where}'s `seeds` must be a list of integers, not {seeds!r}.")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{where}'s `seeds` lists a seed twice ({seeds}).")
+    if "seed" in p:
+        raise ConfigError(
+            f"{where} gives both `seed` and `seeds`; keep `seeds` (its first seed "
+            "trains the run without a name suffix)."
+        )
+    return list(seeds)
+
+
+@dataclass(frozen=True)
+class _TrainRun:
+    """One training run of the train stage, as sent to a worker (picklable)."""
+
+    name: str
+    dataset: Path
+    out_dir: Path
+    variant: str
+    env: str
+    init_from: Path | None
+    freeze_adaptation: bool
+    epochs: int
+    threads: int
+    options: tuple[tuple[str, Any], ...]  # the other keywords of edopipe.train.train
+
+
+@dataclass(frozen=True)
+class _TrainDone:
+    """What a worker reports of a finished run."""
+
+    seconds: float
+    best_epoch: int
+    best_loss: float
+    selection: str
+    note: str | None  # the ground-truth coverage line, when the run used only part of the data
+
+
+def _drop_wall_clock(run_dir: Path) -> None:
+    """Keep the wall-clock times of a finished run out of the stage output's hashed files.
+
+    train.log ends each epoch line with the epoch's wall time, and loss_curve.png plots the
+    losses against it: the only bytes of a run that are not a function of its inputs. The stage
+    output keeps train.log without the times and a loss curve drawn from that log (its wall-time
+    panel left empty), so that its manifest, and everything downstream, is the same on every
+    machine and executor. The files as train wrote them are kept beside them as ``.train.log``
+    and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
+    """
+    from edopipe.train import LOG_NAME, loss_curve_title, read_run_card
+
+    log = run_dir / LOG_NAME
+    if not log.is_file():
+        return
+    text = log.read_text()
+    os.replace(log, run_dir / f".{LOG_NAME}")
+    log.write_text(_EPOCH_TIME.sub("", text))
+    curve = run_dir / "loss_curve.png"
+    if not curve.is_file():
+        return
+    from edopipe.train.curves import write_loss_curve
+
+    os.replace(curve, run_dir / f".{curve.name}")
+    card = read_run_card(run_dir)
+    cfg = card["config"]
+    write_loss_curve(
+        run_dir,
+        best_epoch=int(card["metrics"]["best_epoch"]),
+        selection=str(card["selection"]["split"]),
+        metric=str(card["selection"]["metric"]),
+        title=loss_curve_title(
+            run_dir.name,
+            str(cfg["variant"]),
+            bool(cfg["inverse"]),
+            cfg["env"],
+            int(cfg["batch_size"]),
+            str(cfg.get("schedule", "constant")),
+        ),
+    )
+
+
+def _train_run(run: _TrainRun) -> _TrainDone:
+    """Train one run with ``run.threads`` torch threads (in a pool worker, Ray or in-process)."""
+    import torch
+
+    from edopipe.train import train
+
+    torch.set_num_threads(run.threads)
+    t0 = time.perf_counter()
+    res = train(
+        run.dataset,
+        run.out_dir,
+        variant=run.variant,
+        env=run.env,
+        init_from=run.init_from,
+        freeze_adaptation=run.freeze_adaptation,
+        epochs=run.epochs,
+        progress=False,
+        **dict(run.options),
+    )
+    seconds = time.perf_counter() - t0
+    _drop_wall_clock(run.out_dir)
+    gt = res.ground_truth
+    return _TrainDone(
+        seconds=seconds,
+        best_epoch=res.best_epoch,
+        best_loss=res.best_loss,
+        selection=res.selection_split,
+        note=gt.line() if gt is not None and gt.partial else None,
+    )
+
+
+def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
+    """Pipeline stage `train`: an export -> one run folder per declared model.
+
+    **Runs.** ``runs`` lists tables (variant, env, and optionally name, init_from,
+    freeze_adaptation and any training key); without it every ``variants`` x ``envs`` pair is
+    a run. A run's folder is its ``name``, by default ``<variant>-<env>`` in lower case
+    (``edo-bandage``).
+
+    **Seeds.** ``seeds = [0, 1, 2]`` (default: the single ``seed``, 0 unless given; a stage
+    gives one or the other, and its runs then give no ``seed`` of their own) trains every run
+    once per seed. The runs of the first seed keep their names; those of every other seed ``s``
+    are named ``<name>-s<s>`` with the seed's value (``edo-bandage-s1``, ``edo-b2l-s2``), and
+    their run cards record the seed (``config.seed``). A run may list its own ``seeds`` instead
+    (when the stage lists none), to repeat only the headline rows of a table. A run with
+    ``init_from`` starts from the run of the same seed: ``edo-b2l-s1`` from ``edo-bandage-s1``;
+    it trains the seeds of the run it starts from, or the first of them.
+
+    **Execution** (``executor``, ``workers``, ``threads``, ``device``: not part of the stage's
+    version id). Independent runs train side by side: ``executor = "process"`` (default) on a
+    local process pool of ``workers`` processes (default: the number of cores divided by
+    ``threads``), ``"ray"`` as Ray tasks (as the simulate stage does; the run folders must be on
+    a file system the Ray workers share), ``"serial"`` one after another in this process. Each
+    run uses ``threads`` torch threads (default 1; a run may set its own). A run with
+    ``init_from`` starts once the run it starts from has finished. Every executor writes the
+    same bytes: checkpoints, run cards and metrics are deterministic on the CPU, and the two
+    files that hold wall-clock times are kept without them: ``train.log`` without its
+    per-epoch times, ``loss_curve.png`` redrawn from that log (see :func:`_drop_wall_clock`;
+    train's originals are the hidden ``.train.log`` and ``.loss_curve.png``, outside the
+    manifest). Every run has a progress bar of its epochs on stderr
+    (:mod:`edopipe.pipeline.progress`),
+    and one line per finished run is logged (logger ``edopipe.pipeline.stages.train``).
+
+    **Skips and failures.** A model that needs physical properties (OF, OI, a forward OS) on
+    an export that records none is skipped with a logged warning and listed in
+    ``not_trained.json`` (with its seed), which the evaluate stage reports; a run started from
+    a skipped one is skipped too. The other models still train. A run that fails does not stop
+    the others, but a run started from it is not trained, and the stage then fails
+    (PartialFailure) naming them all.
+    """
+    from edopipe.runtime.executors import default_workers, executor_kind
+    from edopipe.train.groundtruth import write_not_trained
+
+    p = check_params(params, _TRAIN_PARAMS, "train")
+    cards = [q for q in inputs if q.name == "dataset.json"]
+    if len(cards) != 1:
+        raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
+    kind = executor_kind(str(p.get("executor", "process")))
+    threads = _positive(p, "threads") or 1
+    workers = _positive(p, "workers") or max(1, default_workers() // threads)
+    tasks, after, skipped = _runs_to_train(p, cards[0].parent, out_dir, threads)
+    failed, not_run = _train_all(tasks, after, kind, workers, threads)
+    if failed:
+        errors = [f for f in failed if f[0] not in not_run]
+        raise PartialFailure(
+            f"{len(errors)} of {len(tasks)} training run(s) failed"
+            + (f" and {len(not_run)} that start from them were not trained" if not_run else "")
+            + ": "
+            + "; ".join(f"{name}: {why}" for name, why in failed),
+            failed,
+        )
+    if skipped:
+        write_not_trained(out_dir, skipped)
+
+
+def _runs_to_train(
+    p: dict[str, Any], dataset: Path, out_dir: Path, threads: int
+) -> tuple[list[_TrainRun], list[list[int]], list[dict[str, Any]]]:
+    """Every declared run of every seed, named, as a task with the tasks it starts from; and
+    the runs skipped (a model that needs physical properties the export lacks, or a run that
+    starts from a skipped one), as ``not_trained.json`` entries."""
+    from edopipe.datasets import read_card
+    from edopipe.train.groundtruth import records_properties
+
+    common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
+    has_properties = records_properties(read_card(dataset, check=False))
+    declared, bases, run_seeds = _plan(p, _seeds(p))
+    tasks: list[_TrainRun] = []
+    after: list[list[int]] = []
+    index: dict[str, int] = {}  # task index by run name
+    skipped: list[dict[str, Any]] = []
+    names: set[str] = set()
+    for k in range(max(len(plan) for plan in run_seeds)):
+        for run, base, plan in zip(declared, bases, run_seeds, strict=True):
+            if k >= len(plan):
+                continue
+            seed = plan[k]
+            suffix = "" if k == 0 else f"-s{seed}"
+            name = base + suffix
+            if name in names:
+                raise ConfigError(
+                    f"Two train runs are named {name}; give them distinct names (runs of seed "
+                    f"s after the first are named <name>-s<s>)."
+                )
+            names.add(name)
+            kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}, "seed": seed}
+            init = None if run.get("init_from") is None else str(run["init_from"]) + suffix
+            why = _skip_reason(run, kw, init, index, has_properties)
+            if why is not None:
+                skipped.append(_skipped(name, run, kw, why))
+                continue
+            index[name] = len(tasks)
+            after.append([] if init is None else [index[init]])
+            run_threads = int(kw.pop("threads", threads))
+            tasks.append(
+                _TrainRun(
+                    name=name,
+                    dataset=dataset,
+                    out_dir=out_dir / name,
+                    variant=str(run["variant"]),
+                    env=str(run["env"]),
+                    init_from=None if init is None else out_dir / init,
+                    freeze_adaptation=bool(run.get("freeze_adaptation", False)),
+                    epochs=int(kw.pop("epochs", 100)),
+                    threads=run_threads,
+                    options=tuple(sorted(kw.items())),
+                )
+            )
+    return tasks, after, skipped
+
+
+def _skip_reason(
+    run: dict[str, Any],
+    kw: dict[str, Any],
+    init: str | None,
+    trained: Mapping[str, int],
+    has_properties: bool,
+) -> str | None:
+    """Why a run cannot train on this export (None when it can)."""
+    from edopipe.train.groundtruth import needs_ground_truth
+
+    inverse = bool(kw.get("inverse", False))
+    if not has_properties and needs_ground_truth(str(run["variant"]), inverse):
+        label = _label(str(run["variant"]), inverse)
+        return f"{label} needs physical properties, and the export records none"
+    if init is not None and init not in trained:
+        return f"it starts from run {init}, which was not trained"
+    return None
+
+
+def _skipped(name: str, run: dict[str, Any], kw: dict[str, Any], why: str) -> dict[str, Any]:
+    """Log a skipped run and give its ``not_trained.json`` entry."""
+    from edopipe.train.groundtruth import NOT_TRAINED
+
+    log.warning(
+        f"train: skipped run {name}: {why}; add `physical = {{...}}` to the "
+        "recordings' manifest entries and re-ingest to train it."
+    )
+    inverse = bool(kw.get("inverse", False))
+    return {
+        "name": name,
+        "variant": str(run["variant"]).upper(),
+        "env": str(run["env"]),
+        "inverse": inverse,
+        "seed": int(kw.get("seed", 0)),
+        "label": _label(str(run["variant"]), inverse),
+        "reason": NOT_TRAINED,
+        "why": why,
+    }
+
+
+def _train_all(
+    tasks: list[_TrainRun], after: list[list[int]], kind: Any, workers: int, threads: int
+) -> tuple[list[tuple[str, str]], list[str]]:
+    """Train the tasks on the executor, each after the ones it starts from, with a progress bar
+    per run and a line per finished run; the failed runs (name, why) and those not run."""
+    import torch
+
+    from edopipe.runtime.executors import DependencyFailed, ExecutorKind, run_graph
+
+    n = len(tasks)
+    if tasks:
+        where = (
+            "one after another in this process"
+            if kind is ExecutorKind.SERIAL
+            else f"on {min(workers, n)} {kind.value} worker(s)"
+        )
+        log.info(f"train: {n} run(s) {where}, {threads} torch thread(s) each")
+    failed: list[tuple[str, str]] = []
+    not_run: list[str] = []
+    before = torch.get_num_threads()
+    try:
+        with epoch_bars([(t.name, t.out_dir, t.epochs) for t in tasks]) as finished:
+            results = run_graph(_train_run, tasks, after, executor=kind, workers=workers)
+            for k, (i, result) in enumerate(results, 1):
+                name = tasks[i].name
+                finished(i)
+                if isinstance(result, DependencyFailed):
+                    parent = tasks[result.prerequisite].name
+                    state = "was not trained" if parent in not_run else "failed"
+                    not_run.append(name)
+                    failed.append((name, f"it starts from run {parent}, which {state}"))
+                    log.warning(f"train: [{k}/{n}] skipped run {name}: {failed[-1][1]}")
+                elif isinstance(result, BaseException):
+                    why = str(result) if isinstance(result, EdopipeError) else repr(result)
+                    failed.append((name, why))
+                    log.error(f"train: [{k}/{n}] run {name} failed: {why}")
+                else:
+                    if result.note is not None:
+                        log.info(f"train: run {name}: {result.note}")
+                    log.info(
+                        f"train: [{k}/{n}] run {name} done in {result.seconds:.1f} s: best epoch "
+                        f"{result.best_epoch}, {result.selection} loss {result.best_loss:.4g}"
+                    )
+    finally:
+        torch.set_num_threads(before)  # the serial executor trains in this process
+    return failed, not_run
+
+
+def _label(variant: str, inverse: bool) -> str:
+    """The paper's name of a declared variant (the name as given when it is not one)."""
+    from edopipe.train import display_name
+
+    try:
+        return str(display_name(variant.upper())) + (" (inverse)" if inverse else "")
+    except ValueError:
+        return variant
+
+
+def register() -> None:
+    """Register the train stage with the runner."""
+    register_stage(
+        "train",
+        train_stage,
+        stage_version("edopipe.train", "edopipe.train.groundtruth", "edopipe.train.curves"),
+        consumes=("dataset",),
+        produces="runs",
+        execution_params=TRAIN_EXECUTION,
+        description="EDO-Net and baselines trained on an export",
+        check=checked(check_train),
+    )

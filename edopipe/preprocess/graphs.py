@@ -1,0 +1,722 @@
+"""Cloth graphs: rows x cols node grids picked from simulation meshes or extracted from clouds.
+
+Node order (``NodeOrder.ROW_MAJOR_A_TO_B``): node ``r * cols + c`` is row ``r``, column ``c``.
+Row 0 lies on gripper A's edge of the cloth and row ``rows - 1`` on gripper B's edge; the rows
+in between follow the cloth from A to B. Columns run along the jaw: column 0 at the ``-axis``
+end of the jaw, column ``cols - 1`` at the ``+axis`` end, where ``axis`` is gripper A's jaw axis
+(gripper B's axis is flipped, if need be, to point the same way).
+
+From a mesh (:func:`grid_from_mesh`) the nodes are mesh vertices. From a point cloud
+(:func:`graph_from_cloud`) they follow Section V-A of the EDO-Net paper: ``cols`` equidistant
+nodes along each gripper's jaw, a thin slab of the cloud around the plane through each pair of
+corresponding jaw nodes, a 5th-degree polynomial fitted to the slab, and that curve cut into
+``rows - 1`` pieces of equal arc length.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from edopipe.core.records import TransformSeries, quat_to_matrix
+from edopipe.errors import InputError
+
+_MIN_GRIPPER_DISTANCE_M = 1e-3
+_CURVE_SAMPLES = 257
+_WEYL = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+class GraphExtractionError(InputError):
+    """A mesh or point cloud that cannot give a cloth graph."""
+
+
+# --------------------------------------------------------------------------------------------
+# Meshes
+
+
+def mesh_grid_indices(
+    vertex_count: int,
+    mesh_rows: int,
+    mesh_cols: int,
+    rows: int = 8,
+    cols: int = 8,
+    rest: ArrayLike | None = None,
+    *,
+    explicit: bool = False,
+    where: str = "the mesh",
+) -> NDArray[np.int64]:
+    """Return the (rows * cols,) mesh vertex indices of the graph nodes, in row-major A-to-B order.
+
+    A regular grid mesh (``vertex_count == mesh_rows * mesh_cols``, vertices row-major with mesh
+    row 0 at gripper A's edge, no ``rest`` and not ``explicit``) gives evenly spaced rows and
+    columns, both edges included, rounded to the nearest index. Otherwise each node is the vertex
+    nearest to a regular rows x cols grid spanning the bounding box of ``rest``: (V, 2)
+    rest-shape coordinates, column 0 running from gripper A's edge to gripper B's, column 1 along
+    the jaw. Ties go to the lowest vertex index.
+    """
+    _check_grid_size(rows, cols, where)
+    if rest is None and not explicit and vertex_count == mesh_rows * mesh_cols:
+        if mesh_rows < rows or mesh_cols < cols:
+            raise GraphExtractionError(
+                f"{where}: the {mesh_rows} x {mesh_cols} mesh is coarser than the requested "
+                f"{rows} x {cols} graph; ask for at most {mesh_rows} x {mesh_cols} nodes."
+            )
+        r = np.rint(np.linspace(0, mesh_rows - 1, rows)).astype(np.int64)
+        c = np.rint(np.linspace(0, mesh_cols - 1, cols)).astype(np.int64)
+        return (r[:, None] * mesh_cols + c[None, :]).ravel()
+    if rest is None:
+        raise GraphExtractionError(
+            f"{where}: the mesh is not a regular {mesh_rows} x {mesh_cols} grid "
+            f"({vertex_count} vertices{', explicit topology' if explicit else ''}), so the graph "
+            "nodes need the rest-shape coordinates of the vertices; pass them as `rest`."
+        )
+    uv = np.asarray(rest, np.float64)
+    if uv.shape != (vertex_count, 2) or not np.isfinite(uv).all():
+        raise GraphExtractionError(
+            f"{where}: the rest shape must hold finite (u, v) coordinates for each of the "
+            f"{vertex_count} vertices, but it has shape {uv.shape}; pass one (u, v) row per vertex."
+        )
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    gu = np.linspace(lo[0], hi[0], rows)
+    gv = np.linspace(lo[1], hi[1], cols)
+    out = np.empty(rows * cols, np.int64)
+    for k, (u, v) in enumerate((u, v) for u in gu for v in gv):
+        out[k] = int(np.argmin((uv[:, 0] - u) ** 2 + (uv[:, 1] - v) ** 2))
+    if len(np.unique(out)) != len(out):
+        raise GraphExtractionError(
+            f"{where}: the mesh has too few vertices for a {rows} x {cols} graph: several nodes "
+            "fall on the same nearest rest vertex; use a finer mesh or fewer nodes."
+        )
+    return out
+
+
+def grid_from_mesh(
+    positions: ArrayLike,
+    mesh_rows: int,
+    mesh_cols: int,
+    rows: int = 8,
+    cols: int = 8,
+    rest: ArrayLike | None = None,
+    *,
+    explicit: bool = False,
+    where: str = "the mesh",
+) -> NDArray[np.float32]:
+    """Pick the (N, rows * cols, 3) graph nodes out of (N, V, 3) mesh positions (see module doc)."""
+    pos = np.asarray(positions, np.float32)
+    if pos.ndim != 3 or pos.shape[2] != 3:
+        raise GraphExtractionError(
+            f"{where}: mesh positions must have shape (N, V, 3), not {pos.shape}."
+        )
+    idx = mesh_grid_indices(
+        pos.shape[1], mesh_rows, mesh_cols, rows, cols, rest, explicit=explicit, where=where
+    )
+    return np.ascontiguousarray(pos[:, idx])
+
+
+def grid_on_mesh(
+    positions: ArrayLike,
+    faces: ArrayLike,
+    rest: ArrayLike,
+    rows: int = 8,
+    cols: int = 8,
+    *,
+    where: str = "the mesh",
+) -> NDArray[np.float32]:
+    """The (N, rows * cols, 3) points of a triangle mesh at evenly spaced rest coordinates.
+
+    Node ``(r, c)`` sits at the ``r``-th of ``rows`` evenly spaced values of the rest shape's
+    first coordinate (gripper A's edge to B's, both included) and the ``c``-th of ``cols`` of
+    its second (along the jaw), on the triangle of ``faces`` (F, 3) that holds it in the rest
+    shape ``rest`` (V, 2), by the same barycentric weights in every one of the (N, V, 3)
+    ``positions``. These are the material points a graph from a point cloud estimates, so this
+    is its ground truth; where they fall on vertices it equals :func:`grid_from_mesh`.
+    """
+    _check_grid_size(rows, cols, where)
+    pos = np.asarray(positions, np.float64)
+    tri = np.asarray(faces, np.int64)
+    uv = np.asarray(rest, np.float64)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    gu, gv = np.meshgrid(np.linspace(lo[0], hi[0], rows), np.linspace(lo[1], hi[1], cols))
+    targets = np.stack([gu.T.ravel(), gv.T.ravel()], axis=1)  # row-major: r * cols + c
+    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+    m = np.stack([b - a, c - a], axis=2)  # (F, 2, 2): columns b - a, c - a
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    usable = np.abs(det) > 1e-15
+    rel = targets[:, None, :] - a[None]  # (K, F, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (rel[..., 0] * m[:, 1, 1] - rel[..., 1] * m[:, 0, 1]) / det
+        t = (rel[..., 1] * m[:, 0, 0] - rel[..., 0] * m[:, 1, 0]) / det
+    slack = np.minimum(np.minimum(s, t), 1.0 - s - t)  # >= 0 inside the triangle
+    slack = np.where(usable[None], slack, -np.inf)
+    face = np.argmax(slack, axis=1)  # the triangle that holds it best (ties: the lowest)
+    k = np.arange(len(targets))
+    if (slack[k, face] < -1e-9).any():
+        raise GraphExtractionError(
+            f"{where}: a graph node lies outside every triangle of the rest shape; the mesh "
+            "must cover its rest shape's bounding box."
+        )
+    w1, w2 = s[k, face], t[k, face]
+    weights = np.stack([1.0 - w1 - w2, w1, w2], axis=1)  # (K, 3)
+    corners = pos[:, tri[face]]  # (N, K, 3, 3)
+    return np.einsum("nkij,ki->nkj", corners, weights).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Point clouds
+
+
+@dataclass(frozen=True, eq=False)
+class GripperPose:
+    """A gripper in the world frame: jaw centre position (3,), optional rotation (x, y, z, w)."""
+
+    position: NDArray[np.float64]
+    rotation: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", np.asarray(self.position, np.float64).reshape(3))
+        if self.rotation is not None:
+            object.__setattr__(self, "rotation", np.asarray(self.rotation, np.float64).reshape(4))
+
+    @classmethod
+    def at(cls, series: TransformSeries, t_ns: int) -> GripperPose:
+        """The gripper pose of a world -> gripper transform series at ``t_ns``."""
+        trans, rot = series.at(t_ns)
+        return cls(trans, rot)
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """Cloud preprocessing before the slab fits.
+
+    Points outside the workspace box (and NaN points) are dropped. A cropped cloud of more than
+    ``max_points`` points is first thinned to ``max_points`` by a deterministic, well spread
+    index subset (golden-ratio sequence: keeps the outlier fraction and the time budget, and
+    does not alias with the pixel rows of an organised cloud); it then goes through open3d's
+    statistical outlier removal and, when it was large, an open3d voxel downsampling of
+    ``voxel`` metres that evens out the density. ``voxel=0`` turns the voxel step off.
+    """
+
+    max_points: int = 6000
+    nb_neighbors: int = 16
+    std_ratio: float = 2.0
+    voxel: float = 0.002
+
+
+@dataclass(frozen=True)
+class ExtractionStats:
+    """What the extraction of one graph saw: point counts per stage and per slab, the jaws used.
+
+    ``slab_points`` counts each slab's points kept by the fit and ``slab_rms_m`` their RMS
+    offset from the curve (NaN for a slab with too few points); ``jaw_width_m`` and
+    ``jaw_axes`` (world frame) are those of grippers A and B, given or estimated.
+    """
+
+    points_in: int
+    points_cropped: int
+    points_used: int
+    downsampled: bool
+    slab_points: tuple[int, ...]
+    slab_rms_m: tuple[float, ...]
+    jaw_width_m: tuple[float, float]
+    jaw_axes: tuple[tuple[float, ...], tuple[float, ...]]
+
+
+@dataclass(frozen=True, eq=False)
+class ExtractedGraph:
+    """One graph from a cloud: positions (rows * cols, 3) float32, per-node validity, stats."""
+
+    positions: NDArray[np.float32]
+    valid: NDArray[np.bool_]
+    estimated_jaw: bool
+    stats: ExtractionStats
+
+
+def transform_points(points: ArrayLike, matrix: ArrayLike) -> NDArray[np.float32]:
+    """Apply a 4x4 homogeneous transform to (P, 3) points; returns float32 (P, 3)."""
+    pts = np.asarray(points, np.float64)
+    m = np.asarray(matrix, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (P, 3), not {pts.shape}")
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise ValueError("matrix must be a finite 4x4 homogeneous transform")
+    return (pts @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+
+
+def graph_from_cloud(
+    points: ArrayLike,
+    gripper_a: GripperPose | None,
+    gripper_b: GripperPose | None,
+    *,
+    rows: int = 8,
+    cols: int = 8,
+    jaw_width: float | None = None,
+    jaw_axis: ArrayLike | None = None,
+    jaw_axis_local: ArrayLike | None = None,
+    slab: float | None = None,
+    min_points: int = 20,
+    workspace: ArrayLike | None = None,
+    degree: int = 5,
+    max_gap: float = 0.35,
+    preprocess: Preprocess = Preprocess(),
+    where: str,
+) -> ExtractedGraph:
+    """Extract a rows x cols cloth graph from a world-frame point cloud held by two grippers.
+
+    ``jaw_width`` [m] and ``jaw_axis`` (world frame) place ``cols`` equidistant nodes on each jaw,
+    centred on the gripper position. Without ``jaw_axis``, ``jaw_axis_local`` (gripper frame)
+    and the gripper rotations give each gripper's axis; without either, and without
+    ``jaw_width``, the missing part is estimated from the cloth points next to each gripper
+    (axis: principal direction; extent: the 5 % and 95 % quantiles, scaled to the full width of
+    a uniform strip) and ``estimated_jaw`` is set. ``slab`` is the thickness [m] of the slab
+    around the plane through each jaw-node pair (default: half the column spacing); a slab with
+    fewer than ``min_points`` points after trimming leaves its interior nodes invalid, placed on
+    the curve of its neighbouring slabs (interpolated between the nearest fitted slab on each
+    side, or copied from the nearest), and so does a gap in the slab's points wider than
+    ``max_gap`` (a fraction of the pair distance) for the nodes inside it. The curve in each
+    slab is the in-plane offset from the line between the pair as a polynomial of ``degree`` in
+    the position along that line, anchored to pass through both jaw nodes and refitted without
+    points beyond 3 robust standard deviations. ``workspace`` is a (2, 3) box [[min], [max]]
+    in the world frame (default: the grippers' bounding box grown by 0.75 of the larger of
+    their distance and the jaw width). ``where`` names the sample and time in error messages.
+    """
+    _check_grid_size(rows, cols, where)
+    if degree < 2:
+        raise GraphExtractionError(
+            f"{where}: the curve degree must be at least 2 to pass through both grippers and "
+            f"bend, not {degree}."
+        )
+    pts_in = np.asarray(points, np.float32)
+    if pts_in.ndim != 2 or pts_in.shape[1] != 3:
+        raise GraphExtractionError(
+            f"{where}: the point cloud must have shape (P, 3), not {pts_in.shape}."
+        )
+    ga, gb = _check_grippers(gripper_a, gripper_b, where)
+    span = float(np.linalg.norm(gb - ga))
+    if len(pts_in) == 0:
+        raise GraphExtractionError(
+            f"{where}: the point cloud is empty, so no graph can be extracted; check that the "
+            "camera recorded the cloth at this time."
+        )
+    lo, hi = _workspace(workspace, ga, gb, span, jaw_width, where)
+    pts, n_cropped, downsampled = _preprocess(pts_in, lo, hi, preprocess, where)
+    n_needed = min_points * math.ceil(cols / 2)
+    if len(pts) < n_needed:
+        raise GraphExtractionError(
+            f"{where}: the cloud is far too sparse for a graph: {len(pts)} points are left "
+            f"after cropping to the workspace and removing outliers ({n_cropped} inside the "
+            f"box), fewer than the {n_needed} that half of the {cols} slabs need; check the "
+            "workspace box and the camera transform."
+        )
+
+    axis_a, axis_b, estimated = _jaw_axes(
+        pts, ga, gb, gripper_a, gripper_b, jaw_axis, jaw_axis_local, min_points, where
+    )
+    if jaw_width is None:
+        ca, wa = _jaw_extent(pts, ga, gb, axis_a, min_points, "A", where)
+        cb, wb = _jaw_extent(pts, gb, ga, axis_b, min_points, "B", where)
+        estimated = True
+    else:
+        if not (math.isfinite(jaw_width) and jaw_width > 0):
+            raise GraphExtractionError(
+                f"{where}: the jaw width must be a positive number of metres, not {jaw_width}."
+            )
+        ca, cb, wa, wb = ga, gb, float(jaw_width), float(jaw_width)
+    frac = np.linspace(-0.5, 0.5, cols)
+    nodes_a = ca + frac[:, None] * wa * axis_a
+    nodes_b = cb + frac[:, None] * wb * axis_b
+
+    thickness = 0.5 * min(wa, wb) / (cols - 1) if slab is None else float(slab)
+    if not (math.isfinite(thickness) and thickness > 0):
+        raise GraphExtractionError(
+            f"{where}: the slab thickness must be a positive number of metres, not {slab}."
+        )
+    grid, valid, counts, rms = _fit_slabs(
+        pts, nodes_a, nodes_b, axis_a, axis_b, rows, thickness, degree, min_points, max_gap, where
+    )
+    n_valid = sum(c >= min_points for c in counts)
+    if n_valid < math.ceil(cols / 2):
+        listing = ", ".join(f"slab {j}: {c}" for j, c in enumerate(counts))
+        raise GraphExtractionError(
+            f"{where}: the cloud is far too sparse for a graph: only {n_valid} of {cols} slabs "
+            f"hold at least {min_points} points ({listing}); check the workspace box, the "
+            "camera transform and the gripper poses, or lower min_points."
+        )
+    stats = ExtractionStats(
+        points_in=len(pts_in),
+        points_cropped=n_cropped,
+        points_used=len(pts),
+        downsampled=downsampled,
+        slab_points=tuple(counts),
+        slab_rms_m=tuple(rms),
+        jaw_width_m=(float(wa), float(wb)),
+        jaw_axes=(tuple(axis_a.tolist()), tuple(axis_b.tolist())),
+    )
+    return ExtractedGraph(
+        positions=grid.reshape(rows * cols, 3).astype(np.float32),
+        valid=valid.reshape(rows * cols),
+        estimated_jaw=estimated,
+        stats=stats,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+
+
+def _check_grid_size(rows: int, cols: int, where: str) -> None:
+    if rows < 2 or cols < 2:
+        raise GraphExtractionError(
+            f"{where}: a graph needs at least 2 rows and 2 columns, not {rows} x {cols}."
+        )
+
+
+def _check_grippers(
+    a: GripperPose | None, b: GripperPose | None, where: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    for name, g in (("A", a), ("B", b)):
+        if g is None:
+            raise GraphExtractionError(
+                f"{where}: gripper {name} was not found, so the cloth's edges are unknown; "
+                "check that the episode's transforms include both grippers at this time."
+            )
+        if not np.isfinite(g.position).all():
+            raise GraphExtractionError(
+                f"{where}: the position of gripper {name} is not finite ({g.position.tolist()}); "
+                "check the episode's gripper transforms."
+            )
+    assert a is not None and b is not None
+    dist = float(np.linalg.norm(b.position - a.position))
+    if dist < _MIN_GRIPPER_DISTANCE_M:
+        raise GraphExtractionError(
+            f"{where}: grippers A and B coincide ({dist * 1e3:.3g} mm apart), so the slabs "
+            "between them are undefined; check the gripper frames of the episode."
+        )
+    return a.position, b.position
+
+
+def _workspace(
+    workspace: ArrayLike | None,
+    ga: NDArray[np.float64],
+    gb: NDArray[np.float64],
+    span: float,
+    jaw_width: float | None,
+    where: str,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    if workspace is None:
+        margin = 0.75 * max(span, jaw_width or 0.0)
+        return np.minimum(ga, gb) - margin, np.maximum(ga, gb) + margin
+    box = np.asarray(workspace, np.float64)
+    if box.shape != (2, 3) or not np.isfinite(box).all() or (box[1] <= box[0]).any():
+        raise GraphExtractionError(
+            f"{where}: the workspace must be a box [[xmin, ymin, zmin], [xmax, ymax, zmax]] "
+            f"with min < max, not {box.tolist()}."
+        )
+    return box[0], box[1]
+
+
+def _preprocess(
+    pts: NDArray[np.float32],
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+    pre: Preprocess,
+    where: str,
+) -> tuple[NDArray[np.float64], int, bool]:
+    """Crop, thin, remove outliers and voxel-downsample; returns float64 points."""
+    import open3d as o3d
+
+    mid, half = (0.5 * (lo + hi)).astype(np.float32), (0.5 * (hi - lo)).astype(np.float32)
+    inside = np.abs(pts[:, 0] - mid[0]) <= half[0]
+    inside &= np.abs(pts[:, 1] - mid[1]) <= half[1]
+    inside &= np.abs(pts[:, 2] - mid[2]) <= half[2]
+    idx = np.flatnonzero(inside)
+    n_cropped = len(idx)
+    if n_cropped == 0:
+        raise GraphExtractionError(
+            f"{where}: none of the {len(pts)} cloud points lies inside the workspace box "
+            f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m; check the "
+            "camera-to-world transform or widen the workspace."
+        )
+    large = n_cropped > pre.max_points
+    if large:
+        idx = idx[_spread_subset(n_cropped, pre.max_points)]
+    sel = pts[idx].astype(np.float64)
+    try:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sel))
+        if len(sel) > pre.nb_neighbors:
+            cloud, _ = cloud.remove_statistical_outlier(pre.nb_neighbors, pre.std_ratio)
+        if large and pre.voxel > 0:
+            cloud = cloud.voxel_down_sample(pre.voxel)
+        out = np.asarray(cloud.points)
+    except RuntimeError as err:
+        raise GraphExtractionError(
+            f"{where}: open3d failed to preprocess the cloud ({err}); check the preprocessing "
+            "parameters."
+        ) from err
+    return out, n_cropped, large
+
+
+def _spread_subset(n: int, m: int) -> NDArray[np.int64]:
+    """``m`` distinct indices below ``n``, spread evenly by a golden-ratio step coprime to n."""
+    step = round(n * _WEYL)
+    while math.gcd(step, n) != 1:
+        step += 1
+    return np.sort(np.arange(m, dtype=np.int64) * step % n)
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def _canonical_sign(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return v if v[int(np.argmax(np.abs(v)))] >= 0 else -v
+
+
+def _near_gripper(
+    pts: NDArray[np.float64], g: NDArray[np.float64], other: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points in the band next to gripper ``g`` (towards ``other``), projected across the span."""
+    u = _unit(other - g)
+    span = float(np.linalg.norm(other - g))
+    band = min(max(0.15 * span, 0.005), 0.03)
+    rel = pts - g
+    s = rel @ u
+    near = rel[(s > 0) & (s <= band)]
+    return near - (near @ u)[:, None] * u, u
+
+
+def _checked_axis(axis: ArrayLike, what: str, where: str) -> NDArray[np.float64]:
+    ax = np.asarray(axis, np.float64).reshape(3)
+    if not np.isfinite(ax).all() or np.linalg.norm(ax) == 0:
+        raise GraphExtractionError(
+            f"{where}: the {what} must be a finite non-zero vector, not {ax.tolist()}."
+        )
+    return _unit(ax)
+
+
+def _jaw_axes(
+    pts: NDArray[np.float64],
+    ga: NDArray[np.float64],
+    gb: NDArray[np.float64],
+    pose_a: GripperPose | None,
+    pose_b: GripperPose | None,
+    jaw_axis: ArrayLike | None,
+    jaw_axis_local: ArrayLike | None,
+    min_points: int,
+    where: str,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+    estimated = False
+    if jaw_axis is not None:
+        axis_a = axis_b = _checked_axis(jaw_axis, "jaw axis", where)
+    elif (
+        jaw_axis_local is not None
+        and pose_a is not None
+        and pose_b is not None
+        and pose_a.rotation is not None
+        and pose_b.rotation is not None
+    ):
+        local = _checked_axis(jaw_axis_local, "jaw axis in the gripper frame", where)
+        axis_a = quat_to_matrix(pose_a.rotation) @ local
+        axis_b = quat_to_matrix(pose_b.rotation) @ local
+    else:
+        axes = []
+        for name, g, o in (("A", ga, gb), ("B", gb, ga)):
+            near, _ = _near_gripper(pts, g, o)
+            if len(near) < min_points:
+                raise GraphExtractionError(
+                    f"{where}: the jaw axis of gripper {name} cannot be estimated: only "
+                    f"{len(near)} cloud points lie next to it; give the jaw axis (ingest "
+                    "manifest or flag) or check the gripper pose."
+                )
+            cov = np.cov(near.T)
+            axes.append(_canonical_sign(np.linalg.eigh(cov)[1][:, -1]))
+        axis_a, axis_b = axes
+        estimated = True
+    if float(axis_a @ axis_b) < 0:
+        axis_b = -axis_b
+    dhat = _unit(gb - ga)
+    for name, ax in (("A", axis_a), ("B", axis_b)):
+        if abs(float(ax @ dhat)) > 0.95:
+            raise GraphExtractionError(
+                f"{where}: the jaw axis of gripper {name} is nearly parallel to the line between "
+                "the grippers, so the slab planes are undefined; check the jaw axis."
+            )
+    return axis_a, axis_b, estimated
+
+
+def _jaw_extent(
+    pts: NDArray[np.float64],
+    g: NDArray[np.float64],
+    other: NDArray[np.float64],
+    axis: NDArray[np.float64],
+    min_points: int,
+    name: str,
+    where: str,
+) -> tuple[NDArray[np.float64], float]:
+    near, _ = _near_gripper(pts, g, other)
+    if len(near) < min_points:
+        raise GraphExtractionError(
+            f"{where}: the jaw width at gripper {name} cannot be estimated: only {len(near)} "
+            "cloud points lie next to it; give the jaw width (ingest manifest or flag) or check "
+            "the gripper pose."
+        )
+    q05, q95 = np.quantile(near @ axis, [0.05, 0.95])
+    width = float(q95 - q05) / 0.9
+    if width <= 0:
+        raise GraphExtractionError(
+            f"{where}: the cloth at gripper {name} has no extent along the jaw; give the jaw "
+            "width (ingest manifest or flag)."
+        )
+    return g + 0.5 * float(q05 + q95) * axis, width
+
+
+def _fit_slabs(
+    pts: NDArray[np.float64],
+    nodes_a: NDArray[np.float64],
+    nodes_b: NDArray[np.float64],
+    axis_a: NDArray[np.float64],
+    axis_b: NDArray[np.float64],
+    rows: int,
+    thickness: float,
+    degree: int,
+    min_points: int,
+    max_gap: float,
+    where: str,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[int], list[float]]:
+    cols = len(nodes_a)
+    d = nodes_b - nodes_a
+    length = np.linalg.norm(d, axis=1)
+    if (length < _MIN_GRIPPER_DISTANCE_M).any():
+        j = int(np.argmin(length))
+        raise GraphExtractionError(
+            f"{where}: slab {j}: its jaw nodes on grippers A and B coincide, so the slab is "
+            "undefined; check the gripper poses and the jaw axis."
+        )
+    dhat = d / length[:, None]
+    mean_axis = _unit(axis_a + axis_b)
+    normal = mean_axis - (dhat @ mean_axis)[:, None] * dhat
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    across = np.cross(normal, dhat)
+    w = pts @ normal.T - np.einsum("ij,ij->i", nodes_a, normal)
+    t = (pts @ dhat.T - np.einsum("ij,ij->i", nodes_a, dhat)) / length
+    h = pts @ across.T - np.einsum("ij,ij->i", nodes_a, across)
+    in_slab = (np.abs(w) <= 0.5 * thickness) & (t >= 0.0) & (t <= 1.0)
+
+    n_coef = degree - 1
+    tg = np.linspace(0.0, 1.0, _CURVE_SAMPLES)
+    basis_g = _basis(tg, n_coef)
+    frac = np.linspace(0.0, 1.0, rows)
+    grid = np.empty((rows, cols, 3))
+    valid = np.ones((rows, cols), np.bool_)
+    counts: list[int] = []
+    rms: list[float] = []
+    coefs: list[NDArray[np.float64] | None] = []
+    for j in range(cols):
+        m = in_slab[:, j]
+        tj, hj = t[m, j], h[m, j]
+        coef, keep = _robust_fit(tj, hj, n_coef)
+        n_in = int(keep.sum())
+        counts.append(n_in)
+        if n_in < max(min_points, n_coef + 1):
+            rms.append(float("nan"))
+            coefs.append(None)
+            valid[1:-1, j] = False
+            continue
+        resid = hj[keep] - _basis(tj[keep], n_coef) @ coef
+        rms.append(float(np.sqrt(np.mean(resid**2))))
+        coefs.append(coef)
+        tk = _place(grid, j, coef, nodes_a, d, across, frac, tg, basis_g, n_coef)
+        support = np.concatenate([[0.0], np.sort(tj[keep]), [1.0]])
+        gaps = np.flatnonzero(np.diff(support) > max_gap)
+        for g in gaps:
+            inside = (tk > support[g]) & (tk < support[g + 1])
+            valid[inside, j] = False
+        valid[0, j] = valid[-1, j] = True
+    for j, borrowed in enumerate(_borrowed_curves(coefs)):
+        if coefs[j] is None:
+            _place(grid, j, borrowed, nodes_a, d, across, frac, tg, basis_g, n_coef)
+    return grid, valid, counts, rms
+
+
+def _borrowed_curves(
+    coefs: Sequence[NDArray[np.float64] | None],
+) -> list[NDArray[np.float64] | None]:
+    """For each slab, its own curve, or for a slab without one the curve of its neighbours:
+    interpolated linearly across the slab index between the nearest fitted slab on each side,
+    or copied from the nearest where only one side has one (the cloth is continuous across
+    the jaw, so a neighbour's sag is a far better guess than the straight line). None when no
+    slab has a curve."""
+    fitted = {j: c for j, c in enumerate(coefs) if c is not None}
+    out: list[NDArray[np.float64] | None] = []
+    for j, c in enumerate(coefs):
+        if c is not None or not fitted:
+            out.append(c)
+            continue
+        left = [i for i in fitted if i < j]
+        right = [i for i in fitted if i > j]
+        if left and right:
+            lo, hi = left[-1], right[0]
+            w = (j - lo) / (hi - lo)
+            out.append((1 - w) * fitted[lo] + w * fitted[hi])
+        else:
+            out.append(fitted[left[-1] if left else right[0]])
+    return out
+
+
+def _place(
+    grid: NDArray[np.float64],
+    j: int,
+    coef: NDArray[np.float64] | None,
+    nodes_a: NDArray[np.float64],
+    d: NDArray[np.float64],
+    across: NDArray[np.float64],
+    frac: NDArray[np.float64],
+    tg: NDArray[np.float64],
+    basis_g: NDArray[np.float64],
+    n_coef: int,
+) -> NDArray[np.float64]:
+    """Place slab j's nodes at equal arc length along its curve (the straight line between its
+    jaw nodes when ``coef`` is None); returns their positions along the line, in [0, 1]."""
+    if coef is None:
+        grid[:, j] = nodes_a[j] + frac[:, None] * d[j]
+        return frac
+    curve = nodes_a[j] + tg[:, None] * d[j] + (basis_g @ coef)[:, None] * across[j]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+    tk = np.interp(frac * s[-1], s, tg)
+    grid[:, j] = nodes_a[j] + tk[:, None] * d[j] + (_basis(tk, n_coef) @ coef)[:, None] * across[j]
+    grid[0, j], grid[-1, j] = nodes_a[j], nodes_a[j] + d[j]
+    return tk
+
+
+def _basis(t: NDArray[np.float64], n_coef: int) -> NDArray[np.float64]:
+    """Columns t (1 - t) t^k, k < n_coef: polynomials that vanish at both jaw nodes."""
+    return (t * (1 - t))[:, None] * np.vander(t, n_coef, increasing=True)
+
+
+def _robust_fit(
+    t: NDArray[np.float64], h: NDArray[np.float64], n_coef: int
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Least-squares anchored polynomial, refitted without points beyond 3 robust sigmas."""
+    if len(t) <= n_coef:
+        return np.zeros(n_coef), np.zeros(len(t), np.bool_)
+    a = _basis(t, n_coef)
+    keep = np.ones(len(t), np.bool_)
+    try:
+        coef = np.linalg.solve(a.T @ a, a.T @ h)
+        for _ in range(4):
+            r = np.abs(h - a @ coef)
+            rk = r[keep]
+            sigma = 1.4826 * float(np.partition(rk, len(rk) // 2)[len(rk) // 2])
+            new = r <= max(3.0 * sigma, 1e-4)
+            if np.array_equal(new, keep) or new.sum() <= n_coef:
+                break
+            keep = new
+            ak = a[keep]
+            coef = np.linalg.solve(ak.T @ ak, ak.T @ h[keep])
+    except np.linalg.LinAlgError:
+        return np.zeros(n_coef), np.zeros(len(t), np.bool_)
+    return np.asarray(coef, np.float64), keep

@@ -1,0 +1,1 @@
+"""Where work runs: the CPU/GPU allocator and the serial, process and Ray executors."""

@@ -1,0 +1,1 @@
+"""The versioned store: file hashes, manifests and their verification, lineage, diff, remotes."""

@@ -1,0 +1,185 @@
+"""Editing a stage's module reruns that stage and every later one, in a copy of the package.
+
+``edopipe/`` is copied into a temporary folder; each run is a fresh interpreter with
+``PYTHONPATH`` pointing at the copy, so the code versions are those of the edited files. The
+pipelines are tiny: four cloths on a 7 x 7 mesh (as in the end-to-end test) through all seven
+stages after simulate, and one small rosbag2 recording for ingest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.test_e2e import GRID
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+
+SIM_PIPELINE = """
+[pipeline]
+name = "edits"
+store = "store"
+
+[[stages]]
+stage = "simulate"
+sources = ["tiny.toml"]
+[stages.params]
+grid = "tiny.toml"
+envs = ["pull", "bandage"]
+executor = "serial"
+
+[[stages]]
+stage = "extract-graphs"
+[stages.params]
+rows = 6
+cols = 6
+executor = "serial"
+
+[[stages]]
+stage = "smooth-forces"
+[stages.params]
+window = 21
+order = 3
+executor = "serial"
+
+[[stages]]
+stage = "split"
+[stages.params]
+ratios = [0.5, 0.25, 0.25]
+seed = 0
+
+[[stages]]
+stage = "export"
+[stages.params]
+rows = 6
+cols = 6
+interaction_envs = ["bandage"]
+
+[[stages]]
+stage = "train"
+[stages.params]
+variants = ["NC"]
+envs = ["bandage"]
+epochs = 1
+T = 3
+executor = "serial"
+
+[[stages]]
+stage = "evaluate"
+[stages.params]
+probe_epochs = 2
+probe_T = [1]
+"""
+
+INGEST_PIPELINE = """
+[pipeline]
+name = "ingest-edits"
+store = "store"
+
+[[stages]]
+stage = "ingest"
+sources = ["rec"]
+[stages.params]
+wrench_topics = { "/ft_a/wrench" = "a", "/ft_b/wrench" = "b" }
+
+[[stages]]
+stage = "extract-graphs"
+[stages.params]
+rows = 4
+cols = 4
+executor = "serial"
+"""
+
+# Runs a pipeline with the package copy and prints the ids of the stages that ran.
+DRIVER = """
+import json, sys
+import torch
+torch.set_num_threads(1)
+from edopipe.pipeline.runner import run
+report = run(sys.argv[1])
+print(json.dumps({"ran": report.ran, "edopipe": __import__("edopipe").__file__}))
+"""
+
+
+def _copy_package(tmp: Path) -> Path:
+    dest = tmp / "pkg"
+    shutil.copytree(
+        ROOT / "edopipe", dest / "edopipe", ignore=shutil.ignore_patterns("__pycache__", "*.so")
+    )
+    (tmp / "driver.py").write_text(DRIVER)
+    return dest
+
+
+def _run(tmp: Path, pkg: Path, pipeline: str) -> list[str]:
+    env = {**os.environ, "PYTHONPATH": str(pkg), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(tmp / "driver.py"), pipeline],
+        cwd=tmp,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["edopipe"].startswith(str(pkg)), result  # the copy, not the checkout
+    return list(result["ran"])
+
+
+def _module_file(pkg: Path, module: str) -> Path:
+    base = pkg.joinpath(*module.split("."))
+    return base / "__init__.py" if base.is_dir() else base.with_suffix(".py")
+
+
+def _edit(path: Path) -> None:
+    path.write_text(path.read_text() + "\n# edited: a change the stage's code version must show\n")
+
+
+def test_editing_a_stage_module_reruns_it_and_every_later_stage(tmp_path: Path) -> None:
+    from edopipe import datasets
+
+    pkg = _copy_package(tmp_path)
+    (tmp_path / "tiny.toml").write_text(GRID)
+    (tmp_path / "p.toml").write_text(SIM_PIPELINE)
+    order = ["simulate", "extract-graphs", "smooth-forces", "split", "export", "train", "evaluate"]
+    assert _run(tmp_path, pkg, "p.toml") == order
+    modules = {
+        "simulate": "edopipe.sim.run",
+        "extract-graphs": "edopipe.preprocess.graphs",
+        "smooth-forces": "edopipe.preprocess.forces",
+        "split": datasets.split.__module__,
+        "export": datasets.export.__module__,
+        "train": "edopipe.train",
+        "evaluate": "edopipe.evaluate",
+    }
+    # From the last stage back: each edit reruns its stage and the ones after it, and none
+    # before it that the edited module is not part of.
+    for i in reversed(range(len(order))):
+        stage = order[i]
+        _edit(_module_file(pkg, modules[stage]))
+        ran = _run(tmp_path, pkg, "p.toml")
+        assert set(order[i:]) <= set(ran), (stage, ran)
+        if i > 0:
+            assert "simulate" not in ran, (stage, ran)
+    assert _run(tmp_path, pkg, "p.toml") == []
+
+
+def test_editing_the_ingest_module_reruns_ingest_and_what_reads_it(tmp_path: Path) -> None:
+    from edopipe.ingest.synthetic import RealSpec, write_real_samples
+
+    pkg = _copy_package(tmp_path)
+    spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
+    write_real_samples(tmp_path / "rec", spec)
+    (tmp_path / "p.toml").write_text(INGEST_PIPELINE)
+    assert _run(tmp_path, pkg, "p.toml") == ["ingest", "extract-graphs"]
+    _edit(_module_file(pkg, "edopipe.ingest"))
+    assert _run(tmp_path, pkg, "p.toml") == ["ingest", "extract-graphs"]
+    assert _run(tmp_path, pkg, "p.toml") == []
