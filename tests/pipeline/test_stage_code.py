@@ -104,8 +104,11 @@ import json, sys
 import torch
 torch.set_num_threads(1)
 from edopipe.pipeline.runner import run
+from edopipe.pipeline.spec import STAGES
 report = run(sys.argv[1])
-print(json.dumps({"ran": report.ran, "edopipe": __import__("edopipe").__file__}))
+versions = {name: spec.code_version for name, spec in STAGES.items()}
+where = __import__("edopipe").__file__
+print(json.dumps({"ran": report.ran, "versions": versions, "edopipe": where}))
 """
 
 
@@ -119,6 +122,11 @@ def _copy_package(tmp: Path) -> Path:
 
 
 def _run(tmp: Path, pkg: Path, pipeline: str) -> list[str]:
+    return _run_versions(tmp, pkg, pipeline)[0]
+
+
+def _run_versions(tmp: Path, pkg: Path, pipeline: str) -> tuple[list[str], dict[str, str]]:
+    """The ids of the stages that ran, and every stage's code version, in the package copy."""
     env = {**os.environ, "PYTHONPATH": str(pkg), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         [sys.executable, str(tmp / "driver.py"), pipeline],
@@ -131,7 +139,7 @@ def _run(tmp: Path, pkg: Path, pipeline: str) -> list[str]:
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["edopipe"].startswith(str(pkg)), result  # the copy, not the checkout
-    return list(result["ran"])
+    return list(result["ran"]), dict(result["versions"])
 
 
 def _module_file(pkg: Path, module: str) -> Path:
@@ -150,7 +158,8 @@ def test_editing_a_stage_module_reruns_it_and_every_later_stage(tmp_path: Path) 
     (tmp_path / "tiny.toml").write_text(GRID)
     (tmp_path / "p.toml").write_text(SIM_PIPELINE)
     order = ["simulate", "extract-graphs", "smooth-forces", "split", "export", "train", "evaluate"]
-    assert _run(tmp_path, pkg, "p.toml") == order
+    ran, versions = _run_versions(tmp_path, pkg, "p.toml")
+    assert ran == order
     modules = {
         "simulate": "edopipe.sim.run",
         "extract-graphs": "edopipe.preprocess.graphs",
@@ -160,15 +169,20 @@ def test_editing_a_stage_module_reruns_it_and_every_later_stage(tmp_path: Path) 
         "train": "edopipe.train",
         "evaluate": "edopipe.evaluate",
     }
-    # From the last stage back: each edit reruns its stage and the ones after it, and none
-    # before it that the edited module is not part of.
+    # From the last stage back: each edit changes the code version of its stage (and of any
+    # earlier stage whose code imports the module); the first stage it changes reruns with
+    # every stage after it, and every stage before that one stays cached.
     for i in reversed(range(len(order))):
         stage = order[i]
         _edit(_module_file(pkg, modules[stage]))
-        ran = _run(tmp_path, pkg, "p.toml")
-        assert set(order[i:]) <= set(ran), (stage, ran)
-        if i > 0:
-            assert "simulate" not in ran, (stage, ran)
+        ran, now = _run_versions(tmp_path, pkg, "p.toml")
+        changed = [s for s in order if now[s] != versions[s]]
+        assert stage in changed, (stage, changed)
+        first = order.index(changed[0])
+        assert ran == order[first:], (stage, changed, ran)
+        if stage in ("simulate", "split", "train", "evaluate"):  # imported by no earlier stage
+            assert first == i, (stage, changed)
+        versions = now
     assert _run(tmp_path, pkg, "p.toml") == []
 
 
