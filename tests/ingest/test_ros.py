@@ -3,7 +3,6 @@ and, for every format, that damaged bytes raise only EdopipeError."""
 
 from __future__ import annotations
 
-import contextlib
 import random
 import shutil
 from pathlib import Path
@@ -250,6 +249,8 @@ def test_damaged_bytes_only_raise_edopipe_errors(tmp_path: Path, fmt: str) -> No
     else:
         src = fx.write_ros2_bag(tmp_path / "src", fx.recording(TS2), fmt)
         conv = convert_ros2_bag
+    ref = read(convert(conv, src, tmp_path / "ref")[1])
+    produced = 0
     for k in range(12):
         work = tmp_path / f"w{k}"
         if src.is_dir():
@@ -266,6 +267,35 @@ def test_damaged_bytes_only_raise_edopipe_errors(tmp_path: Path, fmt: str) -> No
                 data[rng.randrange(len(data))] = rng.randrange(256)
         target.write_bytes(bytes(data))
         for salvage in (False, True):
-            out = tmp_path / f"o{k}{salvage}"
-            with contextlib.suppress(EdopipeError):
-                convert(conv, work, out, salvage=salvage)
+            try:
+                _, out = convert(conv, work, tmp_path / f"o{k}{salvage}", salvage=salvage)
+            except EdopipeError:
+                continue
+            produced += 1
+            _check_produced(out, ref, truncated=k % 3 == 0, where=f"{fmt} w{k} salvage={salvage}")
+    assert produced > 0, f"{fmt}: no damaged bag converted, so nothing checked what they produce"
+
+
+def _check_produced(
+    out: Path, ref: tuple[list[Any], dict[str, Any], list[Any]], *, truncated: bool, where: str
+) -> None:
+    """A damaged bag that converts gives an episode that reads checked and holds no more than
+    the bag did; when the damage was a cut, exactly a part of what the whole bag gives."""
+    clouds, wrenches, _ = read(out)  # every check of the episode reader passes
+    ref_clouds, ref_wrenches, _ = ref
+    assert len(clouds) <= len(ref_clouds), where
+    assert set(wrenches) <= set(ref_wrenches), where
+    for sensor, w in wrenches.items():
+        assert len(w.t_ns) <= len(ref_wrenches[sensor].t_ns), (where, sensor)
+        assert np.all(np.diff(w.t_ns) >= 0), (where, sensor)
+    if not truncated:
+        return
+    by_time = {c.t_ns: c for c in ref_clouds}
+    for c in clouds:
+        assert c.t_ns in by_time, (where, c.t_ns)
+        np.testing.assert_array_equal(c.points, by_time[c.t_ns].points, err_msg=where)
+    for sensor, w in wrenches.items():
+        r = ref_wrenches[sensor]
+        idx = np.searchsorted(r.t_ns, w.t_ns)
+        assert np.all(idx < len(r.t_ns)) and np.array_equal(r.t_ns[idx], w.t_ns), (where, sensor)
+        np.testing.assert_array_equal(w.force, r.force[idx], err_msg=where)
