@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 from collections import Counter
@@ -269,7 +270,50 @@ def test_python_dash_m_and_shell_completion(tmp_path: Path) -> None:
     assert proc.returncode == 0 and proc.stdout.split() == ["simulate"]
 
 
-def test_demo_runs_the_built_in_pipeline_into_the_working_folder(
+@pytest.mark.slow
+def test_demo_runs_the_built_in_demo_pipeline_on_a_tiny_grid(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`edopipe demo` end to end: the built-in sim-quick pipeline as it ships, with only its
+    grid swapped for the 2 x 2 tiny grid and its epochs cut, run into a store, its episode
+    shown, its table and figures printed; a second demo skips every stage."""
+    from edopipe.runtime.builtin import pipelines_dir
+    from tests.test_e2e import GRID
+
+    text = (pipelines_dir() / "sim-quick.toml").read_text()
+    for old, new in (
+        ('grid = "quick"', 'grid = "tiny.toml"'),
+        ('stage = "simulate"\n', 'stage = "simulate"\nsources = ["tiny.toml"]\n'),
+        ("epochs = 30", "epochs = 2"),
+        ("probe_epochs = 200", "probe_epochs = 5"),
+        ("ratios = [0.6, 0.2, 0.2]", "ratios = [0.5, 0.25, 0.25]"),
+    ):
+        assert old in text, old  # the built-in still says what this test swaps
+        text = text.replace(old, new, 1)
+    (tmp_path / "tiny.toml").write_text(GRID)
+    (tmp_path / "demo.toml").write_text(text)
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--pipeline", "demo.toml", "--store", "store"]) == 0
+    first = capsys.readouterr().out
+    stages = ["simulate", "extract-graphs", "smooth-forces", "split", "export", "train"]
+    for stage in [*stages, "evaluate"]:
+        assert re.search(rf"^{stage} [0-9a-f]{{16}} ran in ", first, re.M), stage
+    # `edopipe info` of the first simulated episode, then the table and the figures
+    assert re.search(r"store/simulate/[0-9a-f]{16}/k10\.0-b0\.01\.bandage\.mcap", first)
+    assert "metadata: edopipe.episode" in first
+    rows = re.findall(r"^\| ([^|]+?) +\| +\d+\.\d+ ± \d+\.\d+ \| +\d+\.\d+ ± ", first, re.M)
+    assert rows[:5] == ["NC", "EDO1", "EDO-Net", "OS", "OF"], rows
+    assert "floor: sensor: the mesh's true δG" in rows
+    figures = re.findall(r"^figure: (\S+\.png)$", first, re.M)
+    assert len(figures) == 4 and all((tmp_path / f).is_file() for f in figures), figures
+    assert main(["demo", "--pipeline", "demo.toml", "--store", "store"]) == 0
+    again = capsys.readouterr().out
+    for stage in [*stages, "evaluate"]:
+        assert re.search(rf"^{stage} [0-9a-f]{{16}} skipped: ", again, re.M), stage
+    assert "ran in" not in again
+
+
+def test_demo_resolves_the_built_in_pipelines_by_name(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     import edopipe.pipeline.runner
@@ -278,12 +322,12 @@ def test_demo_runs_the_built_in_pipeline_into_the_working_folder(
 
     calls: list[tuple[Path, Path | None]] = []
 
-    def fake_run(pipeline: Path, *, store: Path | None = None, **_: Any) -> None:
+    def stop_at_once(pipeline: Path, *, store: Path | None = None, **_: Any) -> None:
         calls.append((pipeline, store))
         raise EdopipeError("stopped before the first stage")
 
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(edopipe.pipeline.runner, "run", fake_run)
+    monkeypatch.setattr(edopipe.pipeline.runner, "run", stop_at_once)
     assert main(["demo"]) == 1
     assert main(["demo", "--pipeline", "sim-paper", "--store", "elsewhere"]) == 1
     assert calls == [
