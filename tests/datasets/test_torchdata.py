@@ -21,9 +21,9 @@ from tests.datasets.fixtures import make_export
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An export of 20 synthetic samples (read-only)."""
-    return make_export(tmp_path_factory.mktemp("data"))
+def exported(sim_export: Path) -> Path:
+    """The shared export of 20 synthetic samples (read-only)."""
+    return sim_export
 
 
 def _copy(exported: Path, tmp_path: Path) -> Path:

@@ -163,10 +163,11 @@ def _as_floor_data(st: SplitTensors) -> FloorData:
 
 
 @pytest.fixture(scope="module")
-def sim(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """20 synthetic cloths; NC on bandage with seeds 0 and 1, and one with other epochs."""
+def sim(tmp_path_factory: pytest.TempPathFactory, sim_export: Path) -> dict[str, Path]:
+    """The shared export of 20 synthetic cloths; NC on bandage with seeds 0 and 1, and one
+    with other epochs."""
     root = tmp_path_factory.mktemp("floors")
-    export = make_export(root, 20)
+    export = sim_export
     out = {"export": export}
     for name, kw in {
         "nc": {"seed": 0},
