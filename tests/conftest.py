@@ -119,3 +119,15 @@ def sim_export(sim_episodes: Path) -> Path:
     from tests.datasets.fixtures import make_export
 
     return make_export(sim_episodes.parent)
+
+
+@pytest.fixture(scope="session")
+def one_textile(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A sample recording set of one textile (a pull and a bandage rosbag2 recording, 300 cloud
+    points, 4 bandage levels) and its manifest (read-only: copy it to change it)."""
+    from edopipe.ingest.synthetic import RealSpec, write_real_samples
+
+    root = tmp_path_factory.mktemp("one-textile") / "set"
+    spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
+    write_real_samples(root, spec)
+    return root

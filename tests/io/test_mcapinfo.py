@@ -11,7 +11,6 @@ from mcap.writer import IndexType, Writer
 from edopipe.core.frames import TransformTree
 from edopipe.ingest import IngestOptions, ingest_one
 from edopipe.ingest.manifest import load_manifest, lookup
-from edopipe.ingest.synthetic import RealSpec, write_real_samples
 from edopipe.io import episodes
 from edopipe.io import mcapinfo as inspect
 from edopipe.sim.grid import grid_from_values
@@ -51,12 +50,9 @@ def lift_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def real_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def real_bag(one_textile: Path) -> tuple[Path, Path]:
     """A rosbag2 recording written by rosbags (MCAP storage), and its manifest."""
-    root = tmp_path_factory.mktemp("real") / "set"
-    spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
-    write_real_samples(root, spec)
-    return root / "t01-pull", root / "manifest.toml"
+    return one_textile / "t01-pull", one_textile / "manifest.toml"
 
 
 def test_info_of_a_simulated_episode_matches_the_stock_reader(lift_episode: Path) -> None:

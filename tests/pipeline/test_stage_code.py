@@ -186,12 +186,11 @@ def test_editing_a_stage_module_reruns_it_and_every_later_stage(tmp_path: Path) 
     assert _run(tmp_path, pkg, "p.toml") == []
 
 
-def test_editing_the_ingest_module_reruns_ingest_and_what_reads_it(tmp_path: Path) -> None:
-    from edopipe.ingest.synthetic import RealSpec, write_real_samples
-
+def test_editing_the_ingest_module_reruns_ingest_and_what_reads_it(
+    tmp_path: Path, one_textile: Path
+) -> None:
     pkg = _copy_package(tmp_path)
-    spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
-    write_real_samples(tmp_path / "rec", spec)
+    shutil.copytree(one_textile, tmp_path / "rec")
     (tmp_path / "p.toml").write_text(INGEST_PIPELINE)
     assert _run(tmp_path, pkg, "p.toml") == ["ingest", "extract-graphs"]
     _edit(_module_file(pkg, "edopipe.ingest"))
