@@ -131,3 +131,19 @@ def one_textile(tmp_path_factory: pytest.TempPathFactory) -> Path:
     spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
     write_real_samples(root, spec)
     return root
+
+
+@pytest.fixture(scope="session")
+def ray_session() -> Iterator[None]:
+    """One local Ray cluster for every test of the ray executor, started once (a start takes
+    seconds); the executor finds Ray running and leaves it so. That the executor starts and
+    stops Ray itself is tested in a fresh interpreter (tests/runtime/test_executors.py)."""
+    import logging
+
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(
+            num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False
+        )
+    yield
+    ray.shutdown()

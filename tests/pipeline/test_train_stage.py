@@ -284,7 +284,8 @@ def test_a_pipeline_gets_one_version_and_manifest_from_every_executor(tmp_path: 
 
 
 @pytest.mark.slow
-def test_ray_writes_the_bytes_of_a_serial_run(export: Path, serial: Path, tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+def test_ray_writes_the_bytes_of_a_serial_run(
+    export: Path, serial: Path, tmp_path: Path, ray_session: None
+) -> None:
     out = _train(export, tmp_path / "train", runs=RUNS, seeds=[0, 1], executor="ray", workers=2)
     _same_bytes(serial, out)

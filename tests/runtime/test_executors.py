@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -100,9 +101,28 @@ def test_a_crashing_worker_fails_only_its_task() -> None:
 
 
 @pytest.mark.slow
-def test_ray_matches_process() -> None:
-    pytest.importorskip("ray")
+def test_ray_matches_process(ray_session: None) -> None:
     check_squares(collect("ray", 2, list(range(6))))
+
+
+@pytest.mark.slow
+def test_the_ray_executor_starts_ray_and_stops_it_when_none_runs() -> None:
+    pytest.importorskip("ray")
+    code = (
+        "import ray\n"
+        "from edopipe.runtime.executors import run_tasks\n"
+        "from tests.runtime.test_executors import square\n"
+        "got = dict(run_tasks(square, [0, 1, 2], executor='ray', workers=1))\n"
+        "print(sorted(got.items()), ray.is_initialized())"
+    )
+    root = Path(__file__).resolve().parents[2]
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    want = sorted((i, square(x)) for i, x in enumerate([0, 1, 2]))
+    assert out.stdout.strip().splitlines()[-1] == f"{want} False"
 
 
 def allocator_tuned(_: int) -> int:
@@ -193,8 +213,7 @@ def test_a_crash_in_a_graph_fails_its_task_and_what_waits_for_it() -> None:
 
 
 @pytest.mark.slow
-def test_ray_runs_a_graph_like_the_pool(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+def test_ray_runs_a_graph_like_the_pool(tmp_path: Path, ray_session: None) -> None:
     tasks = [(str(tmp_path), i, AFTER[i][0] if AFTER[i] else None) for i in range(7)]
     got = dict(run_graph(after_its_prerequisite, tasks, AFTER, executor="ray", workers=2))
     assert {i: got[i] for i in (0, 1, 2, 3)} == {0: 0, 1: 10, 2: 20, 3: 30}

@@ -304,8 +304,7 @@ def test_output_does_not_depend_on_the_worker_count(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_ray_gives_the_same_files_as_the_process_pool(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+def test_ray_gives_the_same_files_as_the_process_pool(tmp_path: Path, ray_session: None) -> None:
     run(tmp_path / "ray", executor="ray", workers=2)
     run(tmp_path / "pool", executor="process", workers=2)
     assert files(tmp_path / "ray") == files(tmp_path / "pool")
