@@ -273,10 +273,12 @@ def graph_from_cloud(
     (axis: principal direction; extent: the 5 % and 95 % quantiles, scaled to the full width of
     a uniform strip) and ``estimated_jaw`` is set. ``slab`` is the thickness [m] of the slab
     around the plane through each jaw-node pair (default: half the column spacing); a slab with
-    fewer than ``min_points`` points after trimming leaves its interior nodes invalid, placed on
-    the curve of its neighbouring slabs (interpolated between the nearest fitted slab on each
-    side, or copied from the nearest), and so does a gap in the slab's points wider than
-    ``max_gap`` (a fraction of the pair distance) for the nodes inside it. The curve in each
+    fewer than ``min_points`` points after trimming leaves its interior nodes invalid, placed
+    where its neighbouring slabs place theirs relative to their jaw-node lines (interpolated
+    between the nearest fitted slab on each side, or copied from the nearest); and so does a
+    gap in the slab's points wider than ``max_gap`` (a fraction of the pair distance) for the
+    nodes inside it, which are placed on the straight line between the valid nodes on either
+    side of the gap. The curve in each
     slab is the in-plane offset from the line between the pair as a polynomial of ``degree`` in
     the position along that line, anchored to pass through both jaw nodes and refitted without
     points beyond 3 robust standard deviations. ``workspace`` is a (2, 3) box [[min], [max]]
@@ -614,7 +616,6 @@ def _fit_slabs(
     valid = np.ones((rows, cols), np.bool_)
     counts: list[int] = []
     rms: list[float] = []
-    coefs: list[NDArray[np.float64] | None] = []
     for j in range(cols):
         m = in_slab[:, j]
         tj, hj = t[m, j], h[m, j]
@@ -623,12 +624,11 @@ def _fit_slabs(
         counts.append(n_in)
         if n_in < max(min_points, n_coef + 1):
             rms.append(float("nan"))
-            coefs.append(None)
+            grid[:, j] = nodes_a[j] + frac[:, None] * d[j]  # its jaw nodes; the rest below
             valid[1:-1, j] = False
             continue
         resid = hj[keep] - _basis(tj[keep], n_coef) @ coef
         rms.append(float(np.sqrt(np.mean(resid**2))))
-        coefs.append(coef)
         tk = _place(grid, j, coef, nodes_a, d, across, frac, tg, basis_g, n_coef)
         support = np.concatenate([[0.0], np.sort(tj[keep]), [1.0]])
         gaps = np.flatnonzero(np.diff(support) > max_gap)
@@ -636,41 +636,72 @@ def _fit_slabs(
             inside = (tk > support[g]) & (tk < support[g + 1])
             valid[inside, j] = False
         valid[0, j] = valid[-1, j] = True
-    for j, borrowed in enumerate(_borrowed_curves(coefs)):
-        if coefs[j] is None:
-            _place(grid, j, borrowed, nodes_a, d, across, frac, tg, basis_g, n_coef)
+    _place_invalid(grid, valid, nodes_a, d, frac)
     return grid, valid, counts, rms
 
 
-def _borrowed_curves(
-    coefs: Sequence[NDArray[np.float64] | None],
+def _place_invalid(
+    grid: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    nodes_a: NDArray[np.float64],
+    d: NDArray[np.float64],
+    frac: NDArray[np.float64],
+) -> None:
+    """Place every invalid node (of a slab with too few points, or inside a gap of a slab's
+    points) from what was measured, in place.
+
+    A node goes where the valid nodes of the same row in the nearest slabs on either side lie
+    relative to their own straight line between the jaws (interpolated across the slab index,
+    or copied from the nearest side), since the cloth is continuous across the jaw. A node with
+    no valid node in its row goes on the straight line between the nodes on either side of it
+    in its slab (the jaw nodes always are valid). Either way it stays where the measured cloth
+    is: a polynomial far from its points, which a slab's curve is there, may run anywhere.
+    """
+    rows, cols = valid.shape
+    line = nodes_a[None, :, :] + frac[:, None, None] * d[None, :, :]  # (rows, cols, 3)
+    placed = valid.copy()
+    for k in range(1, rows - 1):
+        if valid[k].all() or not valid[k].any():
+            continue
+        offsets = [grid[k, j] - line[k, j] if valid[k, j] else None for j in range(cols)]
+        for j, off in enumerate(_borrowed(offsets)):
+            if not valid[k, j] and off is not None:
+                grid[k, j] = line[k, j] + off
+                placed[k, j] = True
+    for j in range(cols):
+        good = np.flatnonzero(placed[:, j])
+        bad = np.flatnonzero(~placed[:, j])
+        for axis in range(3):
+            grid[bad, j, axis] = np.interp(bad, good, grid[good, j, axis])
+
+
+def _borrowed(
+    items: Sequence[NDArray[np.float64] | None],
 ) -> list[NDArray[np.float64] | None]:
-    """For each slab, its own curve, or for a slab without one the curve of its neighbours:
-    interpolated linearly across the slab index between the nearest fitted slab on each side,
-    or copied from the nearest where only one side has one (the cloth is continuous across
-    the jaw, so a neighbour's sag is a far better guess than the straight line). None when no
-    slab has a curve."""
-    fitted = {j: c for j, c in enumerate(coefs) if c is not None}
+    """Each slab's own array, or for a slab without one its neighbours': interpolated
+    linearly across the slab index between the nearest slab on each side that has one, or
+    copied from the nearest where only one side has one. None when no slab has one."""
+    have = {j: c for j, c in enumerate(items) if c is not None}
     out: list[NDArray[np.float64] | None] = []
-    for j, c in enumerate(coefs):
-        if c is not None or not fitted:
+    for j, c in enumerate(items):
+        if c is not None or not have:
             out.append(c)
             continue
-        left = [i for i in fitted if i < j]
-        right = [i for i in fitted if i > j]
+        left = [i for i in have if i < j]
+        right = [i for i in have if i > j]
         if left and right:
             lo, hi = left[-1], right[0]
             w = (j - lo) / (hi - lo)
-            out.append((1 - w) * fitted[lo] + w * fitted[hi])
+            out.append((1 - w) * have[lo] + w * have[hi])
         else:
-            out.append(fitted[left[-1] if left else right[0]])
+            out.append(have[left[-1] if left else right[0]])
     return out
 
 
 def _place(
     grid: NDArray[np.float64],
     j: int,
-    coef: NDArray[np.float64] | None,
+    coef: NDArray[np.float64],
     nodes_a: NDArray[np.float64],
     d: NDArray[np.float64],
     across: NDArray[np.float64],
@@ -679,11 +710,8 @@ def _place(
     basis_g: NDArray[np.float64],
     n_coef: int,
 ) -> NDArray[np.float64]:
-    """Place slab j's nodes at equal arc length along its curve (the straight line between its
-    jaw nodes when ``coef`` is None); returns their positions along the line, in [0, 1]."""
-    if coef is None:
-        grid[:, j] = nodes_a[j] + frac[:, None] * d[j]
-        return frac
+    """Place slab j's nodes at equal arc length along its curve; returns their positions along
+    the line between its jaw nodes, in [0, 1]."""
     curve = nodes_a[j] + tg[:, None] * d[j] + (basis_g @ coef)[:, None] * across[j]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
     tk = np.interp(frac * s[-1], s, tg)

@@ -377,13 +377,42 @@ def test_slab_with_too_few_points_marks_its_interior_nodes_invalid() -> None:
     assert sag.max() > 0.03 and err[:, 7].max() < MAX_LIMIT, (sag, err[:, 7])
 
 
-def test_a_slab_without_points_borrows_the_curves_of_both_neighbours() -> None:
-    from edopipe.preprocess.graphs import _borrowed_curves
+def test_a_slab_without_points_borrows_from_both_neighbours() -> None:
+    from edopipe.preprocess.graphs import _borrowed
 
     a, b = np.array([1.0, 0.0]), np.array([3.0, 2.0])
-    out = _borrowed_curves([None, a, None, None, b, None])
-    np.testing.assert_allclose(np.stack(out), [a, a, a + (b - a) / 3, a + 2 * (b - a) / 3, b, b])  # type: ignore[arg-type]
-    assert _borrowed_curves([None, None]) == [None, None]
+    out = _borrowed([None, a, None, None, b, None])
+    want = [a, a, a + (b - a) / 3, a + 2 * (b - a) / 3, b, b]
+    np.testing.assert_allclose(np.stack(out), want)  # type: ignore[arg-type]
+    assert _borrowed([None, None]) == [None, None]
+
+
+def test_nodes_far_from_a_slab_s_points_stay_near_the_cloth() -> None:
+    # Column 3's slab keeps only the points of its first fifth: a degree-5 curve through them
+    # runs anywhere beyond; the nodes past the gap lie between the valid ones instead.
+    scene = make_scene("sagging", hole=None, outliers=0.0)
+    local = scene.cloud - scene.a
+    v = local @ scene.axis
+    along = (scene.b - scene.a) / np.linalg.norm(scene.b - scene.a)
+    u = local @ along / np.linalg.norm(scene.b - scene.a)
+    spacing = CLOTH / 7
+    in_col3 = np.abs(v - (-CLOTH / 2 + 3 * spacing)) < spacing / 4
+    cloud = scene.cloud[~in_col3 | (u < 0.2)]
+    graph = graph_from_cloud(
+        cloud,
+        GripperPose(scene.a),
+        GripperPose(scene.b),
+        jaw_width=CLOTH,
+        jaw_axis=scene.axis,
+        workspace=scene.workspace,
+        where=WHERE,
+    )
+    valid = graph.valid.reshape(8, 8)
+    assert not valid[2:-1, 3].all() and valid[:, [0, 1, 5, 6, 7]].all(), valid
+    err = np.linalg.norm(graph.positions - scene.truth, axis=1).reshape(8, 8)
+    line = np.linspace(scene.truth[3], scene.truth[59], 8)
+    sag = np.linalg.norm(line - scene.truth.reshape(8, 8, 3)[:, 3], axis=1).max()
+    assert err[:, 3].max() < MAX_LIMIT < sag, (err[:, 3], sag)  # as its neighbours sag
 
 
 def test_nodes_inside_a_wide_gap_are_invalid() -> None:
