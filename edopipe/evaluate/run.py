@@ -65,7 +65,7 @@ import torch
 from edopipe.datasets.torchdata import model_param_names
 from edopipe.errors import UsageError
 from edopipe.evaluate.probe import probe_run
-from edopipe.evaluate.qualitative import pick_samples, qualitative
+from edopipe.evaluate.qualitative import qualitative
 from edopipe.evaluate.report import (
     ProbeRow,
     csv_bytes,
@@ -94,20 +94,6 @@ from edopipe.evaluate.tables import (
 from edopipe.runtime.allocator import log_console
 from edopipe.train import display_name, load_run, resolve_device
 from edopipe.train.groundtruth import not_probed, used_in_run
-
-__all__ = [
-    "DEFAULT_PROBE_T",
-    "EvaluateReport",
-    "ProbeRow",
-    "ResultRow",
-    "bandage2lifting_table",
-    "evaluate",
-    "generalisation_table",
-    "inverse_table",
-    "pick_samples",
-    "probe_figure",
-    "qualitative_figures",
-]
 
 DEFAULT_PROBE_T = (1, 2, 5, 10, 20, 30)
 Advance = Callable[[str], None]  # called after each step of the evaluation, with its name

@@ -2,11 +2,9 @@
 
 The job is :func:`edopipe.ingest.run.ingest`; one module per recording format beside it."""
 
+from edopipe.ingest.base import IngestOptions, SampleInfo, SourceKind
 from edopipe.ingest.run import (
-    IngestOptions,
     IngestReport,
-    SampleInfo,
-    SourceKind,
     detect,
     ingest,
     ingest_one,

@@ -35,18 +35,6 @@ from edopipe.io.atomic import store_lock
 from edopipe.io.episodes import TOPIC_ACTION, TOPIC_CLOUD, TOPIC_TF, EpisodeWriter, episode_filename
 from edopipe.io.mcapfile import McapFile
 
-__all__ = [
-    "IngestOptions",
-    "IngestReport",
-    "SampleInfo",
-    "SourceKind",
-    "detect",
-    "ingest",
-    "ingest_one",
-    "load_topic_map",
-    "sample_resolver",
-]
-
 
 def detect(source: Path) -> SourceKind:
     """Tell what kind of recording ``source`` is, from its layout and first bytes."""
