@@ -32,6 +32,7 @@ from edopipe.errors import (
     UsageError,
 )
 from edopipe.runtime.allocator import tune_allocator
+from edopipe.train.params import train_default
 
 app = typer.Typer(
     name="edopipe",
@@ -644,19 +645,20 @@ def train_cmd(
     out_dir: Annotated[Path, typer.Option("--out", help="The run folder.")],
     variant: Annotated[str, typer.Option(help="EDO, NC, EDO1, OF, OS (inverse: OI too).")] = "EDO",
     env: o.TrainEnvOpt = "bandage",
-    t: o.TOpt = None,
-    explore_sampling: o.ExploreSamplingOpt = "even",
-    t_sampling: o.TSamplingOpt = "uniform",
-    t_max: o.TMaxOpt = None,
-    epochs: Annotated[int, typer.Option(help="Epochs (the paper uses 5000).")] = 100,
-    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
-    weight_decay: Annotated[float, typer.Option(help="Adam weight decay.")] = 1e-5,
-    schedule: o.ScheduleOpt = "constant",
-    warmup_epochs: o.WarmupOpt = None,
-    seed: Annotated[int, typer.Option(help="Seed of the initialisation and batches.")] = 0,
+    t: o.TOpt = train_default("T"),
+    explore_sampling: o.ExploreSamplingOpt = train_default("explore_sampling"),
+    t_sampling: o.TSamplingOpt = train_default("T_sampling"),
+    t_max: o.TMaxOpt = train_default("T_max"),
+    epochs: o.EpochsOpt = train_default("epochs"),
+    batch_size: o.BatchSizeOpt = train_default("batch_size"),
+    lr: o.LrOpt = train_default("lr"),
+    weight_decay: o.WeightDecayOpt = train_default("weight_decay"),
+    schedule: o.ScheduleOpt = train_default("schedule"),
+    warmup_epochs: o.WarmupOpt = train_default("warmup_epochs"),
+    seed: o.SeedOpt = train_default("seed"),
+    inverse: o.InverseOpt = train_default("inverse"),
+    os_weight: o.OsWeightOpt = train_default("os_weight"),
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
-    inverse: Annotated[bool, typer.Option(help="Train the inverse dynamics model.")] = False,
     init_from: o.InitFromOpt = None,
     freeze_adaptation: o.FreezeOpt = False,
     resume: Annotated[bool, typer.Option(help="Continue from the run's last checkpoint.")] = False,
@@ -696,6 +698,7 @@ def train_cmd(
         device=device,
         resume=resume,
         inverse=inverse,
+        os_weight=os_weight,
         init_from=init_from,
         freeze_adaptation=freeze_adaptation,
     )

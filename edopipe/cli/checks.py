@@ -12,9 +12,6 @@ from pathlib import Path
 
 from edopipe.core.choices import DEVICES, ENVIRONMENTS, EXECUTORS, INTERACTIONS, SCHEDULES, values
 from edopipe.errors import OutputExistsError, UsageError, choice
-from edopipe.model.config import Variant
-
-VARIANTS = values(Variant)
 
 
 def environment(value: str, option: str = "--environment") -> str:
@@ -45,9 +42,10 @@ def train_options(
     variant: str, env: str, schedule: str, device: str, explore_sampling: str, t_sampling: str
 ) -> None:
     """Check the enum-like options of ``edopipe train``."""
-    from edopipe.train.config import ObservationRule, TSampling
+    from edopipe.model.config import Variant  # loads torch: only when a train is checked
+    from edopipe.train.params import ObservationRule, TSampling
 
-    choice(variant.upper(), VARIANTS, "variant", "--variant")
+    choice(variant.upper(), values(Variant), "variant", "--variant")
     choice(env, INTERACTIONS, "interaction environment", "--env")
     choice(schedule, SCHEDULES, "lr schedule", "--schedule")
     rules = tuple(r.value for r in ObservationRule)

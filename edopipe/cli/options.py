@@ -15,6 +15,7 @@ import typer
 
 from edopipe.cli import checks as cli_checks
 from edopipe.errors import UsageError
+from edopipe.train.params import train_help
 
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print one JSON document on stdout (docs/cli-json.md).")
@@ -97,31 +98,20 @@ SalvageOpt = Annotated[
 
 # train
 TrainEnvOpt = Annotated[str, typer.Option(help="Interaction environment: bandage or lift.")]
-TOpt = Annotated[int | None, typer.Option("--T", help="Exploratory observations (default 5).")]
-ExploreSamplingOpt = Annotated[
-    str,
-    typer.Option(
-        help="Which recorded observations are read: first (O_1..O_T), even-end (evenly "
-        "spaced, ending at the last) or even (evenly spaced over the whole pull)."
-    ),
-]
-TSamplingOpt = Annotated[
-    str,
-    typer.Option(
-        "--T-sampling",
-        help="fixed (every batch at --T) or uniform (each training batch draws T on "
-        "1..--T-max; validation stays at --T).",
-    ),
-]
-TMaxOpt = Annotated[
-    int | None,
-    typer.Option("--T-max", help="Largest T a uniform draw gives (default: all recorded)."),
-]
-ScheduleOpt = Annotated[str, typer.Option(help="lr schedule: constant, cosine or onecycle.")]
-WarmupOpt = Annotated[
-    int | None,
-    typer.Option(help="Linear lr warm-up epochs (default 0 / 5 % / 30 % of the epochs)."),
-]
+# The hyperparameters of a run: names, defaults and help from edopipe.train.params.TrainParams.
+TOpt = Annotated[int | None, typer.Option("--T", help=train_help("T"))]
+ExploreSamplingOpt = Annotated[str, typer.Option(help=train_help("explore_sampling"))]
+TSamplingOpt = Annotated[str, typer.Option("--T-sampling", help=train_help("T_sampling"))]
+TMaxOpt = Annotated[int | None, typer.Option("--T-max", help=train_help("T_max"))]
+EpochsOpt = Annotated[int, typer.Option(help=train_help("epochs"))]
+BatchSizeOpt = Annotated[int, typer.Option(help=train_help("batch_size"))]
+LrOpt = Annotated[float, typer.Option(help=train_help("lr"))]
+WeightDecayOpt = Annotated[float, typer.Option(help=train_help("weight_decay"))]
+ScheduleOpt = Annotated[str, typer.Option(help=train_help("schedule"))]
+WarmupOpt = Annotated[int | None, typer.Option(help=train_help("warmup_epochs"))]
+SeedOpt = Annotated[int, typer.Option(help=train_help("seed"))]
+InverseOpt = Annotated[bool, typer.Option(help=train_help("inverse"))]
+OsWeightOpt = Annotated[float, typer.Option(help=train_help("os_weight"))]
 InitFromOpt = Annotated[
     Path | None, typer.Option(help="A run to start from (e.g. bandage f_φ for lift).")
 ]

@@ -5,7 +5,7 @@ it against the tuples here (with :func:`edopipe.errors.choice`, which suggests t
 the command line, the pipeline files and the library accept and list the same names. The
 environments are :class:`edopipe.core.records.Environment`; the model variants are
 :class:`edopipe.model.config.Variant`, beside the models; the observation rules and T
-sampling are :class:`edopipe.train.config.ObservationRule` and ``TSampling``; the sensor
+sampling are :class:`edopipe.train.params.ObservationRule` and ``TSampling``; the sensor
 presets and graph sources are in :mod:`edopipe.sim.sensors`.
 """
 

@@ -6,7 +6,8 @@ model and the training step), :mod:`~edopipe.train.runs` (checkpoints, run cards
 finished run), :mod:`~edopipe.train.lineage` (a run's lineage, from the dataset card),
 :mod:`~edopipe.train.plan` (checks before anything loads, resume) and
 :mod:`~edopipe.train.loop` (:func:`train` itself). Every public name is importable from
-``edopipe.train``.
+``edopipe.train``, loaded on first use: importing the package loads no torch, so that the
+command line and the stage checks can read :mod:`~edopipe.train.params`.
 
 The trainer reads only an export (``dataset.json`` plus Arrow shards, through
 :mod:`edopipe.datasets.torchdata`), keeps every datapoint of the train and val splits resident on
@@ -50,44 +51,150 @@ initialisation, one seeded permutation per epoch (a function of seed and epoch o
 an uninterrupted one.
 """
 
-from edopipe.train.config import (
-    DEFAULT_T,
-    DEFAULT_T_SAMPLING,
-    EVAL_CHUNK,
-    EXPLORE_SAMPLING,
-    TRAIN_CODE_VERSION,
-    ObservationRule,
-    TrainConfig,
-    TSampling,
-    display_name,
-    exploration_indices,
-    parse_rule,
-    parse_t_sampling,
-    parse_variant,
-    resolve_device,
-)
-from edopipe.train.device import DeviceData, param_statistics, prepare_data
-from edopipe.train.lineage import dataset_lineage, run_lineage
-from edopipe.train.loop import TrainResult, loss_curve_title, train
-from edopipe.train.plan import VERIFIED_DIR, cache_dir
-from edopipe.train.runs import (
-    BEST_CHECKPOINT,
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    LAST_CHECKPOINT,
-    LOG_NAME,
-    METRICS_NAME,
-    RUN_CARD_NAME,
-    RUN_SCHEMA,
-    RUN_SCHEMA_VERSION,
-    Checkpoint,
-    LoadedRun,
-    load_checkpoint,
-    load_run,
-    read_run_card,
-    save_checkpoint,
-)
-from edopipe.train.trainer import Trainer, adam, batch_T, build_model, deterministic, forward
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from edopipe.train.config import (
+        EVAL_CHUNK,
+        TRAIN_CODE_VERSION,
+        TrainConfig,
+        display_name,
+        parse_variant,
+        resolve_device,
+    )
+    from edopipe.train.device import DeviceData, param_statistics, prepare_data
+    from edopipe.train.lineage import dataset_lineage, run_lineage
+    from edopipe.train.loop import TrainResult, loss_curve_title, train
+    from edopipe.train.params import (
+        DEFAULT_T,
+        DEFAULT_T_SAMPLING,
+        EXPLORE_SAMPLING,
+        TRAIN_PARAMS,
+        ObservationRule,
+        TrainParams,
+        TSampling,
+        exploration_indices,
+        parse_rule,
+        parse_t_sampling,
+        train_default,
+        train_help,
+    )
+    from edopipe.train.plan import VERIFIED_DIR, cache_dir
+    from edopipe.train.runs import (
+        BEST_CHECKPOINT,
+        CHECKPOINT_FORMAT,
+        CHECKPOINT_VERSION,
+        LAST_CHECKPOINT,
+        LOG_NAME,
+        METRICS_NAME,
+        RUN_CARD_NAME,
+        RUN_SCHEMA,
+        RUN_SCHEMA_VERSION,
+        Checkpoint,
+        LoadedRun,
+        load_checkpoint,
+        load_run,
+        read_run_card,
+        save_checkpoint,
+    )
+    from edopipe.train.trainer import Trainer, adam, batch_T, build_model, deterministic, forward
+
+_MODULE = {
+    "BEST_CHECKPOINT": "runs",
+    "CHECKPOINT_FORMAT": "runs",
+    "CHECKPOINT_VERSION": "runs",
+    "Checkpoint": "runs",
+    "DEFAULT_T": "params",
+    "DEFAULT_T_SAMPLING": "params",
+    "DeviceData": "device",
+    "EVAL_CHUNK": "config",
+    "EXPLORE_SAMPLING": "params",
+    "LAST_CHECKPOINT": "runs",
+    "LOG_NAME": "runs",
+    "LoadedRun": "runs",
+    "METRICS_NAME": "runs",
+    "ObservationRule": "params",
+    "RUN_CARD_NAME": "runs",
+    "RUN_SCHEMA": "runs",
+    "RUN_SCHEMA_VERSION": "runs",
+    "TRAIN_CODE_VERSION": "config",
+    "TRAIN_PARAMS": "params",
+    "TSampling": "params",
+    "TrainConfig": "config",
+    "TrainParams": "params",
+    "TrainResult": "loop",
+    "Trainer": "trainer",
+    "VERIFIED_DIR": "plan",
+    "adam": "trainer",
+    "batch_T": "trainer",
+    "build_model": "trainer",
+    "cache_dir": "plan",
+    "dataset_lineage": "lineage",
+    "deterministic": "trainer",
+    "display_name": "config",
+    "exploration_indices": "params",
+    "forward": "trainer",
+    "load_checkpoint": "runs",
+    "load_run": "runs",
+    "loss_curve_title": "loop",
+    "param_statistics": "device",
+    "parse_rule": "params",
+    "parse_t_sampling": "params",
+    "parse_variant": "config",
+    "prepare_data": "device",
+    "read_run_card": "runs",
+    "resolve_device": "config",
+    "run_lineage": "lineage",
+    "save_checkpoint": "runs",
+    "train": "loop",
+    "train_default": "params",
+    "train_help": "params",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """A public name, from the module that defines it, imported on first use."""
+    module = _MODULE.get(name)
+    if module == "config":
+        from edopipe.train import config
+
+        return getattr(config, name)
+    if module == "device":
+        from edopipe.train import device
+
+        return getattr(device, name)
+    if module == "lineage":
+        from edopipe.train import lineage
+
+        return getattr(lineage, name)
+    if module == "loop":
+        from edopipe.train import loop
+
+        return getattr(loop, name)
+    if module == "params":
+        from edopipe.train import params
+
+        return getattr(params, name)
+    if module == "plan":
+        from edopipe.train import plan
+
+        return getattr(plan, name)
+    if module == "runs":
+        from edopipe.train import runs
+
+        return getattr(runs, name)
+    if module == "trainer":
+        from edopipe.train import trainer
+
+        return getattr(trainer, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
 
 __all__ = [
     "BEST_CHECKPOINT",
@@ -104,6 +211,7 @@ __all__ = [
     "RUN_SCHEMA",
     "RUN_SCHEMA_VERSION",
     "TRAIN_CODE_VERSION",
+    "TRAIN_PARAMS",
     "VERIFIED_DIR",
     "Checkpoint",
     "DeviceData",
@@ -111,6 +219,7 @@ __all__ = [
     "ObservationRule",
     "TSampling",
     "TrainConfig",
+    "TrainParams",
     "TrainResult",
     "Trainer",
     "adam",
@@ -135,4 +244,6 @@ __all__ = [
     "run_lineage",
     "save_checkpoint",
     "train",
+    "train_default",
+    "train_help",
 ]

@@ -11,61 +11,39 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from enum import StrEnum
 from typing import Any
 
 import torch
 
-from edopipe.errors import ConfigError, UsageError, choice
+from edopipe.errors import ConfigError, UsageError
 from edopipe.io.jsonio import jsonable
 from edopipe.model import ModelConfig, Variant
 from edopipe.train.groundtruth import needs_ground_truth
-from edopipe.train.schedule import DEFAULT_SCHEDULE, check_schedule, check_warmup
+from edopipe.train.params import (
+    EXPLORE_SAMPLING,
+    ObservationRule,
+    TSampling,
+    parse_rule,
+    parse_t_sampling,
+    train_default,
+)
+from edopipe.train.schedule import check_schedule, check_warmup
 
 __all__ = [
-    "DEFAULT_T",
-    "DEFAULT_T_SAMPLING",
     "EVAL_CHUNK",
-    "EXPLORE_SAMPLING",
     "TRAIN_CODE_VERSION",
-    "ObservationRule",
-    "TSampling",
     "TrainConfig",
     "display_name",
-    "exploration_indices",
-    "parse_rule",
-    "parse_t_sampling",
     "parse_variant",
     "resolve_device",
 ]
 
 TRAIN_CODE_VERSION = "2"
-DEFAULT_T = 5  # the paper's tables use T = 5
 
 
-class ObservationRule(StrEnum):
-    """Which T of the L recorded exploratory observations (evenly spaced over the pull) a model
-    reads; EDO1 is the same rule at T = 1."""
-
-    FIRST = "first"  # O_1 .. O_T, the paper's text: the start of the pull (T = 1: at rest)
-    EVEN_END = "even-end"  # evenly spaced, ending at the last one (T = 1: fully pulled)
-    EVEN = "even"  # evenly spaced over the whole pull, both ends included (T = 1: at rest)
-
-
-class TSampling(StrEnum):
-    """How many observations a training batch reads: always T, or a fresh T per batch."""
-
-    FIXED = "fixed"  # every batch, epoch and evaluation at T
-    UNIFORM = "uniform"  # each training batch draws T uniformly on 1 .. T_max (seeded)
-
-
-# The observation rule and T sampling chosen by the ablation on sim-paper-subset's val split
-# (benchmarks/ablation_observations.py, README "Departures from the paper"): the paper's
-# O_1..O_T spread over the whole pull, with T drawn per batch so that z improves with every
-# observation instead of learning T = 5 as a clock.
-EXPLORE_SAMPLING = ObservationRule.EVEN
-DEFAULT_T_SAMPLING = TSampling.UNIFORM
 EVAL_CHUNK = 2048
+
+
 _DISPLAY = {Variant.EDO: "EDO-Net"}
 
 
@@ -73,35 +51,6 @@ def display_name(variant: Variant | str) -> str:
     """The paper's name of a variant: EDO -> EDO-Net, the others as they are."""
     v = variant if isinstance(variant, Variant) else Variant(str(variant))
     return _DISPLAY.get(v, v.value)
-
-
-def exploration_indices(
-    length: int, T: int, rule: ObservationRule | str = EXPLORE_SAMPLING
-) -> list[int]:
-    """Indices of T of ``length`` recorded observations, ascending, chosen by ``rule``."""
-    if not 1 <= T <= length:
-        raise UsageError(f"T must be between 1 and the recorded {length} observations, not {T}.")
-    rule = parse_rule(rule)
-    if rule is ObservationRule.FIRST:
-        return list(range(T))
-    if rule is ObservationRule.EVEN_END:
-        return [((k + 1) * length + T - 1) // T - 1 for k in range(T)]
-    if T == 1:
-        return [0]
-    # round(k (L - 1) / (T - 1)) in integers; the step is at least 1, so the indices are distinct.
-    return [(2 * k * (length - 1) + T - 1) // (2 * (T - 1)) for k in range(T)]
-
-
-def parse_rule(rule: ObservationRule | str) -> ObservationRule:
-    """An observation rule from its name; UsageError naming the rules otherwise."""
-    return ObservationRule(
-        choice(str(rule), list(ObservationRule), "explore_sampling", error=UsageError)
-    )
-
-
-def parse_t_sampling(value: TSampling | str) -> TSampling:
-    """A T sampling from its name; UsageError naming the choices otherwise."""
-    return TSampling(choice(str(value), list(TSampling), "T_sampling", error=UsageError))
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -132,24 +81,26 @@ def parse_variant(variant: Variant | str) -> Variant:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that determines a training run (stored as JSON in checkpoints and run.json)."""
+    """Everything that determines a training run (stored as JSON in checkpoints and run.json):
+    the resolved and checked :class:`~edopipe.train.params.TrainParams` of one run, with its
+    variant, environment and model."""
 
     variant: Variant
     env: str | None
     T: int
     epochs: int
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 1e-5
-    schedule: str = DEFAULT_SCHEDULE  # constant | cosine | onecycle (edopipe.train.schedule)
-    warmup_epochs: int = 0
-    seed: int = 0
-    inverse: bool = False
+    batch_size: int = train_default("batch_size")
+    lr: float = train_default("lr")
+    weight_decay: float = train_default("weight_decay")
+    schedule: str = train_default("schedule")  # constant | cosine | onecycle
+    warmup_epochs: int = 0  # resolved: TrainParams' None becomes the schedule's own share
+    seed: int = train_default("seed")
+    inverse: bool = train_default("inverse")
     freeze_adaptation: bool = False
-    os_weight: float = 1.0
+    os_weight: float = train_default("os_weight")
     normalised: bool = True
     explore_sampling: ObservationRule = EXPLORE_SAMPLING
-    T_sampling: TSampling = TSampling.FIXED
+    T_sampling: TSampling = TSampling.FIXED  # a drawn T needs T_max, which a run resolves
     T_max: int | None = None  # the largest T a uniform draw gives; None with a fixed T
     init_from: Mapping[str, Any] | None = None  # run_id, name, variant, env, dataset_version
     model: ModelConfig = field(default_factory=ModelConfig)

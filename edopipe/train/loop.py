@@ -27,19 +27,16 @@ from edopipe.io.jsonio import dump_json, jsonable
 from edopipe.model import Variant, count_parameters
 from edopipe.runtime.allocator import log_console
 from edopipe.store.ids import version_id
-from edopipe.train.config import (
-    DEFAULT_T_SAMPLING,
-    EXPLORE_SAMPLING,
-    TRAIN_CODE_VERSION,
-    ObservationRule,
-    TrainConfig,
-    TSampling,
-    display_name,
-)
+from edopipe.train.config import TRAIN_CODE_VERSION, TrainConfig, display_name
 from edopipe.train.curves import LOSS_CURVE_NAME, write_loss_curve
 from edopipe.train.device import DeviceData, param_statistics, prepare_data
 from edopipe.train.groundtruth import Coverage, restrict
 from edopipe.train.lineage import dataset_lineage
+from edopipe.train.params import (
+    ObservationRule,
+    TSampling,
+    train_default,
+)
 from edopipe.train.plan import Plan, apply_init, plan_run, resume_point
 from edopipe.train.runs import (
     BEST_CHECKPOINT,
@@ -52,7 +49,7 @@ from edopipe.train.runs import (
     Checkpoint,
     save_checkpoint,
 )
-from edopipe.train.schedule import DEFAULT_SCHEDULE, describe
+from edopipe.train.schedule import describe
 from edopipe.train.trainer import Trainer, build_model, deterministic
 
 __all__ = ["TrainResult", "loss_curve_title", "train"]
@@ -415,33 +412,36 @@ def train(
     *,
     variant: Variant | str = "edo",
     env: str | None = "bandage",
-    T: int | None = None,
+    T: int | None = train_default("T"),
     epochs: int,
-    batch_size: int = 8,
-    lr: float = 1e-3,
-    weight_decay: float = 1e-5,
-    schedule: str = DEFAULT_SCHEDULE,
-    warmup_epochs: int | None = None,
-    seed: int = 0,
+    batch_size: int = train_default("batch_size"),
+    lr: float = train_default("lr"),
+    weight_decay: float = train_default("weight_decay"),
+    schedule: str = train_default("schedule"),
+    warmup_epochs: int | None = train_default("warmup_epochs"),
+    seed: int = train_default("seed"),
     device: str | torch.device = "auto",
     resume: bool = False,
-    inverse: bool = False,
+    inverse: bool = train_default("inverse"),
     init_from: Path | None = None,
     freeze_adaptation: bool = False,
-    os_weight: float = 1.0,
+    os_weight: float = train_default("os_weight"),
     val_split: str | None = None,
     checkpoint_every: int = 1,
     progress: bool = True,
-    explore_sampling: ObservationRule | str = EXPLORE_SAMPLING,
-    T_sampling: TSampling | str = DEFAULT_T_SAMPLING,
-    T_max: int | None = None,
+    explore_sampling: ObservationRule | str = train_default("explore_sampling"),
+    T_sampling: TSampling | str = train_default("T_sampling"),
+    T_max: int | None = train_default("T_max"),
 ) -> TrainResult:
     """Train one model on an export's train split into ``out_dir``; return its metrics.
+
+    The hyperparameters and their defaults are those of :class:`edopipe.train.params.
+    TrainParams` (``epochs`` has no default here: a script says how long it trains).
 
     ``env`` picks the interaction environment (None: all of the export's). ``T`` (default 5,
     the paper's tables) is the number of exploratory observations; EDO1 always uses 1.
     ``explore_sampling`` picks which of the recorded observations are read
-    (:class:`~edopipe.train.config.ObservationRule`); ``T_sampling = "uniform"`` draws a new T
+    (:class:`~edopipe.train.params.ObservationRule`); ``T_sampling = "uniform"`` draws a new T
     on 1 .. ``T_max`` (default: every recorded observation) for each training batch, while
     validation and evaluation stay at ``T``.
     ``init_from`` is a finished run whose weights start this one: the whole forward model for a

@@ -24,21 +24,18 @@ from edopipe.datasets.torchdata import model_param_names
 from edopipe.errors import InputError, OutputExistsError, UsageError
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.model import ModelConfig, Variant
-from edopipe.train.config import (
+from edopipe.train.config import TrainConfig, display_name, parse_variant, resolve_device
+from edopipe.train.groundtruth import Coverage, require
+from edopipe.train.params import (
     DEFAULT_T,
     DEFAULT_T_SAMPLING,
     EXPLORE_SAMPLING,
     ObservationRule,
-    TrainConfig,
     TSampling,
-    display_name,
     exploration_indices,
     parse_rule,
     parse_t_sampling,
-    parse_variant,
-    resolve_device,
 )
-from edopipe.train.groundtruth import Coverage, require
 from edopipe.train.runs import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,

@@ -41,6 +41,7 @@ from torch.optim.lr_scheduler import (
 
 from edopipe.core.choices import SCHEDULES
 from edopipe.errors import UsageError
+from edopipe.train.params import train_default
 
 __all__ = [
     "COSINE_FLOOR",
@@ -57,7 +58,7 @@ __all__ = [
     "steps_per_epoch",
 ]
 
-DEFAULT_SCHEDULE = "constant"
+DEFAULT_SCHEDULE = train_default("schedule")
 COSINE_FLOOR = 0.01  # the cosine schedule ends at 1 % of lr
 ONECYCLE_DIV = 25.0  # OneCycleLR's div_factor: it starts at lr / 25
 ONECYCLE_FINAL_DIV = 1e4  # OneCycleLR's final_div_factor: it ends at lr / 25e4

@@ -23,8 +23,9 @@ from torch import Tensor, nn
 from edopipe.errors import UsageError
 from edopipe.model import EdoNet, InverseModel, Variant
 from edopipe.runtime.allocator import tune_allocator
-from edopipe.train.config import EVAL_CHUNK, TrainConfig, exploration_indices
+from edopipe.train.config import EVAL_CHUNK, TrainConfig
 from edopipe.train.device import DeviceData
+from edopipe.train.params import exploration_indices
 from edopipe.train.schedule import make_scheduler, steps_per_epoch
 
 __all__ = ["Trainer", "adam", "batch_T", "build_model", "deterministic", "forward"]

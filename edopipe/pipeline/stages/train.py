@@ -38,36 +38,26 @@ def check_executor(p: Mapping[str, Any], where: str) -> None:
         choice(p["executor"], EXECUTORS, "executor", where, ConfigError)
 
 
-_TRAIN_KEYS = {
-    "T",
-    "epochs",
-    "batch_size",
-    "lr",
-    "weight_decay",
-    "seed",
-    "device",
-    "inverse",
-    "os_weight",
-    "threads",
-    "schedule",
-    "warmup_epochs",
-    "explore_sampling",
-    "T_sampling",
-    "T_max",
-}
 # How the train stage runs its runs (never what they compute): left out of its version id.
 TRAIN_EXECUTION = ("threads", "device", "workers", "executor")
 _RUN_KEYS = {"variant", "env", "name", "init_from", "freeze_adaptation", "seeds"}
-_TRAIN_PARAMS = {
-    *_TRAIN_KEYS,
-    *TRAIN_EXECUTION,
-    "seeds",
-    "variant",
-    "variants",
-    "env",
-    "envs",
-    "runs",
-}
+_STAGE_KEYS = {"seeds", "variant", "variants", "env", "envs", "runs"}
+
+
+def _train_keys() -> set[str]:
+    """The keys of one run's training: the hyperparameters of
+    :class:`edopipe.train.params.TrainParams` (imported when a train stage is checked, so that
+    registering the stages loads no torch), and the run's device and threads."""
+    from edopipe.train.params import TRAIN_PARAMS
+
+    return {*TRAIN_PARAMS, "device", "threads"}
+
+
+def _stage_keys() -> set[str]:
+    """Every key of the train stage's parameters."""
+    return {*_train_keys(), *TRAIN_EXECUTION, *_STAGE_KEYS}
+
+
 # The wall-clock time train.log gives at the end of each epoch line.
 _EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
 
@@ -90,7 +80,7 @@ def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
 def _run_entry(run: dict[str, Any], i: int) -> str:
     """Check one declared run (entry ``i`` of ``runs``, 1-based); its base name."""
     where = f"The train stage's run {i}"
-    unknown_keys(run, _TRAIN_KEYS | _RUN_KEYS, "run", where)
+    unknown_keys(run, _train_keys() | _RUN_KEYS, "run", where)
     for key in ("variant", "env"):
         if key not in run:
             raise ConfigError(
@@ -126,7 +116,7 @@ def _schedule(value: Any, where: str) -> None:
 
 def _observations(p: Mapping[str, Any], where: str) -> None:
     """Refuse an observation rule or T sampling that is not one of the known names."""
-    from edopipe.train.config import ObservationRule, TSampling
+    from edopipe.train.params import ObservationRule, TSampling
 
     if "explore_sampling" in p:
         rules = tuple(r.value for r in ObservationRule)
@@ -169,7 +159,7 @@ def _plan(
 
 
 def check_train(params: Mapping[str, Any], where: str) -> None:
-    p = check_params(params, _TRAIN_PARAMS, "train", where)
+    p = check_params(params, _stage_keys(), "train", where)
     check_executor(p, where)
     if "schedule" in p:
         _schedule(p["schedule"], "The train stage")
@@ -351,7 +341,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     from edopipe.runtime.executors import default_workers, executor_kind
     from edopipe.train.groundtruth import write_not_trained
 
-    p = check_params(params, _TRAIN_PARAMS, "train")
+    p = check_params(params, _stage_keys(), "train")
     cards = [q for q in inputs if q.name == "dataset.json"]
     if len(cards) != 1:
         raise ConfigError("The train stage needs exactly one export (dataset.json) upstream.")
@@ -381,8 +371,10 @@ def _runs_to_train(
     starts from a skipped one), as ``not_trained.json`` entries."""
     from edopipe.datasets import read_card
     from edopipe.train.groundtruth import records_properties
+    from edopipe.train.params import train_default
 
-    common = {k: v for k, v in p.items() if k in _TRAIN_KEYS and k != "threads"}
+    keys = _train_keys()
+    common = {k: v for k, v in p.items() if k in keys and k != "threads"}
     has_properties = records_properties(read_card(dataset, check=False))
     declared, bases, run_seeds = _plan(p, _seeds(p))
     tasks: list[_TrainRun] = []
@@ -403,7 +395,7 @@ def _runs_to_train(
                     f"s after the first are named <name>-s<s>)."
                 )
             names.add(name)
-            kw = {**common, **{k: v for k, v in run.items() if k in _TRAIN_KEYS}, "seed": seed}
+            kw = {**common, **{k: v for k, v in run.items() if k in keys}, "seed": seed}
             init = None if run.get("init_from") is None else str(run["init_from"]) + suffix
             why = _skip_reason(run, kw, init, index, has_properties)
             if why is not None:
@@ -421,7 +413,7 @@ def _runs_to_train(
                     env=str(run["env"]),
                     init_from=None if init is None else out_dir / init,
                     freeze_adaptation=bool(run.get("freeze_adaptation", False)),
-                    epochs=int(kw.pop("epochs", 100)),
+                    epochs=int(kw.pop("epochs", train_default("epochs"))),
                     threads=run_threads,
                     options=tuple(sorted(kw.items())),
                 )

@@ -1,0 +1,128 @@
+"""The hyperparameters of a training run, declared once with their defaults and help, and the
+observation rules they name. Free of torch, so that the command line and the stage checks
+read them without loading it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from enum import StrEnum
+from typing import Any
+
+from edopipe.core.choices import Schedule
+from edopipe.errors import UsageError, choice
+
+DEFAULT_T = 5  # the paper's tables use T = 5
+
+
+class ObservationRule(StrEnum):
+    """Which T of the L recorded exploratory observations (evenly spaced over the pull) a model
+    reads; EDO1 is the same rule at T = 1."""
+
+    FIRST = "first"  # O_1 .. O_T, the paper's text: the start of the pull (T = 1: at rest)
+    EVEN_END = "even-end"  # evenly spaced, ending at the last one (T = 1: fully pulled)
+    EVEN = "even"  # evenly spaced over the whole pull, both ends included (T = 1: at rest)
+
+
+class TSampling(StrEnum):
+    """How many observations a training batch reads: always T, or a fresh T per batch."""
+
+    FIXED = "fixed"  # every batch, epoch and evaluation at T
+    UNIFORM = "uniform"  # each training batch draws T uniformly on 1 .. T_max (seeded)
+
+
+# The observation rule and T sampling chosen by the ablation on sim-paper-subset's val split
+# (benchmarks/ablation_observations.py, README "Departures from the paper"): the paper's
+# O_1..O_T spread over the whole pull, with T drawn per batch so that z improves with every
+# observation instead of learning T = 5 as a clock.
+EXPLORE_SAMPLING = ObservationRule.EVEN
+
+
+DEFAULT_T_SAMPLING = TSampling.UNIFORM
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    """The hyperparameters of a training run, declared once, with their defaults.
+
+    The keywords of :func:`edopipe.train.train`, the keys of the train stage (besides how it
+    runs: ``device``, ``threads``, ``workers``, ``executor``) and the options of
+    ``edopipe train`` take their names and defaults from here; a test checks that the three
+    agree (tests/train/test_params.py). ``help`` in each field's metadata is the one line that
+    describes it. :class:`TrainConfig` is the resolved, checked record of one run.
+    """
+
+    T: int | None = field(
+        default=None, metadata={"help": f"Exploratory observations (default {DEFAULT_T})."}
+    )
+    epochs: int = field(default=100, metadata={"help": "Epochs (the paper uses 5000)."})
+    batch_size: int = field(default=8, metadata={"help": "Batch size."})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate."})
+    weight_decay: float = field(default=1e-5, metadata={"help": "Adam weight decay."})
+    schedule: str = field(
+        default=Schedule.CONSTANT.value,
+        metadata={"help": "lr schedule: constant, cosine or onecycle."},
+    )
+    warmup_epochs: int | None = field(
+        default=None,
+        metadata={"help": "Linear lr warm-up epochs (default: 0, 5 % or 30 % of the epochs)."},
+    )
+    seed: int = field(default=0, metadata={"help": "Seed of the initialisation and batches."})
+    inverse: bool = field(default=False, metadata={"help": "Train the inverse dynamics model."})
+    os_weight: float = field(
+        default=1.0, metadata={"help": "Weight of OS's supervised loss on the parameters."}
+    )
+    explore_sampling: str = field(
+        default=EXPLORE_SAMPLING.value,
+        metadata={"help": "Which recorded observations: first, even-end or even."},
+    )
+    T_sampling: str = field(
+        default=DEFAULT_T_SAMPLING.value,
+        metadata={"help": "fixed: T in every batch; uniform: T drawn per batch on 1..T_max."},
+    )
+    T_max: int | None = field(
+        default=None,
+        metadata={"help": "Largest T a uniform draw gives (default: every recorded one)."},
+    )
+
+
+TRAIN_PARAMS = tuple(f.name for f in fields(TrainParams))
+"""The names of the training hyperparameters, in their declared order."""
+
+
+def train_default(name: str) -> Any:
+    """The default of the training hyperparameter ``name``."""
+    return next(f.default for f in fields(TrainParams) if f.name == name)
+
+
+def train_help(name: str) -> str:
+    """The one-line description of the training hyperparameter ``name``."""
+    return str(next(f.metadata["help"] for f in fields(TrainParams) if f.name == name))
+
+
+def exploration_indices(
+    length: int, T: int, rule: ObservationRule | str = EXPLORE_SAMPLING
+) -> list[int]:
+    """Indices of T of ``length`` recorded observations, ascending, chosen by ``rule``."""
+    if not 1 <= T <= length:
+        raise UsageError(f"T must be between 1 and the recorded {length} observations, not {T}.")
+    rule = parse_rule(rule)
+    if rule is ObservationRule.FIRST:
+        return list(range(T))
+    if rule is ObservationRule.EVEN_END:
+        return [((k + 1) * length + T - 1) // T - 1 for k in range(T)]
+    if T == 1:
+        return [0]
+    # round(k (L - 1) / (T - 1)) in integers; the step is at least 1, so the indices are distinct.
+    return [(2 * k * (length - 1) + T - 1) // (2 * (T - 1)) for k in range(T)]
+
+
+def parse_rule(rule: ObservationRule | str) -> ObservationRule:
+    """An observation rule from its name; UsageError naming the rules otherwise."""
+    return ObservationRule(
+        choice(str(rule), list(ObservationRule), "explore_sampling", error=UsageError)
+    )
+
+
+def parse_t_sampling(value: TSampling | str) -> TSampling:
+    """A T sampling from its name; UsageError naming the choices otherwise."""
+    return TSampling(choice(str(value), list(TSampling), "T_sampling", error=UsageError))
