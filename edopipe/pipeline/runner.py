@@ -429,69 +429,70 @@ def run(
             t0 = time.monotonic()
             ups = [outputs[u] for u in upstream_ids(d, spec, decls[:i], specs)]
             key = stage_key(pipe, d, spec, ups)
-            vid, refs, paths, key_params = key.version_id, key.refs, list(key.paths), key.params
-            final = root / d.stage / vid
-            status, note = StageStatus.RAN, ""
-            if final.exists():
-                problems = (
-                    verify(final)
-                    if (final / MANIFEST_NAME).is_file()
-                    else [f"{final.name} has no {MANIFEST_NAME}"]
-                )
-                if not problems and not force:
-                    outputs[d.id] = StageOutput(
-                        d, spec, final, Manifest.read(final / MANIFEST_NAME)
-                    )
-                    runs.append(
-                        StageRun(
-                            d.id,
-                            d.stage,
-                            vid,
-                            StageStatus.SKIPPED,
-                            final,
-                            note="inputs and parameters unchanged; output verified",
-                        )
-                    )
-                    if progress:
-                        progress(runs[-1].line())
-                    continue
-                if problems:
-                    status = StageStatus.REBUILT
-                    more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
-                    note = f"the cached output was corrupt: {problems[0]}{more}"
-                else:
-                    note = "forced"
-            tmp = root / d.stage / f".{vid}.partial-{os.getpid()}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            tmp.mkdir(parents=True)
-            where = f"Stage {d.id!r} ({d.stage}, version {vid}) of {pipe.name}"
-            try:
-                _execute(spec, key.stage_params(d), paths, tmp, where, vid)
-                manifest = write_manifest(
-                    tmp,
-                    stage=d.stage,
-                    version_id=vid,
-                    code_version=spec.code_version,
-                    params=key_params,
-                    inputs=refs,
-                )
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            old = root / d.stage / f".{vid}.old-{os.getpid()}"
-            if final.exists():
-                os.replace(final, old)
-            os.replace(tmp, final)
-            fsync_dir(final.parent)
-            if old.exists():
-                shutil.rmtree(old, ignore_errors=True)
-            outputs[d.id] = StageOutput(d, spec, final, manifest)
-            runs.append(StageRun(d.id, d.stage, vid, status, final, time.monotonic() - t0, note))
+            final = root / d.stage / key.version_id
+            status, note = _cached(final, force)
+            if status is StageStatus.SKIPPED:
+                outputs[d.id] = StageOutput(d, spec, final, Manifest.read(final / MANIFEST_NAME))
+                runs.append(StageRun(d.id, d.stage, key.version_id, status, final, note=note))
+            else:
+                manifest = _build(pipe, d, spec, key, final)
+                outputs[d.id] = StageOutput(d, spec, final, manifest)
+                elapsed = time.monotonic() - t0
+                runs.append(StageRun(d.id, d.stage, key.version_id, status, final, elapsed, note))
             if progress:
                 progress(runs[-1].line())
         _write_ref(pipe, runs, complete=len(decls) == len(pipe.stages))
     return RunReport(pipe.name, root, tuple(runs), tuple(cleared))
+
+
+def _cached(final: Path, force: bool) -> tuple[StageStatus, str]:
+    """Whether the stage's output folder can be reused (SKIPPED, after it verifies), or why it
+    runs: RAN when there is none, REBUILT when it is corrupt, RAN when forced."""
+    if not final.exists():
+        return StageStatus.RAN, ""
+    problems = (
+        verify(final)
+        if (final / MANIFEST_NAME).is_file()
+        else [f"{final.name} has no {MANIFEST_NAME}"]
+    )
+    if problems:
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        return StageStatus.REBUILT, f"the cached output was corrupt: {problems[0]}{more}"
+    if force:
+        return StageStatus.RAN, "forced"
+    return StageStatus.SKIPPED, "inputs and parameters unchanged; output verified"
+
+
+def _build(pipe: Pipeline, d: StageDecl, spec: StageSpec, key: StageKey, final: Path) -> Manifest:
+    """Run the stage into a fresh ``.partial-<pid>`` folder, write its manifest last, and
+    rename it into place (replacing a corrupt or forced old version); its manifest."""
+    vid = key.version_id
+    tmp = final.parent / f".{vid}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    where = f"Stage {d.id!r} ({d.stage}, version {vid}) of {pipe.name}"
+    try:
+        _execute(spec, key.stage_params(d), list(key.paths), tmp, where, vid)
+        manifest = write_manifest(
+            tmp,
+            stage=d.stage,
+            version_id=vid,
+            code_version=spec.code_version,
+            params=key.params,
+            inputs=key.refs,
+        )
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = final.parent / f".{vid}.old-{os.getpid()}"
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+    if old.exists():
+        shutil.rmtree(old, ignore_errors=True)
+    return manifest
 
 
 def validate(pipe: Pipeline, *, sources: bool = True) -> dict[str, StageSpec]:

@@ -181,7 +181,7 @@ class StageReport:
         off = ""
         if placed and invalid:
             placed_mean = sum(e["invalid_mean"] * e["invalid_nodes"] for e in placed) / invalid
-            off = f" (placed from their neighbouring slabs, mean {placed_mean:.2f} mm off)"
+            off = f" (placed from the valid nodes beside them, mean {placed_mean:.2f} mm off)"
         return [
             head + f"mean {mean:.2f} mm, max {measured[name]['max']:.1f} mm ({name}); "
             f"{invalid} of {nodes + invalid} nodes invalid{off}."
