@@ -172,67 +172,19 @@ def run_epochs(
     info: Mapping[str, Any],
     progress: bool,
 ) -> _Outcome:
-    cfg, out_dir, version = plan.config, plan.out_dir, plan.card.version_id
+    cfg, out_dir = plan.config, plan.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
-    metrics_path, best_path, last_path = (
-        out_dir / METRICS_NAME,
-        out_dir / BEST_CHECKPOINT,
-        out_dir / LAST_CHECKPOINT,
-    )
+    metrics_path = out_dir / METRICS_NAME
     res = _Outcome()
-    history: list[dict[str, Any]] = []
     with deterministic(plan.device) as is_deterministic:
         res.deterministic = is_deterministic
         val = data[plan.selection] if plan.has_val else None
         trainer = Trainer(model, cfg, data["train"], val, plan.device)
         res.aux, res.steps = trainer.aux, trainer.steps
-        if start is not None:
-            if start.optimizer is not None:
-                trainer.optimizer.load_state_dict(dict(start.optimizer))
-            if trainer.scheduler is not None:
-                if start.scheduler is None:
-                    raise CorruptFileError(
-                        f"{start.path} has no state of the {cfg.schedule} lr schedule to resume "
-                        "from; start a new run."
-                    )
-                trainer.scheduler.load_state_dict(dict(start.scheduler))
-            res.first, res.best_loss, res.best_epoch = (
-                start.epoch + 1,
-                start.best_loss,
-                start.best_epoch,
-            )
-            history = _read_metrics(metrics_path, start.epoch)
-            if history:
-                res.train_loss = float(history[-1]["train_loss"])
-                v = history[-1].get("val_loss")
-                res.val_loss = math.nan if v is None else float(v)
+        history = [] if start is None else _resume(trainer, start, metrics_path, res, cfg.schedule)
         # Drop lines of epochs after the checkpoint (a crash between the two writes).
         body = "".join(_metric_line(r) for r in history).encode()
         write_bytes_atomic(metrics_path, body, overwrite=True)
-
-        def checkpoint(
-            path: Path,
-            kind: str,
-            epoch: int,
-            state: Mapping[str, Tensor],
-            opt: Mapping[str, Any] | None,
-            sched: Mapping[str, Any] | None = None,
-        ) -> None:
-            save_checkpoint(
-                path,
-                kind=kind,
-                dataset_version=version,
-                config=cfg,
-                epoch=epoch,
-                best_epoch=res.best_epoch,
-                best_loss=res.best_loss,
-                model=state,
-                optimizer=opt,
-                info=info,
-                scheduler=sched,
-            )
-
-        every = plan.checkpoint_every
         best_state: dict[str, Tensor] | None = None
         prog = _progress_bar(progress)
         from rich.markup import escape
@@ -241,13 +193,7 @@ def run_epochs(
         label = escape(f"{out_dir.name}: {what}")  # the run's folder and what it trains
         task = prog.add_task(label, total=cfg.epochs, completed=res.first - 1, loss="")
         with prog, open(out_dir / LOG_NAME, "a") as log, open(metrics_path, "a") as mlog:
-            log.write(
-                f"{'resume at epoch ' + str(res.first) if start else 'start'}: "
-                f"{cfg.variant.value}{' inverse' if cfg.inverse else ''} env={cfg.env} "
-                f"T={cfg.T} epochs={cfg.epochs} schedule={cfg.schedule} warmup="
-                f"{cfg.warmup_epochs} device={plan.device} train="
-                f"{data['train'].n} datapoints, selection on {plan.selection}\n"
-            )
+            log.write(_start_line(plan, data["train"].n, res.first if start else None))
             if plan.ground_truth is not None:
                 log.write(plan.ground_truth.line() + "\n")
                 if progress and plan.ground_truth.partial:
@@ -270,25 +216,19 @@ def run_epochs(
                 if improved:
                     res.best_loss, res.best_epoch = score, epoch
                     best_state = trainer.model_state()
-                row: dict[str, Any] = {
-                    "epoch": epoch,
-                    "train_loss": res.train_loss,
-                    "val_loss": res.val_loss if val is not None else None,
-                    "best": improved,
-                }
-                if trainer.aux:
-                    row["train_aux"] = values[1]
-                    if val is not None:
-                        row["val_aux"] = values[3]
-                mlog.write(_metric_line(row))
+                mlog.write(_metric_line(_epoch_row(epoch, values, res, val is not None, trainer)))
                 mlog.flush()
-                if epoch % every == 0 or epoch == cfg.epochs:
+                if epoch % plan.checkpoint_every == 0 or epoch == cfg.epochs:
                     # best.pt first: last.pt never names a best epoch that is not on disk
                     if best_state is not None:
-                        checkpoint(best_path, "best", res.best_epoch, best_state, None)
+                        _save(plan, res, info, "best", res.best_epoch, best_state)
                         best_state = None
-                    state, opt = trainer.model_state(), trainer.opt_state()
-                    checkpoint(last_path, "last", epoch, state, opt, trainer.sched_state())
+                    state, opt, sched = (
+                        trainer.model_state(),
+                        trainer.opt_state(),
+                        trainer.sched_state(),
+                    )
+                    _save(plan, res, info, "last", epoch, state, opt, sched)
                 shown = f"loss {res.train_loss:.4g}" + (
                     f" val {res.val_loss:.4g}" if val is not None else ""
                 )
@@ -298,6 +238,84 @@ def run_epochs(
                 )
                 prog.update(task, advance=1, loss=escape(shown))
     return res
+
+
+def _resume(
+    trainer: Trainer, start: Checkpoint, metrics_path: Path, res: _Outcome, schedule: str
+) -> list[dict[str, Any]]:
+    """Load the optimiser and lr-schedule state of ``start`` into the trainer and its epoch,
+    best loss and last losses into ``res``; the metrics lines up to its epoch."""
+    if start.optimizer is not None:
+        trainer.optimizer.load_state_dict(dict(start.optimizer))
+    if trainer.scheduler is not None:
+        if start.scheduler is None:
+            raise CorruptFileError(
+                f"{start.path} has no state of the {schedule} lr schedule to resume "
+                "from; start a new run."
+            )
+        trainer.scheduler.load_state_dict(dict(start.scheduler))
+    res.first, res.best_loss, res.best_epoch = start.epoch + 1, start.best_loss, start.best_epoch
+    history = _read_metrics(metrics_path, start.epoch)
+    if history:
+        res.train_loss = float(history[-1]["train_loss"])
+        v = history[-1].get("val_loss")
+        res.val_loss = math.nan if v is None else float(v)
+    return history
+
+
+def _start_line(plan: Plan, n_train: int, resumed_at: int | None) -> str:
+    """The first line train.log gets from a start or a resume."""
+    cfg = plan.config
+    return (
+        f"{'resume at epoch ' + str(resumed_at) if resumed_at is not None else 'start'}: "
+        f"{cfg.variant.value}{' inverse' if cfg.inverse else ''} env={cfg.env} "
+        f"T={cfg.T} epochs={cfg.epochs} schedule={cfg.schedule} warmup="
+        f"{cfg.warmup_epochs} device={plan.device} train="
+        f"{n_train} datapoints, selection on {plan.selection}\n"
+    )
+
+
+def _epoch_row(
+    epoch: int, values: list[float], res: _Outcome, has_val: bool, trainer: Trainer
+) -> dict[str, Any]:
+    """The metrics.jsonl record of one epoch."""
+    row: dict[str, Any] = {
+        "epoch": epoch,
+        "train_loss": res.train_loss,
+        "val_loss": res.val_loss if has_val else None,
+        "best": res.best_epoch == epoch,
+    }
+    if trainer.aux:
+        row["train_aux"] = values[1]
+        if has_val:
+            row["val_aux"] = values[3]
+    return row
+
+
+def _save(
+    plan: Plan,
+    res: _Outcome,
+    info: Mapping[str, Any],
+    kind: str,
+    epoch: int,
+    state: Mapping[str, Tensor],
+    opt: Mapping[str, Any] | None = None,
+    sched: Mapping[str, Any] | None = None,
+) -> None:
+    """Write best.pt or last.pt of the run."""
+    save_checkpoint(
+        plan.out_dir / (BEST_CHECKPOINT if kind == "best" else LAST_CHECKPOINT),
+        kind=kind,
+        dataset_version=plan.card.version_id,
+        config=plan.config,
+        epoch=epoch,
+        best_epoch=res.best_epoch,
+        best_loss=res.best_loss,
+        model=state,
+        optimizer=opt,
+        info=info,
+        scheduler=sched,
+    )
 
 
 def _write_run_card(
