@@ -7,15 +7,16 @@ The public names, importable from here (``from edopipe.datasets import export, s
 - :func:`verify`, :func:`diff`, :func:`lineage`, :func:`version_id`, :class:`Manifest`.
 
 The read side, which opens exports and split files and imports nothing of the episode store,
-is :mod:`.card` (the card, its ids and the shard format), :mod:`.splitfile`, :mod:`.provenance`
-(a card's lineage), :mod:`.files` (file records) and :mod:`.jsonio` (JSON, digests, ids); code
-that must not load the episode store (the trainer, evaluation) imports from those modules, not
-from this package, whose names include the writers. The writers are :mod:`.splitter` and
-:mod:`.exporter` (with its steps :mod:`.export_validate`, :mod:`.export_build`,
-:mod:`.export_write` and :mod:`.export_card`); store versions, verify, diff and lineage are
-:mod:`.versioning`. The names here are loaded on first use, so importing the read side does
-not load the writers.
-The PyTorch side is :mod:`edopipe.datasets.torchdata`; pipelines are :mod:`edopipe.pipeline.runner`.
+is :mod:`.card` (the card, its ids and the shard format), :mod:`.splitfile` and
+:mod:`.provenance` (a card's lineage), over :mod:`edopipe.store.files` (file records) and
+:mod:`edopipe.io.jsonio` (JSON, digests, content ids); code that must not load the episode
+store (the trainer, evaluation) imports from those modules, not from this package, whose names
+include the writers. The writers are :mod:`.splitter` and :mod:`.exporter` (with its steps
+:mod:`.export_validate`, :mod:`.export_build`, :mod:`.export_write` and :mod:`.export_card`);
+verify, diff and lineage of any version in a store are :mod:`.versions`; version ids and
+manifests are :mod:`edopipe.store.ids` and :mod:`edopipe.store.manifest`. The names here are
+loaded on first use, so importing the read side does not load the writers. The PyTorch side is
+:mod:`edopipe.datasets.torchdata`; pipelines are :mod:`edopipe.pipeline.runner`.
 """
 
 from __future__ import annotations
@@ -79,10 +80,14 @@ def __getattr__(name: str) -> Any:
         from edopipe.datasets import provenance
 
         return _keep(name, getattr(provenance, name))
-    if name in __all__:
-        from edopipe.datasets import versions as versioning
+    if name in ("Manifest", "write_manifest"):
+        from edopipe.store import manifest
 
-        return _keep(name, getattr(versioning, name))
+        return _keep(name, getattr(manifest, name))
+    if name in __all__:
+        from edopipe.datasets import versions
+
+        return _keep(name, getattr(versions, name))
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
