@@ -105,3 +105,18 @@ def test_a_pipeline_is_a_file_or_a_built_in_name(
         pipeline_file("sim-quik")
     with pytest.raises(InputError, match=r"the pipeline file a/b.toml does not exist"):
         pipeline_file("a/b.toml")
+
+
+def test_every_name_a_package_exports_resolves() -> None:
+    """Each package's __all__ (some loaded on first use) names what it can give."""
+    import importlib
+    import pkgutil
+
+    import edopipe
+
+    for info in pkgutil.walk_packages(edopipe.__path__, "edopipe."):
+        if not info.ispkg or "._proto" in info.name:
+            continue
+        module = importlib.import_module(info.name)
+        for name in getattr(module, "__all__", ()):
+            assert getattr(module, name) is not None, f"{info.name}.{name}"
