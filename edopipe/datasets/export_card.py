@@ -104,6 +104,11 @@ def sensors(read: Sequence[EpisodeData]) -> dict[str, Any] | None:
             "invalid_nodes": sum(int(e.get("invalid_nodes", 0)) for e in errors),
             "against": "the mesh's surface at the graph's nodes (/graph_mesh)",
         }
+        placed = [e for e in errors if e.get("invalid_mean") is not None and e["invalid_nodes"]]
+        if placed:  # the invalid nodes, placed from the valid ones beside them
+            n = sum(int(e["invalid_nodes"]) for e in placed)
+            total = sum(float(e["invalid_mean"]) * int(e["invalid_nodes"]) for e in placed)
+            out["graph_error_mm"]["invalid_mean"] = round(total / n, 4)
     if cameras:
         out["camera"] = [loads(c) for c in sorted(cameras)]
     if forces:

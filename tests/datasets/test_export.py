@@ -375,6 +375,8 @@ def test_the_card_says_what_the_sensor_model_did(tmp_path: Path) -> None:
         for j, env in enumerate(ENVS):
             chain = lineage(sid, env)
             e = {"mean": 1.0 + i + j, "max": 10.0 + i, "nodes": 100 + j, "invalid_nodes": j}
+            if j:
+                e["invalid_mean"] = 5.0 * j
             errors[(sid, env)] = e
             chain[1] = {**chain[1], "notes": {"graph_error_mm": e, "camera": camera}}
             chain[2] = {**chain[2], "notes": {"force_noise": force}}
@@ -386,6 +388,7 @@ def test_the_card_says_what_the_sensor_model_did(tmp_path: Path) -> None:
     assert summary["episodes"] == 60 and summary["nodes"] == nodes
     assert summary["mean"] == pytest.approx(mean, abs=1e-4) and summary["max"] == 29.0
     assert summary["invalid_nodes"] == 20 * (0 + 1 + 2)
+    assert summary["invalid_mean"] == pytest.approx((1 * 5.0 + 2 * 10.0) / 3, abs=1e-4)
     assert card["sensors"]["camera"] == [camera] and card["sensors"]["force_noise"] == [force]
     for entry in card["lineage"]["episodes"]:
         assert entry["graph_error_mm"] == errors[(entry["sample_id"], entry["environment"])]
