@@ -343,48 +343,13 @@ def _write_run_card(
             "parameters": count_parameters(model),
             "trainable": count_parameters(model, trainable_only=True),
         },
-        "exploration": {
-            "recorded": plan.length,
-            "T": cfg.T,
-            "T_requested": plan.T_requested,
-            "sampling": cfg.explore_sampling.value,
-            "indices": plan.indices,
-            "T_sampling": cfg.T_sampling.value,
-            "T_max": cfg.T_max,
-            "note": f"T observations by the {cfg.explore_sampling.value} rule "
-            "(edopipe.train.ObservationRule); with T_sampling = uniform each training batch "
-            "draws T on 1 .. T_max and validation reads T; EDO1 uses T = 1; NC and OF read none",
-        },
-        "dataset": {
-            "version_id": card.version_id,
-            "name": plan.dataset_dir.name,
-            "path": os.path.relpath(plan.dataset_dir.resolve(), plan.out_dir.resolve()),
-            "param_names": plan.param_names,
-            "splits": {k: dict(v.get("counts", {})) for k, v in card.splits.items()},
-            "lineage": dataset_lineage(card),
-        },
-        "ground_truth": (
-            plan.ground_truth.to_dict()
-            if plan.ground_truth is not None
-            else {
-                "needed": False,
-                "note": f"{display_name(cfg.variant)} reads no physical "
-                "properties: it uses every sample",
-            }
-        ),
+        "exploration": _exploration(plan),
+        "dataset": _dataset(plan),
+        "ground_truth": _ground_truth(plan),
         "init_from": init,
         "init_from_path": plan.init_rel,
         "init_loaded": loaded,
-        "selection": {
-            "split": plan.selection,
-            "metric": "MSE of the normalised action" if cfg.inverse else "MSE of normalised δG",
-            "note": (
-                f"best checkpoint chosen on the {plan.selection!r} split loss"
-                if has_val
-                else "the export has no (non-empty) val split: the best checkpoint is chosen "
-                "on the running train loss of each epoch"
-            ),
-        },
+        "selection": _selection(plan),
         "loss": (
             "MSE(action)"
             if cfg.inverse
@@ -409,6 +374,59 @@ def _write_run_card(
     path = plan.out_dir / RUN_CARD_NAME
     write_bytes_atomic(path, dump_json(obj), overwrite=True)
     return run_id, path
+
+
+def _exploration(plan: Plan) -> dict[str, Any]:
+    """The run card's account of which exploratory observations the run reads."""
+    cfg = plan.config
+    return {
+        "recorded": plan.length,
+        "T": cfg.T,
+        "T_requested": plan.T_requested,
+        "sampling": cfg.explore_sampling.value,
+        "indices": plan.indices,
+        "T_sampling": cfg.T_sampling.value,
+        "T_max": cfg.T_max,
+        "note": f"T observations by the {cfg.explore_sampling.value} rule "
+        "(edopipe.train.ObservationRule); with T_sampling = uniform each training batch "
+        "draws T on 1 .. T_max and validation reads T; EDO1 uses T = 1; NC and OF read none",
+    }
+
+
+def _dataset(plan: Plan) -> dict[str, Any]:
+    """The run card's account of the export it trained on."""
+    card = plan.card
+    return {
+        "version_id": card.version_id,
+        "name": plan.dataset_dir.name,
+        "path": os.path.relpath(plan.dataset_dir.resolve(), plan.out_dir.resolve()),
+        "param_names": plan.param_names,
+        "splits": {k: dict(v.get("counts", {})) for k, v in card.splits.items()},
+        "lineage": dataset_lineage(card),
+    }
+
+
+def _ground_truth(plan: Plan) -> dict[str, Any]:
+    """Which physical properties the run read, and on how many samples."""
+    if plan.ground_truth is not None:
+        return plan.ground_truth.to_dict()
+    name = display_name(plan.config.variant)
+    return {"needed": False, "note": f"{name} reads no physical properties: it uses every sample"}
+
+
+def _selection(plan: Plan) -> dict[str, Any]:
+    """How the best checkpoint was chosen."""
+    inverse = plan.config.inverse
+    return {
+        "split": plan.selection,
+        "metric": "MSE of the normalised action" if inverse else "MSE of normalised δG",
+        "note": (
+            f"best checkpoint chosen on the {plan.selection!r} split loss"
+            if plan.has_val
+            else "the export has no (non-empty) val split: the best checkpoint is chosen "
+            "on the running train loss of each epoch"
+        ),
+    }
 
 
 def loss_curve_title(
