@@ -38,10 +38,59 @@ def cloud_from_pointcloud2(msg: Any, t_ns: int, *, where: str) -> CloudConversio
     and organised clouds (height > 1, padded rows) are flattened row by row.
     """
     height, width = int(msg.height), int(msg.width)
-    step, row_step = int(msg.point_step), int(msg.row_step)
+    step = int(msg.point_step)
     data = msg.data if isinstance(msg.data, np.ndarray) else np.frombuffer(msg.data, np.uint8)
     n = height * width
-    if n == 0:
+    stride = _checked_layout(msg, data, where)
+    order = ">" if msg.is_bigendian else "<"
+    columns, skipped = _fields(msg, order, step, where)
+    fast = _packed_fast_path(msg, columns, data, n, step, stride, width, t_ns)
+    if fast is not None:
+        return fast
+
+    def view(offset: int, dtype: np.dtype[Any]) -> NDArray[Any]:
+        return np.ndarray(
+            (height, width), dtype, buffer=data, offset=offset, strides=(stride, step)
+        )
+
+    points = np.empty((height, width, 3), np.float32)
+    for i, axis in enumerate(("x", "y", "z")):
+        offset, dtype, _ = columns[axis]
+        points[..., i] = view(offset, dtype)
+    flat = points.reshape(n, 3)
+    if np.isfinite(flat).all():  # the common case; a flat reduction is the fast one
+        keep, kept = None, n
+    else:
+        valid = np.isfinite(flat[:, 0]) & np.isfinite(flat[:, 1]) & np.isfinite(flat[:, 2])
+        keep = np.flatnonzero(valid)  # take() with indices is far faster than a 2-D mask
+        kept = len(keep)
+    if kept == 0:
+        raise InputError(
+            f"{where}: the cloud holds no valid point (all {n} are NaN or inf); an episode needs "
+            "points in every cloud, so drop this message from the recording or re-record it."
+        )
+    extra: dict[str, NDArray[np.float32]] = {}
+    for name, (offset, dtype, _kind) in columns.items():
+        if name in ("x", "y", "z"):
+            continue
+        col = view(offset, dtype)
+        values: NDArray[np.float32]
+        if name.lower() in _PACKED_COLOURS and dtype.itemsize == 4:
+            # Packed colours are bit patterns: keep the 32 bits, not the numeric value.
+            values = col.view(order + "u4").astype(np.uint32).view(np.float32).reshape(n)
+        else:
+            values = col.astype(np.float32).reshape(n)
+        extra[name] = values if keep is None else values.take(keep)
+    pts = flat if keep is None else flat.take(keep, axis=0)
+    frame = str(msg.header.frame_id).lstrip("/")
+    return CloudConversion(PointCloud(t_ns, frame, pts, extra), n - kept, tuple(skipped))
+
+
+def _checked_layout(msg: Any, data: NDArray[np.uint8], where: str) -> int:
+    """The byte stride between rows, once the message's sizes are checked against its bytes."""
+    height, width = int(msg.height), int(msg.width)
+    step, row_step = int(msg.point_step), int(msg.row_step)
+    if height * width == 0:
         raise InputError(
             f"{where}: the cloud is empty ({width} x {height} points); an episode needs points "
             "in every cloud, so drop this message from the recording or re-record it."
@@ -60,7 +109,14 @@ def cloud_from_pointcloud2(msg: Any, t_ns: int, *, where: str) -> CloudConversio
             f"{where}: the cloud declares {height} x {width} points of {step} bytes (row step "
             f"{row_step}), {need} bytes, but holds only {data.size}; the message is malformed."
         )
-    order = ">" if msg.is_bigendian else "<"
+    return stride
+
+
+def _fields(
+    msg: Any, order: str, step: int, where: str
+) -> tuple[dict[str, tuple[int, np.dtype[Any], int]], list[str]]:
+    """The fields kept (name -> offset, dtype, datatype), x, y and z among them, and why each
+    other field was left out."""
     columns: dict[str, tuple[int, np.dtype[Any], int]] = {}
     skipped: list[str] = []
     for f in msg.fields:
@@ -97,46 +153,7 @@ def cloud_from_pointcloud2(msg: Any, t_ns: int, *, where: str) -> CloudConversio
             f"{where}: the cloud has no {', '.join(missing)} field (it has "
             f"{', '.join(repr(str(f.name)) for f in msg.fields) or 'none'}); it cannot be ingested."
         )
-
-    def view(offset: int, dtype: np.dtype[Any]) -> NDArray[Any]:
-        return np.ndarray(
-            (height, width), dtype, buffer=data, offset=offset, strides=(stride, step)
-        )
-
-    fast = _packed_fast_path(msg, columns, data, n, step, stride, width, t_ns)
-    if fast is not None:
-        return fast
-    points = np.empty((height, width, 3), np.float32)
-    for i, axis in enumerate(("x", "y", "z")):
-        offset, dtype, _ = columns[axis]
-        points[..., i] = view(offset, dtype)
-    flat = points.reshape(n, 3)
-    if np.isfinite(flat).all():  # the common case; a flat reduction is the fast one
-        keep, kept = None, n
-    else:
-        valid = np.isfinite(flat[:, 0]) & np.isfinite(flat[:, 1]) & np.isfinite(flat[:, 2])
-        keep = np.flatnonzero(valid)  # take() with indices is far faster than a 2-D mask
-        kept = len(keep)
-    if kept == 0:
-        raise InputError(
-            f"{where}: the cloud holds no valid point (all {n} are NaN or inf); an episode needs "
-            "points in every cloud, so drop this message from the recording or re-record it."
-        )
-    extra: dict[str, NDArray[np.float32]] = {}
-    for name, (offset, dtype, _kind) in columns.items():
-        if name in ("x", "y", "z"):
-            continue
-        col = view(offset, dtype)
-        values: NDArray[np.float32]
-        if name.lower() in _PACKED_COLOURS and dtype.itemsize == 4:
-            # Packed colours are bit patterns: keep the 32 bits, not the numeric value.
-            values = col.view(order + "u4").astype(np.uint32).view(np.float32).reshape(n)
-        else:
-            values = col.astype(np.float32).reshape(n)
-        extra[name] = values if keep is None else values.take(keep)
-    pts = flat if keep is None else flat.take(keep, axis=0)
-    frame = str(msg.header.frame_id).lstrip("/")
-    return CloudConversion(PointCloud(t_ns, frame, pts, extra), n - kept, tuple(skipped))
+    return columns, skipped
 
 
 def _packed_fast_path(
