@@ -239,83 +239,105 @@ def validate(path: str | Path) -> list[Problem]:
 
     try:
         with McapFile(path) as f:
-            if not f.has_summary:
-                add(f"{f.summary_problem}; the file is not finished or not indexed.")
-            else:
-                try:
-                    f.check()  # framing, data-section CRC, the summary against the data
-                    if f.data_crc is not None and not f.data_crc[1]:
-                        add(
-                            f"the DataEnd record at byte {f.data_crc[0]} carries no data-section "
-                            "CRC, so the metadata records are not protected."
-                        )
-                except EdopipeError as err:
-                    add(str(err).removeprefix(f"{path}: "))
-            decoders = _Decoders()
-            losses: list[Loss] = []
-            last_t: dict[int, int] = {}
-            bad_time: set[int] = set()
-            bad_decode: dict[int, int] = {}
-            counts: dict[int, int] = {}
-            metas: list[dict[str, str]] = []
-            for kind, rec in f.walk(salvage=True, losses=losses):
-                if kind == "message":
-                    c = f.channels.get(rec.channel_id)
-                    if c is None:
-                        add(
-                            f"a message at t = {rec.log_time} ns names unknown channel "
-                            f"{rec.channel_id}."
-                        )
-                        continue
-                    counts[c.id] = counts.get(c.id, 0) + 1
-                    if rec.log_time <= last_t.get(c.id, -1) and c.id not in bad_time:
-                        bad_time.add(c.id)
-                        add(
-                            f"topic {c.topic}: time goes backwards or repeats at t = "
-                            f"{rec.log_time} ns (after {last_t[c.id]} ns)."
-                        )
-                    last_t[c.id] = max(rec.log_time, last_t.get(c.id, -1))
-                    dec = decoders.get(c)
-                    if callable(dec):
-                        try:
-                            dec(rec.data)
-                        except DecodeError:
-                            bad_decode[c.id] = bad_decode.get(c.id, 0) + 1
-                elif kind == "metadata" and rec[0] == METADATA_NAME:
-                    metas.append(rec[1])
-            for loss in losses:
+            _check_framing(f, path, add)
+            scan = _scan(f, add)
+            for loss in scan.losses:
                 add(f"corrupt data at byte {loss.offset}: {loss.reason}.")
-            if any(loss.unproven_metadata for loss in losses):
-                metas = []
-            for cid, n in sorted(bad_decode.items()):
+            for cid, n in sorted(scan.bad_decode.items()):
                 add(
                     f"topic {f.channels[cid].topic}: {n} message(s) do not decode with the "
                     f"embedded schema {f.channels[cid].schema_name}."
                 )
             for c in sorted(f.channels.values(), key=lambda c: c.topic):
-                dec = decoders.get(c)
+                dec = scan.decoders.get(c)
                 if isinstance(dec, str) and dec.startswith("ERROR: "):
                     add(f"topic {c.topic}: {dec[len('ERROR: ') :]}.")
-            if f.has_summary and f.statistics is not None and not losses:
+            if f.has_summary and f.statistics is not None and not scan.losses:
                 for cid, n in f.statistics.channel_message_counts.items():
-                    if counts.get(cid, 0) != n:
+                    if scan.counts.get(cid, 0) != n:
                         add(
-                            f"channel {cid} holds {counts.get(cid, 0)} messages but the "
+                            f"channel {cid} holds {scan.counts.get(cid, 0)} messages but the "
                             f"summary says {n}."
                         )
-            if not metas and any(loss.unproven_metadata for loss in losses):
-                add(f"the '{METADATA_NAME}' metadata record is not proven intact.")
-            elif not metas:
-                add(f"there is no '{METADATA_NAME}' metadata record; ingest the file first.")
-            elif len(metas) > 1:
-                add(f"there are {len(metas)} '{METADATA_NAME}' metadata records, not one.")
-            else:
-                try:
-                    EpisodeMeta.from_mcap(metas[0], where=str(path))
-                except EdopipeError as err:
-                    add(str(err).removeprefix(f"{path}: "))
+            _check_metadata(scan, path, add)
     except EdopipeError as err:
         add(str(err).removeprefix(f"{path}: "))
     except Exception as err:
         add(f"unexpected failure while reading ({type(err).__name__}: {err}); please report it.")
     return problems
+
+
+def _check_framing(f: McapFile, path: Path, add: Callable[[str], None]) -> None:
+    """The summary is there, and the framing, the data-section CRC and the summary agree."""
+    if not f.has_summary:
+        add(f"{f.summary_problem}; the file is not finished or not indexed.")
+        return
+    try:
+        f.check()  # framing, data-section CRC, the summary against the data
+        if f.data_crc is not None and not f.data_crc[1]:
+            add(
+                f"the DataEnd record at byte {f.data_crc[0]} carries no data-section "
+                "CRC, so the metadata records are not protected."
+            )
+    except EdopipeError as err:
+        add(str(err).removeprefix(f"{path}: "))
+
+
+@dataclass
+class _Scan:
+    """What one pass over every record found."""
+
+    decoders: _Decoders = field(default_factory=lambda: _Decoders())
+    losses: list[Loss] = field(default_factory=list)
+    counts: dict[int, int] = field(default_factory=dict)
+    bad_decode: dict[int, int] = field(default_factory=dict)
+    metas: list[dict[str, str]] = field(default_factory=list)
+
+
+def _scan(f: McapFile, add: Callable[[str], None]) -> _Scan:
+    """Walk every record (salvaging past damage): count and decode each channel's messages,
+    check that each channel's time goes forward, and collect the episode metadata."""
+    scan = _Scan()
+    last_t: dict[int, int] = {}
+    bad_time: set[int] = set()
+    for kind, rec in f.walk(salvage=True, losses=scan.losses):
+        if kind == "message":
+            c = f.channels.get(rec.channel_id)
+            if c is None:
+                add(f"a message at t = {rec.log_time} ns names unknown channel {rec.channel_id}.")
+                continue
+            scan.counts[c.id] = scan.counts.get(c.id, 0) + 1
+            if rec.log_time <= last_t.get(c.id, -1) and c.id not in bad_time:
+                bad_time.add(c.id)
+                add(
+                    f"topic {c.topic}: time goes backwards or repeats at t = "
+                    f"{rec.log_time} ns (after {last_t[c.id]} ns)."
+                )
+            last_t[c.id] = max(rec.log_time, last_t.get(c.id, -1))
+            dec = scan.decoders.get(c)
+            if callable(dec):
+                try:
+                    dec(rec.data)
+                except DecodeError:
+                    scan.bad_decode[c.id] = scan.bad_decode.get(c.id, 0) + 1
+        elif kind == "metadata" and rec[0] == METADATA_NAME:
+            scan.metas.append(rec[1])
+    if any(loss.unproven_metadata for loss in scan.losses):
+        scan.metas = []
+    return scan
+
+
+def _check_metadata(scan: _Scan, path: Path, add: Callable[[str], None]) -> None:
+    """Exactly one episode metadata record, proven intact, that reads as episode metadata."""
+    metas = scan.metas
+    if not metas and any(loss.unproven_metadata for loss in scan.losses):
+        add(f"the '{METADATA_NAME}' metadata record is not proven intact.")
+    elif not metas:
+        add(f"there is no '{METADATA_NAME}' metadata record; ingest the file first.")
+    elif len(metas) > 1:
+        add(f"there are {len(metas)} '{METADATA_NAME}' metadata records, not one.")
+    else:
+        try:
+            EpisodeMeta.from_mcap(metas[0], where=str(path))
+        except EdopipeError as err:
+            add(str(err).removeprefix(f"{path}: "))
