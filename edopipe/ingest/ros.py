@@ -188,72 +188,21 @@ def resolve_topics(
     ``topics`` maps each input topic to its message types. Returns the roles and notes.
     """
     notes: list[str] = []
-    cloud_t, wrench_t = frozenset({CLOUD_TYPE}), frozenset({WRENCH_TYPE})
     spec = options.action
     command = spec.topic if spec is not None and spec.source is ActionFrom.TOPIC else None
-    if options.cloud_topic:
-        _check_named(options.cloud_topic, cloud_t, topics, "cloud", where, "cloud_topic")
-        cloud = options.cloud_topic
-    else:
-        clouds = sorted(t for t, types in topics.items() if CLOUD_TYPE in types)
-        if not clouds:
-            raise InputError(
-                f"{where}: the recording has no {CLOUD_TYPE} topic; it has: {_listing(topics)}. "
-                "Record the point clouds, or ingest another recording."
-            )
-        if len(clouds) > 1:
-            raise InputError(
-                f"{where}: {len(clouds)} {CLOUD_TYPE} topics could be the cloud: "
-                f"{', '.join(clouds)}. Choose one with the cloud_topic option "
-                "(--cloud-topic, or cloud_topic in the topic mapping file)."
-            )
-        cloud = clouds[0]
+    cloud = _cloud_topic(topics, options, where)
     for t in (t for t, types in topics.items() if CLOUD_TYPE in types and t != cloud):
         notes.append(f"ignored the point-cloud topic {t}")
-
-    wrenches: dict[str, str] = {}
     if options.wrench_topics:
-        for topic, sensor in options.wrench_topics.items():
-            _check_named(topic, wrench_t, topics, "wrench", where, "wrench_topics")
-            try:
-                wrenches[topic] = check_name(sensor, "sensor id")
-            except UnsafeNameError as err:
-                raise UnsafeNameError(f"{where}: wrench topic {topic}: {err}") from err
-        if len(set(wrenches.values())) < len(wrenches):
-            raise InputError(
-                f"{where}: the wrench_topics option gives two topics the same sensor id "
-                f"({', '.join(f'{t} -> {s}' for t, s in sorted(wrenches.items()))}); "
-                "give each sensor its own id."
-            )
+        wrenches = _named_wrenches(topics, options, where)
     else:
-        found = sorted(t for t, types in topics.items() if WRENCH_TYPE in types and t != command)
-        if not found:
-            raise InputError(
-                f"{where}: the recording has no {WRENCH_TYPE} topic; it has: "
-                f"{_listing(topics)}. Record the force/torque sensors, or ingest another recording."
-            )
-        if len(found) > 2:
-            raise InputError(
-                f"{where}: {len(found)} {WRENCH_TYPE} topics could be the one or two wrench "
-                f"sensors: {', '.join(found)}. Choose them with the wrench_topics option "
-                "(--wrench-topic TOPIC=SENSOR, or wrench_topics in the topic mapping file)."
-            )
-        ids = [sensor_id_from_topic(t) for t in found]
-        if len(set(ids)) < len(ids):
-            ids = [_joined_id(t) for t in found]
-        if len(set(ids)) < len(ids):
-            raise InputError(
-                f"{where}: the wrench topics {', '.join(found)} give no distinct sensor ids; "
-                "name the sensors with the wrench_topics option."
-            )
-        wrenches = dict(zip(found, ids, strict=True))
+        wrenches = _found_wrenches(topics, command, where)
         for topic in (
             t
             for t, types in topics.items()
             if WRENCH_TYPE in types and t not in wrenches and t != command
         ):
             notes.append(f"ignored the wrench topic {topic}")
-
     tf: list[str] = []
     for topic in options.tf_topics:
         if topic not in topics:
@@ -272,6 +221,76 @@ def resolve_topics(
                 "action's command topic; name another wrench topic or command topic."
             )
     return TopicRoles(cloud, wrenches, tuple(tf), command), notes
+
+
+def _cloud_topic(topics: Mapping[str, set[str]], options: IngestOptions, where: str) -> str:
+    """The one point-cloud topic: the one named, else the only one there is."""
+    if options.cloud_topic:
+        cloud_t = frozenset({CLOUD_TYPE})
+        _check_named(options.cloud_topic, cloud_t, topics, "cloud", where, "cloud_topic")
+        return options.cloud_topic
+    clouds = sorted(t for t, types in topics.items() if CLOUD_TYPE in types)
+    if not clouds:
+        raise InputError(
+            f"{where}: the recording has no {CLOUD_TYPE} topic; it has: {_listing(topics)}. "
+            "Record the point clouds, or ingest another recording."
+        )
+    if len(clouds) > 1:
+        raise InputError(
+            f"{where}: {len(clouds)} {CLOUD_TYPE} topics could be the cloud: "
+            f"{', '.join(clouds)}. Choose one with the cloud_topic option "
+            "(--cloud-topic, or cloud_topic in the topic mapping file)."
+        )
+    return clouds[0]
+
+
+def _named_wrenches(
+    topics: Mapping[str, set[str]], options: IngestOptions, where: str
+) -> dict[str, str]:
+    """The wrench topics the options name, each with its sensor id, checked."""
+    wrench_t = frozenset({WRENCH_TYPE})
+    wrenches: dict[str, str] = {}
+    for topic, sensor in options.wrench_topics.items():
+        _check_named(topic, wrench_t, topics, "wrench", where, "wrench_topics")
+        try:
+            wrenches[topic] = check_name(sensor, "sensor id")
+        except UnsafeNameError as err:
+            raise UnsafeNameError(f"{where}: wrench topic {topic}: {err}") from err
+    if len(set(wrenches.values())) < len(wrenches):
+        raise InputError(
+            f"{where}: the wrench_topics option gives two topics the same sensor id "
+            f"({', '.join(f'{t} -> {s}' for t, s in sorted(wrenches.items()))}); "
+            "give each sensor its own id."
+        )
+    return wrenches
+
+
+def _found_wrenches(
+    topics: Mapping[str, set[str]], command: str | None, where: str
+) -> dict[str, str]:
+    """The one or two wrench topics of the recording (not the command topic), each with a
+    sensor id from its name."""
+    found = sorted(t for t, types in topics.items() if WRENCH_TYPE in types and t != command)
+    if not found:
+        raise InputError(
+            f"{where}: the recording has no {WRENCH_TYPE} topic; it has: "
+            f"{_listing(topics)}. Record the force/torque sensors, or ingest another recording."
+        )
+    if len(found) > 2:
+        raise InputError(
+            f"{where}: {len(found)} {WRENCH_TYPE} topics could be the one or two wrench "
+            f"sensors: {', '.join(found)}. Choose them with the wrench_topics option "
+            "(--wrench-topic TOPIC=SENSOR, or wrench_topics in the topic mapping file)."
+        )
+    ids = [sensor_id_from_topic(t) for t in found]
+    if len(set(ids)) < len(ids):
+        ids = [_joined_id(t) for t in found]
+    if len(set(ids)) < len(ids):
+        raise InputError(
+            f"{where}: the wrench topics {', '.join(found)} give no distinct sensor ids; "
+            "name the sensors with the wrench_topics option."
+        )
+    return dict(zip(found, ids, strict=True))
 
 
 # -- assembling an episode from deserialised messages -------------------------------------------
