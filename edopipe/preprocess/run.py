@@ -458,16 +458,7 @@ def _graphs_from_camera(
         mesh.frame_id,
         NodeOrder.ROW_MAJOR_A_TO_B,
     )
-    err = np.linalg.norm(series.positions - truth.positions, axis=2) * 1e3  # mm
-    ok = series.valid if series.valid is not None else np.ones(err.shape, np.bool_)
-    error = {
-        "mean": round(float(err[ok].mean()), 4) if ok.any() else None,
-        "max": round(float(err[ok].max()), 4) if ok.any() else None,
-        "nodes": int(ok.sum()),
-        "invalid_nodes": int((~ok).sum()),
-        # the nodes placed from their neighbours' curves, which the models read too
-        "invalid_mean": round(float(err[~ok].mean()), 4) if (~ok).any() else None,
-    }
+    error = _graph_error(series, truth)
     notes = {
         "from": "simulated depth camera",
         "graph_error_mm": error,
@@ -475,6 +466,21 @@ def _graphs_from_camera(
         "ground_truth": TOPIC_GRAPH_MESH,
     }
     return series, truth, notes
+
+
+def _graph_error(series: GraphSeries, truth: GraphSeries) -> dict[str, Any]:
+    """The camera graphs' error against the mesh's surface at their nodes [mm]: mean and max
+    over the valid nodes, their count, and the mean over the invalid ones."""
+    err = np.linalg.norm(series.positions - truth.positions, axis=2) * 1e3  # mm
+    ok = series.valid if series.valid is not None else np.ones(err.shape, np.bool_)
+    return {
+        "mean": round(float(err[ok].mean()), 4) if ok.any() else None,
+        "max": round(float(err[ok].max()), 4) if ok.any() else None,
+        "nodes": int(ok.sum()),
+        "invalid_nodes": int((~ok).sum()),
+        # the nodes placed from the valid ones beside them, which the models read too
+        "invalid_mean": round(float(err[~ok].mean()), 4) if (~ok).any() else None,
+    }
 
 
 def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
