@@ -440,30 +440,29 @@ def simulate(
         for t, res in run_tasks(
             simulate_episode, todo, executor=kind, workers=workers, progress=description
         ):
-            if isinstance(res, BaseException):
-                outcomes[t.filename] = _outcome(t, Status.FAILED, _reason(res))
-                continue
-            assert isinstance(res, EncodedEpisode)
-            path = out / t.filename
-            record = hash_record_path(path)
-            try:
-                with contextlib.suppress(FileNotFoundError):
-                    record.unlink()  # never leave an old record next to a new episode
-                # the record's rename syncs the directory for both
-                write_bytes_atomic(path, res.data, overwrite=True, sync=Sync.FILE)
-                write_bytes_atomic(
-                    record, hash_record_bytes(path, res.content_hash), overwrite=True
-                )
-            except OSError as err:
-                outcomes[t.filename] = _outcome(
-                    t, Status.FAILED, f"could not be written to {out.name}/ ({err})"
-                )
-                continue
-            why = redo[t.filename]
-            note = "new" if why == "missing" else f"replaced: {why}"
-            outcomes[t.filename] = _outcome(t, Status.WRITTEN, note)
+            outcomes[t.filename] = _commit(t, res, out, redo[t.filename])
     ordered = tuple(outcomes[n] for n in names)
     return SimulateReport(the_grid, environments, out, ordered)
+
+
+def _commit(
+    t: EpisodeTask, res: EncodedEpisode | BaseException, out: Path, why: str
+) -> EpisodeOutcome:
+    """Write a worker's encoded episode, then its hash record, atomically, into ``out``; the
+    outcome (FAILED with the reason when the worker or the write failed)."""
+    if isinstance(res, BaseException):
+        return _outcome(t, Status.FAILED, _reason(res))
+    path = out / t.filename
+    record = hash_record_path(path)
+    try:
+        with contextlib.suppress(FileNotFoundError):
+            record.unlink()  # never leave an old record next to a new episode
+        # the record's rename syncs the directory for both
+        write_bytes_atomic(path, res.data, overwrite=True, sync=Sync.FILE)
+        write_bytes_atomic(record, hash_record_bytes(path, res.content_hash), overwrite=True)
+    except OSError as err:
+        return _outcome(t, Status.FAILED, f"could not be written to {out.name}/ ({err})")
+    return _outcome(t, Status.WRITTEN, "new" if why == "missing" else f"replaced: {why}")
 
 
 def _outcome(task: EpisodeTask, status: Status, reason: str = "") -> EpisodeOutcome:
