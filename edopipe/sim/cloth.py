@@ -317,6 +317,8 @@ class Scene:
         return np.array([0.0, 0.0, self.cloth_height + c.sphere_radius + 2 * c.collision_margin])
 
     def _build(self) -> None:
+        """The world, in a fixed order (pybullet's body ids follow it): gravity and time step,
+        the cloth, the environment's obstacles, then the grippers holding both edges."""
         p, cid, c = self.p, self.client, self.config
         s = c.scale
         p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
@@ -324,6 +326,26 @@ class Scene:
         p.setTimeStep(c.dt, physicsClientId=cid)
         self.mesh = grid_mesh(c.rows, c.cols, c.width, c.length)
         z0 = self.cloth_height
+        self._load_cloth(z0)
+        if self.obstacle is Obstacle.TABLE_SPHERE:
+            self._add_table_and_sphere()
+        elif self.obstacle is Obstacle.CYLINDER:
+            self._add_cylinder_and_support()
+        self.grippers = (
+            Gantry(self, np.array([0.0, -c.length / 2, z0])),
+            Gantry(self, np.array([0.0, c.length / 2, z0])),
+        )
+        for gantry, edge in zip(self.grippers, (self.mesh.edge_a, self.mesh.edge_b), strict=True):
+            for v in edge.tolist():
+                p.createSoftBodyAnchor(
+                    self.cloth, v, gantry.body, gantry.tip_link, physicsClientId=cid
+                )
+            gantry.hold([0.0, 0.0, 0.0])
+
+    def _load_cloth(self, z0: float) -> None:
+        """The mass-spring cloth of the sample's stiffnesses, its mesh checked."""
+        p, cid, c = self.p, self.client, self.config
+        s = c.scale
         with tempfile.TemporaryDirectory(prefix="edopipe-cloth-") as tmp:
             obj = write_obj(self.mesh, Path(tmp) / "cloth.obj")
             self.cloth = int(
@@ -357,67 +379,65 @@ class Scene:
                 f"The simulation mesh of sample {self.sample.sample_id} has {n_nodes} nodes, "
                 f"not {c.rows} x {c.cols}; pybullet merged or split vertices."
             )
-        if self.obstacle is Obstacle.TABLE_SPHERE:
-            half = [c.width, c.length, 0.025]
-            box = p.createCollisionShape(
-                p.GEOM_BOX, halfExtents=[h * s for h in half], physicsClientId=cid
-            )
-            p.createMultiBody(
-                baseMass=0,
-                baseCollisionShapeIndex=box,
-                basePosition=[0, 0, (c.table_height - half[2]) * s],
-                physicsClientId=cid,
-            )
-            ball = p.createCollisionShape(
-                p.GEOM_SPHERE, radius=c.sphere_radius * s, physicsClientId=cid
-            )
-            self.sphere = int(
-                p.createMultiBody(
-                    baseMass=c.sphere_mass,
-                    baseCollisionShapeIndex=ball,
-                    basePosition=(self.sphere_start * s).tolist(),
-                    physicsClientId=cid,
-                )
-            )
-            p.changeDynamics(self.sphere, -1, lateralFriction=c.friction, physicsClientId=cid)
-        elif self.obstacle is Obstacle.CYLINDER:
-            cyl = p.createCollisionShape(
-                p.GEOM_CYLINDER,
-                radius=c.cylinder_radius * s,
-                height=c.cylinder_length * s,
-                physicsClientId=cid,
-            )
-            p.createMultiBody(
-                baseMass=0,
-                baseCollisionShapeIndex=cyl,
-                basePosition=[0, 0, c.cylinder_height * s],
-                baseOrientation=p.getQuaternionFromEuler([0, np.pi / 2, 0]),  # axis along x
-                physicsClientId=cid,
-            )
-            # A thin static plate above the cylinder holds the cloth flat and clear of it
-            # (a cloth hung from two edges sags by a stiffness-dependent 5-10 cm).
-            half = [c.width, c.length, self.support_half_thickness]
-            plate = p.createCollisionShape(
-                p.GEOM_BOX, halfExtents=[h * s for h in half], physicsClientId=cid
-            )
-            self.support = int(
-                p.createMultiBody(
-                    baseMass=0,
-                    baseCollisionShapeIndex=plate,
-                    basePosition=[0, 0, (self.support_top - half[2]) * s],
-                    physicsClientId=cid,
-                )
-            )
-        self.grippers = (
-            Gantry(self, np.array([0.0, -c.length / 2, z0])),
-            Gantry(self, np.array([0.0, c.length / 2, z0])),
+
+    def _add_table_and_sphere(self) -> None:
+        """Lift's table and the sphere lying on the cloth."""
+        p, cid, c = self.p, self.client, self.config
+        s = c.scale
+        half = [c.width, c.length, 0.025]
+        box = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=[h * s for h in half], physicsClientId=cid
         )
-        for gantry, edge in zip(self.grippers, (self.mesh.edge_a, self.mesh.edge_b), strict=True):
-            for v in edge.tolist():
-                p.createSoftBodyAnchor(
-                    self.cloth, v, gantry.body, gantry.tip_link, physicsClientId=cid
-                )
-            gantry.hold([0.0, 0.0, 0.0])
+        p.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=box,
+            basePosition=[0, 0, (c.table_height - half[2]) * s],
+            physicsClientId=cid,
+        )
+        ball = p.createCollisionShape(
+            p.GEOM_SPHERE, radius=c.sphere_radius * s, physicsClientId=cid
+        )
+        self.sphere = int(
+            p.createMultiBody(
+                baseMass=c.sphere_mass,
+                baseCollisionShapeIndex=ball,
+                basePosition=(self.sphere_start * s).tolist(),
+                physicsClientId=cid,
+            )
+        )
+        p.changeDynamics(self.sphere, -1, lateralFriction=c.friction, physicsClientId=cid)
+
+    def _add_cylinder_and_support(self) -> None:
+        """Bandage's cylinder (the limb) and the thin plate above it that holds the cloth."""
+        p, cid, c = self.p, self.client, self.config
+        s = c.scale
+        cyl = p.createCollisionShape(
+            p.GEOM_CYLINDER,
+            radius=c.cylinder_radius * s,
+            height=c.cylinder_length * s,
+            physicsClientId=cid,
+        )
+        p.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=cyl,
+            basePosition=[0, 0, c.cylinder_height * s],
+            baseOrientation=p.getQuaternionFromEuler([0, np.pi / 2, 0]),  # axis along x
+            physicsClientId=cid,
+        )
+        # A thin static plate above the cylinder holds the cloth flat and clear of it
+        # (a cloth hung from two edges sags by a stiffness-dependent 5-10 cm).
+        half = [c.width, c.length, self.support_half_thickness]
+        plate = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=[h * s for h in half], physicsClientId=cid
+        )
+        self.support = int(
+            p.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=plate,
+                basePosition=[0, 0, (self.support_top - half[2]) * s],
+                physicsClientId=cid,
+            )
+        )
 
     # stepping and reading ---------------------------------------------------------------
     def step(self, *, read: bool = True) -> None:
