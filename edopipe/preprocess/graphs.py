@@ -317,20 +317,10 @@ def graph_from_cloud(
     axis_a, axis_b, estimated = _jaw_axes(
         pts, ga, gb, gripper_a, gripper_b, jaw_axis, jaw_axis_local, min_points, where
     )
-    if jaw_width is None:
-        ca, wa = _jaw_extent(pts, ga, gb, axis_a, min_points, "A", where)
-        cb, wb = _jaw_extent(pts, gb, ga, axis_b, min_points, "B", where)
-        estimated = True
-    else:
-        if not (math.isfinite(jaw_width) and jaw_width > 0):
-            raise GraphExtractionError(
-                f"{where}: the jaw width must be a positive number of metres, not {jaw_width}."
-            )
-        ca, cb, wa, wb = ga, gb, float(jaw_width), float(jaw_width)
-    frac = np.linspace(-0.5, 0.5, cols)
-    nodes_a = ca + frac[:, None] * wa * axis_a
-    nodes_b = cb + frac[:, None] * wb * axis_b
-
+    (nodes_a, wa), (nodes_b, wb), measured = _jaw_nodes(
+        pts, ga, gb, axis_a, axis_b, jaw_width, cols, min_points, where
+    )
+    estimated = estimated or measured
     thickness = 0.5 * min(wa, wb) / (cols - 1) if slab is None else float(slab)
     if not (math.isfinite(thickness) and thickness > 0):
         raise GraphExtractionError(
@@ -367,6 +357,34 @@ def graph_from_cloud(
 
 # --------------------------------------------------------------------------------------------
 # Helpers
+
+
+def _jaw_nodes(
+    pts: NDArray[np.float64],
+    ga: NDArray[np.float64],
+    gb: NDArray[np.float64],
+    axis_a: NDArray[np.float64],
+    axis_b: NDArray[np.float64],
+    jaw_width: float | None,
+    cols: int,
+    min_points: int,
+    where: str,
+) -> tuple[tuple[NDArray[np.float64], float], tuple[NDArray[np.float64], float], bool]:
+    """The ``cols`` equidistant nodes on each jaw and each jaw's width, and whether the widths
+    were estimated from the cloth points next to the grippers (no ``jaw_width``)."""
+    if jaw_width is None:
+        ca, wa = _jaw_extent(pts, ga, gb, axis_a, min_points, "A", where)
+        cb, wb = _jaw_extent(pts, gb, ga, axis_b, min_points, "B", where)
+    else:
+        if not (math.isfinite(jaw_width) and jaw_width > 0):
+            raise GraphExtractionError(
+                f"{where}: the jaw width must be a positive number of metres, not {jaw_width}."
+            )
+        ca, cb, wa, wb = ga, gb, float(jaw_width), float(jaw_width)
+    frac = np.linspace(-0.5, 0.5, cols)
+    nodes_a = ca + frac[:, None] * wa * axis_a
+    nodes_b = cb + frac[:, None] * wb * axis_b
+    return (nodes_a, wa), (nodes_b, wb), jaw_width is None
 
 
 def _check_grid_size(rows: int, cols: int, where: str) -> None:
