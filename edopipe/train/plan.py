@@ -325,30 +325,13 @@ def plan_run(
     var = parse_variant(variant)
     check_schedule(schedule)
     _check_variant(var, inverse, freeze_adaptation, init_from, resume)
-    card = open_export(dataset_dir)
-    _check_env(card, env)
-    if "train" not in card.splits:
-        raise InputError(
-            f"{dataset_dir} has no 'train' split (it has {', '.join(card.splits) or 'none'}); "
-            "re-export from a split file with a train split."
-        )
-    if _split_rows(card, "train", env) == 0:
-        raise InputError(
-            f"The train split of {dataset_dir} has no {env or 'interaction'} datapoints; "
-            "choose another env or re-export with it."
-        )
+    card = _checked_export(dataset_dir, env)
     selection = _choose_selection(card, env, val_split)
     t_used = _resolve_T(card, var, T)
     length = int(card.data["shapes"]["exploration"]["graphs"]["shape"][0])
     t_sampling, t_max = _resolve_T_draw(card, var, t_used, T_sampling, T_max)
     param_names = list(model_param_names(card))
-    model_cfg = ModelConfig(
-        variant=var,
-        rows=int(card.graph["rows"]),
-        cols=int(card.graph["cols"]),
-        force_dim=int(card.data["shapes"]["exploration"]["forces"]["shape"][1]),
-        param_dim=max(len(param_names), 1),
-    )
+    model_cfg = _model_config(card, var, param_names)
     init_ref = init_ck = init_rel = None
     if init_from is not None:
         init_ref, init_ck, init_rel = _init_ref(Path(init_from), out_dir)
@@ -382,18 +365,8 @@ def plan_run(
         config=config,
         selection=selection,
         length=length,
-        indices=(
-            exploration_indices(length, t_used, config.explore_sampling)
-            if var.uses_observations
-            else None
-        ),
-        train_indices=(
-            None
-            if not var.uses_observations
-            else list(range(length))
-            if config.drawn_T is not None
-            else exploration_indices(length, t_used, config.explore_sampling)
-        ),
+        indices=_indices(config, length, drawn=False),
+        train_indices=_indices(config, length, drawn=config.drawn_T is not None),
         param_names=param_names,
         device=resolve_device(device),
         T_requested=T,
@@ -402,6 +375,44 @@ def plan_run(
         init_rel=init_rel,
         ground_truth=gt,
     )
+
+
+def _checked_export(dataset_dir: Path, env: str | None) -> DatasetCard:
+    """The export's card, once it has the environment and a train split with datapoints."""
+    card = open_export(dataset_dir)
+    _check_env(card, env)
+    if "train" not in card.splits:
+        raise InputError(
+            f"{dataset_dir} has no 'train' split (it has {', '.join(card.splits) or 'none'}); "
+            "re-export from a split file with a train split."
+        )
+    if _split_rows(card, "train", env) == 0:
+        raise InputError(
+            f"The train split of {dataset_dir} has no {env or 'interaction'} datapoints; "
+            "choose another env or re-export with it."
+        )
+    return card
+
+
+def _model_config(card: DatasetCard, var: Variant, param_names: list[str]) -> ModelConfig:
+    """The model's sizes, from the export's grid, wrench and parameters."""
+    return ModelConfig(
+        variant=var,
+        rows=int(card.graph["rows"]),
+        cols=int(card.graph["cols"]),
+        force_dim=int(card.data["shapes"]["exploration"]["forces"]["shape"][1]),
+        param_dim=max(len(param_names), 1),
+    )
+
+
+def _indices(config: TrainConfig, length: int, *, drawn: bool) -> list[int] | None:
+    """The exploratory observations a run reads: None when its model reads none, all of them
+    when each training batch draws its own T, else T of them by the run's rule."""
+    if not config.variant.uses_observations:
+        return None
+    if drawn:
+        return list(range(length))
+    return exploration_indices(length, config.T, config.explore_sampling)
 
 
 def resume_point(plan: Plan, resume: bool) -> tuple[Plan, Checkpoint | None]:
