@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import NodeOrder
+from edopipe.core.records import EpisodeMeta, GraphSeries, NodeOrder
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV, INTERACTION_ENVS
 from edopipe.datasets.splitfile import SplitFile
 from edopipe.datasets.splitter import expand_inputs
@@ -175,17 +175,7 @@ def read_episode(path: Path, opts: ExportOptions) -> EpisodeData:
     with ep_mod.open(path) as ep:
         meta = ep.meta
         where = f"{path.name} (sample {meta.sample_id}, {meta.environment.value})"
-        g = ep.graphs()
-        if g.edges is not None or g.node_order is not NodeOrder.ROW_MAJOR_A_TO_B:
-            raise InputError(
-                f"{where}: the graphs are not a row-major grid; run extract-graphs on it."
-            )
-        if (g.rows, g.cols) != (rows, cols):
-            raise InputError(
-                f"{where}: the graphs are {g.rows}x{g.cols}, but the export asks for "
-                f"{rows}x{cols}; re-run extract-graphs with --rows {rows} --cols {cols} or export "
-                f"with rows={g.rows}, cols={g.cols}."
-            )
+        g = _checked_graphs(ep, rows, cols, where)
         a = ep.actions()
         if a is None:
             raise _NoActions(where)
@@ -197,23 +187,7 @@ def read_episode(path: Path, opts: ExportOptions) -> EpisodeData:
                 f"t = {int(g.t_ns[0])} to {int(g.t_ns[-1])} ns); check the action source, or "
                 "raise action_tolerance_ms."
             )
-        wrenches = ep.wrenches(PAIRED_PREFIX)
-        missing = [s for s in sensors if s not in wrenches]
-        if missing:
-            raise InputError(
-                f"{where} has no paired force of sensor(s) {missing} (topics "
-                f"{PAIRED_PREFIX}<sensor>); run smooth-forces on it first."
-            )
-        parts = []
-        for s in sensors:
-            w = wrenches[s]
-            if not np.array_equal(w.t_ns, g.t_ns):
-                raise InputError(
-                    f"{where}: the paired force of sensor {s!r} is not stamped exactly at the "
-                    "graph timestamps; re-run smooth-forces."
-                )
-            parts.extend([w.force, w.torque])
-        force = np.concatenate(parts, axis=1)[ok].astype(np.float32)
+        force = _paired_forces(ep, sensors, g.t_ns, where)[ok].astype(np.float32)
         positions, action, level = g.positions[ok], a.value[idx[ok]], a.index[idx[ok]]
         first = int(np.flatnonzero(level == level.min())[0])
         g0 = positions[first]
@@ -229,11 +203,7 @@ def read_episode(path: Path, opts: ExportOptions) -> EpisodeData:
                 force[keep],
             )
             mesh = None if mesh is None else mesh[keep]
-        src = meta.config.get("action") if isinstance(meta.config, Mapping) else None
-        if isinstance(src, Mapping) and isinstance(src.get("describe"), str):
-            source = str(src["describe"])
-        else:
-            source = "simulation" if meta.source.value == "sim" else "unknown"
+        source = _action_source(meta)
         return EpisodeData(
             file=path.name,
             sample_id=meta.sample_id,
@@ -250,6 +220,51 @@ def read_episode(path: Path, opts: ExportOptions) -> EpisodeData:
             mesh_positions=mesh,
             mesh_g0=mesh_g0,
         )
+
+
+def _checked_graphs(ep: ep_mod.Episode, rows: int, cols: int, where: str) -> GraphSeries:
+    """The episode's graphs, once they are the row-major grid of the export's size."""
+    g = ep.graphs()
+    if g.edges is not None or g.node_order is not NodeOrder.ROW_MAJOR_A_TO_B:
+        raise InputError(f"{where}: the graphs are not a row-major grid; run extract-graphs on it.")
+    if (g.rows, g.cols) != (rows, cols):
+        raise InputError(
+            f"{where}: the graphs are {g.rows}x{g.cols}, but the export asks for "
+            f"{rows}x{cols}; re-run extract-graphs with --rows {rows} --cols {cols} or export "
+            f"with rows={g.rows}, cols={g.cols}."
+        )
+    return g
+
+
+def _paired_forces(
+    ep: ep_mod.Episode, sensors: Sequence[str], t_ns: NDArray[np.int64], where: str
+) -> NDArray[np.float64]:
+    """The paired force and torque of every sensor at the graphs' times, side by side."""
+    wrenches = ep.wrenches(PAIRED_PREFIX)
+    missing = [s for s in sensors if s not in wrenches]
+    if missing:
+        raise InputError(
+            f"{where} has no paired force of sensor(s) {missing} (topics "
+            f"{PAIRED_PREFIX}<sensor>); run smooth-forces on it first."
+        )
+    parts = []
+    for s in sensors:
+        w = wrenches[s]
+        if not np.array_equal(w.t_ns, t_ns):
+            raise InputError(
+                f"{where}: the paired force of sensor {s!r} is not stamped exactly at the "
+                "graph timestamps; re-run smooth-forces."
+            )
+        parts.extend([w.force, w.torque])
+    return np.concatenate(parts, axis=1)
+
+
+def _action_source(meta: EpisodeMeta) -> str:
+    """How the episode's actions were obtained, as its metadata describes it."""
+    src = meta.config.get("action") if isinstance(meta.config, Mapping) else None
+    if isinstance(src, Mapping) and isinstance(src.get("describe"), str):
+        return str(src["describe"])
+    return "simulation" if meta.source.value == "sim" else "unknown"
 
 
 def has_mesh(read: Iterable[EpisodeData]) -> bool:
