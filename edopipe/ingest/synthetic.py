@@ -363,32 +363,8 @@ def _write_bag(
         ("right_tool", "ft_b", (0.0, 0.0, -FT_LEVER), ident),
     ]  # fmt: skip
     events = [(t0, 4, _tf_msg(ts, t0, static))]  # (log time, topic index, CDR bytes)
-    st = _stamps(t0, 0.0, spec.tf_hz, duration)
-    m = motion(tex, spec, (st - t0) / 1e9)
-    ga, gb = (g + rng.normal(0.0, 3e-5, g.shape) for g in (m.ga, m.ga * _MIRROR))  # tracking
-    qa, qb = _quat(_ROT_A), _quat(_ROT_B)
-    for k, t in enumerate(st.tolist()):
-        pair = [("base_link", "left_tool", ga[k], qa), ("base_link", "right_tool", gb[k], qb)]
-        events.append((t + 200_000, 3, _tf_msg(ts, t, pair)))
-    vec = T["geometry_msgs/msg/Vector3"]
-    for topic, frame, start, rot in ((1, "ft_a", 0.0, _ROT_A), (2, "ft_b", 7e-4, _ROT_B)):
-        st = _stamps(t0, start, spec.wrench_hz, duration)
-        m = motion(tex, spec, (st - t0) / 1e9)
-        pull = m.dir_a * (_MIRROR if topic == 2 else 1.0) * m.tension[:, None]
-        force = (pull + np.array([0, 0, -4.905 * tex.mass])) @ rot  # sensor frame: tool's axes
-        exact = WrenchSeries(frame, frame, st, force, np.cross([0.0, 0.0, FT_LEVER], force))
-        ft_rng = stream_rng(spec.seed, tex.sample_id, env, f"force/{frame}")
-        read = add_force_noise(exact, sensor_model(Preset.RIG).force, ft_rng)  # bias and noise
-        ft = np.hstack([read.force, read.torque])
-        logs = st + np.round(rng.uniform(3e-4, 6e-4, len(st)) * 1e9).astype(np.int64)
-        # rosbags serialises a template; the messages differ only in the stamp (bytes 4..12,
-        # after the CDR header) and in the six doubles that end the message.
-        zero = vec(0.0, 0.0, 0.0)
-        tpl = T[_WRENCH](_header(ts, 0, frame), T["geometry_msgs/msg/Wrench"](zero, zero))
-        rows = np.tile(np.frombuffer(ts.serialize_cdr(tpl, _WRENCH), np.uint8), (len(st), 1))
-        stamp = np.stack([st // 10**9, st % 10**9], axis=1).astype("<u4")
-        rows[:, 4:12], rows[:, -48:] = stamp.view(np.uint8), ft.astype("<f8").view(np.uint8)
-        events += zip(logs.tolist(), [topic] * len(st), map(bytes, rows), strict=True)
+    events += _tf_events(ts, env, tex, spec, t0, duration, rng)
+    events += _wrench_events(ts, env, tex, spec, t0, duration, rng)
     if env == "bandage":
         st = _stamps(t0, 0.0, spec.command_hz, duration)
         f, j = _level_of(spec, (st - t0) / 1e9)
@@ -435,6 +411,55 @@ def _write_bag(
             bag.write(conns[0], log, ts.serialize_cdr(msg, _CLOUD))
         for t, topic, payload in events[pos:]:
             bag.write(conns[topic], t, payload)
+
+
+_Event = tuple[int, int, bytes]  # (log time, topic index, CDR bytes)
+
+
+def _tf_events(
+    ts: Any, env: str, tex: Textile, spec: RealSpec, t0: int, duration: float, rng: Any
+) -> list[_Event]:
+    """Both grippers' tracked poses on /tf, at the tf rate, with the tracker's noise."""
+    motion = _pull_motion if env == "pull" else _bandage_motion
+    st = _stamps(t0, 0.0, spec.tf_hz, duration)
+    m = motion(tex, spec, (st - t0) / 1e9)
+    ga, gb = (g + rng.normal(0.0, 3e-5, g.shape) for g in (m.ga, m.ga * _MIRROR))  # tracking
+    qa, qb = _quat(_ROT_A), _quat(_ROT_B)
+    events: list[_Event] = []
+    for k, t in enumerate(st.tolist()):
+        pair = [("base_link", "left_tool", ga[k], qa), ("base_link", "right_tool", gb[k], qb)]
+        events.append((t + 200_000, 3, _tf_msg(ts, t, pair)))
+    return events
+
+
+def _wrench_events(
+    ts: Any, env: str, tex: Textile, spec: RealSpec, t0: int, duration: float, rng: Any
+) -> list[_Event]:
+    """Both F/T sensors' wrenches in their own frames, at the sensor rate, read through the
+    rig's force noise (edopipe.sim.sensors)."""
+    T = ts.types
+    motion = _pull_motion if env == "pull" else _bandage_motion
+    vec = T["geometry_msgs/msg/Vector3"]
+    events: list[_Event] = []
+    for topic, frame, start, rot in ((1, "ft_a", 0.0, _ROT_A), (2, "ft_b", 7e-4, _ROT_B)):
+        st = _stamps(t0, start, spec.wrench_hz, duration)
+        m = motion(tex, spec, (st - t0) / 1e9)
+        pull = m.dir_a * (_MIRROR if topic == 2 else 1.0) * m.tension[:, None]
+        force = (pull + np.array([0, 0, -4.905 * tex.mass])) @ rot  # sensor frame: tool's axes
+        exact = WrenchSeries(frame, frame, st, force, np.cross([0.0, 0.0, FT_LEVER], force))
+        ft_rng = stream_rng(spec.seed, tex.sample_id, env, f"force/{frame}")
+        read = add_force_noise(exact, sensor_model(Preset.RIG).force, ft_rng)  # bias and noise
+        ft = np.hstack([read.force, read.torque])
+        logs = st + np.round(rng.uniform(3e-4, 6e-4, len(st)) * 1e9).astype(np.int64)
+        # rosbags serialises a template; the messages differ only in the stamp (bytes 4..12,
+        # after the CDR header) and in the six doubles that end the message.
+        zero = vec(0.0, 0.0, 0.0)
+        tpl = T[_WRENCH](_header(ts, 0, frame), T["geometry_msgs/msg/Wrench"](zero, zero))
+        rows = np.tile(np.frombuffer(ts.serialize_cdr(tpl, _WRENCH), np.uint8), (len(st), 1))
+        stamp = np.stack([st // 10**9, st % 10**9], axis=1).astype("<u4")
+        rows[:, 4:12], rows[:, -48:] = stamp.view(np.uint8), ft.astype("<f8").view(np.uint8)
+        events += zip(logs.tolist(), [topic] * len(st), map(bytes, rows), strict=True)
+    return events
 
 
 def _toml(value: Any) -> str:
