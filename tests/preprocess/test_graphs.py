@@ -378,7 +378,7 @@ def test_slab_with_too_few_points_marks_its_interior_nodes_invalid() -> None:
 
 
 def test_a_slab_without_points_borrows_from_both_neighbours() -> None:
-    from edopipe.preprocess.graphs import _borrowed
+    from edopipe.preprocess.slabs import _borrowed
 
     a, b = np.array([1.0, 0.0]), np.array([3.0, 2.0])
     out = _borrowed([None, a, None, None, b, None])
