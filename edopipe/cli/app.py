@@ -216,7 +216,8 @@ def extract_graphs(
 
     Example: edopipe extract-graphs data/episodes --out data/graphs --rows 8 --cols 8
     """
-    from edopipe.preprocess.run import ExtractParams, run_stage
+    from edopipe.preprocess.params import ExtractParams
+    from edopipe.preprocess.run import run_stage
 
     cli_checks.executor(executor)
     cli_checks.sensors(sensor_model, graph_source)
@@ -269,7 +270,8 @@ def smooth_forces(
 
     Example: edopipe smooth-forces data/graphs --out data/forces --window 21 --order 3
     """
-    from edopipe.preprocess.run import SmoothParams, run_stage
+    from edopipe.preprocess.params import SmoothParams
+    from edopipe.preprocess.run import run_stage
 
     cli_checks.executor(executor)
     cli_checks.sensors(sensor_model)

@@ -29,21 +29,15 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from enum import Enum
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
-from numpy.typing import NDArray
-
 from edopipe import __version__
-from edopipe.core.frames import TransformTree
-from edopipe.core.records import GraphSeries, NodeOrder, PointCloud, WrenchSeries
-from edopipe.core.rig import SensorConfig
-from edopipe.errors import EdopipeError, InputError, UsageError, choice
+from edopipe.core.records import PointCloud, WrenchSeries
+from edopipe.errors import EdopipeError, InputError, UsageError
 from edopipe.io.atomic import (
     Sync,
     commit,
@@ -53,7 +47,6 @@ from edopipe.io.atomic import (
 )
 from edopipe.io.episodes import (
     SMOOTHED_PREFIX,
-    TOPIC_CLOUD,
     TOPIC_GRAPH,
     TOPIC_GRAPH_MESH,
     TOPIC_MESH,
@@ -65,91 +58,16 @@ from edopipe.io.episodes import (
     hash_record_path,
     read_hash_record,
 )
+from edopipe.preprocess.camera import graphs_from_camera
+from edopipe.preprocess.clouds import graphs_from_clouds, graphs_from_mesh
+from edopipe.preprocess.params import ExtractParams, SmoothParams
 from edopipe.sim.sensors import (
     GraphSource,
-    SensorModel,
     add_force_noise,
-    check_seed,
     stream_rng,
 )
-from edopipe.sim.sensors import sensor_model as build_sensor_model
 
 PAIRED_PREFIX = "/wrench_paired/"
-
-
-@dataclass(frozen=True)
-class ExtractParams:
-    """Parameters of extract-graphs."""
-
-    rows: int = 8
-    cols: int = 8
-    # Real clouds: gripper frames in the world frame, and the jaw geometry when known. None: the
-    # episode's sensor configuration (from ingest), else world, gripper_a and gripper_b.
-    world_frame: str | None = None
-    gripper_a_frame: str | None = None
-    gripper_b_frame: str | None = None
-    jaw_width: float | None = None  # m; default: the episode's sensor configuration
-    slab: float | None = None  # m, slab thickness; default half the column spacing
-    min_points: int = 20  # points a slab needs for a valid curve
-    degree: int = 5
-    # Simulated episodes: the graph from the mesh ("mesh", exact) or from the simulated depth
-    # camera ("camera") of the sensor model "none" (exact) or "rig", some of its figures
-    # overridden by name in `camera`; its draws are seeded by `seed` (edopipe.sim.sensors).
-    graph_source: str = "mesh"
-    sensor_model: str = "none"
-    camera: dict[str, Any] | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        _choice_of(self.graph_source, GraphSource, "graph source")
-        object.__setattr__(self, "camera", _plain(self.camera, "camera"))
-        check_seed(self.seed)
-        self.sensors()  # every figure checked here, once, before anything runs
-
-    def sensors(self) -> SensorModel:
-        """The sensor model these parameters name."""
-        return build_sensor_model(self.sensor_model, camera=self.camera)
-
-
-@dataclass(frozen=True)
-class SmoothParams:
-    """Parameters of smooth-forces."""
-
-    window: int = 21
-    order: int = 3
-    rate_hz: float | None = None
-    short: str = "error"  # or "shrink"
-    pair_tolerance_ms: float = 20.0
-    # The F/T sensors' noise and bias of the sensor model "none" (exact) or "rig", some of its
-    # figures overridden by name in `force_noise`, added before smoothing; seeded by `seed`.
-    sensor_model: str = "none"
-    force_noise: dict[str, Any] | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "force_noise", _plain(self.force_noise, "force_noise"))
-        check_seed(self.seed)
-        self.sensors()
-
-    def sensors(self) -> SensorModel:
-        """The sensor model these parameters name."""
-        return build_sensor_model(self.sensor_model, force_noise=self.force_noise)
-
-
-def _choice_of(value: Any, kind: type[Enum], what: str) -> str:
-    """``value`` when it names a member of ``kind``; else a UsageError listing them."""
-    return choice(value, [str(m.value) for m in kind], what, error=UsageError)
-
-
-def _plain(overrides: Mapping[str, Any] | None, what: str) -> dict[str, Any] | None:
-    """Sensor overrides as plain JSON data (tuples as lists), as the lineage will hold them."""
-    if overrides is None:
-        return None
-    if not isinstance(overrides, Mapping):
-        raise UsageError(
-            f"The sensor overrides {what} must be a table of name = value, not {overrides!r}."
-        )
-    return {str(k): list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
 
 
 @dataclass
@@ -273,216 +191,6 @@ def _write_stage_output(
 # -- extract-graphs -------------------------------------------------------------------------------
 
 
-def _graphs_from_mesh(ep: Episode, p: ExtractParams) -> GraphSeries:
-    from edopipe.preprocess.graphs import grid_from_mesh
-
-    mesh = ep.graphs(TOPIC_MESH)
-    rest = None
-    if isinstance(ep.meta.config.get("rest_positions"), list):
-        rest = np.asarray(ep.meta.config["rest_positions"], np.float64)
-    nodes = grid_from_mesh(mesh.positions, mesh.rows, mesh.cols, p.rows, p.cols, rest=rest)
-    return GraphSeries(mesh.t_ns, nodes, p.rows, p.cols, mesh.frame_id, NodeOrder.ROW_MAJOR_A_TO_B)
-
-
-def _rig(base: SensorConfig, p: ExtractParams) -> SensorConfig:
-    """The episode's sensor configuration with what the parameters set."""
-    return base.merged(
-        SensorConfig(
-            jaw_width=p.jaw_width,
-            world_frame=p.world_frame,
-            gripper_a_frame=p.gripper_a_frame,
-            gripper_b_frame=p.gripper_b_frame,
-        )
-    )
-
-
-def _check_grippers(tree: TransformTree, rig: SensorConfig, label: str) -> None:
-    for frame in rig.grippers:
-        if not tree.connected(rig.world, frame):
-            raise InputError(
-                f"{label}: no chain of transforms links {rig.world} to {frame}, so the grippers "
-                f"cannot be located; the episode's frames are: {tree.listing()}. Name the frames "
-                "with sensor.world_frame and sensor.gripper_a_frame/gripper_b_frame in the "
-                "manifest and re-ingest, or pass --world-frame/--gripper-frames."
-            )
-
-
-def _graphs_of_clouds(
-    clouds: Iterable[tuple[int, NDArray[np.float32]]],
-    tree: TransformTree,
-    rig: SensorConfig,
-    p: ExtractParams,
-    label: str,
-) -> tuple[GraphSeries | None, bool]:
-    """The graph of each (time, world-frame points) cloud, by graph_from_cloud; whether a jaw
-    was estimated from the points. None when there are no clouds."""
-    from edopipe.preprocess.graphs import GripperPose, graph_from_cloud
-
-    world, grippers = rig.world, rig.grippers
-    jaw, jaw_axis, jaw_axis_local = rig.jaw_width, rig.jaw_axis, rig.jaw_axis_local
-    times, positions, valid = [], [], []
-    estimated = False
-    for t_ns, pts in clouds:
-        g = graph_from_cloud(
-            pts,
-            GripperPose(*tree.pose(world, grippers[0], t_ns)),
-            GripperPose(*tree.pose(world, grippers[1], t_ns)),
-            rows=p.rows,
-            cols=p.cols,
-            jaw_width=float(jaw) if jaw is not None else None,
-            jaw_axis=np.asarray(jaw_axis, np.float64) if jaw_axis is not None else None,
-            jaw_axis_local=(
-                np.asarray(jaw_axis_local, np.float64) if jaw_axis_local is not None else None
-            ),
-            slab=p.slab,
-            min_points=p.min_points,
-            degree=p.degree,
-            where=f"{label} cloud at t = {t_ns} ns",
-        )
-        estimated = estimated or g.estimated_jaw
-        times.append(t_ns)
-        positions.append(g.positions)
-        valid.append(g.valid)
-    if not times:
-        return None, False
-    series = GraphSeries(
-        np.array(times, np.int64),
-        np.stack(positions),
-        p.rows,
-        p.cols,
-        world,
-        NodeOrder.ROW_MAJOR_A_TO_B,
-        valid=np.stack(valid),
-    )
-    return series, estimated
-
-
-def _graphs_from_clouds(ep: Episode, p: ExtractParams) -> tuple[GraphSeries, dict[str, Any]]:
-    from edopipe.preprocess.graphs import transform_points
-
-    label = f"{ep.path} (sample {ep.meta.sample_id})"
-    tree = TransformTree(ep.transforms())
-    rig = _rig(SensorConfig.from_config(ep.meta.config.get("sensor"), label), p)
-    world = rig.world
-    _check_grippers(tree, rig, label)
-
-    def clouds() -> Iterable[tuple[int, NDArray[np.float32]]]:
-        for cloud in ep.clouds(TOPIC_CLOUD):
-            pts = cloud.points
-            frame_id = rig.cloud_frame or cloud.frame_id
-            if frame_id != world:
-                if not tree.connected(world, frame_id):
-                    raise InputError(
-                        f"{label} cloud at t = {cloud.t_ns} ns: the cloud is in frame "
-                        f"{frame_id!r} and no chain of transforms links {world} to it, so it "
-                        f"cannot be moved into the world frame; the frames are: "
-                        f"{tree.listing()}. Set sensor.cloud_frame if the clouds' frame_id is "
-                        "wrong."
-                    )
-                pts = transform_points(pts, tree.matrix(world, frame_id, cloud.t_ns))
-            yield cloud.t_ns, pts
-
-    series, estimated = _graphs_of_clouds(clouds(), tree, rig, p, label)
-    if series is None:
-        raise InputError(
-            f"{ep.path} (sample {ep.meta.sample_id}) has neither a simulation mesh "
-            f"({TOPIC_MESH}) nor point clouds ({TOPIC_CLOUD}) to extract graphs from."
-        )
-    return series, {"jaw_width_estimated_from_points": estimated}
-
-
-def _graphs_from_camera(
-    ep: Episode, p: ExtractParams
-) -> tuple[GraphSeries, GraphSeries, dict[str, Any]]:
-    """A simulated episode seen by the sensor model's depth camera: the graphs of its clouds,
-    the mesh's surface at the same nodes (ground truth), and the notes (graph error, figures).
-
-    The grippers hold the mesh's first and last rows over the whole cloth width, along world x
-    (:mod:`edopipe.sim.cloth`); the camera looks at the point midway between them at the first
-    observation, from the camera's offset. The scene at each observation is the mesh, both
-    grippers and the environment's obstacles (:func:`edopipe.sim.depthcam.sim_scene`), which
-    occlude the cloth; of what the camera sees, only the cloth's pixels are kept, as a rig's
-    colour segmentation of the textile would keep them (here the segmentation is exact: the
-    table, the sphere on the cloth and the arm would otherwise enter the slab fits).
-    """
-    from edopipe.preprocess.graphs import grid_on_mesh
-    from edopipe.sim import depthcam
-    from edopipe.sim.cloth import grid_mesh
-
-    label = f"{ep.path} (sample {ep.meta.sample_id})"
-    env = ep.meta.environment.value
-    sim = ep.meta.config.get("sim")
-    if not isinstance(sim, Mapping) or not isinstance(sim.get("width"), int | float):
-        raise InputError(
-            f"{label} has no simulator configuration (config.sim with the cloth's width), so "
-            "the camera's scene cannot be built; extract its graphs from the mesh "
-            "(graph_source = mesh) or re-simulate it with this edopipe."
-        )
-    mesh = ep.graphs(TOPIC_MESH)
-    if mesh.edges is not None or mesh.node_order is not NodeOrder.MESH_VERTEX_ORDER:
-        raise InputError(
-            f"{label}: its mesh ({TOPIC_MESH}) is not the simulator's regular grid in vertex "
-            "order, so the camera's scene cannot be built; extract its graphs from the mesh "
-            "(graph_source = mesh)."
-        )
-    tree = TransformTree(ep.transforms())
-    base = SensorConfig(jaw_width=float(sim["width"]), jaw_axis=(1.0, 0.0, 0.0))
-    rig = _rig(base, p)
-    _check_grippers(tree, rig, label)
-    world, (frame_a, frame_b) = rig.world, rig.grippers
-    cloth = grid_mesh(mesh.rows, mesh.cols, float(sim["width"]), float(sim["length"]))
-    model = p.sensors()
-    t0 = int(mesh.t_ns[0])
-    target = 0.5 * (tree.pose(world, frame_a, t0)[0] + tree.pose(world, frame_b, t0)[0])
-    view = depthcam.CameraView.looking_at(model.camera, target)
-    rng = stream_rng(p.seed, ep.meta.sample_id, env, "camera")
-    tracked = [
-        c for c in tree.frames if c not in (world, frame_a, frame_b) and tree.connected(world, c)
-    ]
-
-    def clouds() -> Iterable[tuple[int, NDArray[np.float32]]]:
-        for t_ns, nodes in zip(mesh.t_ns.tolist(), mesh.positions, strict=True):
-            grippers = (tree.pose(world, frame_a, t_ns)[0], tree.pose(world, frame_b, t_ns)[0])
-            bodies = {c: tree.pose(world, c, t_ns)[0] for c in tracked}
-            scene = depthcam.sim_scene(env, sim, nodes, cloth.faces, grippers, bodies)
-            frame = depthcam.render(view, scene, rng)
-            yield t_ns, depthcam.points_in_world(frame, view.pose, only=depthcam.CLOTH)
-
-    series, _ = _graphs_of_clouds(clouds(), tree, rig, p, label)
-    assert series is not None  # a mesh has at least one observation
-    truth = GraphSeries(
-        mesh.t_ns,
-        grid_on_mesh(mesh.positions, cloth.faces, cloth.vertices[:, [1, 0]], p.rows, p.cols),
-        p.rows,
-        p.cols,
-        mesh.frame_id,
-        NodeOrder.ROW_MAJOR_A_TO_B,
-    )
-    error = _graph_error(series, truth)
-    notes = {
-        "from": "simulated depth camera",
-        "graph_error_mm": error,
-        "camera": model.to_json()["camera"],
-        "ground_truth": TOPIC_GRAPH_MESH,
-    }
-    return series, truth, notes
-
-
-def _graph_error(series: GraphSeries, truth: GraphSeries) -> dict[str, Any]:
-    """The camera graphs' error against the mesh's surface at their nodes [mm]: mean and max
-    over the valid nodes, their count, and the mean over the invalid ones."""
-    err = np.linalg.norm(series.positions - truth.positions, axis=2) * 1e3  # mm
-    ok = series.valid if series.valid is not None else np.ones(err.shape, np.bool_)
-    return {
-        "mean": round(float(err[ok].mean()), 4) if ok.any() else None,
-        "max": round(float(err[ok].max()), 4) if ok.any() else None,
-        "nodes": int(ok.sum()),
-        "invalid_nodes": int((~ok).sum()),
-        # the nodes placed from the valid ones beside them, which the models read too
-        "invalid_mean": round(float(err[~ok].mean()), 4) if (~ok).any() else None,
-    }
-
-
 def extract_episode(src_path: Path, dst: Path, params: ExtractParams) -> str:
     """Extract the rows x cols graph of one episode into ``dst``; returns 'written' or 'skipped'."""
     return _committed(_extract(src_path, dst, params))
@@ -505,13 +213,13 @@ def _extract(src_path: Path, dst: Path, params: ExtractParams) -> Staged | str:
         def add(w: EpisodeWriter) -> dict[str, Any]:
             notes: dict[str, Any] = {}
             if TOPIC_MESH in src.topics and params.graph_source == GraphSource.CAMERA:
-                graphs, truth, notes = _graphs_from_camera(src, params)
+                graphs, truth, notes = graphs_from_camera(src, params)
                 w.add_graphs(truth, TOPIC_GRAPH_MESH)
             elif TOPIC_MESH in src.topics:
-                graphs = _graphs_from_mesh(src, params)
+                graphs = graphs_from_mesh(src, params)
                 notes["from"] = "simulation mesh"
             else:
-                graphs, extra = _graphs_from_clouds(src, params)
+                graphs, extra = graphs_from_clouds(src, params)
                 notes.update(extra, **{"from": "point clouds"})
             w.add_graphs(graphs, TOPIC_GRAPH)
             return notes

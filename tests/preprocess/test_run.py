@@ -31,14 +31,8 @@ from edopipe.io.episodes import (
 )
 from edopipe.io.mcapinfo import validate
 from edopipe.preprocess.forces import PairingError
-from edopipe.preprocess.run import (
-    PAIRED_PREFIX,
-    ExtractParams,
-    SmoothParams,
-    extract_episode,
-    run_stage,
-    smooth_episode,
-)
+from edopipe.preprocess.params import ExtractParams, SmoothParams
+from edopipe.preprocess.run import PAIRED_PREFIX, extract_episode, run_stage, smooth_episode
 from edopipe.sim.grid import SimConfig, grid_from_values
 from edopipe.sim.run import simulate
 from tests.sim.test_run import TINY

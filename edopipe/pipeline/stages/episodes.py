@@ -1,5 +1,5 @@
 """The extract-graphs and smooth-forces stages: episodes to episodes, one typed record of
-parameters each (:class:`edopipe.preprocess.run.ExtractParams`, ``SmoothParams``)."""
+parameters each (:class:`edopipe.preprocess.params.ExtractParams`, ``SmoothParams``)."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def _episode_check(stage: str, params_cls: Any, allowed: set[str]) -> ParamCheck
 
 def register() -> None:
     """Register the extract-graphs, smooth-forces stages with the runner."""
-    from edopipe.preprocess.run import ExtractParams, SmoothParams
+    from edopipe.preprocess.params import ExtractParams, SmoothParams
 
     extract_fields = {f.name for f in dataclasses.fields(ExtractParams)}
     smooth_fields = {f.name for f in dataclasses.fields(SmoothParams)}
