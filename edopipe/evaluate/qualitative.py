@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from edopipe.datasets.torchdata import statistics
+from edopipe.datasets.shards import statistics
 from edopipe.evaluate.floors import varies
 from edopipe.evaluate.report import GraphPanel, plot_graphs
 from edopipe.evaluate.scoring import Data, Run, predict

@@ -62,7 +62,7 @@ from typing import Any
 
 import torch
 
-from edopipe.datasets.torchdata import model_param_names
+from edopipe.datasets.shards import model_param_names
 from edopipe.errors import UsageError
 from edopipe.evaluate.probe import probe_run
 from edopipe.evaluate.qualitative import qualitative

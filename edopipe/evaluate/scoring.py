@@ -18,7 +18,8 @@ import torch
 from torch import Tensor
 
 from edopipe.datasets.card import CARD_NAME, DatasetCard, read_card
-from edopipe.datasets.torchdata import SplitTensors, load_split, model_param_names
+from edopipe.datasets.shards import model_param_names
+from edopipe.datasets.torchdata import SplitTensors, load_split
 from edopipe.errors import InputError
 from edopipe.evaluate.floors import FloorData, FloorPrediction, forward_floors, inverse_floors
 from edopipe.train import (

@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 
 from edopipe.datasets.card import DatasetCard
-from edopipe.datasets.torchdata import SplitTensors, model_param_names
+from edopipe.datasets.shards import model_param_names
+from edopipe.datasets.torchdata import SplitTensors
 
 __all__ = ["DeviceData", "param_statistics", "prepare_data"]
 
@@ -63,7 +64,7 @@ def prepare_data(
 
 def param_statistics(card: DatasetCard) -> tuple[Tensor, Tensor]:
     """Train-split (mean, std) of the physical parameters the models use (those that vary over
-    the train split, :func:`edopipe.datasets.torchdata.model_param_names`), from the card."""
+    the train split, :func:`edopipe.datasets.shards.model_param_names`), from the card."""
     st = card.statistics.get("params", {})
     names = [str(k) for k in card.data.get("param_names", [])]
     keep = [names.index(k) for k in model_param_names(card)]

@@ -21,7 +21,8 @@ import torch
 from torch import Tensor
 
 from edopipe.datasets.card import DatasetCard
-from edopipe.datasets.torchdata import SplitTensors, model_param_names, sample_params
+from edopipe.datasets.shards import model_param_names
+from edopipe.datasets.torchdata import SplitTensors, sample_params
 from edopipe.errors import CorruptFileError, InputError, UsageError
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.io.jsonio import dump_json, read_json

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from edopipe.datasets.card import CARD_NAME, DatasetCard, read_card
-from edopipe.datasets.torchdata import model_param_names
+from edopipe.datasets.shards import model_param_names
 from edopipe.errors import InputError, OutputExistsError, UsageError
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.model import ModelConfig, Variant

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edopipe.datasets import export, read_card, split
+from edopipe.datasets import export, read_card, shards, split
 from edopipe.datasets import torchdata as data
 from edopipe.datasets.export_build import _scales
 from edopipe.train import param_statistics
@@ -42,7 +42,7 @@ def test_noise_channels_are_centred_not_scaled(tmp_path: Path) -> None:
     assert not any(force["floored"][j] for j in fz)
     assert [force["scale"][j] for j in fz] == [force["std"][j] for j in fz]
     # what the datasets divide by is the scale
-    st = data.statistics(ds)
+    st = shards.statistics(ds)
     assert torch.equal(st["force/bandage"][1], torch.tensor(force["scale"], dtype=torch.float32))
 
 
@@ -62,7 +62,7 @@ def test_constant_parameters_are_left_to_the_card(tmp_path: Path) -> None:
     assert card.data["param_names"] == ["bending_stiffness", "elastic_stiffness", "mass"]
     assert card.data["model_param_names"] == ["bending_stiffness", "elastic_stiffness"]
     assert card.statistics["params"]["constant"] == [False, False, True]
-    assert data.model_param_names(card) == ("bending_stiffness", "elastic_stiffness")
+    assert shards.model_param_names(card) == ("bending_stiffness", "elastic_stiffness")
     t = data.load_split(ds, "train")
     assert t.params.shape[1] == 2
     mean, std = param_statistics(card)

@@ -12,6 +12,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader, default_collate
 
+from edopipe.datasets import shards
 from edopipe.datasets import torchdata as data
 from edopipe.datasets.card import ENVIRONMENTS, read_card
 from edopipe.errors import CorruptFileError, DuplicateSampleError, EdopipeError, UsageError
@@ -94,7 +95,7 @@ def test_exploration_dataset(exported: Path) -> None:
     assert torch.equal(ds[[1]]["params"][0], t.params[1])
 
 
-def _inside(t: torch.Tensor, shard: data._Shard) -> bool:
+def _inside(t: torch.Tensor, shard: shards._Shard) -> bool:
     start = t.untyped_storage().data_ptr()
     return shard._base <= start < shard._base + len(shard._mm)
 
@@ -125,7 +126,7 @@ def test_reads_are_zero_copy_views_of_the_mapped_shard(exported: Path) -> None:
         (exported / "train/exploration.arrow").resolve()
     )
     assert _mapped_file(torch.zeros(10).data_ptr()) != shard_file
-    ex = data._Export(exported, "train", verify=False)
+    ex = shards._Export(exported, "train", verify=False)
     whole = ex.columns["gt"].whole()
     assert _inside(whole, ex.shards[0])
     assert _inside(ex.explore["graphs"], ex.explore_shard)
@@ -155,7 +156,7 @@ def test_normalised_items_use_train_statistics_of_their_environment(exported: Pa
         a = b["action"][m].double()
         assert abs(float(a.mean())) < 1e-5 and abs(float(a.std(correction=0)) - 1) < 1e-4
     raw = data.InteractionDataset(exported, "train", normalised=False)
-    st = data.statistics(exported)
+    st = shards.statistics(exported)
     i = raw[11]
     env = ENVIRONMENTS[int(i["env"])]
     want = (i["force"] - st[f"force/{env}"][0]) / st[f"force/{env}"][1]
