@@ -17,8 +17,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from benchmarks.common import Row, interleaved_all
 from edopipe.io import episodes
-from edopipe.preprocess.run import run_stage
 from edopipe.preprocess.params import ExtractParams, SmoothParams
+from edopipe.preprocess.run import run_stage
 from tests.preprocess.test_run import sim_episode
 
 N_EPISODES = 32  # enough that the fixed cost of a run (lock, progress bar, final fsyncs) is ~1%

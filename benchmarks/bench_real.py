@@ -25,8 +25,8 @@ from benchmarks.common import Row, interleaved_all
 from edopipe.ingest import IngestOptions, ingest
 from edopipe.ingest.manifest import load_manifest, lookup
 from edopipe.ingest.synthetic import write_real_samples
-from edopipe.preprocess.run import run_stage
 from edopipe.preprocess.params import ExtractParams
+from edopipe.preprocess.run import run_stage
 
 TEXTILES = 4  # 8 recordings: a pull and a bandage each
 WRENCH_TOPICS = {"/ft_a/wrench": "a", "/ft_b/wrench": "b"}  # as pipelines/real-bandage.toml

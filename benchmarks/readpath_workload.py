@@ -25,8 +25,8 @@ def main(tree: str, sim_dir: str, cloud: str, work: str, out: str) -> None:
     import edopipe
     from edopipe.datasets import export, split
     from edopipe.io import episodes
-    from edopipe.preprocess.run import run_stage
     from edopipe.preprocess.params import ExtractParams, SmoothParams
+    from edopipe.preprocess.run import run_stage
     from edopipe.runtime.allocator import tune_allocator
 
     assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__

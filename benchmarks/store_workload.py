@@ -27,8 +27,8 @@ def main(tree: str, grid: str, work: str, out: str) -> None:
     import edopipe
     from edopipe.datasets import export, split
     from edopipe.io import episodes
-    from edopipe.preprocess.run import run_stage
     from edopipe.preprocess.params import ExtractParams, SmoothParams
+    from edopipe.preprocess.run import run_stage
     from edopipe.runtime.allocator import tune_allocator
     from edopipe.sim.run import simulate
 
