@@ -19,9 +19,9 @@ from edopipe.core.records import Environment
 class ExecutorKind(StrEnum):
     """Where a stage's tasks run (:mod:`edopipe.runtime.executors`)."""
 
+    SERIAL = "serial"
     PROCESS = "process"
     RAY = "ray"
-    SERIAL = "serial"
 
 
 class Schedule(StrEnum):
@@ -41,7 +41,8 @@ ENVIRONMENTS = values(Environment)
 """Every environment an episode can record: pull (the exploratory action), lift, bandage."""
 INTERACTIONS = (Environment.BANDAGE.value, Environment.LIFT.value)
 """The environments a model trains on (the interactions; pull is the exploratory action)."""
-EXECUTORS = values(ExecutorKind)
+EXECUTORS = tuple(sorted(values(ExecutorKind)))
+"""The executors, as the command line and pipeline checks list them (by name)."""
 SCHEDULES = values(Schedule)
 DEVICES = ("auto", "cpu", "cuda")
 """The devices a run names (besides ``cuda:N``)."""
