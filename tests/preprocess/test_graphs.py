@@ -307,7 +307,10 @@ def test_gripper_pose_from_transforms() -> None:
 # Behaviour
 
 
-def _extract(scene: Scene, **kw: object) -> ExtractedGraph:
+def _extract(
+    scene: Scene, cloud: NDArray[np.float32] | None = None, **kw: object
+) -> ExtractedGraph:
+    """The graph of the scene's cloud (or of ``cloud``, a part of it) with its known jaws."""
     args: dict[str, object] = {
         "jaw_width": CLOTH,
         "jaw_axis": scene.axis,
@@ -315,7 +318,17 @@ def _extract(scene: Scene, **kw: object) -> ExtractedGraph:
         "where": WHERE,
     }
     args.update(kw)
-    return graph_from_cloud(scene.cloud, GripperPose(scene.a), GripperPose(scene.b), **args)  # type: ignore[arg-type]
+    points = scene.cloud if cloud is None else cloud
+    return graph_from_cloud(points, GripperPose(scene.a), GripperPose(scene.b), **args)  # type: ignore[arg-type]
+
+
+def _column_error(graph: ExtractedGraph, scene: Scene, col: int) -> tuple[F64, F64]:
+    """Each node's error in column ``col`` [m], and how far the true cloth there sags from the
+    straight line between the jaws [m]."""
+    err = np.linalg.norm(graph.positions - scene.truth, axis=1).reshape(8, 8)[:, col]
+    truth = scene.truth.reshape(8, 8, 3)[:, col]
+    line = np.linspace(truth[0], truth[-1], 8)
+    return err, np.linalg.norm(line - truth, axis=1)
 
 
 def test_is_deterministic_and_reports_its_stages() -> None:
@@ -357,24 +370,14 @@ def test_slab_with_too_few_points_marks_its_interior_nodes_invalid() -> None:
     scene = make_scene("sagging", hole=None, outliers=0.0)
     local_v = (scene.cloud - scene.a) @ scene.axis
     cloud = scene.cloud[local_v < CLOTH / 2 - 0.02]  # cut away the strip of column 7
-    graph = graph_from_cloud(
-        cloud,
-        GripperPose(scene.a),
-        GripperPose(scene.b),
-        jaw_width=CLOTH,
-        jaw_axis=scene.axis,
-        workspace=scene.workspace,
-        where=WHERE,
-    )
+    graph = _extract(scene, cloud)
     valid = graph.valid.reshape(8, 8)
     assert not valid[1:-1, 7].any() and valid[:, :7].all() and valid[[0, -1], 7].all()
     assert graph.stats.slab_points[7] == 0 and math.isnan(graph.stats.slab_rms_m[7])
     assert np.isfinite(graph.positions).all()
     # its nodes follow the sag of column 6 (the cloth sags alike across the jaw), not the line
-    err = np.linalg.norm(graph.positions - scene.truth, axis=1).reshape(8, 8)
-    line = np.linspace(scene.truth[7], scene.truth[63], 8)
-    sag = np.linalg.norm(line - scene.truth.reshape(8, 8, 3)[:, 7], axis=1)
-    assert sag.max() > 0.03 and err[:, 7].max() < MAX_LIMIT, (sag, err[:, 7])
+    err, sag = _column_error(graph, scene, 7)
+    assert sag.max() > 0.03 and err.max() < MAX_LIMIT, (sag, err)
 
 
 def test_a_slab_without_points_borrows_from_both_neighbours() -> None:
@@ -398,21 +401,11 @@ def test_nodes_far_from_a_slab_s_points_stay_near_the_cloth() -> None:
     spacing = CLOTH / 7
     in_col3 = np.abs(v - (-CLOTH / 2 + 3 * spacing)) < spacing / 4
     cloud = scene.cloud[~in_col3 | (u < 0.2)]
-    graph = graph_from_cloud(
-        cloud,
-        GripperPose(scene.a),
-        GripperPose(scene.b),
-        jaw_width=CLOTH,
-        jaw_axis=scene.axis,
-        workspace=scene.workspace,
-        where=WHERE,
-    )
+    graph = _extract(scene, cloud)
     valid = graph.valid.reshape(8, 8)
     assert not valid[2:-1, 3].all() and valid[:, [0, 1, 5, 6, 7]].all(), valid
-    err = np.linalg.norm(graph.positions - scene.truth, axis=1).reshape(8, 8)
-    line = np.linspace(scene.truth[3], scene.truth[59], 8)
-    sag = np.linalg.norm(line - scene.truth.reshape(8, 8, 3)[:, 3], axis=1).max()
-    assert err[:, 3].max() < MAX_LIMIT < sag, (err[:, 3], sag)  # as its neighbours sag
+    err, sag = _column_error(graph, scene, 3)
+    assert err.max() < MAX_LIMIT < sag.max(), (err, sag)  # as its neighbours sag
 
 
 def test_nodes_inside_a_wide_gap_are_invalid() -> None:
