@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import inspect
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,14 +18,27 @@ from edopipe.pipeline.stages.common import (
 )
 from edopipe.pipeline.stages.train import check_executor
 
-_SIMULATE_KEYS = {"grid", "envs", "seed", "cloud", "workers", "executor"}
+_DECIDED_HERE = {"dry_run", "overwrite", "progress"}  # the stage's, never a pipeline's
+
+
+def _simulate_keys() -> set[str]:
+    """The simulate stage's keys: the grid and the environments, and every keyword of
+    :func:`edopipe.sim.run.simulate` but those the stage itself decides; declared once, there."""
+    from edopipe.sim.run import simulate
+
+    keywords = {
+        p.name
+        for p in inspect.signature(simulate).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
+    return {"grid", "envs", *(keywords - _DECIDED_HERE)}
 
 
 DEFAULT_GRID = "quick"
 
 
 def _check_simulate(params: Mapping[str, Any], where: str) -> None:
-    p = check_params(params, _SIMULATE_KEYS, "simulate", where)
+    p = check_params(params, _simulate_keys(), "simulate", where)
     check_executor(p, where)
     envs = p.get("envs", list(ENVIRONMENTS))
     if isinstance(envs, str):
@@ -75,17 +89,13 @@ def simulate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
     """Pipeline stage `simulate`: a parameter grid (see :func:`grid_file`) -> episodes."""
     from edopipe.sim.run import simulate
 
-    p = check_params(params, _SIMULATE_KEYS, "simulate")
-    grid = grid_file(p.get("grid", DEFAULT_GRID), Path.cwd(), inputs)
-    report = simulate(
-        p.get("envs", ["pull", "lift", "bandage"]),
-        grid.path,
-        out_dir,
-        workers=p.get("workers"),
-        executor=p.get("executor", "process"),
-        seed=int(p.get("seed", 0)),
-        cloud=bool(p.get("cloud", False)),
-    )
+    p = check_params(params, _simulate_keys(), "simulate")
+    grid = grid_file(p.pop("grid", DEFAULT_GRID), Path.cwd(), inputs)
+    envs = p.pop("envs", list(ENVIRONMENTS))
+    for key, kind in (("seed", int), ("cloud", bool)):  # as TOML gives them: 1.0, 0
+        if key in p:
+            p[key] = kind(p[key])
+    report = simulate(envs, grid.path, out_dir, **p)
     report.raise_for_failures()
 
 
