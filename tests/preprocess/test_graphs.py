@@ -353,15 +353,7 @@ def test_nan_points_are_dropped_like_points_outside_the_workspace() -> None:
     scene = make_scene("flat")
     cloud = scene.cloud.copy()
     cloud[::7] = np.nan
-    graph = graph_from_cloud(
-        cloud,
-        GripperPose(scene.a),
-        GripperPose(scene.b),
-        jaw_width=CLOTH,
-        jaw_axis=scene.axis,
-        workspace=scene.workspace,
-        where=WHERE,
-    )
+    graph = _extract(scene, cloud)
     assert graph.stats.points_cropped < len(cloud) * 6 / 7 + 1
     _check_accuracy(graph, scene, "flat, NaN points")
 
@@ -425,15 +417,7 @@ def test_transform_points_moves_a_camera_cloud_into_the_world() -> None:
     back = transform_points(in_camera, cam_to_world)
     assert back.dtype == np.float32 and back.shape == scene.cloud.shape
     np.testing.assert_allclose(back, scene.cloud, atol=1e-6)
-    graph = graph_from_cloud(
-        back,
-        GripperPose(scene.a),
-        GripperPose(scene.b),
-        jaw_width=CLOTH,
-        jaw_axis=scene.axis,
-        workspace=scene.workspace,
-        where=WHERE,
-    )
+    graph = _extract(scene, back)
     _check_accuracy(graph, scene, "sagging, through a camera frame")
     with pytest.raises(ValueError, match=r"finite 4x4 homogeneous transform"):
         transform_points(scene.cloud, np.eye(3))
