@@ -104,3 +104,16 @@ def ratios(text: str | None) -> tuple[float, ...] | None:
     if total <= 0 or any(x < 0 for x in parts):
         raise UsageError(f"--ratios must be non-negative and not all zero, got {text!r}.")
     return tuple(x / total for x in parts)
+
+
+def integers(text: str, option: str) -> tuple[int, ...]:
+    """Parse a comma-separated list of integers (``--probe-T 1,2,5``)."""
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError as err:
+        raise UsageError(f"{option} expects integers like 1,2,5, got {text!r}.") from err
+
+
+def names(text: str) -> tuple[str, ...]:
+    """Parse a comma-separated list of names (``--sensors a,b``)."""
+    return tuple(x.strip() for x in text.split(",") if x.strip())

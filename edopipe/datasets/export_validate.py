@@ -21,9 +21,9 @@ from numpy.typing import NDArray
 from edopipe.core.records import EpisodeMeta, GraphSeries, NodeOrder
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV, INTERACTION_ENVS
 from edopipe.datasets.splitfile import SplitFile
-from edopipe.datasets.splitter import expand_inputs
 from edopipe.errors import DuplicateSampleError, InputError, UsageError
 from edopipe.io import episodes as ep_mod
+from edopipe.io.inputs import episode_inputs
 
 PAIRED_PREFIX = "/wrench_paired/"
 
@@ -298,9 +298,7 @@ def read_inputs(
     membership = sf.split_of()
     seen_records = {(e.sample_id, e.environment): e for e in sf.episodes}
     given = [Path(p) for p in inputs]
-    paths = expand_inputs(p for p in given if p.resolve() != split_file.resolve())
-    if not paths:
-        raise InputError("No episodes were given to export; pass the processed episodes.")
+    paths = episode_inputs(p for p in given if p.resolve() != split_file.resolve())
     read: dict[tuple[str, str], EpisodeData] = {}
     no_actions: list[str] = []
     for p in paths:

@@ -21,9 +21,9 @@ from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, DEFAULT_DATAPOINTS
 from edopipe.datasets.card import CARD_NAME, INTERACTION_ENVS
 from edopipe.datasets.export_build import build_split, statistics
 from edopipe.datasets.export_card import write_card
-from edopipe.datasets.export_validate import check_options, read_inputs
+from edopipe.datasets.export_validate import EpisodeData, ExportOptions, check_options, read_inputs
 from edopipe.datasets.export_write import remove_stale, write_split
-from edopipe.datasets.splitfile import SPLIT_NAME, read_split
+from edopipe.datasets.splitfile import SPLIT_NAME, SplitFile, read_split
 from edopipe.errors import OutputExistsError
 
 DEFAULT_SHARD_ROWS = 1 << 18
@@ -96,16 +96,7 @@ def export(
     if overwrite:
         with contextlib.suppress(FileNotFoundError):
             (out_dir / CARD_NAME).unlink()
-    files: list[str] = []
-    entries: dict[str, Any] = {}
-    train: dict[str, NDArray[Any]] = {}
-    for name in sf.names:
-        cols_ = build_split(read, sf.splits[name], opts.interaction_envs, opts.explore_length)
-        if name == sf.names[0]:
-            train = cols_
-        written, entries[name] = write_split(out_dir, name, cols_, sf, opts, keys)
-        files += written
-    remove_stale(out_dir, set(files))
+    files, entries, train = _write_shards(out_dir, read, sf, opts, keys)
     stats = statistics(
         train, opts.interaction_envs, opts.force_dim, keys, sf, sf.splits[sf.names[0]]
     )
@@ -129,3 +120,26 @@ def export(
         files=(*sorted(files), CARD_NAME),
         store_key=store_key,
     )
+
+
+def _write_shards(
+    out_dir: Path,
+    read: Mapping[tuple[str, str], EpisodeData],
+    sf: SplitFile,
+    opts: ExportOptions,
+    keys: tuple[str, ...],
+) -> tuple[list[str], dict[str, Any], dict[str, NDArray[Any]]]:
+    """Every split's shards, written before the card; the files, each split's card entry and
+    the train split's columns (for the statistics). Shards of an earlier export that this one
+    does not write are removed."""
+    files: list[str] = []
+    entries: dict[str, Any] = {}
+    train: dict[str, NDArray[Any]] = {}
+    for name in sf.names:
+        cols_ = build_split(read, sf.splits[name], opts.interaction_envs, opts.explore_length)
+        if name == sf.names[0]:
+            train = cols_
+        written, entries[name] = write_split(out_dir, name, cols_, sf, opts, keys)
+        files += written
+    remove_stale(out_dir, set(files))
+    return files, entries, train

@@ -40,6 +40,7 @@ from edopipe.datasets.splitfile import (
 from edopipe.errors import DuplicateSampleError, InputError, OutputExistsError, UsageError
 from edopipe.io import episodes as ep_mod
 from edopipe.io.atomic import write_bytes_atomic
+from edopipe.io.inputs import episode_inputs
 from edopipe.io.jsonio import STORE_KEY_ABOUT, digest, dump_json, episode_stages
 
 DEFAULT_RATIOS: dict[Source, tuple[float, ...]] = {
@@ -79,27 +80,8 @@ class _Seen:
     content_hash: str
 
 
-def expand_inputs(inputs: Iterable[Path]) -> list[Path]:
-    """Episode files of ``inputs`` (files, or folders searched for ``*.mcap``), sorted, unique."""
-    out: dict[Path, Path] = {}
-    for p in inputs:
-        p = Path(p)
-        if p.is_dir():
-            for q in sorted(p.glob("*" + ep_mod.EPISODE_SUFFIX)):
-                out.setdefault(q.resolve(), q)
-        elif p.is_file():
-            if p.suffix != ep_mod.EPISODE_SUFFIX:
-                raise InputError(f"{p} is not an episode (.mcap); give episode files or folders.")
-            out.setdefault(p.resolve(), p)
-        else:
-            raise InputError(f"{p} does not exist; give episode files or folders of them.")
-    return sorted(out.values(), key=lambda q: (q.name, str(q)))
-
-
 def _read_all(inputs: Iterable[Path]) -> list[_Seen]:
-    paths = expand_inputs(inputs)
-    if not paths:
-        raise InputError("No episodes were given; pass episode files or folders holding them.")
+    paths = episode_inputs(inputs)
     seen: list[_Seen] = []
     by_key: dict[tuple[str, str], Path] = {}
     for p in paths:
@@ -258,6 +240,33 @@ def _balanced_draw(
     return chosen
 
 
+def _assign_samples(
+    ids: list[str],
+    names: Sequence[str],
+    ratios: Sequence[float],
+    box: Mapping[str, tuple[float, float]],
+    seed: int,
+    stratify: bool,
+    phys: Mapping[str, Mapping[str, float]],
+) -> dict[str, list[str]]:
+    """The sample ids of each split: with a holdout ``box``, the samples inside it are the last
+    split and the rest are drawn into the others by their ratios; else all are drawn."""
+    rng = np.random.default_rng(seed)
+    if not box:
+        return _assign(ids, names, ratios, rng, stratify, phys)
+    held = [s for s in ids if _in_box(phys[s], box, s)]
+    if not held:
+        raise UsageError(
+            f"No sample falls inside the holdout range {dict(box)}; widen it or leave it out."
+        )
+    pool = [s for s in ids if s not in set(held)]
+    rest = ratios[:-1]
+    total = sum(rest)
+    assigned = _assign(pool, names[:-1], [x / total for x in rest], rng, stratify, phys)
+    assigned[names[-1]] = held
+    return assigned
+
+
 def _assign(
     ids: list[str],
     names: Sequence[str],
@@ -322,21 +331,7 @@ def split(
     names = SPLIT_NAMES[len(r)]
     box = _check_holdout(holdout)
     phys = _physical(seen)
-    ids = sorted(phys)
-    rng = np.random.default_rng(int(seed))
-    if box:
-        held = [s for s in ids if _in_box(phys[s], box, s)]
-        if not held:
-            raise UsageError(
-                f"No sample falls inside the holdout range {box}; widen it or leave it out."
-            )
-        pool = [s for s in ids if s not in set(held)]
-        rest = r[:-1]
-        total = sum(rest)
-        assigned = _assign(pool, names[:-1], [x / total for x in rest], rng, stratify, phys)
-        assigned[names[-1]] = held
-    else:
-        assigned = _assign(ids, names, r, rng, stratify, phys)
+    assigned = _assign_samples(sorted(phys), names, r, box, int(seed), stratify, phys)
     splits = {n: tuple(sorted(assigned.get(n, []))) for n in names}
     check_disjoint(splits, str(out))
     envs: dict[str, list[str]] = {}

@@ -1,24 +1,78 @@
 """`edopipe evaluate`: the paper's experiments on unseen test samples (:mod:`edopipe.evaluate.run`).
 
 One module per table or figure: scores, tables, the probe, the qualitative figure, the floors
-and the report."""
+and the report; :mod:`~edopipe.evaluate.params` declares what an evaluation computes. Every
+public name is importable from ``edopipe.evaluate``, loaded on first use: importing the package
+loads no torch, so that the command line and the stage check can read the parameters."""
 
-from edopipe.evaluate.qualitative import pick_samples
-from edopipe.evaluate.report import ProbeRow
-from edopipe.evaluate.run import (
-    DEFAULT_PROBE_T,
-    EvaluateReport,
-    bandage2lifting_table,
-    evaluate,
-    generalisation_table,
-    inverse_table,
-    probe_figure,
-    qualitative_figures,
-)
-from edopipe.evaluate.tables import ResultRow
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from edopipe.evaluate.params import DEFAULT_PROBE_T, EvaluateParams
+    from edopipe.evaluate.qualitative import pick_samples
+    from edopipe.evaluate.report import ProbeRow
+    from edopipe.evaluate.run import (
+        EvaluateReport,
+        bandage2lifting_table,
+        evaluate,
+        generalisation_table,
+        inverse_table,
+        probe_figure,
+        qualitative_figures,
+    )
+    from edopipe.evaluate.tables import ResultRow
+
+_MODULE = {
+    "DEFAULT_PROBE_T": "params",
+    "EvaluateParams": "params",
+    "EvaluateReport": "run",
+    "ProbeRow": "report",
+    "ResultRow": "tables",
+    "bandage2lifting_table": "run",
+    "evaluate": "run",
+    "generalisation_table": "run",
+    "inverse_table": "run",
+    "pick_samples": "qualitative",
+    "probe_figure": "run",
+    "qualitative_figures": "run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """A public name, from the module that defines it, imported on first use."""
+    module = _MODULE.get(name)
+    if module == "params":
+        from edopipe.evaluate import params
+
+        return getattr(params, name)
+    if module == "qualitative":
+        from edopipe.evaluate import qualitative
+
+        return getattr(qualitative, name)
+    if module == "report":
+        from edopipe.evaluate import report
+
+        return getattr(report, name)
+    if module == "run":
+        from edopipe.evaluate import run
+
+        return getattr(run, name)
+    if module == "tables":
+        from edopipe.evaluate import tables
+
+        return getattr(tables, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
 
 __all__ = [
     "DEFAULT_PROBE_T",
+    "EvaluateParams",
     "EvaluateReport",
     "ProbeRow",
     "ResultRow",

@@ -64,6 +64,7 @@ import torch
 
 from edopipe.datasets.shards import model_param_names
 from edopipe.errors import UsageError
+from edopipe.evaluate.params import DEFAULT_PROBE_T, EvaluateParams
 from edopipe.evaluate.probe import probe_run
 from edopipe.evaluate.qualitative import qualitative
 from edopipe.evaluate.report import (
@@ -95,7 +96,6 @@ from edopipe.runtime.allocator import log_console
 from edopipe.train import display_name, load_run, resolve_device
 from edopipe.train.groundtruth import not_probed, used_in_run
 
-DEFAULT_PROBE_T = (1, 2, 5, 10, 20, 30)
 Advance = Callable[[str], None]  # called after each step of the evaluation, with its name
 
 
@@ -349,10 +349,10 @@ def evaluate(
     runs: Sequence[Path],
     out_dir: Path,
     *,
-    probe_epochs: int = 1000,
-    seed: int = 0,
-    split: str = "test",
-    probe_T: Sequence[int] | None = None,
+    probe_epochs: int = EvaluateParams.probe_epochs,
+    seed: int = EvaluateParams.seed,
+    split: str = EvaluateParams.split,
+    probe_T: Sequence[int] = DEFAULT_PROBE_T,
     dataset_dirs: Sequence[Path] = (),
     device: str | torch.device = "auto",
     not_trained: Sequence[Mapping[str, Any]] = (),
@@ -366,8 +366,10 @@ def evaluate(
     """
     if not runs:
         raise UsageError("Give at least one training run folder to evaluate.")
-    if not isinstance(probe_epochs, int) or probe_epochs < 1:
-        raise UsageError(f"probe_epochs must be a positive integer, not {probe_epochs!r}.")
+    try:
+        params = EvaluateParams(split, probe_epochs, seed, tuple(probe_T))
+    except ValueError as err:
+        raise UsageError(f"The evaluation's {err}") from err
     out_dir = Path(out_dir)
     dev = resolve_device(device)
     data = Data(dev)
@@ -395,7 +397,7 @@ def evaluate(
             f"run {r.get('name')} ({r.get('label')})": str(r.get("reason")) for r in not_trained
         },
     )
-    T_values = sorted(set(probe_T if probe_T is not None else DEFAULT_PROBE_T))
+    T_values = list(params.probe_T)
     with _progress(progress, len(loaded_runs) + 6) as advance:
         scored = score_runs(loaded_runs, data, split, advance)
         generalisation_md = generalisation_table(t, scored)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, Protocol
@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
-from edopipe.errors import InputError
+from edopipe.errors import ConfigError, InputError
 from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits, Loss
 
 
@@ -28,21 +28,60 @@ class SourceKind(StrEnum):
 
 @dataclass(frozen=True)
 class IngestOptions:
-    """How to read one recording. Topic names given here win over discovery by message type."""
+    """How to read one recording. Topic names given here win over discovery by message type.
+
+    The fields a pipeline's ingest stage may set are its keys, besides ``manifest`` and how it
+    runs (:func:`pipeline_keys`); the rest (``"pipeline": False`` in their metadata) are the
+    library's. :meth:`from_params` reads them from a pipeline file's plain values."""
 
     cloud_topic: str | None = None
     # Input wrench topic -> sensor id (e.g. {"/ft_left/wrench": "a"}); empty = discover.
     wrench_topics: Mapping[str, str] = field(default_factory=dict)
-    tf_topics: tuple[str, ...] = ("/tf", "/tf_static")
+    tf_topics: tuple[str, ...] = field(default=("/tf", "/tf_static"), metadata={"pipeline": False})
     # Frame the grippers' transforms are expressed in (the robot's world frame).
     world_frame: str | None = None
     salvage: bool = False
-    limits: Limits = DEFAULT_LIMITS
+    limits: Limits = field(default=DEFAULT_LIMITS, metadata={"pipeline": False})
     # Where every recording's action comes from; wins over the manifest's ``action``.
     action: ActionSpec | None = None
     # Sensor keys given on the command line; each set field wins over the manifest's.
     sensor: SensorConfig = field(default_factory=SensorConfig)
     action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS
+
+    @classmethod
+    def from_params(cls, raw: Mapping[str, Any], where: str) -> IngestOptions:
+        """The options a pipeline's ingest stage gives (plain TOML values, only the keys of
+        :func:`pipeline_keys`); ConfigError starting with ``where`` for a bad value."""
+        for key in ("world_frame", "cloud_topic"):
+            if raw.get(key) is not None and not isinstance(raw[key], str):
+                raise ConfigError(f"{where}: `{key}` must be a string, not {raw[key]!r}.")
+        topics = raw.get("wrench_topics", {})
+        if not isinstance(topics, Mapping) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in topics.items()
+        ):
+            raise ConfigError(
+                f"{where}: `wrench_topics` must map each wrench topic to its sensor id, e.g. "
+                f'{{ "/ft_a/wrench" = "a" }}, not {topics!r}.'
+            )
+        tolerance = raw.get("action_tolerance_ms", DEFAULT_ACTION_TOLERANCE_MS)
+        if isinstance(tolerance, bool) or not isinstance(tolerance, int | float) or tolerance <= 0:
+            raise ConfigError(
+                f"{where}: `action_tolerance_ms` must be a number above 0, not {tolerance!r}."
+            )
+        return cls(
+            cloud_topic=raw.get("cloud_topic"),
+            wrench_topics=dict(topics),
+            world_frame=raw.get("world_frame"),
+            salvage=bool(raw.get("salvage", False)),
+            action=ActionSpec.parse(raw["action"], where) if "action" in raw else None,
+            sensor=SensorConfig.parse(raw.get("sensor", {}), where),
+            action_tolerance_ms=float(tolerance),
+        )
+
+
+def pipeline_keys() -> tuple[str, ...]:
+    """The fields of :class:`IngestOptions` a pipeline's ingest stage may set, in order."""
+    return tuple(f.name for f in fields(IngestOptions) if f.metadata.get("pipeline", True))
 
 
 @dataclass

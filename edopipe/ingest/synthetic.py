@@ -29,6 +29,27 @@ from rosbags.typesys import Stores, get_typestore
 
 from edopipe.core.records import WrenchSeries
 from edopipe.errors import OutputExistsError, UsageError
+from edopipe.ingest.textiles import (
+    ARM_R,
+    ARM_X,
+    ARM_Z,
+    CLOTH,
+    F64,
+    JAW_AXIS,
+    JAW_WIDTH,
+    MIRROR,
+    PULL_Z,
+    SMALL,
+    X_C,
+    Motion,
+    RealSpec,
+    Textile,
+    bandage_motion,
+    cloth_points,
+    level_of,
+    pull_motion,
+    textiles_of,
+)
 from edopipe.sim.cloth import grid_mesh
 from edopipe.sim.depthcam import (
     ARM,
@@ -53,24 +74,10 @@ def _header(ts: Any, t_ns: int, frame: str) -> Any:
 
 
 BASE_STAMP_NS = 1_714_550_400_000_000_000  # 2024-05-01 08:00 UTC: fixed, never the wall clock
-CLOTH = 0.2  # m: square cloth, rest length from jaw to jaw and width along the jaw
-JAW_WIDTH, JAW_AXIS = 0.18, "x"  # m of each cloth edge held; the jaws run along base_link x
-X_C = 0.55  # m: the cloth's centre, in front of the robot
-PULL_Z, PULL_S0 = 0.42, 0.196  # m: gripper height and initial separation in the pull
-ARM_R, ARM_Z, ARM_X = 0.04, 0.30, (0.28, 0.82)  # m: forearm radius, axis height, x extent
-BANDAGE_Y = 0.075  # m: |y| of each gripper in the bandage
-TENSION0 = 0.08  # N: pretension of a held cloth
 IMAGE = (640, 480)  # depth sensor pixels; the camera streams a region of interest of them
 CAMERA_TARGET = (0.55, 0.0, 0.36)  # seen from the rig camera's offset: 36 deg from vertical
 CLOTH_NODES = 61  # per side of the cloth's triangle mesh, 3.3 mm apart
 FT_LEVER = 0.05  # m: the tool point lies this far along +z of its F/T sensor's frame
-_MATERIALS = (
-    ("cotton", "woven", (196, 62, 58)), ("wool", "knitted", (88, 108, 168)),
-    ("polyester", "woven", (62, 148, 92)), ("linen", "woven", (212, 200, 168)),
-    ("viscose", "knitted", (168, 92, 158)), ("silk", "woven", (228, 206, 118)),
-    ("nylon", "knitted", (72, 74, 84)), ("denim", "woven", (52, 82, 128)),
-    ("elastane blend", "knitted", (228, 128, 62)), ("acrylic", "knitted", (118, 186, 198)),
-)  # fmt: skip
 # Tool frames: x along the jaw, z towards the other gripper (A = left at +y, B = right at -y).
 _ROT_A = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
 _ROT_B = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
@@ -82,47 +89,6 @@ _POINT = np.dtype(  # PCL's PointXYZRGB: x y z, 4 bytes of padding, rgb, 12 more
 _FIELDS = (("x", 0), ("y", 4), ("z", 8), ("rgb", 16))  # all FLOAT32 (rgb packed, as PCL does)
 _CLOUD, _WRENCH = "sensor_msgs/msg/PointCloud2", "geometry_msgs/msg/WrenchStamped"
 _TF, _F64 = "tf2_msgs/msg/TFMessage", "std_msgs/msg/Float64"
-F64 = NDArray[np.float64]
-_MIRROR = np.array([1.0, -1.0, 1.0])  # gripper B mirrors gripper A across y = 0
-
-
-@dataclass(frozen=True)
-class Textile:
-    """One textile of a set; ``elastic_stiffness`` in N per unit strain, bending 0.01..5.01."""
-
-    sample_id: str
-    material: str
-    construction: str
-    elastic_stiffness: float
-    bending: float
-    mass: float  # kg
-    colour: tuple[int, int, int]
-    labelled: bool  # the manifest gives its physical properties
-
-
-@dataclass(frozen=True)
-class RealSpec:
-    """What :func:`write_real_samples` writes; ``points``: the pulled cloth's points per cloud."""
-
-    textiles: int = 4
-    seed: int = 0
-    levels: int = 30
-    level_seconds: float = 0.5
-    max_force: float = 1.0  # N, per gripper
-    pull_seconds: float = 4.0
-    pull_distance: float = 0.02  # m, growth of the grippers' separation
-    cloud_hz: float = 10.0
-    wrench_hz: float = 500.0
-    tf_hz: float = 100.0
-    command_hz: float = 20.0
-    points: int = 9000
-    storage: str = "mcap"  # or "sqlite3"
-    compress: bool = True  # zstd MCAP chunks, as rosbag2's MCAP storage writes by default
-    without_properties: tuple[str, ...] | None = None  # None: the last textile
-
-
-SMALL = {"points": 2000, "level_seconds": 0.2, "pull_seconds": 3.5}
-"""What ``small=True`` changes in a :class:`RealSpec`: 5 textiles are written in seconds."""
 
 
 @dataclass(frozen=True)
@@ -142,25 +108,6 @@ class _Camera:
     view: CameraView  # the rig's depth camera, its optical frame in base_link
     link: F64  # 4x4 base_link -> camera_link
     optical_in_link: F64  # 4x4 camera_link -> camera_depth_optical_frame
-
-
-@dataclass(frozen=True, eq=False)
-class _Motion:
-    """Gripper A's jaw centre (n, 3), cloth tension [N], the cloth's pull on A (n, 3), shape.
-
-    Gripper B and its pull mirror A's across y = 0 (:data:`_MIRROR`).
-    """
-
-    ga: F64
-    tension: F64
-    dir_a: F64
-    shape: F64  # pull: mid-span sag [m]; bandage: angle of the arc's ends [rad]
-    radius: float = 0.0  # bandage: radius and centre height of the arc over the arm [m]
-    centre_z: float = 0.0
-
-
-def _unit(v: F64) -> F64:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def _camera(points: int) -> _Camera:
@@ -192,109 +139,10 @@ def _camera(points: int) -> _Camera:
     return _Camera(view, optical @ np.linalg.inv(opt), opt)
 
 
-def _textiles(spec: RealSpec) -> tuple[Textile, ...]:
-    rng = np.random.default_rng([spec.seed, 7919])
-    stiffness = 10.0 + 3.0 * rng.permutation(13)  # the paper grid: 10 .. 46, step 3
-    bending = 0.01 + 0.5 * rng.integers(0, 11, spec.textiles)  # 0.01 .. 5.01, step 0.5
-    kinds = rng.permutation(len(_MATERIALS))
-    ids = [f"t{i + 1:02d}" for i in range(spec.textiles)]
-    unlabelled = set(ids[-1:] if spec.without_properties is None else spec.without_properties)
-    out = []
-    for i, sid in enumerate(ids):
-        material, construction, colour = _MATERIALS[int(kinds[i % len(kinds)])]
-        k, b = float(stiffness[i % 13]), round(float(bending[i]), 2)
-        mass = round(float(rng.uniform(0.004, 0.010)), 4)
-        out.append(Textile(sid, material, construction, k, b, mass, colour, sid not in unlabelled))
-    return tuple(out)
-
-
-def _pull_motion(tex: Textile, spec: RealSpec, t: F64) -> _Motion:
-    """The separation ramps up smoothly; tension = stiffness x strain past the rest length."""
-    x = np.clip((t - 0.5) / max(0.5, spec.pull_seconds - 1.0), 0.0, 1.0)
-    s = PULL_S0 + spec.pull_distance * x * x * (3 - 2 * x)
-    strain = 0.004 * np.logaddexp(0.0, (s / CLOTH - 1.0) / 0.004)  # a soft onset at 0.2 m
-    tension = tex.elastic_stiffness * strain + TENSION0
-    sag = (0.012 + 0.02 / (1.0 + tex.bending)) / (1.0 + tension / 0.4)
-    slope = 4 * sag / s / (1.0 + tex.bending)  # a cable's ends when limp, a beam's when stiff
-    one = np.ones(len(t))
-    ga = np.stack([X_C * one, s / 2, PULL_Z * one], axis=1)
-    dir_a = _unit(np.stack([0 * one, -one, -slope], axis=1))
-    return _Motion(ga, tension, dir_a, sag)
-
-
-def _drape(length: F64, r: float, zc: float) -> tuple[F64, F64]:
-    """Gripper height and arc end angle at which taut cloth of ``length`` wraps the arm."""
-
-    def path(zg: F64) -> tuple[F64, F64]:
-        d = np.hypot(BANDAGE_Y, zg - zc)
-        theta = np.minimum(np.arctan2(zg - zc, BANDAGE_Y) + np.arccos(r / d), np.pi / 2)
-        return 2 * np.sqrt(d * d - r * r) + r * (np.pi - 2 * theta), theta
-
-    lo, hi = np.full(len(length), zc - 0.3), np.full(len(length), zc + 0.05)
-    for _ in range(48):  # bisection: the path shortens as the grippers rise
-        mid = 0.5 * (lo + hi)
-        longer = path(mid)[0] > length
-        lo, hi = np.where(longer, mid, lo), np.where(longer, hi, mid)
-    return 0.5 * (lo + hi), path(0.5 * (lo + hi))[1]
-
-
-def _level_of(spec: RealSpec, t: F64) -> tuple[F64, NDArray[np.int64]]:
-    """The commanded levels (0 .. max_force, fixed step) and the one in force at ``t``."""
-    j = np.clip(np.floor(t / spec.level_seconds), 0, spec.levels - 1).astype(np.int64)
-    return np.linspace(0.0, spec.max_force, spec.levels), j
-
-
-def _bandage_motion(tex: Textile, spec: RealSpec, t: F64) -> _Motion:
-    """Each level pulls both grippers down; strain = tension / stiffness sets the drape."""
-    f, j = _level_of(spec, t)
-    tau = min(0.06, spec.level_seconds / 6)  # the force loop settles well within a level
-    force = f[j] + (f[np.maximum(j - 1, 0)] - f[j]) * np.exp(-(t - j * spec.level_seconds) / tau)
-    tension = force + TENSION0
-    r = ARM_R + 0.004 * tex.bending  # a stiffer cloth bends wider, off the arm's sides
-    zc = ARM_Z + ARM_R - r  # and still touches the arm's top
-    zg, theta = _drape(CLOTH * (1.0 + tension / tex.elastic_stiffness), r, zc)
-    one = np.ones(len(t))
-    ga = np.stack([X_C * one, BANDAGE_Y * one, zg], axis=1)
-    dir_a = _unit(
-        np.stack([0 * one, r * np.cos(theta), zc + r * np.sin(theta)], axis=1) - ga * [0, 1, 1]
-    )
-    return _Motion(ga, tension, dir_a, theta, r, zc)
-
-
-def _cloth(env: str, tex: Textile, m: _Motion, i: int, n: int, phase: float) -> F64:
-    """(n * n, 3) points of the cloth at motion sample ``i``, on a regular material grid."""
-    u, v = np.linspace(0.0, 1.0, n)[:, None], np.linspace(0.0, 1.0, n)[None, :]
-    x = X_C + (v - 0.5) * CLOTH + 0 * u
-    amp = 0.0006 / (1.0 + float(m.tension[i]))  # slight ripples that tension smooths out
-    ripple = amp * (0.5 + 0.5 * np.sin(2 * np.pi * (2.3 * u + 1.7 * v) + phase))
-    ya, zg = float(m.ga[i, 1]), float(m.ga[i, 2])
-    if env == "pull":
-        a = tex.bending / (1.0 + tex.bending)
-        shape = (1 - a) * 4 * u * (1 - u) + a * 16 * (u * (1 - u)) ** 2
-        loose = np.maximum(np.abs(x - X_C) - JAW_WIDTH / 2, 0.0)  # corners beyond the jaws
-        y = ya * (1 - 2 * u) + 0 * v
-        z = zg - float(m.shape[i]) * shape - 0.3 * loose * (0.5 + 0.5 * np.sin(np.pi * u))
-    else:  # straight from gripper A to the arm, an arc over its top, straight down to B
-        r, zc, th = m.radius, m.centre_z, float(m.shape[i])
-        py, pz = r * math.cos(th), zc + r * math.sin(th)
-        seg, arc = math.hypot(ya - py, zg - pz), r * (math.pi - 2 * th)
-        s = u * (2 * seg + arc) + 0 * v
-        q1, q3 = np.clip(s / seg, 0, 1), np.clip((s - seg - arc) / seg, 0, 1)
-        phi = th + np.clip(s - seg, 0, arc) / r
-        first, last = s < seg, s > seg + arc
-        y = np.where(
-            first, ya + (py - ya) * q1, np.where(last, (py - ya) * q3 - py, r * np.cos(phi))
-        )
-        z = np.where(
-            first, zg + (pz - zg) * q1, np.where(last, pz + (zg - pz) * q3, zc + r * np.sin(phi))
-        )
-    return np.stack([x, y, z + ripple], axis=-1).reshape(-1, 3)
-
-
 def _render(
     cam: _Camera,
     cloth: F64,
-    m: _Motion,
+    m: Motion,
     i: int,
     arm: bool,
     tex: Textile,
@@ -307,7 +155,7 @@ def _render(
     bodies = [
         box((0.0, -0.6, -0.05), (1.2, 0.6, 0.0), np.eye(4), TABLE),  # the table top, z = 0
         *gripper_bodies(m.ga[i], _ROT_A, JAW_WIDTH),
-        *gripper_bodies(m.ga[i] * _MIRROR, _ROT_B, JAW_WIDTH),
+        *gripper_bodies(m.ga[i] * MIRROR, _ROT_B, JAW_WIDTH),
         Body(cloth, faces, CLOTH_LABEL),
     ]
     if arm:
@@ -352,7 +200,7 @@ def _write_bag(
 ) -> None:
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
-    motion = _pull_motion if env == "pull" else _bandage_motion
+    motion = pull_motion if env == "pull" else bandage_motion
     duration = spec.pull_seconds if env == "pull" else spec.levels * spec.level_seconds
     ident = (0.0, 0.0, 0.0, 1.0)
     static = [
@@ -367,7 +215,7 @@ def _write_bag(
     events += _wrench_events(ts, env, tex, spec, t0, duration, rng)
     if env == "bandage":
         st = _stamps(t0, 0.0, spec.command_hz, duration)
-        f, j = _level_of(spec, (st - t0) / 1e9)
+        f, j = level_of(spec, (st - t0) / 1e9)
         for t, level in zip(st.tolist(), f[j].tolist(), strict=True):
             events.append((t, 5, bytes(ts.serialize_cdr(T[_F64](data=level), _F64))))
     events.sort(key=lambda e: (e[0], e[1]))
@@ -398,7 +246,7 @@ def _write_bag(
             for t, topic, payload in events[pos:end]:
                 bag.write(conns[topic], t, payload)
             pos = end
-            cloth = _cloth(env, tex, m, k, CLOTH_NODES, phase)
+            cloth = cloth_points(env, tex, m, k, CLOTH_NODES, phase)
             pts, rgb = _render(cam, cloth, m, k, env != "pull", tex, rng, noise)
             buf = np.zeros(len(pts), _POINT)
             buf["x"], buf["y"], buf["z"], buf["rgb"] = pts[:, 0], pts[:, 1], pts[:, 2], rgb
@@ -420,10 +268,10 @@ def _tf_events(
     ts: Any, env: str, tex: Textile, spec: RealSpec, t0: int, duration: float, rng: Any
 ) -> list[_Event]:
     """Both grippers' tracked poses on /tf, at the tf rate, with the tracker's noise."""
-    motion = _pull_motion if env == "pull" else _bandage_motion
+    motion = pull_motion if env == "pull" else bandage_motion
     st = _stamps(t0, 0.0, spec.tf_hz, duration)
     m = motion(tex, spec, (st - t0) / 1e9)
-    ga, gb = (g + rng.normal(0.0, 3e-5, g.shape) for g in (m.ga, m.ga * _MIRROR))  # tracking
+    ga, gb = (g + rng.normal(0.0, 3e-5, g.shape) for g in (m.ga, m.ga * MIRROR))  # tracking
     qa, qb = _quat(_ROT_A), _quat(_ROT_B)
     events: list[_Event] = []
     for k, t in enumerate(st.tolist()):
@@ -438,13 +286,13 @@ def _wrench_events(
     """Both F/T sensors' wrenches in their own frames, at the sensor rate, read through the
     rig's force noise (edopipe.sim.sensors)."""
     T = ts.types
-    motion = _pull_motion if env == "pull" else _bandage_motion
+    motion = pull_motion if env == "pull" else bandage_motion
     vec = T["geometry_msgs/msg/Vector3"]
     events: list[_Event] = []
     for topic, frame, start, rot in ((1, "ft_a", 0.0, _ROT_A), (2, "ft_b", 7e-4, _ROT_B)):
         st = _stamps(t0, start, spec.wrench_hz, duration)
         m = motion(tex, spec, (st - t0) / 1e9)
-        pull = m.dir_a * (_MIRROR if topic == 2 else 1.0) * m.tension[:, None]
+        pull = m.dir_a * (MIRROR if topic == 2 else 1.0) * m.tension[:, None]
         force = (pull + np.array([0, 0, -4.905 * tex.mass])) @ rot  # sensor frame: tool's axes
         exact = WrenchSeries(frame, frame, st, force, np.cross([0.0, 0.0, FT_LEVER], force))
         ft_rng = stream_rng(spec.seed, tex.sample_id, env, f"force/{frame}")
@@ -501,6 +349,36 @@ def _manifest(textiles: Sequence[Textile], spec: RealSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _write_bags(root: Path, chosen: Sequence[Textile], spec: RealSpec) -> None:
+    """A pull and a bandage bag of every textile, into ``root``."""
+    cam = _camera(spec.points)
+    for i, tex in enumerate(chosen):
+        for e, env in enumerate(("pull", "bandage")):
+            t0 = BASE_STAMP_NS + (600 * i + 120 * e) * 10**9  # 10 minutes per textile
+            rng = np.random.default_rng([spec.seed, i, e])
+            _write_bag(root / f"{tex.sample_id}-{env}", env, tex, spec, cam, t0, rng)
+
+
+def _resolved(spec: RealSpec | None, small: bool, **given: Any) -> RealSpec:
+    """``spec`` (default :class:`RealSpec`) with :data:`SMALL` when ``small`` and then every
+    given keyword that is not None; UsageError naming every value out of range."""
+    changes = {k: v for k, v in given.items() if v is not None}
+    spec = replace(spec or RealSpec(), **{**(SMALL if small else {}), **changes})
+    ids = [f"t{i + 1:02d}" for i in range(spec.textiles)]
+    checks = (
+        ("textiles must be 1..99", 1 <= spec.textiles <= 99),
+        ("levels must be at least 2", spec.levels >= 2),
+        ("cloud_hz must be 1..60", 1 <= spec.cloud_hz <= 60),
+        ("points must be 200..50000", 200 <= spec.points <= 50_000),  # the ROI fits 640x480
+        ("storage must be mcap or sqlite3", spec.storage in ("mcap", "sqlite3")),
+        ("without_properties must name textiles of the set",
+         set(spec.without_properties or ()) <= set(ids)),
+    )  # fmt: skip
+    if problems := [what for what, ok in checks if not ok]:
+        raise UsageError(f"Cannot write the sample set: {'; '.join(problems)}.")
+    return spec
+
+
 def write_real_samples(
     out_dir: Path | str,
     spec: RealSpec | None = None,
@@ -549,36 +427,19 @@ def write_real_samples(
     textile's sample id, the environment and the stream; the rest (tracking noise, latencies,
     colours) from the recording's own generator.
 
-    Physics (analytic): a 0.2 m x 0.2 m cloth held along two edges by 0.18 m jaws, stiffness
-    k [N per unit strain; 10..46 as the paper grid] and bending b [0.01..5.01]. Pull (4 s):
-    the separation grows from 0.196 m by 2 cm; tension = k x strain past the 0.2 m rest
-    length; the mid-span sag shrinks with tension, its profile a cable's when limp, a clamped
-    beam's when stiff. Bandage: a forearm (radius 4 cm along x, top at 0.34 m) under the
-    cloth; at force F the cloth of length 0.2 (1 + (F + 0.08) / k) runs taut from each gripper
-    (|y| = 7.5 cm) over an arc of radius 4 cm + 4 mm x b on the arm's top, so the grippers
-    sink by about F / k and a cloth that bends less easily drapes wider.
+    The physics is analytic (:mod:`edopipe.ingest.textiles`).
     """
-    changes: dict[str, Any] = {
-        k: v
-        for k, v in (("textiles", textiles), ("seed", seed), ("levels", levels),
-                     ("cloud_hz", cloud_hz), ("points", points), ("storage", storage))
-        if v is not None
-    }  # fmt: skip
-    if without_properties is not None:
-        changes["without_properties"] = tuple(without_properties)
-    spec = replace(spec or RealSpec(), **{**(SMALL if small else {}), **changes})
-    ids = [f"t{i + 1:02d}" for i in range(spec.textiles)]
-    checks = (
-        ("textiles must be 1..99", 1 <= spec.textiles <= 99),
-        ("levels must be at least 2", spec.levels >= 2),
-        ("cloud_hz must be 1..60", 1 <= spec.cloud_hz <= 60),
-        ("points must be 200..50000", 200 <= spec.points <= 50_000),  # the ROI fits 640x480
-        ("storage must be mcap or sqlite3", spec.storage in ("mcap", "sqlite3")),
-        ("without_properties must name textiles of the set",
-         set(spec.without_properties or ()) <= set(ids)),
-    )  # fmt: skip
-    if problems := [what for what, ok in checks if not ok]:
-        raise UsageError(f"Cannot write the sample set: {'; '.join(problems)}.")
+    spec = _resolved(
+        spec,
+        small,
+        textiles=textiles,
+        seed=seed,
+        levels=levels,
+        cloud_hz=cloud_hz,
+        points=points,
+        storage=storage,
+        without_properties=None if without_properties is None else tuple(without_properties),
+    )
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise OutputExistsError(f"{out} already exists and is not empty; choose a new folder.")
@@ -587,12 +448,8 @@ def write_real_samples(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        cam, chosen = _camera(spec.points), _textiles(spec)
-        for i, tex in enumerate(chosen):
-            for e, env in enumerate(("pull", "bandage")):
-                t0 = BASE_STAMP_NS + (600 * i + 120 * e) * 10**9  # 10 minutes per textile
-                rng = np.random.default_rng([spec.seed, i, e])
-                _write_bag(tmp / f"{tex.sample_id}-{env}", env, tex, spec, cam, t0, rng)
+        chosen = textiles_of(spec)
+        _write_bags(tmp, chosen, spec)
         (tmp / "manifest.toml").write_text(_manifest(chosen, spec), encoding="utf-8")
         if out.exists():
             out.rmdir()

@@ -7,7 +7,7 @@ Nothing here imports a stage: the built-in stages register themselves through
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -85,6 +85,14 @@ class StageSpec:
     check: ParamCheck | None = None
     keyed: bool = False
     file_params: tuple[FileParam, ...] = ()
+    keys: Callable[[], Iterable[str]] | None = None
+
+    def accepted(self) -> frozenset[str]:
+        """The keys a pipeline file may give this stage: what its ``keys`` derives from the
+        stage's typed record or library function (read when asked, so that registering loads
+        nothing heavy), else only its execution parameters."""
+        declared = self.keys() if self.keys is not None else ()
+        return frozenset({*declared, *self.execution_params})
 
 
 STAGES: dict[str, StageSpec] = {}
@@ -104,6 +112,7 @@ def register_stage(
     check: ParamCheck | None = None,
     keyed: bool = False,
     file_params: Sequence[FileParam] = (),
+    keys: Callable[[], Iterable[str]] | None = None,
 ) -> StageSpec:
     """Register (or with ``replace`` re-register) a stage callable under ``name``.
 
@@ -111,7 +120,9 @@ def register_stage(
     A ``keyed`` stage is also given the version id of its output, as the keyword ``store_key``
     (``fn(inputs, out_dir, params, store_key=...)``), to record in what it writes.
     ``file_params`` are the parameters that name files whose content counts (see
-    :class:`FileParam`); the stage is given each one's path in place of its value.
+    :class:`FileParam`); the stage is given each one's path in place of its value. ``keys``
+    gives the names of the parameters the stage takes, derived from where they are declared
+    (see :meth:`StageSpec.accepted`).
     """
     if not replace and name in STAGES:
         raise ConfigError(f"A stage named {name!r} is already registered.")
@@ -126,6 +137,7 @@ def register_stage(
         check=check,
         keyed=keyed,
         file_params=tuple(file_params),
+        keys=keys,
     )
     STAGES[name] = spec
     return spec

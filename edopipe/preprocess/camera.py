@@ -40,7 +40,7 @@ def graphs_from_camera(
     colour segmentation of the textile would keep them (here the segmentation is exact: the
     table, the sphere on the cloth and the arm would otherwise enter the slab fits).
     """
-    from edopipe.preprocess.graphs import grid_on_mesh
+    from edopipe.preprocess.mesh import grid_on_mesh
     from edopipe.sim import depthcam
     from edopipe.sim.cloth import grid_mesh
 

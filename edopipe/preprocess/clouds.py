@@ -22,7 +22,7 @@ from edopipe.preprocess.params import ExtractParams
 
 
 def graphs_from_mesh(ep: Episode, p: ExtractParams) -> GraphSeries:
-    from edopipe.preprocess.graphs import grid_from_mesh
+    from edopipe.preprocess.mesh import grid_from_mesh
 
     mesh = ep.graphs(TOPIC_MESH)
     rest = None

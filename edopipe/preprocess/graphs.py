@@ -6,7 +6,8 @@ in between follow the cloth from A to B. Columns run along the jaw: column 0 at 
 end of the jaw, column ``cols - 1`` at the ``+axis`` end, where ``axis`` is gripper A's jaw axis
 (gripper B's axis is flipped, if need be, to point the same way).
 
-From a mesh (:func:`grid_from_mesh`) the nodes are mesh vertices. From a point cloud
+From a mesh (:func:`edopipe.preprocess.mesh.grid_from_mesh`) the nodes are mesh vertices.
+From a point cloud
 (:func:`graph_from_cloud`) they follow Section V-A of the EDO-Net paper: ``cols`` equidistant
 nodes along each gripper's jaw, a thin slab of the cloud around the plane through each pair of
 corresponding jaw nodes, a 5th-degree polynomial fitted to the slab, and that curve cut into
@@ -16,6 +17,7 @@ corresponding jaw nodes, a 5th-degree polynomial fitted to the slab, and that cu
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,142 +27,12 @@ from edopipe.core.records import TransformSeries, quat_to_matrix
 from edopipe.preprocess.slabs import (
     MIN_GRIPPER_DISTANCE_M,
     GraphExtractionError,
+    check_grid_size,
     fit_slabs,
     unit,
 )
 
 _WEYL = (math.sqrt(5.0) - 1.0) / 2.0
-
-
-# --------------------------------------------------------------------------------------------
-# Meshes
-
-
-def mesh_grid_indices(
-    vertex_count: int,
-    mesh_rows: int,
-    mesh_cols: int,
-    rows: int = 8,
-    cols: int = 8,
-    rest: ArrayLike | None = None,
-    *,
-    explicit: bool = False,
-    where: str = "the mesh",
-) -> NDArray[np.int64]:
-    """Return the (rows * cols,) mesh vertex indices of the graph nodes, in row-major A-to-B order.
-
-    A regular grid mesh (``vertex_count == mesh_rows * mesh_cols``, vertices row-major with mesh
-    row 0 at gripper A's edge, no ``rest`` and not ``explicit``) gives evenly spaced rows and
-    columns, both edges included, rounded to the nearest index. Otherwise each node is the vertex
-    nearest to a regular rows x cols grid spanning the bounding box of ``rest``: (V, 2)
-    rest-shape coordinates, column 0 running from gripper A's edge to gripper B's, column 1 along
-    the jaw. Ties go to the lowest vertex index.
-    """
-    _check_grid_size(rows, cols, where)
-    if rest is None and not explicit and vertex_count == mesh_rows * mesh_cols:
-        if mesh_rows < rows or mesh_cols < cols:
-            raise GraphExtractionError(
-                f"{where}: the {mesh_rows} x {mesh_cols} mesh is coarser than the requested "
-                f"{rows} x {cols} graph; ask for at most {mesh_rows} x {mesh_cols} nodes."
-            )
-        r = np.rint(np.linspace(0, mesh_rows - 1, rows)).astype(np.int64)
-        c = np.rint(np.linspace(0, mesh_cols - 1, cols)).astype(np.int64)
-        return (r[:, None] * mesh_cols + c[None, :]).ravel()
-    if rest is None:
-        raise GraphExtractionError(
-            f"{where}: the mesh is not a regular {mesh_rows} x {mesh_cols} grid "
-            f"({vertex_count} vertices{', explicit topology' if explicit else ''}), so the graph "
-            "nodes need the rest-shape coordinates of the vertices; pass them as `rest`."
-        )
-    uv = np.asarray(rest, np.float64)
-    if uv.shape != (vertex_count, 2) or not np.isfinite(uv).all():
-        raise GraphExtractionError(
-            f"{where}: the rest shape must hold finite (u, v) coordinates for each of the "
-            f"{vertex_count} vertices, but it has shape {uv.shape}; pass one (u, v) row per vertex."
-        )
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    gu = np.linspace(lo[0], hi[0], rows)
-    gv = np.linspace(lo[1], hi[1], cols)
-    out = np.empty(rows * cols, np.int64)
-    for k, (u, v) in enumerate((u, v) for u in gu for v in gv):
-        out[k] = int(np.argmin((uv[:, 0] - u) ** 2 + (uv[:, 1] - v) ** 2))
-    if len(np.unique(out)) != len(out):
-        raise GraphExtractionError(
-            f"{where}: the mesh has too few vertices for a {rows} x {cols} graph: several nodes "
-            "fall on the same nearest rest vertex; use a finer mesh or fewer nodes."
-        )
-    return out
-
-
-def grid_from_mesh(
-    positions: ArrayLike,
-    mesh_rows: int,
-    mesh_cols: int,
-    rows: int = 8,
-    cols: int = 8,
-    rest: ArrayLike | None = None,
-    *,
-    explicit: bool = False,
-    where: str = "the mesh",
-) -> NDArray[np.float32]:
-    """Pick the (N, rows * cols, 3) graph nodes out of (N, V, 3) mesh positions (see module doc)."""
-    pos = np.asarray(positions, np.float32)
-    if pos.ndim != 3 or pos.shape[2] != 3:
-        raise GraphExtractionError(
-            f"{where}: mesh positions must have shape (N, V, 3), not {pos.shape}."
-        )
-    idx = mesh_grid_indices(
-        pos.shape[1], mesh_rows, mesh_cols, rows, cols, rest, explicit=explicit, where=where
-    )
-    return np.ascontiguousarray(pos[:, idx])
-
-
-def grid_on_mesh(
-    positions: ArrayLike,
-    faces: ArrayLike,
-    rest: ArrayLike,
-    rows: int = 8,
-    cols: int = 8,
-    *,
-    where: str = "the mesh",
-) -> NDArray[np.float32]:
-    """The (N, rows * cols, 3) points of a triangle mesh at evenly spaced rest coordinates.
-
-    Node ``(r, c)`` sits at the ``r``-th of ``rows`` evenly spaced values of the rest shape's
-    first coordinate (gripper A's edge to B's, both included) and the ``c``-th of ``cols`` of
-    its second (along the jaw), on the triangle of ``faces`` (F, 3) that holds it in the rest
-    shape ``rest`` (V, 2), by the same barycentric weights in every one of the (N, V, 3)
-    ``positions``. These are the material points a graph from a point cloud estimates, so this
-    is its ground truth; where they fall on vertices it equals :func:`grid_from_mesh`.
-    """
-    _check_grid_size(rows, cols, where)
-    pos = np.asarray(positions, np.float64)
-    tri = np.asarray(faces, np.int64)
-    uv = np.asarray(rest, np.float64)
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    gu, gv = np.meshgrid(np.linspace(lo[0], hi[0], rows), np.linspace(lo[1], hi[1], cols))
-    targets = np.stack([gu.T.ravel(), gv.T.ravel()], axis=1)  # row-major: r * cols + c
-    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
-    m = np.stack([b - a, c - a], axis=2)  # (F, 2, 2): columns b - a, c - a
-    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-    usable = np.abs(det) > 1e-15
-    rel = targets[:, None, :] - a[None]  # (K, F, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (rel[..., 0] * m[:, 1, 1] - rel[..., 1] * m[:, 0, 1]) / det
-        t = (rel[..., 1] * m[:, 0, 0] - rel[..., 0] * m[:, 1, 0]) / det
-    slack = np.minimum(np.minimum(s, t), 1.0 - s - t)  # >= 0 inside the triangle
-    slack = np.where(usable[None], slack, -np.inf)
-    face = np.argmax(slack, axis=1)  # the triangle that holds it best (ties: the lowest)
-    k = np.arange(len(targets))
-    if (slack[k, face] < -1e-9).any():
-        raise GraphExtractionError(
-            f"{where}: a graph node lies outside every triangle of the rest shape; the mesh "
-            "must cover its rest shape's bounding box."
-        )
-    w1, w2 = s[k, face], t[k, face]
-    weights = np.stack([1.0 - w1 - w2, w1, w2], axis=1)  # (K, 3)
-    corners = pos[:, tri[face]]  # (N, K, 3, 3)
-    return np.einsum("nkij,ki->nkj", corners, weights).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,34 +155,13 @@ def graph_from_cloud(
     in the world frame (default: the grippers' bounding box grown by 0.75 of the larger of
     their distance and the jaw width). ``where`` names the sample and time in error messages.
     """
-    _check_grid_size(rows, cols, where)
-    if degree < 2:
-        raise GraphExtractionError(
-            f"{where}: the curve degree must be at least 2 to pass through both grippers and "
-            f"bend, not {degree}."
-        )
-    pts_in = np.asarray(points, np.float32)
-    if pts_in.ndim != 2 or pts_in.shape[1] != 3:
-        raise GraphExtractionError(
-            f"{where}: the point cloud must have shape (P, 3), not {pts_in.shape}."
-        )
+    check_grid_size(rows, cols, where)
+    pts_in = _check_cloud(points, degree, where)
     ga, gb = _check_grippers(gripper_a, gripper_b, where)
     span = float(np.linalg.norm(gb - ga))
-    if len(pts_in) == 0:
-        raise GraphExtractionError(
-            f"{where}: the point cloud is empty, so no graph can be extracted; check that the "
-            "camera recorded the cloth at this time."
-        )
     lo, hi = _workspace(workspace, ga, gb, span, jaw_width, where)
     pts, n_cropped, downsampled = _preprocess(pts_in, lo, hi, preprocess, where)
-    n_needed = min_points * math.ceil(cols / 2)
-    if len(pts) < n_needed:
-        raise GraphExtractionError(
-            f"{where}: the cloud is far too sparse for a graph: {len(pts)} points are left "
-            f"after cropping to the workspace and removing outliers ({n_cropped} inside the "
-            f"box), fewer than the {n_needed} that half of the {cols} slabs need; check the "
-            "workspace box and the camera transform."
-        )
+    _check_enough_points(len(pts), n_cropped, min_points, cols, where)
 
     axis_a, axis_b, estimated = _jaw_axes(
         pts, ga, gb, gripper_a, gripper_b, jaw_axis, jaw_axis_local, min_points, where
@@ -319,22 +170,11 @@ def graph_from_cloud(
         pts, ga, gb, axis_a, axis_b, jaw_width, cols, min_points, where
     )
     estimated = estimated or measured
-    thickness = 0.5 * min(wa, wb) / (cols - 1) if slab is None else float(slab)
-    if not (math.isfinite(thickness) and thickness > 0):
-        raise GraphExtractionError(
-            f"{where}: the slab thickness must be a positive number of metres, not {slab}."
-        )
+    thickness = _thickness(slab, min(wa, wb), cols, where)
     grid, valid, counts, rms = fit_slabs(
         pts, nodes_a, nodes_b, axis_a, axis_b, rows, thickness, degree, min_points, max_gap, where
     )
-    n_valid = sum(c >= min_points for c in counts)
-    if n_valid < math.ceil(cols / 2):
-        listing = ", ".join(f"slab {j}: {c}" for j, c in enumerate(counts))
-        raise GraphExtractionError(
-            f"{where}: the cloud is far too sparse for a graph: only {n_valid} of {cols} slabs "
-            f"hold at least {min_points} points ({listing}); check the workspace box, the "
-            "camera transform and the gripper poses, or lower min_points."
-        )
+    _check_enough_slabs(counts, min_points, cols, where)
     stats = ExtractionStats(
         points_in=len(pts_in),
         points_cropped=n_cropped,
@@ -351,6 +191,61 @@ def graph_from_cloud(
         estimated_jaw=estimated,
         stats=stats,
     )
+
+
+def _check_cloud(points: ArrayLike, degree: int, where: str) -> NDArray[np.float32]:
+    """The cloud as (P, 3) float32; GraphExtractionError for a bad shape, an empty cloud or a
+    curve degree that cannot bend through both grippers."""
+    if degree < 2:
+        raise GraphExtractionError(
+            f"{where}: the curve degree must be at least 2 to pass through both grippers and "
+            f"bend, not {degree}."
+        )
+    pts = np.asarray(points, np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise GraphExtractionError(
+            f"{where}: the point cloud must have shape (P, 3), not {pts.shape}."
+        )
+    if len(pts) == 0:
+        raise GraphExtractionError(
+            f"{where}: the point cloud is empty, so no graph can be extracted; check that the "
+            "camera recorded the cloth at this time."
+        )
+    return pts
+
+
+def _thickness(slab: float | None, width: float, cols: int, where: str) -> float:
+    """The slab thickness [m]: ``slab``, or half the column spacing of the narrower jaw."""
+    thickness = 0.5 * width / (cols - 1) if slab is None else float(slab)
+    if not (math.isfinite(thickness) and thickness > 0):
+        raise GraphExtractionError(
+            f"{where}: the slab thickness must be a positive number of metres, not {slab}."
+        )
+    return thickness
+
+
+def _check_enough_points(n: int, n_cropped: int, min_points: int, cols: int, where: str) -> None:
+    """GraphExtractionError when the cleaned cloud cannot fill half of the slabs."""
+    n_needed = min_points * math.ceil(cols / 2)
+    if n < n_needed:
+        raise GraphExtractionError(
+            f"{where}: the cloud is far too sparse for a graph: {n} points are left "
+            f"after cropping to the workspace and removing outliers ({n_cropped} inside the "
+            f"box), fewer than the {n_needed} that half of the {cols} slabs need; check the "
+            "workspace box and the camera transform."
+        )
+
+
+def _check_enough_slabs(counts: Sequence[int], min_points: int, cols: int, where: str) -> None:
+    """GraphExtractionError when fewer than half of the slabs hold ``min_points`` points."""
+    n_valid = sum(c >= min_points for c in counts)
+    if n_valid < math.ceil(cols / 2):
+        listing = ", ".join(f"slab {j}: {c}" for j, c in enumerate(counts))
+        raise GraphExtractionError(
+            f"{where}: the cloud is far too sparse for a graph: only {n_valid} of {cols} slabs "
+            f"hold at least {min_points} points ({listing}); check the workspace box, the "
+            "camera transform and the gripper poses, or lower min_points."
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -383,13 +278,6 @@ def _jaw_nodes(
     nodes_a = ca + frac[:, None] * wa * axis_a
     nodes_b = cb + frac[:, None] * wb * axis_b
     return (nodes_a, wa), (nodes_b, wb), jaw_width is None
-
-
-def _check_grid_size(rows: int, cols: int, where: str) -> None:
-    if rows < 2 or cols < 2:
-        raise GraphExtractionError(
-            f"{where}: a graph needs at least 2 rows and 2 columns, not {rows} x {cols}."
-        )
 
 
 def _check_grippers(

@@ -58,6 +58,7 @@ from edopipe.io.episodes import (
     hash_record_path,
     read_hash_record,
 )
+from edopipe.io.inputs import episode_inputs
 from edopipe.preprocess.camera import graphs_from_camera
 from edopipe.preprocess.clouds import graphs_from_clouds, graphs_from_mesh
 from edopipe.preprocess.params import ExtractParams, SmoothParams
@@ -301,13 +302,10 @@ def _task(args: tuple[str, str, str, Any]) -> Staged | str:
     return fn(Path(src), Path(dst), params)  # run_stage commits what is written
 
 
-def episode_inputs(inputs: Sequence[Path]) -> list[Path]:
-    """Expand folders into their episode files, sorted; refuse an empty selection."""
-    from edopipe.io.mcapinfo import mcap_files
-
-    files = mcap_files(inputs, recursive=False)
-    if not files:
-        raise UsageError(f"No episodes (.mcap) found in {', '.join(map(str, inputs))}.")
+def _distinct_names(inputs: Sequence[Path]) -> list[Path]:
+    """The episodes ``inputs`` name (:func:`edopipe.io.inputs.episode_inputs`), refused when two
+    share a file name, under which both outputs would be written."""
+    files = episode_inputs(inputs)
     names = [f.name for f in files]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
@@ -329,7 +327,7 @@ def run_stage(
 
     if stage not in ("extract-graphs", "smooth-forces"):
         raise UsageError(f"Unknown stage {stage!r}.")
-    files = episode_inputs(inputs)
+    files = _distinct_names(inputs)
     out_dir = Path(out_dir)
     report = StageReport(stage)
     # Outputs are committed (fsync, rename, hash record) by one background thread, in order,

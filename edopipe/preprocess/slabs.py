@@ -22,6 +22,14 @@ class GraphExtractionError(InputError):
     """A mesh or point cloud that cannot give a cloth graph."""
 
 
+def check_grid_size(rows: int, cols: int, where: str) -> None:
+    """GraphExtractionError unless the graph has at least 2 rows and 2 columns."""
+    if rows < 2 or cols < 2:
+        raise GraphExtractionError(
+            f"{where}: a graph needs at least 2 rows and 2 columns, not {rows} x {cols}."
+        )
+
+
 def unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
     """``v`` scaled to length 1 (a zero vector as it is)."""
     n = float(np.linalg.norm(v))

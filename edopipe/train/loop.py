@@ -520,6 +520,13 @@ def train(
     model, loaded = _new_model(plan, start)
     info = {"init_rel": plan.init_rel, "init_loaded": loaded}
     res = run_epochs(plan, model, data, start, info, progress)
+    return _finish(plan, model, res, loaded, start)
+
+
+def _finish(
+    plan: Plan, model: nn.Module, res: _Outcome, loaded: str | None, start: Checkpoint | None
+) -> TrainResult:
+    """After the last epoch: the loss curve, the run card (written last) and the result."""
     cfg = plan.config
     write_loss_curve(
         plan.out_dir,

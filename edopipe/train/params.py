@@ -4,11 +4,12 @@ read them without loading it."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
 from edopipe.core.choices import Schedule
+from edopipe.core.params import default, help_line, names
 from edopipe.errors import UsageError, choice
 
 DEFAULT_T = 5  # the paper's tables use T = 5
@@ -85,18 +86,18 @@ class TrainParams:
     )
 
 
-TRAIN_PARAMS = tuple(f.name for f in fields(TrainParams))
+TRAIN_PARAMS = names(TrainParams)
 """The names of the training hyperparameters, in their declared order."""
 
 
 def train_default(name: str) -> Any:
     """The default of the training hyperparameter ``name``."""
-    return next(f.default for f in fields(TrainParams) if f.name == name)
+    return default(TrainParams, name)
 
 
 def train_help(name: str) -> str:
     """The one-line description of the training hyperparameter ``name``."""
-    return str(next(f.metadata["help"] for f in fields(TrainParams) if f.name == name))
+    return help_line(TrainParams, name)
 
 
 def exploration_indices(

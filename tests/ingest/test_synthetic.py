@@ -16,7 +16,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from edopipe.core.records import quat_to_matrix
 from edopipe.errors import OutputExistsError, UsageError
-from edopipe.ingest import synthetic as samples
+from edopipe.ingest import textiles
 from edopipe.ingest.synthetic import RealSampleSet, RealSpec, write_real_samples
 from edopipe.preprocess.graphs import GripperPose, graph_from_cloud, transform_points
 from edopipe.sim.sensors import D435
@@ -91,7 +91,7 @@ def test_manifest_lists_every_bag_with_frames_properties_and_actions(
     sensor = m["defaults"]["sensor"]
     assert sensor["world_frame"] == "base_link"
     assert (sensor["gripper_a_frame"], sensor["gripper_b_frame"]) == ("left_tool", "right_tool")
-    assert sensor["jaw_width"] == samples.JAW_WIDTH and sensor["jaw_axis"] == "x"
+    assert sensor["jaw_width"] == textiles.JAW_WIDTH and sensor["jaw_axis"] == "x"
     entries = {e["recording"]: e for e in m["recording"]}
     folders = {p.name for p in small_set.root.iterdir() if p.is_dir()}
     assert set(entries) == folders == {f"t0{i}-{e}" for i in (1, 2, 3) for e in ("pull", "bandage")}
@@ -212,7 +212,7 @@ def test_graph_extraction_finds_a_valid_grid(small_set: RealSampleSet, env: str)
         _world(bag, clouds[k]),
         GripperPose(a),
         GripperPose(b),
-        jaw_width=samples.JAW_WIDTH,
+        jaw_width=textiles.JAW_WIDTH,
         jaw_axis=[1.0, 0.0, 0.0],
         where=f"t01-{env}",
     )
@@ -223,10 +223,10 @@ def test_graph_extraction_finds_a_valid_grid(small_set: RealSampleSet, env: str)
     assert np.allclose(nodes[7].mean(axis=0), b, atol=1e-4)
     # Every node lies on the generator's own cloth surface at that time, within a few mm.
     spec, tex = small_set.spec, small_set.textiles[0]
-    motion = samples._pull_motion if env == "pull" else samples._bandage_motion
+    motion = textiles.pull_motion if env == "pull" else textiles.bandage_motion
     t0 = bag.stamps("/tf")[0]
     m = motion(tex, spec, np.array([(t_ns - t0) / 1e9]))
-    truth = samples._cloth(env, tex, m, 0, 201, 0.0)
+    truth = textiles.cloth_points(env, tex, m, 0, 201, 0.0)
     gap = np.min(np.linalg.norm(truth[None, :, :] - g.positions[:, None, :], axis=2), axis=1)
     assert float(np.mean(gap)) < 0.003 and float(np.max(gap)) < 0.008
     if env == "bandage":
@@ -238,12 +238,12 @@ def test_response_depends_on_the_textile(small_set: RealSampleSet) -> None:
     soft, stiff = by_k[0], by_k[-1]
     assert stiff.elastic_stiffness > soft.elastic_stiffness
 
-    def sink(t: samples.Textile) -> float:
+    def sink(t: textiles.Textile) -> float:
         bag = Bag(small_set.root / f"{t.sample_id}-bandage")
         stamps = bag.stamps("/tf")
         return float(bag.grippers(stamps[0])[0][2] - bag.grippers(stamps[-1])[0][2])
 
-    def pulled(t: samples.Textile, sensor: str = "a") -> float:
+    def pulled(t: textiles.Textile, sensor: str = "a") -> float:
         """How much the pull along tool z (towards the other gripper) grew over the pull: the
         sensor's per-recording bias (edopipe.sim.sensors.HEX_E) cancels."""
         msgs = Bag(small_set.root / f"{t.sample_id}-pull").msgs[f"/ft_{sensor}/wrench"]

@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from edopipe.preprocess.graphs import GripperPose, graph_from_cloud, grid_on_mesh
+from edopipe.preprocess.graphs import GripperPose, graph_from_cloud
+from edopipe.preprocess.mesh import grid_on_mesh
 from edopipe.sim import depthcam as dc
 from edopipe.sim.cloth import grid_mesh
 from edopipe.sim.sensors import D435, NO_CAMERA_NOISE, DepthCamera, stream_rng

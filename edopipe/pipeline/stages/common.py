@@ -4,7 +4,6 @@ parameters, and the wrapping of a parameter check."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError, UsageError
@@ -19,10 +18,6 @@ EXECUTION = ("workers", "executor")
 
 STORE_KEY = "store_key"
 """The keyword under which split and export get their folder's version id (never a param)."""
-
-
-def episode_paths(inputs: list[Path]) -> list[Path]:
-    return sorted(p for p in inputs if p.suffix == ".mcap" and not p.name.startswith("."))
 
 
 def checked(body: Callable[[Mapping[str, Any], str], None]) -> ParamCheck:

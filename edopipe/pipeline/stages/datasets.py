@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError
+from edopipe.io.inputs import episode_files
 from edopipe.pipeline.spec import ParamCheck, check_params, register_stage
 from edopipe.pipeline.stages.common import (
     STORE_KEY,
@@ -44,9 +45,7 @@ def _keyword_check_of(stage: str) -> ParamCheck:
     """The check of split's or export's keywords, found when a pipeline is checked."""
 
     def check(params: Mapping[str, Any], where: str) -> None:
-        from edopipe import datasets
-
-        _keyword_check(getattr(datasets, stage), stage)(params, where)
+        _keyword_check(_function(stage), stage)(params, where)
 
     return check
 
@@ -58,7 +57,7 @@ def split_stage(
     from edopipe.datasets import split
 
     _keyword_check(split, "split")(params, "The split stage")
-    episodes = [p for p in inputs if p.suffix == ".mcap" or p.is_dir()]
+    episodes = episode_files(inputs)
     split(episodes, out_dir / SPLIT_NAME, store_key=store_key, **params)
 
 
@@ -75,15 +74,21 @@ def export_stage(
             f"The export stage needs exactly one {SPLIT_NAME} among its inputs, got {len(splits)}; "
             "put a split stage before it."
         )
-    episodes = [p for p in inputs if p.suffix == ".mcap"]
+    episodes = episode_files(inputs)
     export(episodes, splits[0], out_dir, store_key=store_key, **params)
+
+
+def _function(name: str) -> Callable[..., Any]:
+    """``edopipe.datasets.<name>``: the library function of the stage."""
+    from edopipe import datasets
+
+    fn: Callable[..., Any] = getattr(datasets, name)
+    return fn
 
 
 def _library(name: str) -> str:
     """The module that defines ``edopipe.datasets.<name>``, wherever it lives."""
-    from edopipe import datasets
-
-    return str(getattr(datasets, name).__module__)
+    return str(_function(name).__module__)
 
 
 def register() -> None:
@@ -94,8 +99,10 @@ def register() -> None:
         stage_version(_library("split")),
         consumes=("episodes",),
         produces="split",
+        execution_params=(),
         description="assign samples to train/val/test by sample id",
         check=_keyword_check_of("split"),
+        keys=lambda: _keyword_names(_function("split")),
         keyed=True,
     )
     register_stage(
@@ -104,7 +111,9 @@ def register() -> None:
         stage_version(_library("export")),
         consumes=("episodes", "split"),
         produces="dataset",
+        execution_params=(),
         description="Arrow IPC shards and the dataset card",
         check=_keyword_check_of("export"),
+        keys=lambda: _keyword_names(_function("export")),
         keyed=True,
     )

@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError, PartialFailure, UsageError
+from edopipe.io.inputs import episode_files
 from edopipe.pipeline.spec import ParamCheck, check_params, register_stage
 from edopipe.pipeline.stages.common import (
     EXECUTION,
     checked,
-    episode_paths,
     stage_version,
 )
 from edopipe.pipeline.stages.train import check_executor
@@ -32,7 +32,7 @@ def _episode_stage(stage: str, params_cls: Any, allowed: set[str]) -> Any:
             stage_params = params_cls(**{k: v for k, v in p.items() if k in fields})
         except TypeError as err:
             raise ConfigError(f"The {stage} stage parameters are invalid: {err}.") from err
-        files = episode_paths(inputs)
+        files = episode_files(inputs)
         if not files:
             raise UsageError(f"The {stage} stage received no episodes from upstream.")
         report = run_stage(
@@ -80,6 +80,7 @@ def register() -> None:
         _episode_stage("extract-graphs", ExtractParams, extract_fields),
         stage_version("edopipe.preprocess.run", "edopipe.preprocess.graphs"),
         execution_params=EXECUTION,
+        keys=lambda: extract_fields,
         description="rows x cols graphs from meshes or clouds",
         check=_episode_check("extract-graphs", ExtractParams, extract_fields),
     )
@@ -88,6 +89,7 @@ def register() -> None:
         _episode_stage("smooth-forces", SmoothParams, smooth_fields),
         stage_version("edopipe.preprocess.run", "edopipe.preprocess.forces"),
         execution_params=EXECUTION,
+        keys=lambda: smooth_fields,
         description="Savitzky-Golay forces paired with the graphs",
         check=_episode_check("smooth-forces", SmoothParams, smooth_fields),
     )

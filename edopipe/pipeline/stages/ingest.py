@@ -8,34 +8,36 @@ from typing import Any
 
 from edopipe.errors import ConfigError, PartialFailure
 from edopipe.pipeline.spec import FileParam, ParamFile, check_params, register_stage
-from edopipe.pipeline.stages.common import (
-    EXECUTION,
-    checked,
-    stage_version,
-)
+from edopipe.pipeline.stages.common import checked, stage_version
 from edopipe.store.files import sha256_file
 
 DEFAULT_MANIFEST = "manifest.toml"
 
 
-_INGEST_KEYS = {
-    "manifest",
-    "world_frame",
-    "wrench_topics",
-    "cloud_topic",
-    "salvage",
-    "workers",
-    "action",
-    "sensor",
-    "action_tolerance_ms",
-}
+INGEST_EXECUTION = ("workers",)  # accepted for every stage's sake; ingest runs serially
+
+
+def ingest_keys() -> set[str]:
+    """The ingest stage's keys: its ``manifest`` and the fields of
+    :class:`edopipe.ingest.IngestOptions` a pipeline sets (declared there), and ``workers``."""
+    from edopipe.ingest.base import pipeline_keys
+
+    return {"manifest", *pipeline_keys(), *INGEST_EXECUTION}
+
+
+def _options(params: Mapping[str, Any], where: str) -> Any:
+    """The checked :class:`edopipe.ingest.IngestOptions` of the stage's parameters."""
+    from edopipe.ingest.base import IngestOptions
+
+    p = check_params(params, ingest_keys(), "ingest", where)
+    if not isinstance(p.get("manifest", DEFAULT_MANIFEST), str):
+        raise ConfigError(f"{where}: `manifest` must be a string, not {p['manifest']!r}.")
+    given = {k: v for k, v in p.items() if k not in ("manifest", *INGEST_EXECUTION)}
+    return IngestOptions.from_params(given, where)
 
 
 def _check_ingest(params: Mapping[str, Any], where: str) -> None:
-    p = check_params(params, _INGEST_KEYS, "ingest", where)
-    for key in ("manifest", "world_frame", "cloud_topic"):
-        if key in p and not isinstance(p[key], str):
-            raise ConfigError(f"{where}: `{key}` must be a string, not {p[key]!r}.")
+    _options(params, where)
 
 
 def _recordings(sources: Sequence[Path]) -> Path:
@@ -62,26 +64,15 @@ def manifest_file(value: Any, base: Path, sources: Sequence[Path]) -> ParamFile:
 
 def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `ingest`: recordings (a source folder) + a manifest -> episodes."""
-    from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
-    from edopipe.ingest import IngestOptions, ingest, sample_resolver
+    from edopipe.ingest import ingest, sample_resolver
 
-    p = check_params(params, _INGEST_KEYS, "ingest")
+    options = _options(params, "The ingest stage")
+    p = dict(params)
     root = _recordings(inputs)
     manifest_path = manifest_file(p.get("manifest", DEFAULT_MANIFEST), Path.cwd(), inputs).path
     manifest = manifest_path.resolve()
     sources = sorted(
         q for q in root.iterdir() if q.resolve() != manifest and not q.name.startswith(".")
-    )
-    options = IngestOptions(
-        cloud_topic=p.get("cloud_topic"),
-        wrench_topics=dict(p.get("wrench_topics", {})),
-        world_frame=p.get("world_frame"),
-        salvage=bool(p.get("salvage", False)),
-        action=ActionSpec.parse(p["action"], "the ingest stage's action")
-        if "action" in p
-        else None,
-        sensor=SensorConfig.parse(p.get("sensor", {}), "the ingest stage's sensor"),
-        action_tolerance_ms=float(p.get("action_tolerance_ms", DEFAULT_ACTION_TOLERANCE_MS)),
     )
     infos = sample_resolver(manifest=manifest_path)
     report = ingest(sources, out_dir, infos=infos, options=options)
@@ -101,7 +92,8 @@ def register() -> None:
         stage_version("edopipe.ingest", "edopipe.ingest.manifest", "edopipe.core.rig"),
         consumes=(),
         produces="episodes",
-        execution_params=EXECUTION,
+        execution_params=INGEST_EXECUTION,
+        keys=ingest_keys,
         description="recordings -> canonical episodes",
         check=checked(_check_ingest),
         file_params=(FileParam("manifest", manifest_file, DEFAULT_MANIFEST),),

@@ -108,6 +108,7 @@ def register() -> None:
         consumes=(),
         produces="episodes",
         execution_params=EXECUTION,
+        keys=_simulate_keys,
         description="pybullet cloth episodes over a parameter grid",
         check=checked(_check_simulate),
         file_params=(FileParam("grid", grid_file, DEFAULT_GRID),),

@@ -528,6 +528,7 @@ def register() -> None:
         consumes=("dataset",),
         produces="runs",
         execution_params=TRAIN_EXECUTION,
+        keys=_stage_keys,
         description="EDO-Net and baselines trained on an export",
         check=checked(check_train),
     )

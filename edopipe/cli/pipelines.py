@@ -1,0 +1,200 @@
+"""The commands that run and keep pipelines and their store: run, status, dag, gc, push, pull and
+demo."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from edopipe.cli import options as o
+from edopipe.cli.base import command_group, console, out
+from edopipe.cli.episodes import info
+from edopipe.cli.output import (
+    print_json,
+    show_lines,
+    show_results,
+)
+
+commands = command_group()
+"""The commands of this module, added to the application by :mod:`edopipe.cli.app`."""
+
+
+@commands.command()
+def run(
+    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
+    store: Annotated[
+        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage.")] = False,
+    until: Annotated[str | None, typer.Option(help="Stop after this stage.")] = None,
+    dry_run: Annotated[
+        bool, typer.Option(help="Check every parameter and show what would run; write nothing.")
+    ] = False,
+) -> None:
+    """Run a declared pipeline, skipping stages whose inputs and parameters are unchanged.
+
+    Example: edopipe run pipelines/sim-quick.toml --dry-run
+    """
+    if dry_run:
+        from edopipe.pipeline.status import status as plan
+
+        show_lines(out, plan(pipeline, store=store, force=force, until=until).dry_run_lines())
+        return
+    from edopipe.pipeline.runner import run as run_pipeline
+
+    report = run_pipeline(
+        pipeline, store=store, force=force, until=until, progress=lambda line: out.print(line)
+    )
+    out.print(f"{report.pipeline}: {len(report.ran)} stage(s) ran, {len(report.skipped)} skipped")
+    show_results(out, report)
+
+
+@commands.command()
+def status(
+    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
+    store: Annotated[
+        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
+    ] = None,
+    as_json: o.JsonOpt = False,
+) -> None:
+    """Show each stage as cached, stale or never run, and why (parameter, input or code).
+
+    Compares with the versions the pipeline's last run recorded (<store>/refs/<name>.json).
+
+    Example: edopipe status pipelines/sim-quick.toml --json
+    """
+    from edopipe.pipeline.status import status as stage_status
+
+    report = stage_status(pipeline, store=store)
+    if as_json:
+        print_json(report.to_json())
+        return
+    show_lines(out, report.lines())
+
+
+@commands.command()
+def dag(
+    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
+) -> None:
+    """Show the stages of a pipeline and the stages and sources each reads.
+
+    Example: edopipe dag pipelines/sim-quick.toml
+    """
+    from edopipe.pipeline.status import dag as stage_graph
+
+    show_lines(out, stage_graph(pipeline).lines())
+
+
+@commands.command()
+def gc(
+    store: Annotated[Path, typer.Argument(help="A store folder (e.g. data/store).")],
+    keep: Annotated[
+        list[str], typer.Option(help="Also keep this version: STAGE/VERSION-ID (repeatable).")
+    ] = [],  # noqa: B006 - typer needs a literal default
+    dry_run: Annotated[bool, typer.Option(help="List what would go, with sizes.")] = False,
+) -> None:
+    """Remove the versions no pipeline ref and no --keep reaches (their inputs stay).
+
+    Example: edopipe gc data/store --dry-run
+    """
+    from edopipe.store.gc import gc as collect
+
+    show_lines(out, collect(store, keep=keep, dry_run=dry_run).lines())
+
+
+@commands.command()
+def push(
+    store: Annotated[Path, typer.Argument(help="The store folder to copy from (data/store).")],
+    remote: Annotated[Path, typer.Argument(help="The remote: another store folder or share.")],
+    pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
+    keep: o.KeepOpt = [],  # noqa: B006
+    dry_run: o.TransferDryRunOpt = False,
+    overwrite: o.OverwriteRefsOpt = False,
+    as_json: o.JsonOpt = False,
+) -> None:
+    """Copy the versions the refs reach, and then the refs, to a remote store folder.
+
+    Versions the remote holds complete are not copied again; each copied one is verified
+    there before it appears. Exits 3 when a version or ref could not be copied.
+
+    Example: edopipe push data/store ../shared-store --pipeline sim-quick
+    """
+    from edopipe.store.remote import push as send
+
+    _transfer(send, store, remote, pipeline, keep, dry_run, overwrite, as_json)
+
+
+@commands.command()
+def pull(
+    remote: Annotated[Path, typer.Argument(help="The remote store folder to copy from.")],
+    store: Annotated[Path, typer.Argument(help="The store folder to copy into (data/store).")],
+    pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
+    keep: o.KeepOpt = [],  # noqa: B006
+    dry_run: o.TransferDryRunOpt = False,
+    overwrite: o.OverwriteRefsOpt = False,
+    as_json: o.JsonOpt = False,
+) -> None:
+    """Copy the versions a remote's refs reach, and then the refs, into a store folder.
+
+    Every file is rehashed against its manifest before the version appears in the store: a
+    damaged one is named and left out. Exits 3 when a version or ref could not be copied.
+
+    Example: edopipe pull ../shared-store data/store --dry-run
+    """
+    from edopipe.store.remote import pull as fetch
+
+    _transfer(fetch, remote, store, pipeline, keep, dry_run, overwrite, as_json)
+
+
+def _transfer(
+    fn: Callable[..., Any],
+    src: Path,
+    dst: Path,
+    pipelines: list[str],
+    keep: list[str],
+    dry_run: bool,
+    overwrite: bool,
+    as_json: bool,
+) -> None:
+    """Call push or pull with a progress bar on stderr, and print its report."""
+    from edopipe.cli.output import show_transfer, transfer_bar
+
+    with transfer_bar(console) as bar:
+        opts = {"pipelines": pipelines, "keep": keep, "dry_run": dry_run, "progress": bar}
+        report = fn(src, dst, overwrite_refs=overwrite, **opts)
+    show_transfer(out, report, as_json)
+
+
+@commands.command()
+def demo(
+    pipeline: Annotated[
+        str,
+        typer.Option(help="A built-in pipeline (sim-quick, sim-paper, ...) or a pipeline file."),
+    ] = "sim-quick",
+    store: Annotated[Path, typer.Option(help="Store folder.")] = Path("data/store"),
+) -> None:
+    """Run the main job on the embedded default: the sim-quick pipeline, then show its results.
+
+    Simulates the quick grid, extracts graphs, smooths forces, splits, exports, trains EDO-Net
+    and NC, evaluates them, shows `edopipe info` of one simulated episode and prints the
+    generalisation table and the figure paths. Works from any directory: the built-in
+    pipelines ship with edopipe, and the store is ./data/store unless --store says otherwise.
+
+    Example: edopipe demo --store scratch/store
+    """
+    from edopipe.pipeline.runner import run as run_pipeline
+    from edopipe.runtime.builtin import pipeline_file
+
+    report = run_pipeline(
+        pipeline_file(pipeline), store=store, progress=lambda line: out.print(line)
+    )
+    for stage in report.stages:
+        if stage.stage in ("simulate", "ingest"):
+            episode = next(iter(sorted(stage.out_dir.glob("*.mcap"))), None)
+            if episode is not None:
+                info(episode)
+            break
+    show_results(out, report)

@@ -1,0 +1,121 @@
+"""Each stage's parameters are declared once (a typed record or its library function's
+keywords): the keys the stage's check accepts, the keys its spec lists and the options of the
+command of the same name agree, defaults included."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Any
+
+import pytest
+import typer
+
+from edopipe.cli.app import app
+from edopipe.errors import ConfigError
+from edopipe.pipeline.spec import STAGES, StageSpec
+from edopipe.pipeline.stages import register_builtin
+
+# The option of the command that sets a stage key, where the names differ.
+ALIAS = {
+    "simulate": {"envs": "env"},
+    "ingest": {"wrench_topics": "wrench_topic", "sensor": "sensor_key", "action": "action_topic"},
+    "extract-graphs": {
+        "seed": "sensor_seed",
+        "gripper_a_frame": "gripper_frames",
+        "gripper_b_frame": "gripper_frames",
+    },
+    "smooth-forces": {"seed": "sensor_seed", "rate_hz": "rate"},
+    "train": {"envs": "env", "variants": "variant", "seeds": "seed", "T_max": "t_max"},
+}
+# The keys only a pipeline sets, with the reason the command lacks them.
+PIPELINE_ONLY = {
+    "ingest": {"workers"},  # ingest reads its recordings one by one
+    "extract-graphs": {"camera"},  # a table overriding the camera's figures by name
+    "smooth-forces": {"force_noise"},  # a table overriding the F/T noise figures by name
+    "train": {"runs", "executor", "workers"},  # the stage's list of runs and how it runs them
+}
+
+
+def _defaults(stage: str) -> dict[str, Any]:
+    """The defaults where each stage declares its keys."""
+    from edopipe import datasets
+    from edopipe.evaluate.params import EvaluateParams
+    from edopipe.ingest.base import IngestOptions
+    from edopipe.preprocess.params import ExtractParams, SmoothParams
+    from edopipe.sim.run import simulate
+    from edopipe.train.params import TrainParams
+
+    def of_record(record: type) -> dict[str, Any]:
+        return {
+            f.name: f.default
+            for f in dataclasses.fields(record)
+            if f.default is not dataclasses.MISSING
+        }
+
+    def of_function(fn: Any) -> dict[str, Any]:
+        return {n: p.default for n, p in inspect.signature(fn).parameters.items()}
+
+    return {
+        "simulate": of_function(simulate),
+        "ingest": of_record(IngestOptions),
+        "extract-graphs": of_record(ExtractParams),
+        "smooth-forces": of_record(SmoothParams),
+        "split": of_function(datasets.split),
+        "export": of_function(datasets.export),
+        "train": of_record(TrainParams),
+        "evaluate": of_record(EvaluateParams),
+    }[stage]
+
+
+def _spec(stage: str) -> StageSpec:
+    register_builtin()
+    return STAGES[stage]
+
+
+def _options(command: str) -> dict[str, Any]:
+    group = typer.main.get_command(app)
+    return {p.name: p for p in group.commands[command].params}  # type: ignore[attr-defined]
+
+
+BUILTIN = ["simulate", "ingest", "extract-graphs", "smooth-forces", "split", "export", "train"]
+BUILTIN += ["evaluate"]
+
+
+@pytest.mark.parametrize("stage", BUILTIN)
+def test_the_check_refuses_a_typo_listing_exactly_the_declared_keys(stage: str) -> None:
+    spec = _spec(stage)
+    keys = sorted(spec.accepted() - {"overwrite"})
+    assert spec.check is not None
+    typo = keys[0] + "x"
+    with pytest.raises(ConfigError, match=rf"Did you mean '{keys[0]}'\?") as err:
+        spec.check({typo: 1}, "p.toml, stage 1")
+    listed = str(err.value).split("it takes ", 1)[1].split(".", 1)[0].split(", ")
+    assert listed == keys
+
+
+@pytest.mark.parametrize("stage", BUILTIN)
+def test_every_key_of_a_stage_is_an_option_of_its_command_with_the_same_default(
+    stage: str,
+) -> None:
+    options = _options(stage)
+    defaults = _defaults(stage)
+    alias = ALIAS.get(stage, {})
+    for key in sorted(_spec(stage).accepted() - PIPELINE_ONLY.get(stage, set())):
+        name = alias.get(key, key.lower())
+        assert name in options, f"{stage}: no option for the key {key!r}"
+        if key in alias or key not in defaults:
+            continue
+        given, declared = options[name].default, defaults[key]
+        if isinstance(declared, tuple | list) and isinstance(given, str):
+            given = tuple(x for x in given.split(","))
+            declared = tuple(map(str, declared))
+        if declared is None or callable(declared):
+            continue
+        assert given == declared, f"{stage}: --{name} defaults to {given!r}, not {declared!r}"
+
+
+def test_the_pipeline_only_keys_are_keys() -> None:
+    for stage, keys in PIPELINE_ONLY.items():
+        assert keys <= _spec(stage).accepted(), stage
+        assert not keys & {p for p in _options(stage)}, stage
