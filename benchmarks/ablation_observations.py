@@ -54,7 +54,8 @@ class Job:
 def _train(job: Job) -> Path:
     import torch
 
-    from edopipe.train import RUN_CARD_NAME, train
+    from edopipe.train.loop import train
+    from edopipe.train.runs import RUN_CARD_NAME
 
     torch.set_num_threads(1)
     if not (job.out_dir / RUN_CARD_NAME).is_file():
@@ -102,7 +103,7 @@ def _config_key(job: Job) -> str:
 
 def _score(jobs: Sequence[Job], out: Path) -> tuple[dict[str, dict[str, list[float]]], dict]:
     """Val MSE per config and env (one value per seed), and the val probe per config and T."""
-    from edopipe.evaluate import evaluate
+    from edopipe.evaluate.run import evaluate
 
     report = evaluate(
         [j.out_dir for j in jobs],

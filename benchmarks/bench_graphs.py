@@ -59,7 +59,7 @@ def _measure() -> dict[str, float]:
     import open3d as o3d
     from scipy.signal import savgol_filter
 
-    from edopipe.core.records import WrenchSeries
+    from edopipe.core.series import WrenchSeries
     from edopipe.preprocess.forces import smooth
     from edopipe.preprocess.graphs import GripperPose, graph_from_cloud
 

@@ -32,7 +32,9 @@ from benchmarks.common import Row, interleaved
 from benchmarks.reference_edgelist import EdgeListEdoNet
 from edopipe.model import EdoNet, ModelConfig, Variant
 from edopipe.model.kernels import disabled, edge_kernels
-from edopipe.train import DeviceData, TrainConfig, Trainer, adam
+from edopipe.train.config import TrainConfig
+from edopipe.train.device import DeviceData
+from edopipe.train.trainer import Trainer, adam
 
 T_OBS = 5
 THREADS_ENV = "EDOPIPE_BENCH_THREADS"

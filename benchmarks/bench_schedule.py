@@ -42,9 +42,12 @@ import torch
 
 from benchmarks.common import Row
 from edopipe.datasets.torchdata import load_split
-from edopipe.train import LOG_NAME, Trainer, load_run, prepare_data, train
 from edopipe.train.curves import epoch_seconds
+from edopipe.train.device import prepare_data
+from edopipe.train.loop import train
+from edopipe.train.runs import LOG_NAME, load_run
 from edopipe.train.schedule import SCHEDULES, default_warmup
+from edopipe.train.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 PIPELINE = ROOT / "pipelines" / "sim-quick.toml"

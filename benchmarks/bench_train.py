@@ -18,7 +18,9 @@ import torch.nn.functional as F
 from benchmarks.common import Row, interleaved
 from edopipe.datasets.splitter import split_counts
 from edopipe.model import EdoNet, ModelConfig, Variant
-from edopipe.train import DeviceData, TrainConfig, Trainer, adam, resolve_device
+from edopipe.train.config import TrainConfig, resolve_device
+from edopipe.train.device import DeviceData
+from edopipe.train.trainer import Trainer, adam
 
 SAMPLES = 143
 DATAPOINTS = 30  # per sample and environment

@@ -11,7 +11,8 @@ def write_cloud_episode(path: Path) -> Path:
     """Write the episode to ``path`` (seed 0) and return the path."""
     import numpy as np
 
-    from edopipe.core.records import EpisodeMeta, PointCloud, TransformSeries, WrenchSeries
+    from edopipe.core.records import EpisodeMeta
+    from edopipe.core.series import PointCloud, TransformSeries, WrenchSeries
     from edopipe.io import episodes
 
     rng = np.random.default_rng(0)

@@ -8,14 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edopipe.core.records import (
-    ActionSeries,
-    EpisodeMeta,
-    GraphSeries,
-    PointCloud,
-    TransformSeries,
-    WrenchSeries,
-)
+from edopipe.core.records import EpisodeMeta
+from edopipe.core.series import ActionSeries, GraphSeries, PointCloud, TransformSeries, WrenchSeries
 from edopipe.io import episodes
 
 

@@ -197,7 +197,7 @@ def lineage(
 
     is_run = (path / "run.json").is_file() and not (path / "manifest.json").is_file()
     if is_run:
-        from edopipe.train import run_lineage
+        from edopipe.train.lineage import run_lineage
 
         chain = run_lineage(path)
     else:
@@ -244,7 +244,9 @@ def train_cmd(
     """
     import torch
 
-    from edopipe.train import LAST_CHECKPOINT, RUN_CARD_NAME, train
+    from edopipe.train.loop import train
+    from edopipe.train.params import hyperparameters
+    from edopipe.train.runs import LAST_CHECKPOINT, RUN_CARD_NAME
 
     cli_checks.train_options(variant, env, schedule, device, explore_sampling, t_sampling)
     if not resume and any((out_dir / n).exists() for n in (RUN_CARD_NAME, LAST_CHECKPOINT)):
@@ -258,23 +260,11 @@ def train_cmd(
         out_dir,
         variant=variant,
         env=env,
-        T=t,
-        explore_sampling=explore_sampling,
-        T_sampling=t_sampling,
-        T_max=t_max,
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        weight_decay=weight_decay,
-        schedule=schedule,
-        warmup_epochs=warmup_epochs,
-        seed=seed,
         device=device,
         resume=resume,
-        inverse=inverse,
-        os_weight=os_weight,
         init_from=init_from,
         freeze_adaptation=freeze_adaptation,
+        **hyperparameters(locals()),  # one option per field of TrainParams
     )
     out.print(
         f"{r.run_dir}: best epoch {r.best_epoch} ({r.selection_split} loss {r.best_loss:.4g}), "
@@ -310,7 +300,7 @@ def evaluate_cmd(
     import torch
 
     from edopipe.cli.checks import refuse_existing
-    from edopipe.evaluate import evaluate
+    from edopipe.evaluate.run import evaluate
 
     refuse_existing(out_dir, overwrite, "a report")
     torch.set_num_threads(threads)

@@ -19,37 +19,24 @@ from typing import Any
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
-    BarColumn,
-    DownloadColumn,
-    MofNCompleteColumn,
     Progress,
-    TextColumn,
-    TimeRemainingColumn,
-    TransferSpeedColumn,
 )
 from rich.table import Table
 
 from edopipe.errors import LossyResult, PartialFailure
+from edopipe.runtime.bars import bar
 
 
 def progress_bar(
     console: Console, items: Iterator[Path], total: int, label: str = "working"
 ) -> Iterator[Path]:
     """Wrap an iterator of paths in a rich progress bar with a count and an ETA."""
-    with Progress(
-        TextColumn(f"[bold]{escape(label)}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.description}"),
-        console=console,
-        transient=False,
-    ) as bar:
-        task = bar.add_task("", total=total)
+    with bar(label, console=console) as shown:
+        task = shown.add_task("", total=total)
         for item in items:
-            bar.update(task, description=escape(item.name))
+            shown.update(task, description=escape(item.name))
             yield item
-            bar.advance(task)
+            shown.advance(task)
 
 
 def stage_summary(console: Console, out: Console, report: object) -> None:
@@ -398,29 +385,20 @@ BAR_MIN_BYTES = 50_000_000
 def transfer_bar(console: Console) -> Iterator[Callable[[Any], None]]:
     """A progress callback for :func:`edopipe.store.remote.transfer`: a bar over bytes on
     ``console``, drawn once the transfer is more than a few versions or large."""
-    bar: Progress | None = None
+    copying: Progress | None = None  # drawn from the first update worth a bar
     task = None
     try:
 
         def update(p: Any) -> None:
-            nonlocal bar, task
-            if bar is None:
+            nonlocal copying, task
+            if copying is None:
                 if p.total_versions < BAR_MIN_VERSIONS and p.total_bytes < BAR_MIN_BYTES:
                     return
-                bar = Progress(
-                    TextColumn("[bold]copy"),
-                    BarColumn(),
-                    DownloadColumn(),
-                    TransferSpeedColumn(),
-                    TimeRemainingColumn(),
-                    TextColumn("{task.description}"),
-                    console=console,
-                    transient=False,
-                )
-                bar.start()
-                task = bar.add_task("", total=p.total_bytes)
+                copying = bar("copy", size=True, console=console)
+                copying.start()
+                task = copying.add_task("", total=p.total_bytes)
             assert task is not None
-            bar.update(
+            copying.update(
                 task,
                 completed=p.done_bytes,
                 description=escape(f"{p.done_versions + 1}/{p.total_versions} {p.current}"),
@@ -428,8 +406,8 @@ def transfer_bar(console: Console) -> Iterator[Callable[[Any], None]]:
 
         yield update
     finally:
-        if bar is not None:
-            bar.stop()
+        if copying is not None:
+            copying.stop()
 
 
 def show_transfer(out: Console, report: Any, as_json: bool) -> None:

@@ -3,9 +3,8 @@ demo."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -105,67 +104,66 @@ def gc(
     show_lines(out, collect(store, keep=keep, dry_run=dry_run).lines())
 
 
-@commands.command()
-def push(
-    store: Annotated[Path, typer.Argument(help="The store folder to copy from (data/store).")],
-    remote: Annotated[Path, typer.Argument(help="The remote: another store folder or share.")],
-    pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
-    keep: o.KeepOpt = [],  # noqa: B006
-    dry_run: o.TransferDryRunOpt = False,
-    overwrite: o.OverwriteRefsOpt = False,
-    as_json: o.JsonOpt = False,
+def _transfer_command(
+    name: str, source: tuple[str, str], destination: tuple[str, str], doc: str
 ) -> None:
+    """Register ``edopipe push`` or ``pull``: copy from the store folder ``source`` to
+    ``destination`` (each a metavar and its help), with the options both commands share."""
+
+    def command(
+        src: Path,
+        dst: Path,
+        pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
+        keep: o.KeepOpt = [],  # noqa: B006
+        dry_run: o.TransferDryRunOpt = False,
+        overwrite: o.OverwriteRefsOpt = False,
+        as_json: o.JsonOpt = False,
+    ) -> None:
+        from edopipe.cli.output import show_transfer, transfer_bar
+        from edopipe.store import remote
+
+        with transfer_bar(console) as bar:
+            options = remote.TransferOptions(tuple(pipeline), tuple(keep), dry_run, overwrite, bar)
+            report = getattr(remote, name)(src, dst, options)
+        show_transfer(out, report, as_json)
+
+    # The arguments' names and help differ between push and pull; the annotations are real
+    # objects here (this module's are strings, read in its globals, where these are not).
+    command.__annotations__["src"] = Annotated[
+        Path, typer.Argument(metavar=source[0], help=source[1], show_default=False)
+    ]
+    command.__annotations__["dst"] = Annotated[
+        Path, typer.Argument(metavar=destination[0], help=destination[1], show_default=False)
+    ]
+    command.__doc__ = doc
+    command.__name__ = name
+    commands.command(name)(command)
+
+
+_transfer_command(
+    "push",
+    ("STORE", "The store folder to copy from (data/store)."),
+    ("REMOTE", "The remote: another store folder or share."),
     """Copy the versions the refs reach, and then the refs, to a remote store folder.
 
     Versions the remote holds complete are not copied again; each copied one is verified
     there before it appears. Exits 3 when a version or ref could not be copied.
 
     Example: edopipe push data/store ../shared-store --pipeline sim-quick
-    """
-    from edopipe.store.remote import push as send
-
-    _transfer(send, store, remote, pipeline, keep, dry_run, overwrite, as_json)
-
-
-@commands.command()
-def pull(
-    remote: Annotated[Path, typer.Argument(help="The remote store folder to copy from.")],
-    store: Annotated[Path, typer.Argument(help="The store folder to copy into (data/store).")],
-    pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
-    keep: o.KeepOpt = [],  # noqa: B006
-    dry_run: o.TransferDryRunOpt = False,
-    overwrite: o.OverwriteRefsOpt = False,
-    as_json: o.JsonOpt = False,
-) -> None:
+    """,
+)
+_transfer_command(
+    "pull",
+    ("REMOTE", "The remote store folder to copy from."),
+    ("STORE", "The store folder to copy into (data/store)."),
     """Copy the versions a remote's refs reach, and then the refs, into a store folder.
 
     Every file is rehashed against its manifest before the version appears in the store: a
     damaged one is named and left out. Exits 3 when a version or ref could not be copied.
 
     Example: edopipe pull ../shared-store data/store --dry-run
-    """
-    from edopipe.store.remote import pull as fetch
-
-    _transfer(fetch, remote, store, pipeline, keep, dry_run, overwrite, as_json)
-
-
-def _transfer(
-    fn: Callable[..., Any],
-    src: Path,
-    dst: Path,
-    pipelines: list[str],
-    keep: list[str],
-    dry_run: bool,
-    overwrite: bool,
-    as_json: bool,
-) -> None:
-    """Call push or pull with a progress bar on stderr, and print its report."""
-    from edopipe.cli.output import show_transfer, transfer_bar
-
-    with transfer_bar(console) as bar:
-        opts = {"pipelines": pipelines, "keep": keep, "dry_run": dry_run, "progress": bar}
-        report = fn(src, dst, overwrite_refs=overwrite, **opts)
-    show_transfer(out, report, as_json)
+    """,
+)
 
 
 @commands.command()

@@ -4,7 +4,7 @@ Real rigs publish chains (``base_link -> camera_link -> camera_depth_optical_fra
 transform from the world to every frame. :class:`TransformTree` finds the chain between two
 frames (each link may be walked either way) and composes the latest sample of each link at or
 before a time, as tf's ``lookupTransform`` does without interpolation. The records only hold
-single parent/child series (:class:`~edopipe.core.records.TransformSeries`); the chain search and
+single parent/child series (:class:`~edopipe.core.series.TransformSeries`); the chain search and
 the composition are what this module adds.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from edopipe.core.records import TransformSeries
+from edopipe.core.series import TransformSeries
 from edopipe.errors import InputError
 
 __all__ = ["TransformTree"]

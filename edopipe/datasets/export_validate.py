@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import EpisodeMeta, GraphSeries, NodeOrder
+from edopipe.core.records import EpisodeMeta
+from edopipe.core.series import GraphSeries, NodeOrder
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV, INTERACTION_ENVS
 from edopipe.datasets.splitfile import SplitFile
 from edopipe.errors import DuplicateSampleError, InputError, UsageError

@@ -7,22 +7,7 @@ loads no torch, so that the command line and the stage check can read the parame
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from edopipe.evaluate.params import DEFAULT_PROBE_T, EvaluateParams
-    from edopipe.evaluate.qualitative import pick_samples
-    from edopipe.evaluate.report import ProbeRow
-    from edopipe.evaluate.run import (
-        EvaluateReport,
-        bandage2lifting_table,
-        evaluate,
-        generalisation_table,
-        inverse_table,
-        probe_figure,
-        qualitative_figures,
-    )
-    from edopipe.evaluate.tables import ResultRow
+from typing import Any
 
 _MODULE = {
     "DEFAULT_PROBE_T": "params",
@@ -70,17 +55,4 @@ def __dir__() -> list[str]:
     return sorted(__all__)
 
 
-__all__ = [
-    "DEFAULT_PROBE_T",
-    "EvaluateParams",
-    "EvaluateReport",
-    "ProbeRow",
-    "ResultRow",
-    "bandage2lifting_table",
-    "evaluate",
-    "generalisation_table",
-    "inverse_table",
-    "pick_samples",
-    "probe_figure",
-    "qualitative_figures",
-]
+__all__ = sorted(_MODULE)

@@ -17,14 +17,10 @@ from torch import Tensor, nn
 from edopipe.evaluate.report import ProbeRow
 from edopipe.evaluate.scoring import Data, Run
 from edopipe.model import Variant
-from edopipe.train import (
-    DeviceData,
-    display_name,
-    exploration_indices,
-    param_statistics,
-    prepare_data,
-)
+from edopipe.train.config import display_name
+from edopipe.train.device import DeviceData, param_statistics, prepare_data
 from edopipe.train.groundtruth import complete
+from edopipe.train.params import exploration_indices
 
 __all__ = ["probe_run"]
 

@@ -20,7 +20,7 @@ from edopipe.evaluate.floors import varies
 from edopipe.evaluate.report import GraphPanel, plot_graphs
 from edopipe.evaluate.scoring import Data, Run, predict
 from edopipe.model import Variant
-from edopipe.train import display_name
+from edopipe.train.config import display_name
 
 __all__ = ["pick_samples", "qualitative"]
 

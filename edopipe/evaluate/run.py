@@ -92,9 +92,10 @@ from edopipe.evaluate.tables import (
     ordered,
     seed_lines,
 )
-from edopipe.runtime.allocator import log_console
-from edopipe.train import display_name, load_run, resolve_device
+from edopipe.runtime.bars import bar
+from edopipe.train.config import display_name, resolve_device
 from edopipe.train.groundtruth import not_probed, used_in_run
+from edopipe.train.runs import load_run
 
 Advance = Callable[[str], None]  # called after each step of the evaluation, with its name
 
@@ -330,19 +331,11 @@ def _progress(enabled: bool, total: int) -> Iterator[Advance]:
         yield lambda what: None
         return
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    bar = Progress(
-        TextColumn("[bold]evaluate[/bold]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.description}"),
-        TimeElapsedColumn(),
-        console=log_console(),
-    )
-    task = bar.add_task("", total=total)
-    with bar:
-        yield lambda what: bar.update(task, advance=1, description=escape(what))
+    steps = bar("evaluate", eta=False)
+    task = steps.add_task("", total=total)
+    with steps:
+        yield lambda what: steps.update(task, advance=1, description=escape(what))
 
 
 def evaluate(

@@ -22,18 +22,12 @@ from edopipe.datasets.shards import model_param_names
 from edopipe.datasets.torchdata import SplitTensors, load_split
 from edopipe.errors import InputError
 from edopipe.evaluate.floors import FloorData, FloorPrediction, forward_floors, inverse_floors
-from edopipe.train import (
-    EVAL_CHUNK,
-    DeviceData,
-    LoadedRun,
-    TrainConfig,
-    display_name,
-    exploration_indices,
-    forward,
-    param_statistics,
-    prepare_data,
-)
+from edopipe.train.config import EVAL_CHUNK, TrainConfig, display_name
+from edopipe.train.device import DeviceData, param_statistics, prepare_data
 from edopipe.train.groundtruth import needs_ground_truth, no_cloths_error, restrict
+from edopipe.train.params import exploration_indices
+from edopipe.train.runs import LoadedRun
+from edopipe.train.trainer import forward
 
 __all__ = [
     "Data",

@@ -19,7 +19,7 @@ from torch import Tensor
 from edopipe.evaluate.report import csv_bytes, markdown_table, mean_std, seed_spread, write_text
 from edopipe.evaluate.scoring import Data, Floor, Run, score_floors, spread
 from edopipe.model import Variant
-from edopipe.train import display_name
+from edopipe.train.config import display_name
 
 __all__ = [
     "CSV_HEADER",

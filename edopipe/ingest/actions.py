@@ -1,6 +1,6 @@
 """Actions of real recordings: from a command topic, or derived from the grippers or a wrench.
 
-Whatever the source, the result is an :class:`~edopipe.core.records.ActionSeries` on ``/action``,
+Whatever the source, the result is an :class:`~edopipe.core.series.ActionSeries` on ``/action``,
 the channel and ``edopipe.Action`` schema that simulated episodes use, at the recorded times:
 
 * **command topic**: one action per message, the value at a dotted ``field`` path of the
@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edopipe.core.frames import TransformTree
-from edopipe.core.records import ActionSeries, WrenchSeries
 from edopipe.core.rig import ActionFrom, ActionSpec, SensorConfig, TfMeasure, Unit
+from edopipe.core.series import ActionSeries, WrenchSeries
 from edopipe.errors import InputError
 from edopipe.ingest.base import check_times
 

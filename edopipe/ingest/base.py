@@ -13,7 +13,8 @@ from numpy.typing import NDArray
 
 from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, ActionSpec, SensorConfig
 from edopipe.errors import ConfigError, InputError
-from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits, Loss
+from edopipe.io.mcapfile import DEFAULT_LIMITS, Limits
+from edopipe.io.salvage import Loss
 
 
 class SourceKind(StrEnum):

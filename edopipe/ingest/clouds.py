@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import PointCloud
+from edopipe.core.series import PointCloud
 from edopipe.errors import InputError
 from edopipe.io.mcapfile import Limits
 

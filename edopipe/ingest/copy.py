@@ -7,12 +7,14 @@ from typing import cast
 
 from google.protobuf.message import DecodeError
 
-from edopipe.core.records import METADATA_NAME, EpisodeMeta, PointCloud
+from edopipe.core.records import METADATA_NAME, EpisodeMeta
+from edopipe.core.series import PointCloud
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.ingest.base import ConvertReport, IngestOptions, Sink, SourceKind
 from edopipe.io.descriptors import MESSAGE_TYPES
 from edopipe.io.episodes import EpisodeWriter
-from edopipe.io.mcapfile import Loss, McapFile
+from edopipe.io.mcapfile import McapFile
+from edopipe.io.salvage import Loss
 
 
 def read_meta(source: Path) -> EpisodeMeta:

@@ -84,41 +84,38 @@ import decimal
 import itertools
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from edopipe.core.records import TransformSeries, WrenchSeries
 from edopipe.errors import ConfigError, InputError, UnsafeNameError
 from edopipe.ingest.base import (
     ConvertReport,
     IngestOptions,
     Sink,
     SourceKind,
-    check_finite,
-    check_times,
 )
 from edopipe.ingest.clouds import (
     check_cloud_file,
     empty_cloud,
     read_cloud,
 )
-from edopipe.ingest.manifest import check_name, iter_csv
+from edopipe.ingest.csvfiles import (
+    TIME_UNITS,
+    checked_name,
+    parse_time,
+    read_tf_csv,
+    read_wrench_csv,
+    scaled_ns,
+    time_column,
+)
+from edopipe.ingest.manifest import iter_csv
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
 LAYOUT_FILE = "folder.toml"
 MAX_LAYOUT_BYTES = 1 << 20
 """Largest ``folder.toml`` read [bytes]."""
 
-_INT64_MAX = (1 << 63) - 1
-_UNITS = {"ns": 1, "us": 1_000, "ms": 1_000_000, "s": 1_000_000_000}
-_STEM_STAMP = re.compile(r"(?:.*?[^0-9.])?(?P<int>[0-9]{1,20})(?:\.(?P<frac>[0-9]{1,30}))?")
-_STAMP_S = re.compile(r"[0-9]{1,20}(?:\.[0-9]{0,30})?(?:[eE][+-]?[0-9]{1,3})?")
-_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
-_WIDE = re.compile(r"(?P<sensor>.+?)[_.](?P<axis>[ft][xyz])")
-_TF_COLUMNS = ("parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw")
 _LAYOUT_KEYS = (
     "clouds",
     "cloud_index",
@@ -129,92 +126,6 @@ _LAYOUT_KEYS = (
     "sensors",
     "wrench_frames",
 )
-
-
-# --- time stamps -------------------------------------------------------------------------
-
-
-def _scaled(value: decimal.Decimal, unit_ns: int, text: str, where: str) -> int:
-    """``value`` in units of ``unit_ns`` nanoseconds, rounded to the nearest ns and bounded."""
-    if not value.is_finite() or value < 0:
-        raise InputError(f"{where}: the time {text!r} is not a non-negative number.")
-    with decimal.localcontext() as ctx:
-        ctx.prec = 80
-        ns = int((value * unit_ns).to_integral_value(decimal.ROUND_HALF_EVEN))
-    if ns > _INT64_MAX:
-        raise InputError(
-            f"{where}: the time {text!r} is beyond the year 2262 in nanoseconds; check its unit."
-        )
-    return ns
-
-
-def parse_t_ns(text: str, where: str) -> int:
-    """Parse a ``t_ns`` cell: a non-negative integer number of nanoseconds."""
-    if not text.isascii() or not text.isdigit() or len(text) > 19:
-        raise InputError(
-            f"{where}: t_ns {text!r} is not a non-negative integer of nanoseconds; use a "
-            "stamp_s column for decimal seconds."
-        )
-    value = int(text)
-    if value > _INT64_MAX:
-        raise InputError(f"{where}: t_ns {text!r} does not fit in 64 bits.")
-    return value
-
-
-def parse_stamp_s(text: str, where: str) -> int:
-    """Parse a ``stamp_s`` cell (decimal seconds) into nanoseconds, rounding to the nearest."""
-    if not _STAMP_S.fullmatch(text):
-        raise InputError(
-            f"{where}: stamp_s {text!r} is not a non-negative decimal number of seconds."
-        )
-    return _scaled(decimal.Decimal(text), 1_000_000_000, text, where)
-
-
-def parse_filename_stamp(name: str, unit: str = "auto") -> int | None:
-    """The time [ns] a cloud file's name ends with, or None when its name holds no number."""
-    stem = name
-    for suffix in CLOUD_SUFFIXES:
-        if stem.lower().endswith(suffix):
-            stem = stem[: -len(suffix)]
-            break
-    match = _STEM_STAMP.fullmatch(stem)
-    if not match:
-        return None
-    text = match.group("int") + ("." + match.group("frac") if match.group("frac") else "")
-    if unit == "auto":
-        unit = "s" if match.group("frac") else "ns"
-    if unit not in _UNITS:
-        raise ConfigError(f"The file-name unit {unit!r} is not one of auto, ns, us, ms or s.")
-    return _scaled(decimal.Decimal(text), _UNITS[unit], text, f"cloud file {name}")
-
-
-def _time_column(header: Sequence[str], path: Path, line: int) -> tuple[int, str]:
-    """Index and name of the one time column (``t_ns`` or ``stamp_s``) of a CSV header."""
-    found = [c for c in ("t_ns", "stamp_s") if c in header]
-    if len(found) != 1:
-        raise InputError(
-            f"{path}, line {line}: the header needs exactly one time column, t_ns (integer "
-            f"nanoseconds) or stamp_s (decimal seconds); it has {', '.join(found) or 'none'}."
-        )
-    return header.index(found[0]), found[0]
-
-
-def _parse_time(column: str, text: str, where: str) -> int:
-    return parse_t_ns(text, where) if column == "t_ns" else parse_stamp_s(text, where)
-
-
-def _float(text: str, column: str, where: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise InputError(f"{where}: {column} {text!r} is not a number.") from None
-
-
-def _name(value: str, what: str, where: str) -> str:
-    try:
-        return check_name(value, what)
-    except UnsafeNameError as err:
-        raise UnsafeNameError(f"{where}: {err}") from err
 
 
 # --- folder.toml -------------------------------------------------------------------------
@@ -261,14 +172,14 @@ def read_layout(folder: Path) -> FolderLayout:
         table = doc.get(key, {})
         if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
             raise ConfigError(f"{path}: {key} must be a table of texts, e.g. {{ a = 'ft_a' }}.")
-        tables[key] = {k: _name(v, what, str(path)) for k, v in table.items()}
+        tables[key] = {k: checked_name(v, what, str(path)) for k, v in table.items()}
     unit = doc.get("filename_unit", "auto")
-    if unit != "auto" and unit not in _UNITS:
+    if unit != "auto" and unit not in TIME_UNITS:
         raise ConfigError(f"{path}: filename_unit {unit!r} is not one of auto, ns, us, ms or s.")
     return FolderLayout(
         clouds=doc.get("clouds", "."),
         cloud_index=doc.get("cloud_index"),
-        cloud_frame=_name(doc.get("cloud_frame", "camera"), "frame name", str(path)),
+        cloud_frame=checked_name(doc.get("cloud_frame", "camera"), "frame name", str(path)),
         filename_unit=unit,
         wrench=doc.get("wrench", "wrench.csv"),
         tf=doc.get("tf"),
@@ -327,13 +238,34 @@ def is_cloud_folder(path: Path) -> bool:
 # --- the cloud list ------------------------------------------------------------------------
 
 
+_STEM_STAMP = re.compile(r"(?:.*?[^0-9.])?(?P<int>[0-9]{1,20})(?:\.(?P<frac>[0-9]{1,30}))?")
+
+
+def parse_filename_stamp(name: str, unit: str = "auto") -> int | None:
+    """The time [ns] a cloud file's name ends with, or None when its name holds no number."""
+    stem = name
+    for suffix in CLOUD_SUFFIXES:
+        if stem.lower().endswith(suffix):
+            stem = stem[: -len(suffix)]
+            break
+    match = _STEM_STAMP.fullmatch(stem)
+    if not match:
+        return None
+    text = match.group("int") + ("." + match.group("frac") if match.group("frac") else "")
+    if unit == "auto":
+        unit = "s" if match.group("frac") else "ns"
+    if unit not in TIME_UNITS:
+        raise ConfigError(f"The file-name unit {unit!r} is not one of auto, ns, us, ms or s.")
+    return scaled_ns(decimal.Decimal(text), TIME_UNITS[unit], text, f"cloud file {name}")
+
+
 def _cloud_index(index: Path, clouds: Path, root: Path) -> list[tuple[int, Path]]:
     rows = iter_csv(index, "cloud index", InputError)
     line, header = next(rows)
     if "file" not in header:
         raise InputError(f"{index}, line {line}: the header needs a 'file' column.")
     col_file = header.index("file")
-    col_t, t_name = _time_column(header, index, line)
+    col_t, t_name = time_column(header, index, line)
     out: list[tuple[int, Path]] = []
     last_line = 0
     for line, cells in rows:
@@ -342,7 +274,7 @@ def _cloud_index(index: Path, clouds: Path, root: Path) -> list[tuple[int, Path]
         path = _contained(_inside(clouds, name, "cloud file"), root, "cloud file")
         if path.suffix.lower() not in CLOUD_SUFFIXES or not path.is_file():
             raise InputError(f"{where}: {name!r} is not a .ply or .pcd file of {clouds}.")
-        t = _parse_time(t_name, cells[col_t], where)
+        t = parse_time(t_name, cells[col_t], where)
         if out and t <= out[-1][0]:
             kind = "the same as" if t == out[-1][0] else "before"
             raise InputError(
@@ -401,165 +333,6 @@ def list_clouds(source: Path, layout: FolderLayout) -> tuple[list[tuple[int, Pat
     return items, index if index.is_file() else clouds
 
 
-# --- wrench and transforms CSVs ------------------------------------------------------------
-
-
-@dataclass
-class _Samples:
-    line: int  # first line
-    frame: str | None = None
-    t: list[int] = field(default_factory=list)
-    values: list[list[float]] = field(default_factory=list)
-
-
-def _wrench_columns(
-    header: list[str], path: Path, line: int
-) -> tuple[dict[str, list[int]], set[int], int | None]:
-    """Wide form: sensor -> the six column indices, the used columns, and the sensor column."""
-    if "sensor" in header:
-        missing = [a for a in _AXES if a not in header]
-        if missing:
-            raise InputError(
-                f"{path}, line {line}: the long-form wrench header lacks {', '.join(missing)}; "
-                "it needs t_ns (or stamp_s), sensor, fx, fy, fz, tx, ty, tz."
-            )
-        cols = {"": [header.index(a) for a in _AXES]}
-        used = {*cols[""], header.index("sensor")}
-        if "frame" in header:
-            used.add(header.index("frame"))
-        return cols, used, header.index("sensor")
-    by_sensor: dict[str, dict[str, int]] = {}
-    for i, name in enumerate(header):
-        if name in _AXES:
-            by_sensor.setdefault("a", {})[name] = i
-        elif m := _WIDE.fullmatch(name):
-            by_sensor.setdefault(m.group("sensor"), {})[m.group("axis")] = i
-    if not by_sensor:
-        raise InputError(
-            f"{path}, line {line}: no wrench columns found. Use t_ns,sensor,fx,fy,fz,tx,ty,tz "
-            "(one sample a line) or t_ns,a_fx,...,a_tz,b_fx,...,b_tz (one time a line)."
-        )
-    cols = {}
-    for sensor, axes in sorted(by_sensor.items()):
-        missing = [a for a in _AXES if a not in axes]
-        if missing:
-            raise InputError(
-                f"{path}, line {line}: sensor {sensor!r} lacks the column(s) "
-                f"{', '.join(f'{sensor}_{a}' for a in missing)}."
-            )
-        cols[sensor] = [axes[a] for a in _AXES]
-    return cols, {i for c in cols.values() for i in c}, None
-
-
-def read_wrench_csv(
-    path: Path, layout: FolderLayout, options: IngestOptions, notes: list[str] | None = None
-) -> list[WrenchSeries]:
-    """Read a wrench CSV (long or wide form) into one WrenchSeries per sensor."""
-    rows = iter_csv(path, "wrench CSV", InputError)
-    line, header = next(rows)
-    col_t, t_name = _time_column(header, path, line)
-    cols, used, col_sensor = _wrench_columns(header, path, line)
-    col_frame = header.index("frame") if col_sensor is not None and "frame" in header else None
-    extra = [c for i, c in enumerate(header) if i not in used and i != col_t]
-    if extra and notes is not None:
-        notes.append(f"{path.name}: ignored column(s) {', '.join(extra)}")
-    samples: dict[str, _Samples] = {}
-    for line, cells in rows:
-        where = f"{path}, line {line}"
-        t = _parse_time(t_name, cells[col_t], where)
-        if col_sensor is not None:
-            sensor = cells[col_sensor]
-            if not sensor:
-                raise InputError(f"{where}: the sensor cell is empty; name the sensor (a or b).")
-            todo = [(sensor, cols[""])]
-        else:
-            todo = list(cols.items())
-        for sensor, idx in todo:
-            texts = [cells[i] for i in idx]
-            if col_sensor is None and not any(texts):
-                continue  # wide form: this sensor has no sample at this time
-            s = samples.get(sensor)
-            if s is None:
-                s = samples[sensor] = _Samples(line)
-            if col_frame is not None and cells[col_frame]:
-                frame = cells[col_frame]
-                if s.frame not in (None, frame):
-                    raise InputError(
-                        f"{where}: sensor {sensor!r} changes frame from {s.frame!r} to "
-                        f"{frame!r}; one sensor has one frame."
-                    )
-                s.frame = frame
-            s.t.append(t)
-            s.values.append([_float(x, header[i], where) for x, i in zip(texts, idx, strict=True)])
-    if not samples:
-        raise InputError(f"{path} holds no wrench samples; a cloud folder needs them.")
-    names = {**layout.sensors, **options.wrench_topics}
-    out: list[WrenchSeries] = []
-    seen: dict[str, str] = {}
-    for raw, s in sorted(samples.items()):
-        where = f"{path} (sensor {raw!r}, from line {s.line})"
-        sensor_id = _name(names.get(raw, raw), "sensor id", where)
-        if sensor_id in seen:
-            raise InputError(
-                f"{path}: sensors {seen[sensor_id]!r} and {raw!r} both map to sensor id "
-                f"{sensor_id!r}; give each its own."
-            )
-        seen[sensor_id] = raw
-        frame = s.frame or layout.wrench_frames.get(sensor_id) or f"ft_{sensor_id}"
-        frame = _name(frame, "frame name", where)
-        t_ns = np.array(s.t, np.int64)
-        values = np.array(s.values, np.float64).reshape(-1, 6)
-        check_finite(values, t_ns, where)
-        check_times(t_ns, where)
-        out.append(WrenchSeries(sensor_id, frame, t_ns, values[:, :3], values[:, 3:]))
-    return out
-
-
-def read_tf_csv(path: Path, notes: list[str] | None = None) -> list[TransformSeries]:
-    """Read a transforms CSV into one TransformSeries per (parent, child) pair."""
-    rows = iter_csv(path, "transforms CSV", InputError)
-    line, header = next(rows)
-    col_t, t_name = _time_column(header, path, line)
-    missing = [c for c in _TF_COLUMNS if c not in header]
-    if missing:
-        raise InputError(
-            f"{path}, line {line}: the header lacks {', '.join(missing)}; it needs t_ns (or "
-            "stamp_s), parent, child, x, y, z, qx, qy, qz, qw."
-        )
-    idx = [header.index(c) for c in _TF_COLUMNS]
-    extra = [c for i, c in enumerate(header) if i not in idx and i != col_t]
-    if extra and notes is not None:
-        notes.append(f"{path.name}: ignored column(s) {', '.join(extra)}")
-    pairs: dict[tuple[str, str], _Samples] = {}
-    for line, cells in rows:
-        where = f"{path}, line {line}"
-        t = _parse_time(t_name, cells[col_t], where)
-        parent = _name(cells[idx[0]], "frame name", where)
-        child = _name(cells[idx[1]], "frame name", where)
-        vals = [_float(cells[i], c, where) for i, c in zip(idx[2:], _TF_COLUMNS[2:], strict=True)]
-        arr = np.array(vals)
-        if not np.isfinite(arr).all():
-            raise InputError(
-                f"{where}: the transform {parent} -> {child} at t = {t} ns holds NaN or inf."
-            )
-        norm = float(np.linalg.norm(arr[3:]))
-        if abs(norm - 1.0) > 0.01:
-            raise InputError(
-                f"{where}: the quaternion of {parent} -> {child} at t = {t} ns has length "
-                f"{norm:.4g}, not 1; check the column order qx, qy, qz, qw."
-            )
-        s = pairs.setdefault((parent, child), _Samples(line))
-        s.t.append(t)
-        s.values.append([*vals[:3], *(arr[3:] / norm).tolist()])
-    out = []
-    for (parent, child), s in sorted(pairs.items()):
-        t_ns = np.array(s.t, np.int64)
-        check_times(t_ns, f"{path} (transform {parent} -> {child})")
-        v = np.array(s.values, np.float64)
-        out.append(TransformSeries(parent, child, t_ns, v[:, :3], v[:, 3:]))
-    return out
-
-
 # --- the converter -------------------------------------------------------------------------
 
 
@@ -589,7 +362,13 @@ def convert_folder(source: Path, sink: Sink, options: IngestOptions) -> ConvertR
             f"{source}: the wrench CSV {layout.wrench!r} does not exist; a cloud folder needs "
             "one (see edopipe.ingest.folder for its columns), or name it in folder.toml."
         )
-    wrenches = read_wrench_csv(wrench_path, layout, options, report.notes)
+    wrenches = read_wrench_csv(
+        wrench_path,
+        options,
+        sensors=layout.sensors,
+        frames=layout.wrench_frames,
+        notes=report.notes,
+    )
     tf_path = _inside(source, layout.tf or "tf.csv", "transforms CSV")
     if layout.tf is not None and not tf_path.is_file():
         raise InputError(f"{source}: the transforms CSV {layout.tf!r} does not exist.")

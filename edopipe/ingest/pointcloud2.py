@@ -1,4 +1,4 @@
-"""``sensor_msgs/msg/PointCloud2`` to :class:`~edopipe.core.records.PointCloud`, any field layout.
+"""``sensor_msgs/msg/PointCloud2`` to :class:`~edopipe.core.series.PointCloud`, any field layout.
 
 The layout (fields, steps, sizes) is checked against the message's bytes before any view is made.
 """
@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import PointCloud
+from edopipe.core.series import PointCloud
 from edopipe.errors import CorruptFileError, InputError
 
 __all__ = ["CloudConversion", "cloud_from_pointcloud2"]

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from edopipe.core.records import TransformSeries, WrenchSeries
 from edopipe.core.rig import ActionFrom
+from edopipe.core.series import TransformSeries, WrenchSeries
 from edopipe.errors import CorruptFileError, EdopipeError, InputError, UnsafeNameError
 from edopipe.ingest.actions import ACTION_TYPES, action_series, field_value
 from edopipe.ingest.base import ConvertReport, IngestOptions, Sink, check_finite, check_times

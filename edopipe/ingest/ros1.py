@@ -41,7 +41,8 @@ from rosbags.typesys.msg import normalize_msgtype
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.ingest.base import ConvertReport, IngestOptions, Sink, SourceKind
 from edopipe.ingest.ros import NS, Assembler, guarded, resolve_roles, ros1_typestore
-from edopipe.io.mcapfile import Limits, Loss
+from edopipe.io.mcapfile import Limits
+from edopipe.io.salvage import Loss
 
 __all__ = ["Ros1Chunk", "check_ros1_layout", "convert_ros1_bag"]
 

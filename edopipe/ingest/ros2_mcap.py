@@ -19,7 +19,8 @@ from typing import Any
 from edopipe.errors import CorruptFileError, InputError
 from edopipe.ingest.base import ConvertReport, IngestOptions, Sink, SourceKind
 from edopipe.ingest.ros import Assembler, resolve_roles, ros2_typestore
-from edopipe.io.mcapfile import Loss, McapFile
+from edopipe.io.mcapfile import McapFile
+from edopipe.io.salvage import Loss
 
 __all__ = ["convert_ros2_mcap", "read_mcap_storage"]
 

@@ -10,16 +10,9 @@ from typing import Any
 import numpy as np
 
 from edopipe.core.frames import TransformTree
-from edopipe.core.records import (
-    METADATA_NAME,
-    ActionSeries,
-    Environment,
-    EpisodeMeta,
-    Source,
-    TransformSeries,
-    WrenchSeries,
-)
+from edopipe.core.records import METADATA_NAME, Environment, EpisodeMeta, Source
 from edopipe.core.rig import ActionFrom, ActionSpec, SensorConfig
+from edopipe.core.series import ActionSeries, TransformSeries, WrenchSeries
 from edopipe.errors import (
     ConfigError,
     DuplicateSampleError,

@@ -27,7 +27,7 @@ from rosbags.interfaces import QosTime as _QT
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from edopipe.core.records import WrenchSeries
+from edopipe.core.series import WrenchSeries
 from edopipe.errors import OutputExistsError, UsageError
 from edopipe.ingest.textiles import (
     ARM_R,

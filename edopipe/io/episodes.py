@@ -36,17 +36,14 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from edopipe import __version__
-from edopipe.core.records import (
-    METADATA_NAME,
+from edopipe.core.records import METADATA_NAME, EpisodeMeta, canonical_json, check_name
+from edopipe.core.series import (
     ActionSeries,
-    EpisodeMeta,
     GraphSeries,
     LineListSeries,
     PointCloud,
     TransformSeries,
     WrenchSeries,
-    canonical_json,
-    check_name,
     decode_transforms,
     encode_transforms,
 )

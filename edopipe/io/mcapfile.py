@@ -57,13 +57,13 @@ from edopipe.io.mcaprecords import (
     Bad,
     Limits,
     RawMessage,
-    View,
     chunk_records,
     decompress_chunk,
     records,
 )
+from edopipe.io.salvage import Loss, count_lost, cut_chunk_data, finish_losses
 
-__all__ = ["DEFAULT_LIMITS", "MAGIC", "Channel", "Limits", "Loss", "McapFile", "RawMessage"]
+__all__ = ["DEFAULT_LIMITS", "MAGIC", "Channel", "Limits", "McapFile", "RawMessage"]
 
 
 @dataclass(frozen=True)
@@ -77,37 +77,6 @@ class Channel:
     schema_encoding: str
     schema_data: bytes
     metadata: dict[str, str] = field(default_factory=dict)
-
-
-@dataclass
-class Loss:
-    """What a salvage pass could not recover, and what it kept (messages per topic)."""
-
-    offset: int
-    reason: str
-    lost_bytes: int
-    lost_messages: int = 0
-    unknown_tail: bool = False
-    lost: dict[str, int] = field(default_factory=dict)
-    kept: dict[str, int] | None = None  # set on the last loss of a file: every message kept
-    unproven_metadata: bool = False  # the data-section CRC fails: metadata records unproven
-
-    def describe(self) -> str:
-        """One sentence for the user."""
-        if self.unknown_tail:
-            lost = "an unknown number of messages after it"
-            if self.lost_messages:
-                lost = f"{self.lost_messages} message(s) and an unknown number after them"
-        else:
-            lost = f"{self.lost_messages} message(s)"
-        if self.lost:
-            lost += " (" + ", ".join(f"{t}: {n}" for t, n in sorted(self.lost.items())) + ")"
-        text = f"{self.reason} at byte {self.offset}; lost {lost}"
-        if self.kept is not None:
-            kept = sum(self.kept.values())
-            per = ", ".join(f"{t}: {n}" for t, n in sorted(self.kept.items()))
-            text += f"; kept {kept} message(s)" + (f" ({per})" if per else "")
-        return text
 
 
 @dataclass
@@ -607,48 +576,15 @@ class McapFile:
                     raise Bad(off, f"channel {rec.id} is defined twice, differently")
 
     def _count_lost(self, loss: Loss, channel_id: int, n: int) -> None:
-        c = self.channels.get(channel_id)
-        topic = c.topic if c else f"channel {channel_id}"
-        loss.lost[topic] = loss.lost.get(topic, 0) + n
-        loss.lost_messages += n
+        count_lost(loss, self.channels, channel_id, n)
 
     def _finish_losses(self, found: list[Loss], kept: dict[int, int]) -> None:
-        """Exact lost counts of the tail from an intact summary; kept counts per topic."""
-        stats = self.statistics if self.has_summary else None
-        tail = found[-1]
-        if tail.unknown_tail and stats is not None:
-            counted: dict[int, int] = dict(kept)
-            by_topic = {c.topic: cid for cid, c in self.channels.items()}
-            for loss in found[:-1]:
-                for topic, n in loss.lost.items():
-                    cid = by_topic.get(topic, -1)
-                    counted[cid] = counted.get(cid, 0) + n
-            for cid, n in stats.channel_message_counts.items():
-                if n > counted.get(cid, 0):
-                    self._count_lost(tail, cid, n - counted.get(cid, 0))
-            tail.unknown_tail = False
-        tail.kept = {}
-        for cid, n in kept.items():
-            c = self.channels.get(cid)
-            tail.kept[c.topic if c else f"channel {cid}"] = n
+        finish_losses(found, kept, self.channels, self.statistics if self.has_summary else None)
 
     def _salvage_cut_chunk(self, pos: int, loss: Loss) -> Iterator[tuple[str, Any]]:
         """The complete messages at the start of a chunk cut off at ``pos`` (bounded)."""
-        if pos >= self.size or self._mm[pos] != Opcode.CHUNK:
-            return
-        body = self._mm[pos + 9 :]
-        try:
-            view = View(body, 0, len(body))
-            head = [view.read(8), view.read(8), view.read(8), view.read(4)]
-            size = int.from_bytes(head[2], "little")
-            clen = int.from_bytes(view.read(4), "little")
-            if clen > 16:
-                return
-            comp = view.read(clen).decode()
-            view.read(8)
-            fake = mr.Chunk(comp, bytes(body[view.pos :]), 0, 0, 0, size)
-            data = decompress_chunk(fake, self.limits, partial=True)
-        except (Bad, *PARSE_ERRORS):
+        data = cut_chunk_data(self._mm, pos, self.size, self.limits)
+        if data is None:
             return
         got = 0
         try:

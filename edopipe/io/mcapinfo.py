@@ -13,8 +13,9 @@ from mcap.opcode import Opcode
 
 from edopipe.core.records import METADATA_NAME, EpisodeMeta
 from edopipe.errors import CorruptFileError, EdopipeError
-from edopipe.io.mcapfile import Channel, Loss, McapFile
+from edopipe.io.mcapfile import Channel, McapFile
 from edopipe.io.mcaprecords import Bad, records
+from edopipe.io.salvage import Loss
 
 
 @dataclass(frozen=True)

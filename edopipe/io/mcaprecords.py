@@ -16,6 +16,7 @@ import io
 import mmap
 import struct
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import lz4.frame
@@ -145,6 +146,17 @@ def _op_name(opcode: int) -> str:
         return f"0x{opcode:02x}"
 
 
+@dataclass(frozen=True)
+class _Rules:
+    """What may appear in a range of records: the opcodes allowed, where it is (for messages),
+    the size limits, and whether it is the data section (magic first, DataEnd last)."""
+
+    allowed: frozenset[int]
+    where: str
+    limits: Limits
+    data_section: bool = False
+
+
 class _Checked(StreamReader):
     """The stock stream reader, made to keep every record inside the length it declares.
 
@@ -161,17 +173,7 @@ class _Checked(StreamReader):
     Either way the record must fill exactly the length it declares.
     """
 
-    def __init__(
-        self,
-        buf: Any,
-        start: int,
-        end: int,
-        allowed: frozenset[int],
-        where: str,
-        limits: Limits,
-        *,
-        data_section: bool = False,
-    ) -> None:
+    def __init__(self, buf: Any, start: int, end: int, rules: _Rules) -> None:
         self.end = end
         source: Any
         if isinstance(buf, mmap.mmap):
@@ -184,12 +186,12 @@ class _Checked(StreamReader):
         self.source = source
         super().__init__(
             source,
-            skip_magic=not data_section,
+            skip_magic=not rules.data_section,
             emit_chunks=True,
             validate_crcs=False,
-            record_size_limit=limits.record_bytes,
+            record_size_limit=rules.limits.record_bytes,
         )
-        self.allowed, self.where = allowed, where
+        self.allowed, self.where = rules.allowed, rules.where
         self.opcode = 0
         self.record = start
 
@@ -336,7 +338,7 @@ def records(
     its DataEnd record, whose CRC (when not zero) must be that of every byte before it; other
     ranges end at ``end``.
     """
-    reader = _Checked(buf, start, end, allowed, where, limits, data_section=data_section)
+    reader = _Checked(buf, start, end, _Rules(allowed, where, limits, data_section))
     it = reader.records
     while True:
         at = reader.pos

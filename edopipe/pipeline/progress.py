@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from edopipe.runtime.allocator import log_console
+from edopipe.runtime.bars import bar
 
 METRICS_NAME = "metrics.jsonl"  # edopipe.train.METRICS_NAME, not imported: torch stays unloaded
 _POLL_S = 0.5
@@ -51,22 +51,8 @@ def epoch_bars(runs: Sequence[tuple[str, Path, int]]) -> Iterator[Callable[[int]
         yield lambda i: None
         return
     from rich.markup import escape
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
 
-    bars = Progress(
-        TextColumn("[bold]train[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("epochs"),
-        TimeElapsedColumn(),
-        console=log_console(),
-    )
+    bars = bar("train", "epochs", eta=False)
     ids = [bars.add_task(escape(name), total=epochs, start=False) for name, _, epochs in runs]
     done: set[int] = set()
     stop = threading.Event()

@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edopipe.core.frames import TransformTree
-from edopipe.core.records import GraphSeries, NodeOrder
 from edopipe.core.rig import SensorConfig
+from edopipe.core.series import GraphSeries, NodeOrder
 from edopipe.errors import InputError
 from edopipe.io.episodes import (
     TOPIC_GRAPH_MESH,

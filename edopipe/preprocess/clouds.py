@@ -10,8 +10,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edopipe.core.frames import TransformTree
-from edopipe.core.records import GraphSeries, NodeOrder
 from edopipe.core.rig import SensorConfig
+from edopipe.core.series import GraphSeries, NodeOrder
 from edopipe.errors import InputError
 from edopipe.io.episodes import (
     TOPIC_CLOUD,
@@ -22,13 +22,15 @@ from edopipe.preprocess.params import ExtractParams
 
 
 def graphs_from_mesh(ep: Episode, p: ExtractParams) -> GraphSeries:
-    from edopipe.preprocess.mesh import grid_from_mesh
+    from edopipe.preprocess.mesh import grid_from_mesh, mesh_grid_indices
 
     mesh = ep.graphs(TOPIC_MESH)
     rest = None
     if isinstance(ep.meta.config.get("rest_positions"), list):
         rest = np.asarray(ep.meta.config["rest_positions"], np.float64)
-    nodes = grid_from_mesh(mesh.positions, mesh.rows, mesh.cols, p.rows, p.cols, rest=rest)
+    vertices = mesh.positions.shape[1]
+    picked = mesh_grid_indices(vertices, mesh.rows, mesh.cols, p.rows, p.cols, rest)
+    nodes = grid_from_mesh(mesh.positions, picked)
     return GraphSeries(mesh.t_ns, nodes, p.rows, p.cols, mesh.frame_id, NodeOrder.ROW_MAJOR_A_TO_B)
 
 

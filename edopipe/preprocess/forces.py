@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from edopipe.core.records import WrenchSeries
+from edopipe.core.series import WrenchSeries
 from edopipe.errors import InputError, UsageError
 
 _AXES = ("force x", "force y", "force z", "torque x", "torque y", "torque z")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from edopipe.core.records import TransformSeries, quat_to_matrix
+from edopipe.core.series import TransformSeries, quat_to_matrix
 from edopipe.preprocess.slabs import (
     MIN_GRIPPER_DISTANCE_M,
     GraphExtractionError,

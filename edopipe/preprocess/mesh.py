@@ -66,25 +66,20 @@ def mesh_grid_indices(
 
 
 def grid_from_mesh(
-    positions: ArrayLike,
-    mesh_rows: int,
-    mesh_cols: int,
-    rows: int = 8,
-    cols: int = 8,
-    rest: ArrayLike | None = None,
-    *,
-    explicit: bool = False,
-    where: str = "the mesh",
+    positions: ArrayLike, nodes: ArrayLike, *, where: str = "the mesh"
 ) -> NDArray[np.float32]:
-    """Pick the (N, rows * cols, 3) graph nodes out of (N, V, 3) mesh positions (see module doc)."""
+    """The (N, rows * cols, 3) graph nodes out of (N, V, 3) mesh positions: the vertices
+    ``nodes`` (from :func:`mesh_grid_indices`), in their order."""
     pos = np.asarray(positions, np.float32)
     if pos.ndim != 3 or pos.shape[2] != 3:
         raise GraphExtractionError(
             f"{where}: mesh positions must have shape (N, V, 3), not {pos.shape}."
         )
-    idx = mesh_grid_indices(
-        pos.shape[1], mesh_rows, mesh_cols, rows, cols, rest, explicit=explicit, where=where
-    )
+    idx = np.asarray(nodes, np.int64)
+    if idx.ndim != 1 or (len(idx) and (idx.min() < 0 or idx.max() >= pos.shape[1])):
+        raise GraphExtractionError(
+            f"{where}: the graph's node indices must be vertices of the {pos.shape[1]}-vertex mesh."
+        )
     return np.ascontiguousarray(pos[:, idx])
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from edopipe import __version__
-from edopipe.core.records import PointCloud, WrenchSeries
+from edopipe.core.series import PointCloud, WrenchSeries
 from edopipe.errors import EdopipeError, InputError, UsageError
 from edopipe.io.atomic import (
     Sync,

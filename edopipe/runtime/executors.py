@@ -42,7 +42,8 @@ from typing import Any, TypeVar
 from edopipe.core.choices import ExecutorKind
 from edopipe.errors import EdopipeError, UsageError, did_you_mean
 from edopipe.io.atomic import pid_alive
-from edopipe.runtime.allocator import log_console, tune_allocator
+from edopipe.runtime.allocator import tune_allocator
+from edopipe.runtime.bars import bar
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -94,28 +95,9 @@ def _progress(description: str | None, total: int) -> Iterator[Callable[[], None
     if description is None:
         yield lambda: None
         return
-    from rich.markup import escape
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    progress = Progress(
-        TextColumn("[progress.description]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("elapsed"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-        console=log_console(),
-    )
+    progress = bar(description)
     with progress:
-        task_id = progress.add_task(escape(description), total=total)
+        task_id = progress.add_task("", total=total)
         yield lambda: progress.advance(task_id)
 
 

@@ -40,15 +40,13 @@ from pathlib import Path
 
 import numpy as np
 
-from edopipe.core.records import (
+from edopipe.core.records import Environment, EpisodeMeta, Source
+from edopipe.core.series import (
     ActionSeries,
-    Environment,
-    EpisodeMeta,
     GraphSeries,
     LineListSeries,
     NodeOrder,
     PointCloud,
-    Source,
     TransformSeries,
     WrenchSeries,
 )

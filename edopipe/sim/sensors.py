@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import WrenchSeries
+from edopipe.core.series import WrenchSeries
 from edopipe.errors import UsageError, choice
 
 __all__ = [

@@ -53,53 +53,7 @@ an uninterrupted one.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from edopipe.train.config import (
-        EVAL_CHUNK,
-        TRAIN_CODE_VERSION,
-        TrainConfig,
-        display_name,
-        parse_variant,
-        resolve_device,
-    )
-    from edopipe.train.device import DeviceData, param_statistics, prepare_data
-    from edopipe.train.lineage import dataset_lineage, run_lineage
-    from edopipe.train.loop import TrainResult, loss_curve_title, train
-    from edopipe.train.params import (
-        DEFAULT_T,
-        DEFAULT_T_SAMPLING,
-        EXPLORE_SAMPLING,
-        TRAIN_PARAMS,
-        ObservationRule,
-        TrainParams,
-        TSampling,
-        exploration_indices,
-        parse_rule,
-        parse_t_sampling,
-        train_default,
-        train_help,
-    )
-    from edopipe.train.plan import VERIFIED_DIR, cache_dir
-    from edopipe.train.runs import (
-        BEST_CHECKPOINT,
-        CHECKPOINT_FORMAT,
-        CHECKPOINT_VERSION,
-        LAST_CHECKPOINT,
-        LOG_NAME,
-        METRICS_NAME,
-        RUN_CARD_NAME,
-        RUN_SCHEMA,
-        RUN_SCHEMA_VERSION,
-        Checkpoint,
-        LoadedRun,
-        load_checkpoint,
-        load_run,
-        read_run_card,
-        save_checkpoint,
-    )
-    from edopipe.train.trainer import Trainer, adam, batch_T, build_model, deterministic, forward
+from typing import Any
 
 _MODULE = {
     "BEST_CHECKPOINT": "runs",
@@ -196,54 +150,4 @@ def __dir__() -> list[str]:
     return sorted(__all__)
 
 
-__all__ = [
-    "BEST_CHECKPOINT",
-    "CHECKPOINT_FORMAT",
-    "CHECKPOINT_VERSION",
-    "DEFAULT_T",
-    "DEFAULT_T_SAMPLING",
-    "EVAL_CHUNK",
-    "EXPLORE_SAMPLING",
-    "LAST_CHECKPOINT",
-    "LOG_NAME",
-    "METRICS_NAME",
-    "RUN_CARD_NAME",
-    "RUN_SCHEMA",
-    "RUN_SCHEMA_VERSION",
-    "TRAIN_CODE_VERSION",
-    "TRAIN_PARAMS",
-    "VERIFIED_DIR",
-    "Checkpoint",
-    "DeviceData",
-    "LoadedRun",
-    "ObservationRule",
-    "TSampling",
-    "TrainConfig",
-    "TrainParams",
-    "TrainResult",
-    "Trainer",
-    "adam",
-    "batch_T",
-    "build_model",
-    "cache_dir",
-    "dataset_lineage",
-    "deterministic",
-    "display_name",
-    "exploration_indices",
-    "forward",
-    "load_checkpoint",
-    "load_run",
-    "loss_curve_title",
-    "param_statistics",
-    "parse_rule",
-    "parse_t_sampling",
-    "parse_variant",
-    "prepare_data",
-    "read_run_card",
-    "resolve_device",
-    "run_lineage",
-    "save_checkpoint",
-    "train",
-    "train_default",
-    "train_help",
-]
+__all__ = sorted(_MODULE)

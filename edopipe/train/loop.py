@@ -25,7 +25,7 @@ from edopipe.errors import CorruptFileError, EdopipeError, UsageError
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.io.jsonio import dump_json, jsonable
 from edopipe.model import Variant, count_parameters
-from edopipe.runtime.allocator import log_console
+from edopipe.runtime.bars import bar
 from edopipe.store.ids import version_id
 from edopipe.train.config import TRAIN_CODE_VERSION, TrainConfig, display_name
 from edopipe.train.curves import LOSS_CURVE_NAME, write_loss_curve
@@ -35,6 +35,7 @@ from edopipe.train.lineage import dataset_lineage
 from edopipe.train.params import (
     ObservationRule,
     TSampling,
+    hyperparameters,
     train_default,
 )
 from edopipe.train.plan import Plan, apply_init, plan_run, resume_point
@@ -98,25 +99,7 @@ def _metric_line(row: Mapping[str, Any]) -> str:
 
 def _progress_bar(enabled: bool) -> Any:
     """The epoch bar of :func:`train` on stderr (a disabled one draws nothing)."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("[bold]train[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[loss]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=log_console(),
-        disable=not enabled,
-    )
+    return bar("train", "{task.fields[loss]}", enabled=enabled)
 
 
 def _load_data(plan: Plan) -> dict[str, DeviceData]:
@@ -488,6 +471,7 @@ def train(
     ``schedule`` (constant, cosine or onecycle) shapes the lr after a linear warm-up of
     ``warmup_epochs`` (None: 0, 5 % or 30 % of the epochs, :mod:`edopipe.train.schedule`).
     """
+    hyper = hyperparameters(locals())  # the keywords of TrainParams, as given
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise UsageError(f"checkpoint_every must be a positive integer, not {checkpoint_every!r}.")
     plan = plan_run(
@@ -495,24 +479,12 @@ def train(
         Path(out_dir),
         variant=variant,
         env=env,
-        T=T,
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        weight_decay=weight_decay,
-        schedule=schedule,
-        warmup_epochs=warmup_epochs,
-        seed=seed,
         device=device,
-        inverse=inverse,
         init_from=init_from,
         freeze_adaptation=freeze_adaptation,
-        os_weight=os_weight,
         val_split=val_split,
         resume=resume,
-        explore_sampling=explore_sampling,
-        T_sampling=T_sampling,
-        T_max=T_max,
+        **hyper,
     )
     plan = replace(plan, checkpoint_every=checkpoint_every)
     plan, start = resume_point(plan, resume)

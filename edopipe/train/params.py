@@ -4,6 +4,7 @@ read them without loading it."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -88,6 +89,12 @@ class TrainParams:
 
 TRAIN_PARAMS = names(TrainParams)
 """The names of the training hyperparameters, in their declared order."""
+
+
+def hyperparameters(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The training hyperparameters among ``values`` (keyword arguments, or the options of
+    ``edopipe train``, whose names are the lower-case ones: ``t`` for ``T``), by their names."""
+    return {name: values[name if name in values else name.lower()] for name in TRAIN_PARAMS}
 
 
 def train_default(name: str) -> Any:

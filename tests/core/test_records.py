@@ -9,11 +9,11 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from edopipe._proto.edopipe import Wrench_pb2
-from edopipe.core.records import (
+from edopipe.core.records import check_name
+from edopipe.core.series import (
     PointCloud,
     TransformSeries,
     WrenchSeries,
-    check_name,
     decode_transforms,
     encode_transforms,
 )

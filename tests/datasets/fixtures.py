@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edopipe.core.records import ActionKind, ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
+from edopipe.core.records import ActionKind, EpisodeMeta
+from edopipe.core.series import ActionSeries, GraphSeries, WrenchSeries
 from edopipe.io import episodes
 
 T0 = 1_000_000_000

@@ -9,7 +9,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from edopipe.core.records import ActionKind, ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
+from edopipe.core.records import ActionKind, EpisodeMeta
+from edopipe.core.series import ActionSeries, GraphSeries, WrenchSeries
 from edopipe.datasets import export, read_card, split
 from edopipe.errors import InputError
 from edopipe.io import episodes

@@ -10,7 +10,7 @@ import torch
 from edopipe.datasets import export, read_card, shards, split
 from edopipe.datasets import torchdata as data
 from edopipe.datasets.export_build import _scales
-from edopipe.train import param_statistics
+from edopipe.train.device import param_statistics
 
 from .fixtures import param_grid, write_processed
 

@@ -11,8 +11,10 @@ import torch
 
 from edopipe.datasets.torchdata import load_split
 from edopipe.errors import InputError, UsageError
-from edopipe.evaluate import EvaluateReport, evaluate, pick_samples
-from edopipe.train import load_run, train
+from edopipe.evaluate.qualitative import pick_samples
+from edopipe.evaluate.run import EvaluateReport, evaluate
+from edopipe.train.loop import train
+from edopipe.train.runs import load_run
 from tests.train.test_train import PARAMS, make_clean_export
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -13,9 +13,10 @@ import torch
 
 from edopipe.datasets import read_card
 from edopipe.datasets.torchdata import SplitTensors, load_split
-from edopipe.evaluate import EvaluateReport, evaluate
 from edopipe.evaluate.floors import FloorData, forward_floors, inverse_floors
-from edopipe.train import param_statistics, train
+from edopipe.evaluate.run import EvaluateReport, evaluate
+from edopipe.train.device import param_statistics
+from edopipe.train.loop import train
 from tests.datasets.fixtures import SMALL_EXPORT, make_export, make_small_export, write_samples
 from tests.train.test_train import make_clean_export
 

@@ -15,14 +15,8 @@ from numpy.typing import NDArray
 
 from edopipe.errors import ConfigError, InputError, UnsafeNameError
 from edopipe.ingest.base import ConvertReport, IngestOptions
-from edopipe.ingest.folder import (
-    FolderLayout,
-    convert_folder,
-    is_cloud_folder,
-    parse_filename_stamp,
-    parse_stamp_s,
-    read_wrench_csv,
-)
+from edopipe.ingest.csvfiles import parse_stamp_s, read_wrench_csv
+from edopipe.ingest.folder import convert_folder, is_cloud_folder, parse_filename_stamp
 from edopipe.io import episodes
 from edopipe.io.episodes import EpisodeWriter
 from edopipe.io.mcapfile import Limits
@@ -189,13 +183,13 @@ def test_long_form_frame_column(tmp_path: Path) -> None:
     (src / "w.csv").write_text(
         "t_ns,sensor,fx,fy,fz,tx,ty,tz,frame\n1,a,0,0,0,0,0,0,tool_a\n2,a,0,0,0,0,0,0,tool_a\n"
     )
-    (series,) = read_wrench_csv(src / "w.csv", FolderLayout(), IngestOptions())
+    (series,) = read_wrench_csv(src / "w.csv", IngestOptions())
     assert series.frame_id == "tool_a" and series.t_ns.tolist() == [1, 2]
     (src / "w.csv").write_text(
         "t_ns,sensor,fx,fy,fz,tx,ty,tz,frame\n1,a,0,0,0,0,0,0,tool_a\n2,a,0,0,0,0,0,0,tool_b\n"
     )
     with pytest.raises(InputError, match=r"line 3: sensor 'a' changes frame"):
-        read_wrench_csv(src / "w.csv", FolderLayout(), IngestOptions())
+        read_wrench_csv(src / "w.csv", IngestOptions())
 
 
 # --- errors -------------------------------------------------------------------------------
@@ -473,7 +467,7 @@ def test_wrench_csv_roundtrip(tmp_path_factory: pytest.TempPathFactory, data: li
     lines = [f"{ti},{','.join(repr(v) for v in d[1])}" for ti, d in zip(t, data, strict=True)]
     path = tmp_path_factory.mktemp("w") / "wrench.csv"
     path.write_text("t_ns,fx,fy,fz,tx,ty,tz\n" + "\n".join(lines) + "\n")
-    (series,) = read_wrench_csv(path, FolderLayout(), IngestOptions())
+    (series,) = read_wrench_csv(path, IngestOptions())
     assert series.sensor_id == "a" and series.t_ns.tolist() == t
     values = np.array([d[1] for d in data])
     np.testing.assert_array_equal(series.force, values[:, :3])

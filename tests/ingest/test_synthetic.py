@@ -14,7 +14,7 @@ from rosbags.interfaces import QosDurability
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from edopipe.core.records import quat_to_matrix
+from edopipe.core.series import quat_to_matrix
 from edopipe.errors import OutputExistsError, UsageError
 from edopipe.ingest import textiles
 from edopipe.ingest.synthetic import RealSampleSet, RealSpec, write_real_samples

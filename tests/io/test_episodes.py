@@ -10,13 +10,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from edopipe.core.records import (
-    METADATA_NAME,
-    EpisodeMeta,
-    GraphSeries,
-    PointCloud,
-    WrenchSeries,
-)
+from edopipe.core.records import METADATA_NAME, EpisodeMeta
+from edopipe.core.series import GraphSeries, PointCloud, WrenchSeries
 from edopipe.errors import (
     CorruptFileError,
     InputError,

@@ -29,14 +29,8 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from edopipe.core.records import (
-    METADATA_NAME,
-    ActionSeries,
-    Environment,
-    EpisodeMeta,
-    Source,
-    WrenchSeries,
-)
+from edopipe.core.records import METADATA_NAME, Environment, EpisodeMeta, Source
+from edopipe.core.series import ActionSeries, WrenchSeries
 from edopipe.errors import EdopipeError
 from edopipe.io import episodes
 from edopipe.io.descriptors import file_descriptor_set

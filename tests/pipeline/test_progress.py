@@ -13,7 +13,7 @@ from edopipe.pipeline.progress import METRICS_NAME, epoch_bars, shown
 def test_each_run_gets_a_bar_advanced_by_its_metrics_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from edopipe.train import METRICS_NAME as TRAIN_METRICS
+    from edopipe.train.runs import METRICS_NAME as TRAIN_METRICS
 
     assert METRICS_NAME == TRAIN_METRICS  # the file train appends to every epoch
     a, b = tmp_path / "edo-bandage", tmp_path / "nc-[lift]"

@@ -21,7 +21,7 @@ from edopipe.pipeline.spec import STAGES, registered
 from edopipe.pipeline.stages.train import _EPOCH_TIME, train_stage
 from edopipe.store.files import MANIFEST_NAME, tree_files
 from edopipe.store.manifest import Manifest
-from edopipe.train import LOG_NAME, read_run_card
+from edopipe.train.runs import LOG_NAME, read_run_card
 from tests.datasets.fixtures import make_export, write_samples
 from tests.loglines import log_lines_fixture  # noqa: F401 (the fixture log_lines)
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from edopipe.core.records import WrenchSeries
+from edopipe.core.series import WrenchSeries
 from edopipe.errors import InputError, UsageError
 from edopipe.preprocess.forces import (
     NonFiniteWrenchError,

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from edopipe.core.records import TransformSeries, quat_to_matrix
+from edopipe.core.series import TransformSeries, quat_to_matrix
 from edopipe.errors import InputError
 from edopipe.preprocess.graphs import (
     ExtractedGraph,

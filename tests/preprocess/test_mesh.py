@@ -18,8 +18,8 @@ def test_regular_mesh_picks_evenly_spaced_indices(data: st.DataObject) -> None:
     mr, mc = data.draw(st.integers(rows, 40)), data.draw(st.integers(cols, 40))
     n = data.draw(st.integers(1, 3))
     pos = np.arange(n * mr * mc * 3, dtype=np.float32).reshape(n, mr * mc, 3)
-    out = grid_from_mesh(pos, mr, mc, rows, cols)
     idx = mesh_grid_indices(mr * mc, mr, mc, rows, cols)
+    out = grid_from_mesh(pos, idx)
     assert out.shape == (n, rows * cols, 3)
     np.testing.assert_array_equal(out, pos[:, idx])
     r, c = np.divmod(idx.reshape(rows, cols), mc)
@@ -42,11 +42,12 @@ def test_shuffled_mesh_by_rest_shape_matches_the_index_picks() -> None:
     rng = np.random.default_rng(4)
     perm = rng.permutation(mr * mc)
     pos = rng.normal(size=(2, mr * mc, 3)).astype(np.float32)
-    expected = grid_from_mesh(pos, mr, mc)
+    expected = grid_from_mesh(pos, mesh_grid_indices(mr * mc, mr, mc))
     # The same mesh with its vertices in another order, found by rest-shape coordinates.
-    got = grid_from_mesh(pos[:, perm], mr, mc, rest=rest[perm])
+    got = grid_from_mesh(pos[:, perm], mesh_grid_indices(mr * mc, mr, mc, rest=rest[perm]))
     np.testing.assert_array_equal(got, expected)
-    explicit = grid_from_mesh(pos[:, perm], mr, mc, rest=rest[perm], explicit=True)
+    explicit_idx = mesh_grid_indices(mr * mc, mr, mc, rest=rest[perm], explicit=True)
+    explicit = grid_from_mesh(pos[:, perm], explicit_idx)
     np.testing.assert_array_equal(explicit, expected)
 
 
@@ -62,7 +63,7 @@ def test_irregular_mesh_takes_the_nearest_rest_vertices() -> None:
     targets = np.stack([gu.ravel(), gv.ravel()], axis=1)
     brute = np.argmin(((rest[None] - targets[:, None]) ** 2).sum(-1), axis=1)
     assert idx.tolist() == brute.tolist()
-    out = grid_from_mesh(pos, 0, 0, 4, 3, rest)
+    out = grid_from_mesh(pos, idx)
     np.testing.assert_allclose(out[0, :, :2], rest[idx], atol=1e-7)
 
 
@@ -86,4 +87,8 @@ def test_mesh_errors() -> None:
     with pytest.raises(
         GraphExtractionError, match=r"^m: mesh positions must have shape \(N, V, 3\)"
     ):
-        grid_from_mesh(np.zeros((4, 3)), 2, 2, 2, 2, where="m")
+        grid_from_mesh(np.zeros((4, 3)), [0, 1], where="m")
+    with pytest.raises(
+        GraphExtractionError, match=r"^m: the graph's node indices must be vertices"
+    ):
+        grid_from_mesh(np.zeros((1, 4, 3)), [0, 4], where="m")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from edopipe.core.records import (
+from edopipe.core.records import EpisodeMeta
+from edopipe.core.series import (
     ActionSeries,
-    EpisodeMeta,
     GraphSeries,
     NodeOrder,
     PointCloud,

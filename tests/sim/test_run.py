@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from edopipe.core.records import ActionKind, Environment, NodeOrder, Source
+from edopipe.core.records import ActionKind, Environment, Source
+from edopipe.core.series import NodeOrder
 from edopipe.errors import ConfigError, PartialFailure, UnsafeNameError, UsageError
 from edopipe.io import episodes
 from edopipe.io.episodes import (

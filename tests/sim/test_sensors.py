@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edopipe.core.records import WrenchSeries
+from edopipe.core.series import WrenchSeries
 from edopipe.errors import UsageError
 from edopipe.sim.sensors import (
     D435,

@@ -21,7 +21,8 @@ from edopipe.errors import (
 )
 from edopipe.pipeline.runner import RunReport, run
 from edopipe.pipeline.status import State, status
-from edopipe.store.remote import RefAction, TransferProgress, pull, push, safe_relpath
+from edopipe.store.remote import RefAction, TransferOptions, TransferProgress, pull, push
+from edopipe.store.transport import safe_relpath
 from tests.pipeline.test_runner import toy, toy_file  # noqa: F401 (toy: a fixture)
 
 
@@ -53,7 +54,7 @@ def test_push_then_pull_gives_the_same_bytes_and_a_repush_copies_nothing(
     src, first = store
     remote, fresh = tmp_path / "remote", tmp_path / "fresh"
     seen: list[TransferProgress] = []
-    r = push(src, remote, progress=seen.append)
+    r = push(src, remote, TransferOptions(progress=seen.append))
     assert [c.path for c in r.copied] == sorted(f"{s.stage}/{s.version_id}" for s in first.stages)
     assert [(x.name, x.action) for x in r.refs] == [("toy", RefAction.WRITTEN)] and not r.lossy
     assert seen[-1].done_bytes == seen[-1].total_bytes > 0
@@ -74,7 +75,7 @@ def test_dry_run_lists_and_copies_nothing(
 ) -> None:
     src, first = store
     remote = tmp_path / "remote"
-    r = push(src, remote, dry_run=True)
+    r = push(src, remote, TransferOptions(dry_run=True))
     assert len(r.copied) == 3 and r.refs[0].action is RefAction.WRITTEN and r.dry_run
     assert not remote.exists()
     assert main(["push", str(src), str(remote), "--dry-run"]) == 0
@@ -164,16 +165,16 @@ def test_pipelines_keep_and_a_differing_ref(
     old = run(toy_file(tmp_path))
     new = run(toy_file(tmp_path, double={"factor": 3}))
     with pytest.raises(UnknownChoiceError, match="no ref of the pipeline 'tyo'.*Did you mean"):
-        push(src, remote, pipelines=["tyo"])
+        push(src, remote, TransferOptions(pipelines=["tyo"]))
     with pytest.raises(ConfigError, match="--keep 'total/nope' names no version in"):
-        push(src, remote, keep=["total/nope"])
-    r = push(src, remote, pipelines=["toy"])
+        push(src, remote, TransferOptions(keep=["total/nope"]))
+    r = push(src, remote, TransferOptions(pipelines=["toy"]))
     assert sorted(c.path for c in r.copied) == sorted(
         f"{s.stage}/{s.version_id}" for s in new.stages
     )
     # --keep reaches an old version and what is upstream of it
     old_total = f"total/{old.stages[2].version_id}"
-    r = push(src, remote, keep=[old_total])
+    r = push(src, remote, TransferOptions(keep=[old_total]))
     assert sorted(c.path for c in r.copied) == sorted(
         f"{s.stage}/{s.version_id}" for s in old.stages[1:]
     )

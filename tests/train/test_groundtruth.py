@@ -17,9 +17,15 @@ import torch
 from edopipe.cli.app import main
 from edopipe.datasets import read_card
 from edopipe.errors import InputError, UsageError
-from edopipe.evaluate import evaluate
-from edopipe.train import LAST_CHECKPOINT, LOG_NAME, METRICS_NAME, load_checkpoint, read_run_card
-from edopipe.train import train as train_run
+from edopipe.evaluate.run import evaluate
+from edopipe.train.loop import train as train_run
+from edopipe.train.runs import (
+    LAST_CHECKPOINT,
+    LOG_NAME,
+    METRICS_NAME,
+    load_checkpoint,
+    read_run_card,
+)
 from tests.datasets.fixtures import SMALL_EXPORT, make_small_export
 
 PROPS = "bending_stiffness, elastic_stiffness"

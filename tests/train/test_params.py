@@ -11,7 +11,7 @@ import typer
 from edopipe.cli.app import app
 from edopipe.errors import ConfigError
 from edopipe.pipeline.stages.train import _train_keys, check_train
-from edopipe.train import train
+from edopipe.train.loop import train
 from edopipe.train.params import TRAIN_PARAMS, TrainParams, train_default
 
 

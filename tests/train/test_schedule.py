@@ -14,21 +14,19 @@ from edopipe.cli.app import main
 from edopipe.datasets.torchdata import load_split
 from edopipe.errors import UsageError
 from edopipe.model import Variant
-from edopipe.train import (
+from edopipe.train.config import TrainConfig
+from edopipe.train.curves import LOSS_CURVE_NAME, epoch_seconds, plot_loss_curve
+from edopipe.train.device import prepare_data
+from edopipe.train.lineage import run_lineage
+from edopipe.train.loop import train
+from edopipe.train.runs import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
     METRICS_NAME,
-    TrainConfig,
-    Trainer,
-    adam,
     load_checkpoint,
     load_run,
-    prepare_data,
     read_run_card,
-    run_lineage,
-    train,
 )
-from edopipe.train.curves import LOSS_CURVE_NAME, epoch_seconds, plot_loss_curve
 from edopipe.train.schedule import (
     COSINE_FLOOR,
     ONECYCLE_DIV,
@@ -36,6 +34,7 @@ from edopipe.train.schedule import (
     default_warmup,
     make_scheduler,
 )
+from edopipe.train.trainer import Trainer, adam
 from tests.datasets.fixtures import make_export, write_samples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

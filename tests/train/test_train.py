@@ -14,31 +14,28 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as hst
 
-from edopipe.core.records import ActionSeries, EpisodeMeta, GraphSeries, WrenchSeries
+from edopipe.core.records import EpisodeMeta
+from edopipe.core.series import ActionSeries, GraphSeries, WrenchSeries
 from edopipe.datasets import export, read_card, split
 from edopipe.datasets.torchdata import dataset_version, load_split
 from edopipe.errors import CorruptFileError, InputError, OutputExistsError, UsageError
 from edopipe.io import episodes
 from edopipe.model import ModelConfig, Variant
-from edopipe.train import (
+from edopipe.train.config import TrainConfig
+from edopipe.train.device import param_statistics, prepare_data
+from edopipe.train.lineage import run_lineage
+from edopipe.train.loop import train
+from edopipe.train.params import ObservationRule, TSampling, exploration_indices
+from edopipe.train.runs import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
     METRICS_NAME,
     RUN_CARD_NAME,
-    ObservationRule,
-    TrainConfig,
-    Trainer,
-    TSampling,
-    batch_T,
-    exploration_indices,
     load_checkpoint,
     load_run,
-    param_statistics,
-    prepare_data,
     read_run_card,
-    run_lineage,
-    train,
 )
+from edopipe.train.trainer import Trainer, batch_T
 from tests.datasets.fixtures import KIND, MAX_ACTION, STEP_NS, T0, grid, lineage
 
 ROWS = COLS = 4

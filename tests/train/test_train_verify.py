@@ -9,7 +9,9 @@ import pytest
 import torch
 
 from edopipe.errors import CorruptFileError
-from edopipe.train import VERIFIED_DIR, load_checkpoint, train
+from edopipe.train.loop import train
+from edopipe.train.plan import VERIFIED_DIR
+from edopipe.train.runs import load_checkpoint
 from tests.train.test_train import _Evil, make_clean_export
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

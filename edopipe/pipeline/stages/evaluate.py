@@ -47,7 +47,7 @@ def evaluate_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) ->
     """Pipeline stage `evaluate`: run folders (+ their export) -> tables and figures."""
     import torch
 
-    from edopipe.evaluate import evaluate
+    from edopipe.evaluate.run import evaluate
     from edopipe.train.groundtruth import NOT_TRAINED_NAME, read_not_trained
 
     p = _params(params, "The evaluate stage")

@@ -236,7 +236,8 @@ def _drop_wall_clock(run_dir: Path) -> None:
     machine and executor. The files as train wrote them are kept beside them as ``.train.log``
     and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
     """
-    from edopipe.train import LOG_NAME, loss_curve_title, read_run_card
+    from edopipe.train.loop import loss_curve_title
+    from edopipe.train.runs import LOG_NAME, read_run_card
 
     log = run_dir / LOG_NAME
     if not log.is_file():
@@ -272,7 +273,7 @@ def _train_run(run: _TrainRun) -> _TrainDone:
     """Train one run with ``run.threads`` torch threads (in a pool worker, Ray or in-process)."""
     import torch
 
-    from edopipe.train import train
+    from edopipe.train.loop import train
 
     torch.set_num_threads(run.threads)
     t0 = time.perf_counter()
@@ -511,7 +512,7 @@ def _train_all(
 
 def _label(variant: str, inverse: bool) -> str:
     """The paper's name of a declared variant (the name as given when it is not one)."""
-    from edopipe.train import display_name
+    from edopipe.train.config import display_name
 
     try:
         return str(display_name(variant.upper())) + (" (inverse)" if inverse else "")
