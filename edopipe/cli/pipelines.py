@@ -167,6 +167,20 @@ _transfer_command(
 
 
 @commands.command()
+def stages() -> None:
+    """List the built-in stages and every parameter a pipeline file may give them.
+
+    Each key with its default and what it does; the same text as docs/stages.md.
+
+    Example: edopipe stages
+    """
+    from edopipe.cli.app import app
+    from edopipe.cli.reference import stage_reference
+
+    out.print(stage_reference(app), markup=False, highlight=False, soft_wrap=True, end="")
+
+
+@commands.command()
 def demo(
     pipeline: Annotated[
         str,

@@ -36,17 +36,23 @@ class IngestOptions:
     library's. :meth:`from_params` reads them from a pipeline file's plain values."""
 
     cloud_topic: str | None = None
-    # Input wrench topic -> sensor id (e.g. {"/ft_left/wrench": "a"}); empty = discover.
-    wrench_topics: Mapping[str, str] = field(default_factory=dict)
+    wrench_topics: Mapping[str, str] = field(
+        default_factory=dict,
+        metadata={"help": 'Wrench topic -> sensor id ({ "/ft_left/wrench" = "a" }); {}: found.'},
+    )
     tf_topics: tuple[str, ...] = field(default=("/tf", "/tf_static"), metadata={"pipeline": False})
     # Frame the grippers' transforms are expressed in (the robot's world frame).
     world_frame: str | None = None
     salvage: bool = False
     limits: Limits = field(default=DEFAULT_LIMITS, metadata={"pipeline": False})
-    # Where every recording's action comes from; wins over the manifest's ``action``.
-    action: ActionSpec | None = None
-    # Sensor keys given on the command line; each set field wins over the manifest's.
-    sensor: SensorConfig = field(default_factory=SensorConfig)
+    action: ActionSpec | None = field(
+        default=None,
+        metadata={"help": "Where every recording's action comes from (wins over the manifest)."},
+    )
+    sensor: SensorConfig = field(
+        default_factory=SensorConfig,
+        metadata={"help": "The rig's frames and jaw (a table; each key wins over the manifest)."},
+    )
     action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS
 
     @classmethod

@@ -7,6 +7,8 @@ Nothing here imports a stage: the built-in stages register themselves through
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import inspect
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,6 +69,46 @@ class ParamCheck(Protocol):
     def __call__(self, params: Mapping[str, Any], where: str) -> None: ...
 
 
+NO_DEFAULT: Any = inspect.Parameter.empty
+"""The default of a parameter that has none (it must be given)."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a stage: its key, its default (:data:`NO_DEFAULT` when it must be
+    given) and its one-line help (empty when its declaration gives none)."""
+
+    name: str
+    default: Any = NO_DEFAULT
+    help: str = ""
+
+
+def record_params(record: type, skip: Iterable[str] = ()) -> tuple[Param, ...]:
+    """The parameters a typed record (a dataclass) declares, in its order: each field with its
+    default and the ``help`` of its metadata, but those in ``skip`` and those whose metadata
+    says ``"pipeline": False``."""
+    out = []
+    for f in dataclasses.fields(record):
+        if f.name in set(skip) or not f.metadata.get("pipeline", True):
+            continue
+        if f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            value = NO_DEFAULT if f.default is dataclasses.MISSING else f.default
+        out.append(Param(f.name, value, str(f.metadata.get("help", ""))))
+    return tuple(out)
+
+
+def keyword_params(fn: Callable[..., Any], skip: Iterable[str] = ()) -> tuple[Param, ...]:
+    """The parameters a library function declares: its keyword-only parameters with their
+    defaults, but those in ``skip`` (the ones the stage decides itself)."""
+    return tuple(
+        Param(p.name, p.default)
+        for p in inspect.signature(fn).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name not in set(skip)
+    )
+
+
 @dataclass(frozen=True)
 class StageSpec:
     """A registered stage: its callable, code version, and the kinds of output it reads/writes.
@@ -85,14 +127,18 @@ class StageSpec:
     check: ParamCheck | None = None
     keyed: bool = False
     file_params: tuple[FileParam, ...] = ()
-    keys: Callable[[], Iterable[str]] | None = None
+    params: Callable[[], Sequence[Param]] | None = None
+
+    def declared(self) -> tuple[Param, ...]:
+        """The parameters the stage computes with, as its ``params`` derives them from the
+        stage's typed record or library function (read when asked, so that registering loads
+        nothing heavy); its execution parameters are not among them."""
+        return tuple(self.params()) if self.params is not None else ()
 
     def accepted(self) -> frozenset[str]:
-        """The keys a pipeline file may give this stage: what its ``keys`` derives from the
-        stage's typed record or library function (read when asked, so that registering loads
-        nothing heavy), else only its execution parameters."""
-        declared = self.keys() if self.keys is not None else ()
-        return frozenset({*declared, *self.execution_params})
+        """The keys a pipeline file may give this stage: its declared parameters and its
+        execution parameters."""
+        return frozenset({*(p.name for p in self.declared()), *self.execution_params})
 
 
 STAGES: dict[str, StageSpec] = {}
@@ -112,7 +158,7 @@ def register_stage(
     check: ParamCheck | None = None,
     keyed: bool = False,
     file_params: Sequence[FileParam] = (),
-    keys: Callable[[], Iterable[str]] | None = None,
+    params: Callable[[], Sequence[Param]] | None = None,
 ) -> StageSpec:
     """Register (or with ``replace`` re-register) a stage callable under ``name``.
 
@@ -120,9 +166,10 @@ def register_stage(
     A ``keyed`` stage is also given the version id of its output, as the keyword ``store_key``
     (``fn(inputs, out_dir, params, store_key=...)``), to record in what it writes.
     ``file_params`` are the parameters that name files whose content counts (see
-    :class:`FileParam`); the stage is given each one's path in place of its value. ``keys``
-    gives the names of the parameters the stage takes, derived from where they are declared
-    (see :meth:`StageSpec.accepted`).
+    :class:`FileParam`); the stage is given each one's path in place of its value. ``params``
+    gives the parameters the stage takes, derived from where they are declared (a typed
+    record, :func:`record_params`, or the library function's keywords, :func:`keyword_params`;
+    see :meth:`StageSpec.accepted`).
     """
     if not replace and name in STAGES:
         raise ConfigError(f"A stage named {name!r} is already registered.")
@@ -137,7 +184,7 @@ def register_stage(
         check=check,
         keyed=keyed,
         file_params=tuple(file_params),
-        keys=keys,
+        params=params,
     )
     STAGES[name] = spec
     return spec

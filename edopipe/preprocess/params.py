@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
@@ -25,8 +25,12 @@ class ExtractParams:
     # Real clouds: gripper frames in the world frame, and the jaw geometry when known. None: the
     # episode's sensor configuration (from ingest), else world, gripper_a and gripper_b.
     world_frame: str | None = None
-    gripper_a_frame: str | None = None
-    gripper_b_frame: str | None = None
+    gripper_a_frame: str | None = field(
+        default=None, metadata={"help": "Gripper A's frame; default: the episode's sensor config."}
+    )
+    gripper_b_frame: str | None = field(
+        default=None, metadata={"help": "Gripper B's frame; default: the episode's sensor config."}
+    )
     jaw_width: float | None = None  # m; default: the episode's sensor configuration
     slab: float | None = None  # m, slab thickness; default half the column spacing
     min_points: int = 20  # points a slab needs for a valid curve
@@ -36,8 +40,11 @@ class ExtractParams:
     # overridden by name in `camera`; its draws are seeded by `seed` (edopipe.sim.sensors).
     graph_source: str = "mesh"
     sensor_model: str = "none"
-    camera: dict[str, Any] | None = None
-    seed: int = 0
+    camera: dict[str, Any] | None = field(
+        default=None,
+        metadata={"help": "Figures of the camera overridden by name (a table; sim.sensors)."},
+    )
+    seed: int = field(default=0, metadata={"help": "Seed of the simulated camera's draws."})
 
     def __post_init__(self) -> None:
         _choice_of(self.graph_source, GraphSource, "graph source")
@@ -56,14 +63,19 @@ class SmoothParams:
 
     window: int = 21
     order: int = 3
-    rate_hz: float | None = None
+    rate_hz: float | None = field(
+        default=None, metadata={"help": "Resample to this rate [Hz]; default: the median rate."}
+    )
     short: str = "error"  # or "shrink"
     pair_tolerance_ms: float = 20.0
     # The F/T sensors' noise and bias of the sensor model "none" (exact) or "rig", some of its
     # figures overridden by name in `force_noise`, added before smoothing; seeded by `seed`.
     sensor_model: str = "none"
-    force_noise: dict[str, Any] | None = None
-    seed: int = 0
+    force_noise: dict[str, Any] | None = field(
+        default=None,
+        metadata={"help": "Figures of the F/T noise overridden by name (a table; sim.sensors)."},
+    )
+    seed: int = field(default=0, metadata={"help": "Seed of the simulated F/T noise."})
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "force_noise", _plain(self.force_noise, "force_noise"))

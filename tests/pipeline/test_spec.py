@@ -1,10 +1,9 @@
 """Each stage's parameters are declared once (a typed record or its library function's
-keywords): the keys the stage's check accepts, the keys its spec lists and the options of the
-command of the same name agree, defaults included."""
+keywords): the keys the stage's check accepts, the parameters its spec declares and the options
+of the command of the same name agree, defaults included."""
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 from typing import Any
 
@@ -13,13 +12,19 @@ import typer
 
 from edopipe.cli.app import app
 from edopipe.errors import ConfigError
-from edopipe.pipeline.spec import STAGES, StageSpec
+from edopipe.pipeline.spec import NO_DEFAULT, STAGES, StageSpec
 from edopipe.pipeline.stages import register_builtin
 
-# The option of the command that sets a stage key, where the names differ.
+# The option of the command that sets a stage key, where the names (or what they take) differ;
+# their defaults are not compared.
 ALIAS = {
     "simulate": {"envs": "env"},
-    "ingest": {"wrench_topics": "wrench_topic", "sensor": "sensor_key", "action": "action_topic"},
+    "ingest": {
+        "wrench_topics": "wrench_topic",
+        "sensor": "sensor_key",
+        "action": "action_topic",
+        "manifest": "manifest",  # a file in the recordings folder; on the command line, any path
+    },
     "extract-graphs": {
         "seed": "sensor_seed",
         "gripper_a_frame": "gripper_frames",
@@ -35,37 +40,6 @@ PIPELINE_ONLY = {
     "smooth-forces": {"force_noise"},  # a table overriding the F/T noise figures by name
     "train": {"runs", "executor", "workers"},  # the stage's list of runs and how it runs them
 }
-
-
-def _defaults(stage: str) -> dict[str, Any]:
-    """The defaults where each stage declares its keys."""
-    from edopipe import datasets
-    from edopipe.evaluate.params import EvaluateParams
-    from edopipe.ingest.base import IngestOptions
-    from edopipe.preprocess.params import ExtractParams, SmoothParams
-    from edopipe.sim.run import simulate
-    from edopipe.train.params import TrainParams
-
-    def of_record(record: type) -> dict[str, Any]:
-        return {
-            f.name: f.default
-            for f in dataclasses.fields(record)
-            if f.default is not dataclasses.MISSING
-        }
-
-    def of_function(fn: Any) -> dict[str, Any]:
-        return {n: p.default for n, p in inspect.signature(fn).parameters.items()}
-
-    return {
-        "simulate": of_function(simulate),
-        "ingest": of_record(IngestOptions),
-        "extract-graphs": of_record(ExtractParams),
-        "smooth-forces": of_record(SmoothParams),
-        "split": of_function(datasets.split),
-        "export": of_function(datasets.export),
-        "train": of_record(TrainParams),
-        "evaluate": of_record(EvaluateParams),
-    }[stage]
 
 
 def _spec(stage: str) -> StageSpec:
@@ -99,7 +73,7 @@ def test_every_key_of_a_stage_is_an_option_of_its_command_with_the_same_default(
     stage: str,
 ) -> None:
     options = _options(stage)
-    defaults = _defaults(stage)
+    defaults = {p.name: p.default for p in _spec(stage).declared()}
     alias = ALIAS.get(stage, {})
     for key in sorted(_spec(stage).accepted() - PIPELINE_ONLY.get(stage, set())):
         name = alias.get(key, key.lower())
@@ -110,7 +84,7 @@ def test_every_key_of_a_stage_is_an_option_of_its_command_with_the_same_default(
         if isinstance(declared, tuple | list) and isinstance(given, str):
             given = tuple(x for x in given.split(","))
             declared = tuple(map(str, declared))
-        if declared is None or callable(declared):
+        if declared is None or declared is NO_DEFAULT or callable(declared):
             continue
         assert given == declared, f"{stage}: --{name} defaults to {given!r}, not {declared!r}"
 
@@ -119,3 +93,23 @@ def test_the_pipeline_only_keys_are_keys() -> None:
     for stage, keys in PIPELINE_ONLY.items():
         assert keys <= _spec(stage).accepted(), stage
         assert not keys & {p for p in _options(stage)}, stage
+
+
+def test_the_declared_defaults_are_those_of_the_records_and_functions() -> None:
+    from edopipe import datasets
+    from edopipe.evaluate.params import EvaluateParams
+    from edopipe.train.params import TrainParams
+
+    declared = {p.name: p.default for p in _spec("export").declared()}
+    assert (
+        declared["shard_rows"]
+        == inspect.signature(datasets.export).parameters["shard_rows"].default
+    )
+    assert {p.name: p.default for p in _spec("evaluate").declared()} == {
+        "split": EvaluateParams.split,
+        "probe_epochs": EvaluateParams.probe_epochs,
+        "seed": EvaluateParams.seed,
+        "probe_T": EvaluateParams.probe_T,
+    }
+    train = {p.name: p.default for p in _spec("train").declared()}
+    assert train["epochs"] == TrainParams.epochs and train["runs"] is NO_DEFAULT

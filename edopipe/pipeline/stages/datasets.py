@@ -3,14 +3,13 @@ their parameters are the keywords of the library functions they call."""
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError
 from edopipe.io.inputs import episode_files
-from edopipe.pipeline.spec import ParamCheck, check_params, register_stage
+from edopipe.pipeline.spec import ParamCheck, check_params, keyword_params, register_stage
 from edopipe.pipeline.stages.common import (
     STORE_KEY,
     checked,
@@ -22,11 +21,7 @@ SPLIT_NAME = "split.json"
 
 def _keyword_names(fn: Callable[..., Any]) -> set[str]:
     """The keyword-only parameters of ``fn`` a pipeline file may set."""
-    return {
-        p.name
-        for p in inspect.signature(fn).parameters.values()
-        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != STORE_KEY
-    }
+    return {p.name for p in keyword_params(fn, skip={STORE_KEY})}
 
 
 def _keyword_check(fn: Callable[..., Any], stage: str) -> ParamCheck:
@@ -102,7 +97,7 @@ def register() -> None:
         execution_params=(),
         description="assign samples to train/val/test by sample id",
         check=_keyword_check_of("split"),
-        keys=lambda: _keyword_names(_function("split")),
+        params=lambda: keyword_params(_function("split"), skip={STORE_KEY}),
         keyed=True,
     )
     register_stage(
@@ -114,6 +109,6 @@ def register() -> None:
         execution_params=(),
         description="Arrow IPC shards and the dataset card",
         check=_keyword_check_of("export"),
-        keys=lambda: _keyword_names(_function("export")),
+        params=lambda: keyword_params(_function("export"), skip={STORE_KEY}),
         keyed=True,
     )

@@ -11,7 +11,7 @@ from typing import Any
 
 from edopipe.errors import ConfigError, PartialFailure, UsageError
 from edopipe.io.inputs import episode_files
-from edopipe.pipeline.spec import ParamCheck, check_params, register_stage
+from edopipe.pipeline.spec import ParamCheck, check_params, record_params, register_stage
 from edopipe.pipeline.stages.common import (
     EXECUTION,
     checked,
@@ -80,7 +80,7 @@ def register() -> None:
         _episode_stage("extract-graphs", ExtractParams, extract_fields),
         stage_version("edopipe.preprocess.run", "edopipe.preprocess.graphs"),
         execution_params=EXECUTION,
-        keys=lambda: extract_fields,
+        params=lambda: record_params(ExtractParams),
         description="rows x cols graphs from meshes or clouds",
         check=_episode_check("extract-graphs", ExtractParams, extract_fields),
     )
@@ -89,7 +89,7 @@ def register() -> None:
         _episode_stage("smooth-forces", SmoothParams, smooth_fields),
         stage_version("edopipe.preprocess.run", "edopipe.preprocess.forces"),
         execution_params=EXECUTION,
-        keys=lambda: smooth_fields,
+        params=lambda: record_params(SmoothParams),
         description="Savitzky-Golay forces paired with the graphs",
         check=_episode_check("smooth-forces", SmoothParams, smooth_fields),
     )

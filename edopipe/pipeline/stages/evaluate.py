@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError
-from edopipe.evaluate.params import EVALUATE_EXECUTION
+from edopipe.evaluate.params import EVALUATE_EXECUTION, EvaluateParams
 from edopipe.pipeline.progress import shown
-from edopipe.pipeline.spec import check_params, register_stage
+from edopipe.pipeline.spec import check_params, record_params, register_stage
 from edopipe.pipeline.stages.common import (
     checked,
     stage_version,
@@ -75,7 +75,7 @@ def register() -> None:
         consumes=("runs", "dataset"),
         produces="report",
         execution_params=EVALUATE_EXECUTION,
-        keys=evaluate_keys,
+        params=lambda: record_params(EvaluateParams),
         description="the paper's tables and figures on unseen samples",
         check=checked(_check_evaluate),
     )

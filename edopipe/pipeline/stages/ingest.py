@@ -7,7 +7,14 @@ from pathlib import Path
 from typing import Any
 
 from edopipe.errors import ConfigError, PartialFailure
-from edopipe.pipeline.spec import FileParam, ParamFile, check_params, register_stage
+from edopipe.pipeline.spec import (
+    FileParam,
+    Param,
+    ParamFile,
+    check_params,
+    record_params,
+    register_stage,
+)
 from edopipe.pipeline.stages.common import checked, stage_version
 from edopipe.store.files import sha256_file
 
@@ -17,12 +24,20 @@ DEFAULT_MANIFEST = "manifest.toml"
 INGEST_EXECUTION = ("workers",)  # accepted for every stage's sake; ingest runs serially
 
 
-def ingest_keys() -> set[str]:
-    """The ingest stage's keys: its ``manifest`` and the fields of
-    :class:`edopipe.ingest.IngestOptions` a pipeline sets (declared there), and ``workers``."""
-    from edopipe.ingest.base import pipeline_keys
+def ingest_params() -> tuple[Param, ...]:
+    """The ingest stage's parameters: its ``manifest`` and the fields of
+    :class:`edopipe.ingest.IngestOptions` a pipeline sets (declared there)."""
+    from edopipe.ingest.base import IngestOptions
 
-    return {"manifest", *pipeline_keys(), *INGEST_EXECUTION}
+    return (
+        Param("manifest", DEFAULT_MANIFEST, "The manifest, a file in the recordings folder."),
+        *record_params(IngestOptions),
+    )
+
+
+def ingest_keys() -> set[str]:
+    """Every key of the ingest stage: its parameters and ``workers``."""
+    return {p.name for p in ingest_params()} | set(INGEST_EXECUTION)
 
 
 def _options(params: Mapping[str, Any], where: str) -> Any:
@@ -93,7 +108,7 @@ def register() -> None:
         consumes=(),
         produces="episodes",
         execution_params=INGEST_EXECUTION,
-        keys=ingest_keys,
+        params=ingest_params,
         description="recordings -> canonical episodes",
         check=checked(_check_ingest),
         file_params=(FileParam("manifest", manifest_file, DEFAULT_MANIFEST),),

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import hashlib
-import inspect
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from edopipe.core.choices import ENVIRONMENTS
 from edopipe.errors import ConfigError, choice
-from edopipe.pipeline.spec import FileParam, ParamFile, check_params, register_stage
+from edopipe.pipeline.spec import (
+    FileParam,
+    Param,
+    ParamFile,
+    check_params,
+    keyword_params,
+    register_stage,
+)
 from edopipe.pipeline.stages.common import (
     EXECUTION,
     checked,
@@ -21,20 +27,24 @@ from edopipe.pipeline.stages.train import check_executor
 _DECIDED_HERE = {"dry_run", "overwrite", "progress"}  # the stage's, never a pipeline's
 
 
-def _simulate_keys() -> set[str]:
-    """The simulate stage's keys: the grid and the environments, and every keyword of
-    :func:`edopipe.sim.run.simulate` but those the stage itself decides; declared once, there."""
+DEFAULT_GRID = "quick"
+
+
+def simulate_params() -> tuple[Param, ...]:
+    """The simulate stage's parameters: the grid and the environments, and every keyword of
+    :func:`edopipe.sim.run.simulate` but those the stage decides and how it runs; declared
+    once, there."""
     from edopipe.sim.run import simulate
 
-    keywords = {
-        p.name
-        for p in inspect.signature(simulate).parameters.values()
-        if p.kind is inspect.Parameter.KEYWORD_ONLY
-    }
-    return {"grid", "envs", *(keywords - _DECIDED_HERE)}
+    return (
+        Param("grid", DEFAULT_GRID, "A built-in grid (quick, paper) or a grid file."),
+        Param("envs", list(ENVIRONMENTS), "The environments to simulate each cloth in."),
+        *keyword_params(simulate, skip=_DECIDED_HERE | set(EXECUTION)),
+    )
 
 
-DEFAULT_GRID = "quick"
+def _simulate_keys() -> set[str]:
+    return {p.name for p in simulate_params()} | set(EXECUTION)
 
 
 def _check_simulate(params: Mapping[str, Any], where: str) -> None:
@@ -108,7 +118,7 @@ def register() -> None:
         consumes=(),
         produces="episodes",
         execution_params=EXECUTION,
-        keys=_simulate_keys,
+        params=simulate_params,
         description="pybullet cloth episodes over a parameter grid",
         check=checked(_check_simulate),
         file_params=(FileParam("grid", grid_file, DEFAULT_GRID),),

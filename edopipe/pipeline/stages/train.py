@@ -22,7 +22,14 @@ from typing import Any
 from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
 from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
 from edopipe.pipeline.progress import epoch_bars
-from edopipe.pipeline.spec import check_params, register_stage, unknown_keys
+from edopipe.pipeline.spec import (
+    NO_DEFAULT,
+    Param,
+    check_params,
+    record_params,
+    register_stage,
+    unknown_keys,
+)
 from edopipe.pipeline.stages.common import (
     checked,
     stage_version,
@@ -56,6 +63,23 @@ def _train_keys() -> set[str]:
 def _stage_keys() -> set[str]:
     """Every key of the train stage's parameters."""
     return {*_train_keys(), *TRAIN_EXECUTION, *_STAGE_KEYS}
+
+
+def train_params() -> tuple[Param, ...]:
+    """The train stage's parameters: the runs it trains (one per variant x env, or the tables
+    of ``runs``), the seeds, and the hyperparameters of :class:`edopipe.train.params.TrainParams`
+    (declared there) that every run shares unless its table sets its own."""
+    from edopipe.train.params import TrainParams
+
+    return (
+        Param("variants", ["EDO"], "The model variants: one run per variant and env."),
+        Param("variant", "EDO", "One model variant (instead of `variants`)."),
+        Param("envs", ["bandage"], "The interaction environments: bandage and/or lift."),
+        Param("env", "bandage", "One environment (instead of `envs`)."),
+        Param("runs", NO_DEFAULT, "A list of run tables (variant, env, name, ...), instead."),
+        Param("seeds", NO_DEFAULT, "Seeds: every run trains once per seed."),
+        *record_params(TrainParams),
+    )
 
 
 # The wall-clock time train.log gives at the end of each epoch line.
@@ -529,7 +553,7 @@ def register() -> None:
         consumes=("dataset",),
         produces="runs",
         execution_params=TRAIN_EXECUTION,
-        keys=_stage_keys,
+        params=train_params,
         description="EDO-Net and baselines trained on an export",
         check=checked(check_train),
     )

@@ -1,0 +1,34 @@
+"""docs/stages.md is what `edopipe stages` prints: every key of every stage, with its help."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from edopipe.cli.app import app, main
+from edopipe.cli.reference import stage_reference
+from edopipe.pipeline.spec import STAGES
+
+DOCS = Path(__file__).parents[2] / "docs" / "stages.md"
+
+
+def test_docs_stages_md_is_the_generated_reference() -> None:
+    assert DOCS.read_text(encoding="utf-8") == stage_reference(app), (
+        "docs/stages.md is stale: run `edopipe stages > docs/stages.md`"
+    )
+
+
+def test_every_key_and_execution_parameter_is_described() -> None:
+    text = stage_reference(app)
+    for spec in STAGES.values():
+        for p in spec.declared():
+            row = next(line for line in text.splitlines() if line.startswith(f"| `{p.name}` |"))
+            assert not row.endswith("|  |"), f"{spec.name}: {p.name} has no help"
+        for name in spec.execution_params:
+            assert f"- `{name}`: " in text and f"- `{name}`: \n" not in text
+
+
+def test_the_stages_command_prints_it(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["stages"]) == 0
+    assert capsys.readouterr().out == stage_reference(app)
