@@ -167,17 +167,17 @@ _transfer_command(
 
 
 @commands.command()
-def stages() -> None:
+def stages(ctx: typer.Context) -> None:
     """List the built-in stages and every parameter a pipeline file may give them.
 
     Each key with its default and what it does; the same text as docs/stages.md.
 
     Example: edopipe stages
     """
-    from edopipe.cli.app import app
     from edopipe.cli.reference import stage_reference
 
-    out.print(stage_reference(app), markup=False, highlight=False, soft_wrap=True, end="")
+    root: Any = ctx.find_root().command  # the application's group
+    out.print(stage_reference(root.commands), markup=False, highlight=False, soft_wrap=True, end="")
 
 
 @commands.command()

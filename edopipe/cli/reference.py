@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from typing import Any
-
-import typer
 
 from edopipe.pipeline.spec import NO_DEFAULT, STAGES, StageSpec
 from edopipe.pipeline.stages import register_builtin
@@ -66,11 +65,11 @@ def _section(spec: StageSpec, command: Any) -> list[str]:
     return lines
 
 
-def stage_reference(app: typer.Typer) -> str:
+def stage_reference(commands: Mapping[str, Any]) -> str:
     """The reference of every registered stage, in the usual order of a pipeline, as
-    Markdown; ``app``'s commands give the help a stage's declaration lacks."""
+    Markdown; ``commands`` (the application's, by name) give the help a stage's declaration
+    lacks."""
     register_builtin()
-    commands = typer.main.get_command(app).commands  # type: ignore[attr-defined]
     lines = [
         "# The stages and their parameters",
         "",

@@ -5,22 +5,24 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import typer
 
 from edopipe.cli.app import app, main
 from edopipe.cli.reference import stage_reference
 from edopipe.pipeline.spec import STAGES
 
+COMMANDS = typer.main.get_command(app).commands  # type: ignore[attr-defined]
 DOCS = Path(__file__).parents[2] / "docs" / "stages.md"
 
 
 def test_docs_stages_md_is_the_generated_reference() -> None:
-    assert DOCS.read_text(encoding="utf-8") == stage_reference(app), (
+    assert DOCS.read_text(encoding="utf-8") == stage_reference(COMMANDS), (
         "docs/stages.md is stale: run `edopipe stages > docs/stages.md`"
     )
 
 
 def test_every_key_and_execution_parameter_is_described() -> None:
-    text = stage_reference(app)
+    text = stage_reference(COMMANDS)
     for spec in STAGES.values():
         for p in spec.declared():
             row = next(line for line in text.splitlines() if line.startswith(f"| `{p.name}` |"))
@@ -31,4 +33,4 @@ def test_every_key_and_execution_parameter_is_described() -> None:
 
 def test_the_stages_command_prints_it(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["stages"]) == 0
-    assert capsys.readouterr().out == stage_reference(app)
+    assert capsys.readouterr().out == stage_reference(COMMANDS)
