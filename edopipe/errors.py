@@ -28,7 +28,10 @@ class UsageError(EdopipeError):
 
 
 class ConfigError(EdopipeError):
-    """A manifest, grid, mapping or pipeline file that is missing or malformed."""
+    """A manifest, grid, mapping or pipeline file that is missing or malformed: a usage
+    mistake, like a bad option (exit 2)."""
+
+    exit_code = ExitCode.USAGE
 
 
 class InputError(EdopipeError):
@@ -104,7 +107,7 @@ def choice(
 ) -> str:
     """``value`` when it is one of ``choices``; else raise ``error`` listing them, with a hint.
 
-    ``where`` (a file and entry, or an option such as ``--environment``) starts the message.
+    ``where`` (a file and entry, or an option such as ``--env``) starts the message.
     """
     options = [str(c) for c in choices]
     if isinstance(value, str) and value in options:

@@ -140,7 +140,9 @@ def test_a_yaml_alias_bomb(work: Path) -> None:
     levels.append("rosbag2_bagfile_information: *i")
     (bag / "metadata.yaml").write_text("\n".join(levels) + "\n")
     assert (bag / "metadata.yaml").stat().st_size < 600  # 9^9 strings once expanded
-    rc, err = edopipe(work, "ingest", "bag", "--sample-id", "b1", "--out", "out")
+    rc, err = edopipe(
+        work, "ingest", "bag", "--sample-id", "b1", "--env", "bandage", "--out", "out"
+    )
     assert rc == 1
     assert "metadata.yaml, line 1: the rosbag2 metadata uses a YAML anchor or alias (&a)" in err
 
@@ -155,7 +157,9 @@ def test_a_pcd_header_that_lies_about_its_size(work: Path) -> None:
     )
     body = "".join(f"{i * 0.01} 0.5 0.25\n" for i in range(100))
     (rec / "cloud_000001000000.pcd").write_text(header + body)
-    rc, err = edopipe(work, "ingest", "pcd", "--sample-id", "p1", "--out", "out")
+    rc, err = edopipe(
+        work, "ingest", "pcd", "--sample-id", "p1", "--env", "bandage", "--out", "out"
+    )
     assert rc == 1
     assert "the PCD header declares POINTS 10, but WIDTH x HEIGHT is 100 x 1 = 100" in err
     assert not (work / "out" / "p1.bandage.mcap").exists()
@@ -175,14 +179,18 @@ def test_a_sparse_ply_with_80_million_vertices(work: Path) -> None:
         f.write(header)
         f.truncate(len(header) + 12 * n)  # 960 MB, all holes: no disk used
     assert path.stat().st_size > 900_000_000
-    rc, err = edopipe(work, "ingest", "sparse", "--sample-id", "s1", "--out", "out")
+    rc, err = edopipe(
+        work, "ingest", "sparse", "--sample-id", "s1", "--env", "bandage", "--out", "out"
+    )
     assert rc == 1
     assert f"reading its {n} points would take about" in err
     assert "more than the 1024 MiB one cloud may use" in err
 
 
 def test_names_with_a_trailing_newline(work: Path) -> None:
-    rc, err = edopipe(work, "ingest", "good", "--sample-id", "t01\n", "--out", "out")
+    rc, err = edopipe(
+        work, "ingest", "good", "--sample-id", "t01\n", "--env", "bandage", "--out", "out"
+    )
     assert rc == 1 and "The sample id (--sample-id) 't01\\n' is not allowed" in err
     m = manifest(work, ("good", "t01\n"))
     rc, err = edopipe(work, "ingest", "good", "--manifest", m, "--out", "out")
@@ -196,5 +204,5 @@ def test_a_pipeline_name_that_is_a_path(work: Path, tmp_path: Path) -> None:
             f'[pipeline]\nname = "{name}"\nstore = "out"\n[[stages]]\nstage = "split"\n'
         )
         rc, err = edopipe(work, "run", "p.toml")
-        assert rc == 1 and "the pipeline name" in err and "is not allowed" in err
+        assert rc == 2 and "the pipeline name" in err and "is not allowed" in err
     assert not (tmp_path / "x.json").exists() and not (tmp_path / "abs.json").exists()

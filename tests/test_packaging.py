@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 import edopipe
-from edopipe.errors import InputError, UnknownChoiceError
+from edopipe.errors import ConfigError, UnknownChoiceError
 from edopipe.runtime.builtin import grids_dir, pipeline_file, pipeline_names, pipelines_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,7 +103,7 @@ def test_a_pipeline_is_a_file_or_a_built_in_name(
     assert pipeline_file("pipelines/sim-quick.toml") == Path("pipelines/sim-quick.toml")
     with pytest.raises(UnknownChoiceError, match="'sim-quik' is not one of .*sim-quick"):
         pipeline_file("sim-quik")
-    with pytest.raises(InputError, match=r"the pipeline file a/b.toml does not exist"):
+    with pytest.raises(ConfigError, match=r"The pipeline file a/b.toml does not exist"):
         pipeline_file("a/b.toml")
 
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from edopipe.core.choices import DEVICES, ENVIRONMENTS, EXECUTORS, INTERACTIONS, SCHEDULES, values
+from edopipe.core.choices import DEVICES, ENVIRONMENTS, EXECUTORS, INTERACTIONS, SCHEDULES
 from edopipe.errors import OutputExistsError, UsageError, choice
 
 
-def environment(value: str, option: str = "--environment") -> str:
+def environment(value: str, option: str = "--env") -> str:
     """A checked environment (pull, lift or bandage)."""
     return choice(value, ENVIRONMENTS, "environment", option)
 
@@ -45,7 +45,7 @@ def train_options(
     from edopipe.model.config import Variant  # loads torch: only when a train is checked
     from edopipe.train.params import ObservationRule, TSampling
 
-    choice(variant.upper(), values(Variant), "variant", "--variant")
+    Variant.parse(variant, "--variant")
     choice(env, INTERACTIONS, "interaction environment", "--env")
     choice(schedule, SCHEDULES, "lr schedule", "--schedule")
     rules = tuple(r.value for r in ObservationRule)

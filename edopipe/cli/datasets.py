@@ -217,7 +217,9 @@ commands.command("log", help="Alias of lineage.\n\nExample: edopipe log data/dat
 def train_cmd(
     dataset: Annotated[Path, typer.Argument(help="An export folder (with dataset.json).")],
     out_dir: Annotated[Path, typer.Option("--out", help="The run folder.")],
-    variant: Annotated[str, typer.Option(help="EDO, NC, EDO1, OF, OS (inverse: OI too).")] = "EDO",
+    variant: Annotated[
+        str, typer.Option(help="EDO-Net (or EDO), NC, EDO1, OF, OS; inverse: OI too.")
+    ] = "EDO",
     env: o.TrainEnvOpt = "bandage",
     t: o.TOpt = train_default("T"),
     explore_sampling: o.ExploreSamplingOpt = train_default("explore_sampling"),

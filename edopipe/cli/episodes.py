@@ -83,7 +83,14 @@ def ingest(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the episodes.")],
     manifest: o.ManifestOpt = None,
     sample_id: Annotated[str | None, typer.Option(help="Sample id (one source only).")] = None,
-    environment: Annotated[str, typer.Option(help="pull, lift or bandage.")] = "bandage",
+    env: Annotated[
+        str | None,
+        typer.Option(
+            help="The recording's environment, pull, lift or bandage (with --sample-id; a "
+            "manifest gives each recording's).",
+            show_default=False,
+        ),
+    ] = None,
     param: o.ParamOpt = [],  # noqa: B006 - typer needs a literal default
     textile: o.TextileOpt = [],  # noqa: B006
     jaw_width: Annotated[float | None, typer.Option(help="Gripper jaw width [m].")] = None,
@@ -107,7 +114,7 @@ def ingest(
 
     Example: edopipe ingest bags/t01 bags/t02 --manifest textiles.toml --out data/episodes
 
-    Example: edopipe ingest bags/t01 --sample-id t01 --environment bandage
+    Example: edopipe ingest bags/t01 --sample-id t01 --env bandage
     --action-topic /bandage/force_cmd:data --sensor world_frame=base_link --out data/episodes
     """
     from edopipe.ingest import ingest as run_ingest
@@ -116,7 +123,7 @@ def ingest(
         sources=len(sources),
         manifest=manifest,
         sample_id=sample_id,
-        environment=environment,
+        environment=env,
         param=param,
         textile=textile,
         jaw_width=jaw_width,
@@ -265,7 +272,14 @@ def smooth_forces(
 
 @commands.command()
 def simulate(
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Folder for the episodes.")] = None,
+    out_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Folder for the episodes (required, but with --dry-run).",
+            show_default=False,
+        ),
+    ] = None,
     env: Annotated[str, typer.Option(help="Environments, comma-separated.")] = (
         "pull,lift,bandage"
     ),

@@ -99,7 +99,7 @@ SalvageOpt = Annotated[
 # train
 TrainEnvOpt = Annotated[str, typer.Option(help="Interaction environment: bandage or lift.")]
 # The hyperparameters of a run: names, defaults and help from edopipe.train.params.TrainParams.
-TOpt = Annotated[int | None, typer.Option("--T", help=train_help("T"))]
+TOpt = Annotated[int | None, typer.Option("--observations", "-T", help=train_help("T"))]
 ExploreSamplingOpt = Annotated[str, typer.Option(help=train_help("explore_sampling"))]
 TSamplingOpt = Annotated[str, typer.Option("--T-sampling", help=train_help("T_sampling"))]
 TMaxOpt = Annotated[int | None, typer.Option("--T-max", help=train_help("T_max"))]
@@ -136,7 +136,7 @@ def ingest_options(
     sources: int,
     manifest: Path | None,
     sample_id: str | None,
-    environment: str,
+    environment: str | None,
     param: list[str],
     textile: list[str],
     jaw_width: float | None,
@@ -156,7 +156,13 @@ def ingest_options(
     from edopipe.core.rig import SensorConfig, parse_action_from_option, parse_action_option
     from edopipe.ingest import IngestOptions, SampleInfo, load_topic_map, sample_resolver
 
-    cli_checks.environment(environment)
+    if environment is not None:
+        cli_checks.environment(environment)
+    if sample_id and environment is None:
+        raise UsageError(
+            "--sample-id needs --env (pull, lift or bandage): the environment of a recording "
+            "is never guessed."
+        )
     if sample_id and sources > 1:
         raise UsageError("--sample-id names one recording; use --manifest for several.")
     if action_topic and action_from:
@@ -191,7 +197,7 @@ def ingest_options(
         manifest=manifest,
         sample=None
         if sample_id is None
-        else SampleInfo(sample_id, environment, physical, textiles),
+        else SampleInfo(sample_id, str(environment), physical, textiles),
     )
     return options, infos
 
@@ -209,3 +215,20 @@ def holdout_ranges(items: list[str]) -> dict[str, tuple[float, float]]:
         if not (sep and sep2 and name):
             raise UsageError(f"--holdout expects NAME=LOW:HIGH, got {item!r}.")
     return ranges
+
+
+PipelineArg = Annotated[
+    str,
+    typer.Argument(
+        metavar="PIPELINE",
+        help="A pipeline file (TOML), or a built-in pipeline by name (edopipe pipelines).",
+        show_default=False,
+    ),
+]
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Store folder (default: the pipeline's own; for a built-in, ./data/store).",
+        show_default=False,
+    ),
+]

@@ -23,10 +23,8 @@ commands = command_group()
 
 @commands.command()
 def run(
-    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
-    store: Annotated[
-        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
-    ] = None,
+    pipeline: o.PipelineArg,
+    store: o.StoreOpt = None,
     force: Annotated[bool, typer.Option(help="Rerun every stage.")] = False,
     until: Annotated[str | None, typer.Option(help="Stop after this stage.")] = None,
     dry_run: Annotated[
@@ -35,7 +33,9 @@ def run(
 ) -> None:
     """Run a declared pipeline, skipping stages whose inputs and parameters are unchanged.
 
-    Example: edopipe run pipelines/sim-quick.toml --dry-run
+    Example: edopipe run sim-quick --dry-run
+
+    Example: edopipe run pipelines/my-lab.toml --store /data/edopipe
     """
     if dry_run:
         from edopipe.pipeline.status import status as plan
@@ -53,17 +53,15 @@ def run(
 
 @commands.command()
 def status(
-    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
-    store: Annotated[
-        Path | None, typer.Option(help="Store folder (default: the pipeline's own).")
-    ] = None,
+    pipeline: o.PipelineArg,
+    store: o.StoreOpt = None,
     as_json: o.JsonOpt = False,
 ) -> None:
     """Show each stage as cached, stale or never run, and why (parameter, input or code).
 
     Compares with the versions the pipeline's last run recorded (<store>/refs/<name>.json).
 
-    Example: edopipe status pipelines/sim-quick.toml --json
+    Example: edopipe status sim-quick --json
     """
     from edopipe.pipeline.status import status as stage_status
 
@@ -76,11 +74,11 @@ def status(
 
 @commands.command()
 def dag(
-    pipeline: Annotated[Path, typer.Argument(help="A pipeline file (TOML).")],
+    pipeline: o.PipelineArg,
 ) -> None:
     """Show the stages of a pipeline and the stages and sources each reads.
 
-    Example: edopipe dag pipelines/sim-quick.toml
+    Example: edopipe dag real-bandage
     """
     from edopipe.pipeline.status import dag as stage_graph
 
@@ -89,7 +87,14 @@ def dag(
 
 @commands.command()
 def gc(
-    store: Annotated[Path, typer.Argument(help="A store folder (e.g. data/store).")],
+    target: Annotated[
+        str,
+        typer.Argument(
+            metavar="STORE",
+            help="A store folder, or a pipeline (file or built-in name) whose store to clean.",
+            show_default=False,
+        ),
+    ],
     keep: Annotated[
         list[str], typer.Option(help="Also keep this version: STAGE/VERSION-ID (repeatable).")
     ] = [],  # noqa: B006 - typer needs a literal default
@@ -98,10 +103,39 @@ def gc(
     """Remove the versions no pipeline ref and no --keep reaches (their inputs stay).
 
     Example: edopipe gc data/store --dry-run
+
+    Example: edopipe gc sim-quick --dry-run
     """
+    from edopipe.pipeline.runner import store_of
     from edopipe.store.gc import gc as collect
 
-    show_lines(out, collect(store, keep=keep, dry_run=dry_run).lines())
+    show_lines(out, collect(store_of(target), keep=keep, dry_run=dry_run).lines())
+
+
+@commands.command()
+def pipelines(
+    copy: Annotated[
+        Path | None,
+        typer.Option(help="Copy the built-in pipelines and their grids into this folder."),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace files already in --copy.")] = False,
+) -> None:
+    """List the built-in pipelines, or copy them (with their grids) to edit.
+
+    A built-in runs by name from any folder (edopipe run sim-quick), its store and recordings
+    under ./data; a copy runs as a file (edopipe run my-pipelines/real-bandage.toml).
+
+    Example: edopipe pipelines --copy my-pipelines
+    """
+    from edopipe.runtime.builtin import builtin_pipelines, copy_builtins
+
+    if copy is not None:
+        for path in copy_builtins(copy, overwrite=overwrite):
+            out.print(f"wrote {path}", markup=False, highlight=False)
+        return
+    for p in builtin_pipelines():
+        out.print(f"{p.name}: {p.description}", markup=False, highlight=False)
+        out.print(f"  stages: {' -> '.join(p.stages)}", markup=False, highlight=False)
 
 
 def _transfer_command(
@@ -190,19 +224,17 @@ def demo(
 ) -> None:
     """Run the main job on the embedded default: the sim-quick pipeline, then show its results.
 
-    Simulates the quick grid, extracts graphs, smooths forces, splits, exports, trains EDO-Net
-    and NC, evaluates them, shows `edopipe info` of one simulated episode and prints the
-    generalisation table and the figure paths. Works from any directory: the built-in
+    Simulates the quick grid, extracts graphs, smooths forces, splits, exports, trains every
+    model of the paper's tables for 30 epochs (EDO-Net, NC, EDO1, OF, OS, Bandage2Lifting and
+    the inverse models), evaluates them, shows `edopipe info` of one simulated episode and
+    prints the generalisation table and the figure paths. Works from any directory: the built-in
     pipelines ship with edopipe, and the store is ./data/store unless --store says otherwise.
 
     Example: edopipe demo --store scratch/store
     """
     from edopipe.pipeline.runner import run as run_pipeline
-    from edopipe.runtime.builtin import pipeline_file
 
-    report = run_pipeline(
-        pipeline_file(pipeline), store=store, progress=lambda line: out.print(line)
-    )
+    report = run_pipeline(pipeline, store=store, progress=lambda line: out.print(line))
     for stage in report.stages:
         if stage.stage in ("simulate", "ingest"):
             episode = next(iter(sorted(stage.out_dir.glob("*.mcap"))), None)

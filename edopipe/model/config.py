@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from enum import Enum
 from typing import Any
 
-from edopipe.errors import ConfigError
+from edopipe.errors import ConfigError, EdopipeError, UsageError, choice
 
 
 class Variant(Enum):
@@ -35,7 +35,29 @@ class Variant(Enum):
         """Whether the model has a condition (z or parameters) at all."""
         return self is not Variant.NC
 
+    @property
+    def paper_name(self) -> str:
+        """The paper's name of the variant: EDO-Net for EDO, the others as they are."""
+        return "EDO-Net" if self is Variant.EDO else self.value
 
+    @classmethod
+    def parse(
+        cls, name: object, where: str = "", error: type[EdopipeError] = UsageError
+    ) -> Variant:
+        """The variant ``name`` names, by its value or its paper name in any case (``edo``,
+        ``EDO``, ``EDO-Net``); else ``error`` listing the names, with a did-you-mean."""
+        if isinstance(name, Variant):
+            return name
+        by_name = {n.lower(): v for v in cls for n in (v.value, v.paper_name)}
+        found = by_name.get(str(name).lower()) if isinstance(name, str) else None
+        if found is not None:
+            return found
+        choice(name, VARIANT_NAMES, "model variant", where, error)
+        raise AssertionError("unreachable")  # choice raised
+
+
+VARIANT_NAMES = tuple(n for v in Variant for n in dict.fromkeys((v.value, v.paper_name)))
+"""Every name a variant is accepted by (its value and, where it differs, its paper name)."""
 FORWARD_VARIANTS = (Variant.EDO, Variant.NC, Variant.EDO1, Variant.OF, Variant.OS)
 INVERSE_VARIANTS = (Variant.EDO, Variant.NC, Variant.EDO1, Variant.OS, Variant.OI)
 

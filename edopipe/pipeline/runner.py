@@ -51,7 +51,7 @@ import shutil
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -61,6 +61,7 @@ from edopipe.errors import ConfigError, EdopipeError, UnknownChoiceError, did_yo
 from edopipe.io.atomic import fsync_dir, store_lock, write_bytes_atomic
 from edopipe.io.jsonio import dump_json
 from edopipe.pipeline.spec import STAGES, ParamFile, StageSpec, unknown_keys
+from edopipe.runtime.builtin import pipeline_source
 from edopipe.store.files import MANIFEST_NAME, sha256_file, tree_files
 from edopipe.store.ids import version_id
 from edopipe.store.layout import REFS_DIR, clear_partials, safe_name
@@ -112,6 +113,14 @@ class Pipeline:
     store: Path
     stages: tuple[StageDecl, ...]
     description: str = ""
+    data_base: Path | None = None  # a built-in named by name: where its data paths start
+
+    def data_path(self, rel: str) -> Path:
+        """A data path of the file (a source, the store) as the runner opens it: relative to
+        the file's folder, or for a built-in named by name to :data:`BUILTIN_DATA`."""
+        if self.data_base is None:
+            return self.path.parent / rel
+        return Path(os.path.normpath(self.data_base / rel))
 
 
 @dataclass(frozen=True)
@@ -178,9 +187,10 @@ def _strings(value: Any, what: str, where: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
-    """Parse and check a pipeline file; raise ConfigError naming the file and the stage."""
-    path = Path(path)
+def load_pipeline(spec: str | Path, *, store: Path | None = None) -> Pipeline:
+    """Parse and check a pipeline file, or a built-in pipeline by name (``sim-quick``); raise
+    ConfigError naming the file and the stage."""
+    path, data_base = pipeline_source(spec)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError as err:
@@ -222,18 +232,28 @@ def load_pipeline(path: Path, *, store: Path | None = None) -> Pipeline:
         sources = _strings(s.get("sources", []), "sources", where)
         decls.append(StageDecl(sid, str(s["stage"]), params, inputs, sources))
         ids.add(sid)
-    if store is None:
-        store = path.parent / head["store"] if "store" in head else DEFAULT_STORE
     if "store" in head and not isinstance(head["store"], str):
         raise ConfigError(f"{path}: [pipeline] store must be a path (a string).")
     name = safe_name(head.get("name", path.stem), "pipeline name", f"{path}, [pipeline]")
-    return Pipeline(
+    pipe = Pipeline(
         name=name,
         path=path,
-        store=Path(store),
+        store=Path(store) if store is not None else DEFAULT_STORE,
         stages=tuple(decls),
         description=str(head.get("description", "")),
+        data_base=data_base,
     )
+    if store is None and "store" in head:
+        pipe = replace(pipe, store=pipe.data_path(head["store"]))
+    return pipe
+
+
+def store_of(target: str | Path) -> Path:
+    """The store folder ``target`` names: itself when it is a folder, else the store of the
+    pipeline it names (a file, or a built-in by name)."""
+    if Path(target).is_dir():
+        return Path(target)
+    return load_pipeline(target).store
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,7 +291,7 @@ def param_files(pipe: Pipeline, d: StageDecl, spec: StageSpec) -> dict[str, Para
     The one place that reads them, for :func:`stage_key` and :func:`validate` alike; a
     ConfigError names the pipeline file and the stage.
     """
-    sources = [pipe.path.parent / src for src in d.sources]
+    sources = [pipe.data_path(src) for src in d.sources]
     out: dict[str, ParamFile] = {}
     for fp in spec.file_params:
         value = d.params.get(fp.name, fp.default)
@@ -309,7 +329,7 @@ def stage_key(
             )
             paths.append(o.dir / rel)
     for src in d.sources:
-        p = pipe.path.parent / src
+        p = pipe.data_path(src)
         refs.append(InputRef(f"source:{src}", _source_hash(p), path=src))
         paths.append(p)
     files = param_files(pipe, d, spec)
@@ -404,7 +424,7 @@ def stages_until(pipe: Pipeline, until: str | None) -> list[StageDecl]:
 
 
 def run(
-    pipeline_toml: Path,
+    pipeline_toml: str | Path,
     *,
     store: Path | None = None,
     force: bool = False,
@@ -416,7 +436,7 @@ def run(
     ``force`` reruns every stage; ``until`` stops after the stage with that id; ``progress`` is
     called with one line per stage as it finishes.
     """
-    pipe = load_pipeline(Path(pipeline_toml), store=store)
+    pipe = load_pipeline(pipeline_toml, store=store)
     decls = stages_until(pipe, until)
     specs = validate(pipe)
     root = pipe.store
@@ -517,7 +537,7 @@ def validate(pipe: Pipeline, *, sources: bool = True) -> dict[str, StageSpec]:
             spec.check(d.params, where)
         upstream_ids(d, spec, decls[:i], specs, where)
         for src in d.sources if sources else ():
-            if not (pipe.path.parent / src).exists():
+            if not pipe.data_path(src).exists():
                 raise ConfigError(
                     f"{where}: the source {src!r} does not exist (paths are relative to the "
                     "pipeline file); fix the path or create it."

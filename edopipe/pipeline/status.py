@@ -271,7 +271,7 @@ def _upstream_reasons(
 
 
 def status(
-    pipeline_toml: Path,
+    pipeline_toml: str | Path,
     *,
     store: Path | None = None,
     force: bool = False,
@@ -282,7 +282,7 @@ def status(
     Every parameter is validated first (as ``run`` does). ``force`` and ``until`` mean what
     they mean to :func:`edopipe.pipeline.runner.run`, so this is also what ``run --dry-run`` shows.
     """
-    pipe = load_pipeline(Path(pipeline_toml), store=store)
+    pipe = load_pipeline(pipeline_toml, store=store)
     decls = stages_until(pipe, until)
     specs = validate(pipe)
     ref = _read_ref(pipe)
@@ -385,10 +385,10 @@ class Dag:
         return [f"{self.pipeline} ({self.path})", *(n.line() for n in self.nodes)]
 
 
-def dag(pipeline_toml: Path) -> Dag:
+def dag(pipeline_toml: str | Path) -> Dag:
     """The stages of a pipeline file and their inputs (after validating it; its sources need
     not exist yet)."""
-    pipe = load_pipeline(Path(pipeline_toml))
+    pipe = load_pipeline(pipeline_toml)
     specs = validate(pipe, sources=False)
     decls = list(pipe.stages)
     nodes = tuple(

@@ -44,13 +44,9 @@ TRAIN_CODE_VERSION = "2"
 EVAL_CHUNK = 2048
 
 
-_DISPLAY = {Variant.EDO: "EDO-Net"}
-
-
 def display_name(variant: Variant | str) -> str:
     """The paper's name of a variant: EDO -> EDO-Net, the others as they are."""
-    v = variant if isinstance(variant, Variant) else Variant(str(variant))
-    return _DISPLAY.get(v, v.value)
+    return Variant.parse(variant).paper_name
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -70,13 +66,7 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
 def parse_variant(variant: Variant | str) -> Variant:
     """A variant from its name in any case; UsageError naming the variants otherwise."""
-    if isinstance(variant, Variant):
-        return variant
-    try:
-        return Variant(str(variant).upper())
-    except ValueError:
-        names = ", ".join(v.value.lower() for v in Variant)
-        raise UsageError(f"Unknown model variant {variant!r}; use one of {names}.") from None
+    return Variant.parse(variant)
 
 
 @dataclass(frozen=True)

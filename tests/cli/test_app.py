@@ -318,7 +318,6 @@ def test_demo_resolves_the_built_in_pipelines_by_name(
 ) -> None:
     import edopipe.pipeline.runner
     from edopipe.errors import EdopipeError
-    from edopipe.runtime.builtin import pipelines_dir
 
     calls: list[tuple[Path, Path | None]] = []
 
@@ -330,10 +329,43 @@ def test_demo_resolves_the_built_in_pipelines_by_name(
     monkeypatch.setattr(edopipe.pipeline.runner, "run", stop_at_once)
     assert main(["demo"]) == 1
     assert main(["demo", "--pipeline", "sim-paper", "--store", "elsewhere"]) == 1
-    assert calls == [
-        (pipelines_dir() / "sim-quick.toml", Path("data/store")),
-        (pipelines_dir() / "sim-paper.toml", Path("elsewhere")),
-    ]
+    assert calls == [("sim-quick", Path("data/store")), ("sim-paper", Path("elsewhere"))]
+
+
+def test_run_status_dag_and_gc_take_built_in_names_and_pipelines_lists_and_copies_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from edopipe.runtime.builtin import pipeline_names, pipelines_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["pipelines"]) == 0
+    listed = capsys.readouterr().out
+    for name in pipeline_names():
+        assert re.search(rf"^{name}: .+\n  stages: ", listed, re.M), name
+    assert main(["dag", "real-bandage"]) == 0
+    assert "ingest (ingest) <- nothing upstream" in capsys.readouterr().out
+    assert main(["status", "sim-quick"]) == 0
+    assert "store data/store: no run of it recorded" in capsys.readouterr().out
+    assert main(["run", "sim-quick", "--dry-run"]) == 0
+    assert "simulate" in capsys.readouterr().out
+    assert main(["gc", "sim-quick", "--dry-run"]) == 1  # its store, ./data/store, is not made yet
+    assert "The store data/store does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()  # nothing written by any of them
+    assert main(["run", "sim-quik"]) == 2
+    err = capsys.readouterr().err
+    assert "'sim-quik' is neither a pipeline file nor a built-in pipeline" in err
+    assert "Did you mean 'sim-quick'?" in err
+    assert main(["pipelines", "--copy", "mine"]) == 0
+    copied = sorted(
+        p.relative_to(tmp_path / "mine").as_posix() for p in (tmp_path / "mine").rglob("*.toml")
+    )
+    assert copied == sorted(
+        [f"{n}.toml" for n in pipeline_names()]
+        + [f"grids/{g.name}" for g in (pipelines_dir() / "grids").glob("*.toml")]
+    )
+    assert main(["pipelines", "--copy", "mine"]) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert main(["dag", "mine/sim-paper-subset.toml"]) == 0
     assert main(["demo", "--pipeline", "sim-quik"]) == 2
     assert "Did you mean 'sim-quick'?" in capsys.readouterr().err
 

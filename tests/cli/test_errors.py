@@ -25,11 +25,11 @@ def test_a_wrong_environment_is_a_usage_error_and_writes_nothing(
     out = tmp_path / "x"
     rc, text = run(
         capsys, "ingest", str(tmp_path), "--out", str(out), "--sample-id", "t01",
-        "--environment", "bandge",
+        "--env", "bandge",
     )  # fmt: skip
     assert rc == 2
     assert (
-        "error: --environment: the environment 'bandge' is not one of pull, lift, bandage. "
+        "error: --env: the environment 'bandge' is not one of pull, lift, bandage. "
         "Did you mean 'bandage'? Use one of them." in text
     )
     assert not out.exists()
@@ -39,7 +39,17 @@ def test_a_sample_id_with_a_trailing_newline_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "o"
-    rc, text = run(capsys, "ingest", str(tmp_path), "--sample-id", "t01\n", "--out", str(out))
+    rc, text = run(
+        capsys,
+        "ingest",
+        str(tmp_path),
+        "--sample-id",
+        "t01\n",
+        "--env",
+        "bandage",
+        "--out",
+        str(out),
+    )
     assert rc == 1 and "The sample id (--sample-id) 't01\\n' is not allowed" in text
     assert not out.exists()
 
@@ -51,7 +61,9 @@ def test_an_output_folder_that_cannot_be_made(
     assert rc == 1 and text.startswith("error: Cannot use /proc/nope")
     assert "give --out a folder you can write to" in text
     rec = make_folder(tmp_path / "rec", n=1)
-    rc, text = run(capsys, "ingest", str(rec), "--sample-id", "t01", "--out", "/proc/nope")
+    rc, text = run(
+        capsys, "ingest", str(rec), "--sample-id", "t01", "--env", "bandage", "--out", "/proc/nope"
+    )
     assert rc == 2 and "Cannot create the output folder /proc/nope" in text
 
 
@@ -70,7 +82,7 @@ def test_help_and_messages_keep_their_square_brackets(
     assert rc == 0 and "Gripper jaw width [m]." in text
     (tmp_path / "p.toml").write_text('stages = 1\nnmae = "x"\n')
     rc, text = run(capsys, "run", str(tmp_path / "p.toml"))
-    assert rc == 1 and "Put stages in [[stages]] tables." in text and "[pipeline]" not in text
+    assert rc == 2 and "Put stages in [[stages]] tables." in text and "[pipeline]" not in text
     rec = make_folder(tmp_path / "rec", n=1)
     (tmp_path / "m.toml").write_text(
         '[[recording]]\nrecording = "other"\nsample_id = "s"\nenvironment = "pull"\n'
@@ -99,8 +111,8 @@ def test_evaluate_refuses_an_existing_report(
     [
         ("--env", "bandge", "--env: the interaction environment 'bandge' is not one of bandage, "
          "lift. Did you mean 'bandage'?"),
-        ("--variant", "EDOO", "--variant: the variant 'EDOO' is not one of EDO, NC, EDO1, OF, "
-         "OS, OI. Did you mean 'EDO'?"),
+        ("--variant", "EDOO", "--variant: the model variant 'EDOO' is not one of EDO, EDO-Net, "
+         "NC, EDO1, OF, OS, OI. Did you mean 'EDO'?"),
         ("--schedule", "cosin", "--schedule: the lr schedule 'cosin' is not one of constant, "
          "cosine, onecycle. Did you mean 'cosine'?"),
     ],
@@ -153,7 +165,7 @@ def test_a_pipeline_name_never_becomes_a_path(
     for name in ("../../../x", str(tmp_path / "abs")):
         p.write_text(f'[pipeline]\nname = "{name}"\nstore = "store"\n[[stages]]\nstage = "split"\n')
         rc, text = run(capsys, "run", str(p))
-        assert rc == 1 and "the pipeline name" in text and "is not allowed" in text
+        assert rc == 2 and "the pipeline name" in text and "is not allowed" in text
     assert sorted(os.listdir(tmp_path)) == ["a"] and sorted(os.listdir(inner)) == ["p.toml"]
 
 

@@ -37,9 +37,24 @@ def test_salvage_drops_a_flipped_chunk_whole_and_says_what_it_lost(
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     out = tmp_path / "out"
-    assert main(["ingest", str(bad), "--sample-id", "s001", "--out", str(out)]) == 1
+    assert (
+        main(["ingest", str(bad), "--sample-id", "s001", "--env", "bandage", "--out", str(out)])
+        == 1
+    )
     assert f"byte {at}" in capsys.readouterr().err
-    rc = main(["ingest", str(bad), "--sample-id", "s001", "--salvage", "--out", str(out)])
+    rc = main(
+        [
+            "ingest",
+            str(bad),
+            "--sample-id",
+            "s001",
+            "--env",
+            "bandage",
+            "--salvage",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 3
     err = " ".join(capsys.readouterr().err.split())  # as one line, however rich wraps it
     assert f"lost {n} message(s) ({topic}: {n})" in err and "kept" in err
@@ -63,7 +78,22 @@ def test_nothing_recoverable_is_an_error_and_writes_nothing(tmp_path: Path) -> N
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(src.read_bytes()[: first + 20])  # header, metadata, a chunk's first bytes
     out = tmp_path / "out"
-    assert main(["ingest", str(cut), "--sample-id", "s001", "--salvage", "--out", str(out)]) == 1
+    assert (
+        main(
+            [
+                "ingest",
+                str(cut),
+                "--sample-id",
+                "s001",
+                "--env",
+                "bandage",
+                "--salvage",
+                "--out",
+                str(out),
+            ]
+        )
+        == 1
+    )
     assert not out.exists() or not list(out.glob("*.mcap"))
 
 

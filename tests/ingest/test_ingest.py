@@ -59,9 +59,24 @@ def test_salvage_exits_3_and_keeps_what_is_intact(episode: Path, tmp_path: Path)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
     out = tmp_path / "out"
-    assert main(["ingest", str(cut), "--sample-id", "s001", "--out", str(out)]) == 1
+    assert (
+        main(["ingest", str(cut), "--sample-id", "s001", "--env", "bandage", "--out", str(out)])
+        == 1
+    )
     assert not out.exists() or not list(out.glob("*.mcap"))
-    rc = main(["ingest", str(cut), "--sample-id", "s001", "--salvage", "--out", str(out)])
+    rc = main(
+        [
+            "ingest",
+            str(cut),
+            "--sample-id",
+            "s001",
+            "--env",
+            "bandage",
+            "--salvage",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 3
     with episodes.open(out / "s001.bandage.mcap") as ep:
         assert len(list(ep.clouds())) >= 1
@@ -82,7 +97,9 @@ def test_two_recordings_claiming_one_sample(episode: Path, tmp_path: Path) -> No
 
 def test_sample_id_cannot_escape_out(episode: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    rc = main(["ingest", str(episode), "--sample-id", "../../evil", "--out", str(out)])
+    rc = main(
+        ["ingest", str(episode), "--sample-id", "../../evil", "--env", "bandage", "--out", str(out)]
+    )
     assert rc == 1
     assert not (tmp_path / "evil.bandage.mcap").exists()
 

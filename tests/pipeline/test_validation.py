@@ -78,7 +78,8 @@ def runs_file(tmp_path: Path, runs: str) -> Path:
         ),
         (
             '{ variant = "EDOO", env = "bandage" }',
-            r"run 1: the variant 'EDOO' is not one of EDO, NC, EDO1, OF, OS, OI\. Did you mean",
+            r"run 1: the model variant 'EDOO' is not one of EDO, EDO-Net, NC, EDO1, OF, OS, OI\. "
+            "Did you mean",
         ),
         (
             '{ variant = "EDO", env = "bandge" }',

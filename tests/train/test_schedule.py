@@ -139,7 +139,7 @@ def test_bad_schedule_names_and_warmups_are_usage_errors(tiny: Path, tmp_path: P
 def test_the_cli_takes_a_schedule_and_refuses_an_unknown_one(
     tiny: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = ["train", str(tiny), "--T", "4", "--epochs", "2"]
+    base = ["train", str(tiny), "--observations", "4", "--epochs", "2"]
     assert main([*base, "--out", str(tmp_path / "bad"), "--schedule", "linear"]) == 2
     err = capsys.readouterr().err
     assert "the lr schedule 'linear' is not one of constant, cosine, onecycle" in err

@@ -495,7 +495,7 @@ def test_other_bad_inputs(clean: Path, short_run: Path, tmp_path: Path) -> None:
         train(clean, short_run, T=4, lr=1e-2, epochs=5, resume=True, progress=False)
     with pytest.raises(UsageError, match="no last.pt to resume from"):
         train(clean, tmp_path / "new", epochs=1, resume=True, progress=False)
-    with pytest.raises(UsageError, match="Unknown model variant 'xyz'"):
+    with pytest.raises(UsageError, match="the model variant 'xyz' is not one of EDO, EDO-Net, NC"):
         train(clean, tmp_path / "r", variant="xyz", epochs=1, progress=False)
     with pytest.raises(UsageError, match="freeze_adaptation keeps a pretrained"):
         train(clean, tmp_path / "r", freeze_adaptation=True, epochs=1, progress=False)

@@ -95,10 +95,15 @@ def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
                 "The train stage's `runs` must be a list of tables, e.g. "
                 '[{ variant = "EDO", env = "bandage" }].'
             )
-        return [dict(r) for r in runs]
-    variants = p.get("variants", [p.get("variant", "EDO")])
-    envs = p.get("envs", [p.get("env", "bandage")])
-    return [{"variant": v, "env": e} for e in envs for v in variants]
+        declared = [dict(r) for r in runs]
+    else:
+        variants = p.get("variants", [p.get("variant", "EDO")])
+        envs = p.get("envs", [p.get("env", "bandage")])
+        declared = [{"variant": v, "env": e} for e in envs for v in variants]
+    for i, r in enumerate(declared, 1):  # the paper's names too: EDO-Net is EDO
+        if "variant" in r:
+            r["variant"] = _variant(r["variant"], f"The train stage's run {i}")
+    return declared
 
 
 def _run_entry(run: dict[str, Any], i: int) -> str:
@@ -111,14 +116,7 @@ def _run_entry(run: dict[str, Any], i: int) -> str:
                 f"{where} ({run.get('name', 'unnamed')}) has no `{key}`; give every run a "
                 "variant (EDO, NC, EDO1, OF, OS or OI) and an env (bandage or lift)."
             )
-    variant = run["variant"]
-    choice(
-        variant.upper() if isinstance(variant, str) else variant,
-        _variants(),
-        "variant",
-        where,
-        ConfigError,
-    )
+    variant = _variant(run["variant"], where)
     choice(run["env"], INTERACTIONS, "env", where, ConfigError)
     if "schedule" in run:
         _schedule(run["schedule"], where)
@@ -127,10 +125,11 @@ def _run_entry(run: dict[str, Any], i: int) -> str:
     return safe_name(base, "run name", where)
 
 
-def _variants() -> tuple[str, ...]:
+def _variant(name: Any, where: str) -> str:
+    """The variant's value (EDO for ``EDO-Net`` or ``edo``); ConfigError naming the names."""
     from edopipe.model.config import Variant
 
-    return tuple(v.value for v in Variant)
+    return Variant.parse(name, where, ConfigError).value
 
 
 def _schedule(value: Any, where: str) -> None:
