@@ -18,7 +18,7 @@ from rich.markup import escape
 from edopipe import __version__
 from edopipe.cli import datasets, episodes, pipelines
 from edopipe.cli import options as o
-from edopipe.cli.base import console, out
+from edopipe.cli.base import console, out, plain_help
 from edopipe.cli.output import configure_logging
 from edopipe.errors import (
     EdopipeError,
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     tune_allocator()
-    command = typer.main.get_command(app)
+    command = plain_help(typer.main.get_command(app))
     try:
         rc = command.main(args=argv, prog_name="edopipe", standalone_mode=False)
     except click.exceptions.UsageError as err:

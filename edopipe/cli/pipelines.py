@@ -59,7 +59,7 @@ def status(
 ) -> None:
     """Show each stage as cached, stale or never run, and why (parameter, input or code).
 
-    Compares with the versions the pipeline's last run recorded (<store>/refs/<name>.json).
+    Compares with the versions the pipeline's last run recorded (STORE/refs/NAME.json).
 
     Example: edopipe status sim-quick --json
     """
