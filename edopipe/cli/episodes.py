@@ -139,7 +139,9 @@ def ingest(
         salvage=salvage,
     )
     from edopipe.cli.output import show_ingest
+    from edopipe.ingest.run import recordings
 
+    sources = recordings(sources, manifest)
     report = run_ingest(
         sources,
         out_dir,

@@ -159,10 +159,9 @@ def show_sample_set(out: Console, s: Any) -> None:
     root = shown(s.root)
     out.print(f"manifest: {shown(s.manifest)}", highlight=False)
     out.print(
-        f"next: edopipe ingest {root}/t* --manifest {root}/manifest.toml "
-        "--wrench-topic /ft_a/wrench=a --wrench-topic /ft_b/wrench=b --out data/episodes\n"
+        f"next: edopipe ingest {root}/* --manifest {root}/manifest.toml --out data/episodes\n"
         "  (or write the set to data/recordings/real-bandage and run "
-        "edopipe run pipelines/real-bandage.toml)",
+        "edopipe run real-bandage)",
         highlight=False,
         markup=False,
         soft_wrap=True,  # one line, to copy

@@ -59,6 +59,7 @@ SENSOR_KEYS: Mapping[str, str] = {
     "gripper_b_frame": "frame",
     "camera": "text",
     "ft_sensor": "text",
+    "wrench_topics": "topics",
 }
 """The sensor configuration keys, with the kind of value each takes."""
 
@@ -101,6 +102,26 @@ def frame(value: Any, what: str, where: str) -> str:
         raise UnsafeNameError(f"{where}: {err}") from err
 
 
+def topics(value: Any, what: str, where: str) -> tuple[tuple[str, str], ...]:
+    """The rig's wrench topics and the sensor id of each, sorted: a table ``{ "/ft_a/wrench" =
+    "a" }``, or the text ``/ft_a/wrench=a,/ft_b/wrench=b`` (a CSV cell)."""
+    if isinstance(value, str):
+        pairs = [p.partition("=") for p in re.split(r"[\s,;]+", value.strip()) if p]
+        if any(not sep for _, sep, _ in pairs):
+            raise _fail(where, f"{what} is {value!r}; write TOPIC=SENSOR pairs, comma-separated.")
+        value = {t: s for t, _, s in pairs}
+    if not isinstance(value, Mapping) or not value:
+        raise _fail(where, f'{what} is {value!r}; give a table such as {{ "/ft_a/wrench" = "a" }}.')
+    out = {}
+    for topic, sensor in value.items():
+        if not isinstance(topic, str) or not topic.startswith("/"):
+            raise _fail(where, f"{what}: the topic {topic!r} must be a name starting with '/'.")
+        out[topic] = frame(sensor, f"the sensor id of {topic} in {what}", where)
+    if len(set(out.values())) != len(out):
+        raise _fail(where, f"{what} gives two topics the same sensor id; give each its own.")
+    return tuple(sorted(out.items()))
+
+
 def axis(value: Any, what: str, where: str) -> tuple[float, float, float]:
     """A direction as a unit 3-vector: ``x``, ``-y``..., or three numbers."""
     if isinstance(value, str):
@@ -133,6 +154,8 @@ class SensorConfig:
     gripper_b_frame: str | None = None
     camera: str | None = None
     ft_sensor: str | None = None
+    # The rig's wrench topics -> sensor ids, sorted (("/ft_left/wrench", "a"), ...).
+    wrench_topics: tuple[tuple[str, str], ...] | None = None
 
     @classmethod
     def parse(cls, raw: Mapping[str, Any], where: str) -> SensorConfig:
@@ -159,6 +182,8 @@ class SensorConfig:
                 values[name] = axis(value, what, where)
             elif kind == "frame":
                 values[name] = frame(value, f"frame name {what}", where)
+            elif kind == "topics":
+                values[name] = topics(value, what, where)
             else:
                 values[name] = text(value, what, where)
         return cls(**values)
@@ -175,7 +200,9 @@ class SensorConfig:
         out: dict[str, Any] = {}
         for name in SENSOR_KEYS:
             value = getattr(self, name)
-            if value is not None:
+            if value is not None and SENSOR_KEYS[name] == "topics":
+                out[name] = dict(value)
+            elif value is not None:
                 out[name] = list(value) if isinstance(value, tuple) else value
         return out
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -66,6 +67,15 @@ def detect(source: Path) -> SourceKind:
         f"{source} is not a recording edopipe reads: expected a rosbag2 folder, a ROS 1 .bag, "
         "an .mcap file or a folder of .ply/.pcd clouds."
     )
+
+
+def recordings(sources: Sequence[Path], manifest: Path | None) -> list[Path]:
+    """The recordings among ``sources``: every one but the manifest itself (``bags/*`` holds
+    it when it lies in the set, as ``samples real`` writes it) and hidden files."""
+    skip = os.path.realpath(manifest) if manifest is not None else None  # no raise on a loop
+    return [
+        Path(s) for s in sources if os.path.realpath(s) != skip and not Path(s).name.startswith(".")
+    ]
 
 
 def sample_resolver(
@@ -261,6 +271,8 @@ def ingest_one(
     opts = replace(options, action=spec)
     if sensor.world_frame and not options.world_frame:
         opts = replace(opts, world_frame=sensor.world_frame)
+    if sensor.wrench_topics and not options.wrench_topics:  # the rig's, from the manifest
+        opts = replace(opts, wrench_topics=dict(sensor.wrench_topics))
     if spec is not None and spec.source is ActionFrom.TOPIC and kind in _NO_TOPICS:
         raise InputError(
             f"{source}: the action is named as the command topic {spec.topic}, but a "

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 from bisect import bisect_right
 from collections.abc import Sequence
@@ -228,8 +229,8 @@ def _write_bag(
     fields = [pf(name=c, offset=o, datatype=7, count=1) for c, o in _FIELDS]
     keep = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
                _QT(0, 0), _QT(0, 0), QosLiveliness.AUTOMATIC, _QT(0, 0), False)  # fmt: skip
-    topics = [("/camera/depth/points", _CLOUD), ("/ft_a/wrench", _WRENCH),
-              ("/ft_b/wrench", _WRENCH), ("/tf", _TF), ("/tf_static", _TF),
+    topics = [("/camera/depth/points", _CLOUD), (spec.wrench_topics[0], _WRENCH),
+              (spec.wrench_topics[1], _WRENCH), ("/tf", _TF), ("/tf_static", _TF),
               ("/bandage/force_cmd", _F64)][: 6 if env == "bandage" else 5]  # fmt: skip
     writer = Writer(path, version=9, storage_plugin=StoragePlugin[spec.storage.upper()])
     if spec.compress and spec.storage == "mcap":
@@ -312,7 +313,9 @@ def _wrench_events(
 
 def _toml(value: Any) -> str:
     if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+        keys = [k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else f'"{k}"' for k in value]
+        pairs = zip(keys, value.values(), strict=True)
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in pairs) + " }"
     return repr(float(value)) if isinstance(value, float) else '"' + str(value) + '"'
 
 
@@ -322,6 +325,7 @@ def _manifest(textiles: Sequence[Textile], spec: RealSpec) -> str:
         "gripper_b_frame": "right_tool", "jaw_width": JAW_WIDTH, "jaw_axis": JAW_AXIS,
         "camera": "depth camera 36 deg from vertical, 640x480 with a region of interest",
         "ft_sensor": "6-axis force/torque sensor at each wrist",
+        "wrench_topics": {spec.wrench_topics[0]: "a", spec.wrench_topics[1]: "b"},
     }  # fmt: skip
     actions = {
         "pull": {"from": "tf", "measure": "separation"},
@@ -413,7 +417,9 @@ def write_real_samples(
       6-9 % NaN (dropouts, depth edges, the second imager's shadows); cloth, table, grippers
       and arm, as the rig's depth camera sees them (:mod:`edopipe.sim.sensors`, rendered by
       :mod:`edopipe.sim.depthcam`: 2 mm depth noise at the cloth, 4 mm at the table).
-    - ``/ft_a/wrench``, ``/ft_b/wrench`` geometry_msgs/WrenchStamped at 500 Hz, frames ``ft_a``
+    - ``/ft_a/wrench``, ``/ft_b/wrench`` (``spec.wrench_topics``; the manifest's
+      ``sensor.wrench_topics`` names them sensors ``a`` and ``b``)
+      geometry_msgs/WrenchStamped at 500 Hz, frames ``ft_a``
       and ``ft_b`` (tool orientation, 5 cm behind the tool point), with the rig's F/T bias and
       noise (:data:`edopipe.sim.sensors.HEX_E`).
     - ``/tf`` at 100 Hz: ``base_link -> left_tool`` (gripper A, +y) and ``-> right_tool`` (B,

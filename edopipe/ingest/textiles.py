@@ -71,6 +71,7 @@ class RealSpec:
     storage: str = "mcap"  # or "sqlite3"
     compress: bool = True  # zstd MCAP chunks, as rosbag2's MCAP storage writes by default
     without_properties: tuple[str, ...] | None = None  # None: the last textile
+    wrench_topics: tuple[str, str] = ("/ft_a/wrench", "/ft_b/wrench")  # of gripper A and B
 
 
 SMALL = {"points": 2000, "level_seconds": 0.2, "pull_seconds": 3.5}

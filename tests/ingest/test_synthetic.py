@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import tomllib
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -318,8 +319,30 @@ def test_cli_writes_a_set_and_names_the_next_command(
     assert main(["samples", "real", str(target), "--textiles", "1", "--seed", "3", "--small"]) == 0
     text = capsys.readouterr().out
     assert "2 rosbag2 recordings" in text and "of 1 textile(s)" in text
-    assert f"next: edopipe ingest {target}/t* --manifest {target}/manifest.toml" in text
+    assert f"next: edopipe ingest {target}/* --manifest {target}/manifest.toml --out" in text
     assert sorted(p.name for p in target.iterdir()) == ["manifest.toml", "t01-bandage", "t01-pull"]
     assert "seed 3" in (target / "manifest.toml").read_text()
     assert main(["samples", "real", str(target)]) == 1  # refuses to overwrite
     assert main(["samples", "real", str(tmp_path / "n"), "--textiles", "0"]) == 2
+
+
+def test_a_rig_s_own_topic_names_need_no_edit_of_the_pipeline(tmp_path: Path) -> None:
+    """The manifest's sensor.wrench_topics names the sensors: the ingest stage, with the
+    parameters of pipelines/real-bandage.toml, finds them under other topic names."""
+    from edopipe.io import episodes
+    from edopipe.pipeline.stages.ingest import ingest_stage
+    from edopipe.runtime.builtin import pipelines_dir
+
+    topics = ("/ft_left/wrench", "/ft_right/wrench")
+    spec = RealSpec(textiles=1, points=300, levels=4, level_seconds=0.3, pull_seconds=1.5)
+    root = tmp_path / "set"
+    write_real_samples(root, replace(spec, wrench_topics=topics))
+    manifest = tomllib.loads((root / "manifest.toml").read_text())
+    assert manifest["defaults"]["sensor"]["wrench_topics"] == {topics[0]: "a", topics[1]: "b"}
+    pipeline = tomllib.loads((pipelines_dir() / "real-bandage.toml").read_text())
+    params = next(s["params"] for s in pipeline["stages"] if s["stage"] == "ingest")
+    assert "wrench_topics" not in params
+    ingest_stage([root], tmp_path / "eps", dict(params))
+    for path in sorted((tmp_path / "eps").glob("*.mcap")):
+        with episodes.open(path) as ep:
+            assert {"/wrench/a", "/wrench/b"} <= set(ep.topics), path

@@ -80,15 +80,13 @@ def manifest_file(value: Any, base: Path, sources: Sequence[Path]) -> ParamFile:
 def ingest_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `ingest`: recordings (a source folder) + a manifest -> episodes."""
     from edopipe.ingest import ingest, sample_resolver
+    from edopipe.ingest.run import recordings
 
     options = _options(params, "The ingest stage")
     p = dict(params)
     root = _recordings(inputs)
     manifest_path = manifest_file(p.get("manifest", DEFAULT_MANIFEST), Path.cwd(), inputs).path
-    manifest = manifest_path.resolve()
-    sources = sorted(
-        q for q in root.iterdir() if q.resolve() != manifest and not q.name.startswith(".")
-    )
+    sources = recordings(sorted(root.iterdir()), manifest_path)
     infos = sample_resolver(manifest=manifest_path)
     report = ingest(sources, out_dir, infos=infos, options=options)
     if report.failed:
