@@ -195,7 +195,7 @@ def test_names_with_a_trailing_newline(work: Path) -> None:
     m = manifest(work, ("good", "t01\n"))
     rc, err = edopipe(work, "ingest", "good", "--manifest", m, "--out", "out")
     assert rc == 1 and "The sample id 't01\\n' is not allowed" in err
-    assert not [p for p in (work / "out").iterdir() if not p.name.startswith(".")]
+    assert not (work / "out").exists()  # a failed ingest leaves no folder behind
 
 
 def test_a_pipeline_name_that_is_a_path(work: Path, tmp_path: Path) -> None:

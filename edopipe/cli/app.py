@@ -77,16 +77,22 @@ def main(argv: list[str] | None = None) -> int:
         logger.propagate = saved[2]
 
 
+def _error(message: str) -> None:
+    """Print ``message`` as every error is printed: ``error:`` and the text as written."""
+    console.print(f"[red]error:[/] {escape(message)}", highlight=False, markup=True)
+
+
 def _main(argv: list[str] | None) -> int:
     tune_allocator()
     command = plain_help(typer.main.get_command(app))
     try:
         rc = command.main(args=argv, prog_name="edopipe", standalone_mode=False)
-    except click.exceptions.UsageError as err:
-        err.show()
+    except click.exceptions.UsageError as err:  # in the style of every other error
+        where = err.ctx.command_path if err.ctx is not None else "edopipe"
+        _error(f"{err.format_message().rstrip('.')}. See `{where} --help`.")
         return int(ExitCode.USAGE)
     except click.exceptions.ClickException as err:
-        err.show()
+        _error(err.format_message())
         return int(ExitCode.ERROR)
     except typer.Abort:
         console.print("aborted")
@@ -94,14 +100,12 @@ def _main(argv: list[str] | None) -> int:
     except typer.Exit as err:
         return int(err.exit_code)
     except EdopipeError as err:
-        console.print(f"[red]error:[/] {escape(str(err))}", highlight=False, markup=True)
+        _error(str(err))
         return int(err.exit_code)
     except OSError as err:  # a path that cannot be created or read, a lost disk
         from edopipe.cli.checks import os_error_message
 
-        console.print(
-            f"[red]error:[/] {escape(os_error_message(err))}", highlight=False, markup=True
-        )
+        _error(os_error_message(err))
         return int(ExitCode.ERROR)
     except KeyboardInterrupt:
         console.print("interrupted")

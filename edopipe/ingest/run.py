@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -349,6 +350,7 @@ def ingest(
         raise UsageError("Give at least one recording to ingest.")
     report = IngestReport()
     claimed: dict[tuple[str, str], Path] = {}
+    created = not out_dir.exists()
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -388,4 +390,7 @@ def ingest(
                         "the files and links of the recording.",
                     )
                 )
+    if created and not report.written:  # a failed ingest leaves no empty folder behind
+        with contextlib.suppress(OSError):
+            out_dir.rmdir()
     return report

@@ -12,7 +12,7 @@ from google.protobuf.message import DecodeError, Message
 from mcap.opcode import Opcode
 
 from edopipe.core.records import METADATA_NAME, EpisodeMeta
-from edopipe.errors import CorruptFileError, EdopipeError
+from edopipe.errors import CorruptFileError, EdopipeError, InputError
 from edopipe.io.mcapfile import Channel, McapFile
 from edopipe.io.mcaprecords import Bad, records
 from edopipe.io.salvage import Loss
@@ -93,6 +93,14 @@ def info(path: str | Path) -> FileInfo:
     is decompressed), else from the chunks' message records; no payload is decoded either way.
     """
     path = Path(path)
+    if path.is_dir():
+        inside = sorted(p.name for p in path.glob("*.mcap"))[:3]
+        hint = f" such as {path / inside[0]}" if inside else ""
+        raise InputError(
+            f"{path} is a folder, not an MCAP file. Name an .mcap file inside it{hint}, or, for "
+            f"a recording (a rosbag2 folder), ingest it first: edopipe ingest {path} "
+            "--sample-id ID --env ENV --out DIR, then edopipe info DIR/ID.ENV.mcap."
+        )
     with McapFile(path) as f:
         times: dict[int, _Times] = {}
         if f.has_summary:
