@@ -15,6 +15,7 @@ logged while the bars are live above them instead of tearing them.
 from __future__ import annotations
 
 import logging
+import re
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -23,6 +24,7 @@ from pathlib import Path
 from edopipe.runtime.bars import bar
 
 METRICS_NAME = "metrics.jsonl"  # edopipe.train.METRICS_NAME, not imported: torch stays unloaded
+LOG_FILE = "train.log"  # edopipe.train.LOG_NAME, likewise
 _POLL_S = 0.5
 
 
@@ -89,3 +91,35 @@ def epoch_bars(runs: Sequence[tuple[str, Path, int]]) -> Iterator[Callable[[int]
             stop.set()
             thread.join()
             poll()
+
+
+_EPOCH_SECONDS = re.compile(r"^epoch \d+ .* \((\d+(?:\.\d+)?) s\)$", re.MULTILINE)
+
+
+def _seconds_per_epoch(log: Path) -> float | None:
+    """The mean wall time of an epoch in a run's log as train wrote it (``.train.log``)."""
+    try:
+        times = [float(t) for t in _EPOCH_SECONDS.findall(log.read_text(errors="replace"))]
+    except OSError:
+        return None
+    return sum(times) / len(times) if times else None
+
+
+def train_estimate(stage_dir: Path, runs: Sequence[tuple[str, int]], parallel: int) -> str:
+    """What a train stage is about to do, and how long it took before: the runs ``(name,
+    epochs)``, the epochs in all, and an estimate from the wall times of the earlier runs of
+    the same names in ``stage_dir`` (the store's ``train/`` folder), when there are any."""
+    epochs = sum(e for _, e in runs)
+    text = f"{len(runs)} run(s), {epochs} epochs in all"
+    logs = sorted(stage_dir.glob(f"*/*/.{LOG_FILE}"), key=lambda p: p.stat().st_mtime)
+    seen = {log.parent.name: s for log in logs if (s := _seconds_per_epoch(log)) is not None}
+    if not seen:
+        return text + "; no earlier run in this store to estimate the time from"
+    fallback = sum(seen.values()) / len(seen)
+    total = sum(e * seen.get(name, fallback) for name, e in runs) / max(1, min(parallel, len(runs)))
+    known = sum(name in seen for name, _ in runs)
+    about = f"{total:.0f} s" if total < 120 else f"{total / 60:.0f} min"
+    return (
+        f"{text}; about {about}, from the epoch times of the latest earlier runs in this store "
+        f"({known} of the {len(runs)} by name, the others at their mean)"
+    )

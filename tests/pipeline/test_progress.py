@@ -81,3 +81,19 @@ def test_without_a_console_handler_the_bars_get_a_stderr_console() -> None:
 
     console = log_console()
     assert console.stderr
+
+
+def test_the_train_stage_announces_its_runs_epochs_and_time(tmp_path: Path) -> None:
+    from edopipe.pipeline.progress import train_estimate
+
+    stage = tmp_path / "train"
+    assert train_estimate(stage, [("edo-bandage", 30)], 2) == (
+        "1 run(s), 30 epochs in all; no earlier run in this store to estimate the time from"
+    )
+    run = stage / "0123456789abcdef" / "edo-bandage"
+    run.mkdir(parents=True)
+    lines = [f"epoch {i} loss 0.5 val 0.4 best 1 (2.0 s)" for i in range(1, 11)]
+    (run / ".train.log").write_text("start: EDO\n" + "\n".join(lines) + "\n")
+    text = train_estimate(stage, [("edo-bandage", 100), ("nc-bandage", 50)], 2)
+    assert text.startswith("2 run(s), 150 epochs in all; about 2 min, from the epoch times")
+    assert "(1 of the 2 by name" in text

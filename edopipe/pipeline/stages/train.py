@@ -21,7 +21,7 @@ from typing import Any
 
 from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
 from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
-from edopipe.pipeline.progress import epoch_bars
+from edopipe.pipeline.progress import epoch_bars, train_estimate
 from edopipe.pipeline.spec import (
     NO_DEFAULT,
     Param,
@@ -502,6 +502,9 @@ def _train_all(
             else f"on {min(workers, n)} {kind.value} worker(s)"
         )
         log.info(f"train: {n} run(s) {where}, {threads} torch thread(s) each")
+        parallel = 1 if kind is ExecutorKind.SERIAL else workers
+        plan = [(t.name, t.epochs) for t in tasks]
+        log.info(f"train: {train_estimate(tasks[0].out_dir.parent.parent, plan, parallel)}")
     failed: list[tuple[str, str]] = []
     not_run: list[str] = []
     before = torch.get_num_threads()
