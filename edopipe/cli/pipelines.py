@@ -145,8 +145,8 @@ def _transfer_command(
     ``destination`` (each a metavar and its help), with the options both commands share."""
 
     def command(
-        src: Path,
-        dst: Path,
+        src: str,
+        dst: str,
         pipeline: o.PipelinesOpt = [],  # noqa: B006 - typer needs a literal default
         keep: o.KeepOpt = [],  # noqa: B006
         dry_run: o.TransferDryRunOpt = False,
@@ -164,10 +164,10 @@ def _transfer_command(
     # The arguments' names and help differ between push and pull; the annotations are real
     # objects here (this module's are strings, read in its globals, where these are not).
     command.__annotations__["src"] = Annotated[
-        Path, typer.Argument(metavar=source[0], help=source[1], show_default=False)
+        str, typer.Argument(metavar=source[0], help=source[1], show_default=False)
     ]
     command.__annotations__["dst"] = Annotated[
-        Path, typer.Argument(metavar=destination[0], help=destination[1], show_default=False)
+        str, typer.Argument(metavar=destination[0], help=destination[1], show_default=False)
     ]
     command.__doc__ = doc
     command.__name__ = name
@@ -177,7 +177,7 @@ def _transfer_command(
 _transfer_command(
     "push",
     ("STORE", "The store folder to copy from (data/store)."),
-    ("REMOTE", "The remote: another store folder or share."),
+    ("REMOTE", "The remote: another store folder, or a URL (s3://bucket/store, gs://...)."),
     """Copy the versions the refs reach, and then the refs, to a remote store folder.
 
     Versions the remote holds complete are not copied again; each copied one is verified
@@ -188,7 +188,7 @@ _transfer_command(
 )
 _transfer_command(
     "pull",
-    ("REMOTE", "The remote store folder to copy from."),
+    ("REMOTE", "The remote store to copy from: a folder, or a URL (s3://bucket/store)."),
     ("STORE", "The store folder to copy into (data/store)."),
     """Copy the versions a remote's refs reach, and then the refs, into a store folder.
 

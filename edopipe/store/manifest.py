@@ -7,6 +7,7 @@ writes it last."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -106,7 +107,23 @@ class Manifest:
     @classmethod
     def read(cls, path: Path) -> Manifest:
         """Read and check a ``manifest.json``; raise CorruptFileError when it was altered."""
-        data = read_json(path, "manifest")
+        return cls.parse(read_json(path, "manifest"), Path(path))
+
+    @classmethod
+    def from_bytes(cls, raw: bytes, where: str) -> Manifest:
+        """Check the bytes of a ``manifest.json`` read from elsewhere (an object store);
+        ``where`` names it in messages."""
+        try:
+            data = json.loads(raw)
+        except ValueError as err:
+            raise CorruptFileError(f"{where} is not a valid manifest file ({err}).") from err
+        if not isinstance(data, dict):
+            raise CorruptFileError(f"{where} is not a valid manifest file (not a JSON object).")
+        return cls.parse(data, Path(where))
+
+    @classmethod
+    def parse(cls, data: dict[str, Any], path: Path) -> Manifest:
+        """A manifest from its parsed JSON, checked: its schema, version and digest."""
         if data.get("schema") != MANIFEST_SCHEMA:
             raise CorruptFileError(f"{path} is not an edopipe manifest (no 'schema' of one).")
         check_major(str(data.get("schema_version", "")), MANIFEST_SCHEMA_VERSION, path)

@@ -48,11 +48,12 @@ from edopipe.store.layout import REFS_DIR
 from edopipe.store.manifest import Manifest
 from edopipe.store.transport import (
     REF_SUFFIX,
-    FolderStore,
     Node,
     StoreTransport,
+    VersionCopy,
     safe_component,
 )
+from edopipe.store.urls import open_store
 
 log = logging.getLogger(__name__)
 
@@ -414,7 +415,8 @@ class _Transfer:
                     progress(TransferProgress(done, total, i, len(todo), where))
 
             try:
-                self.destination.put_version(stage, vid, m, self.source, advance)
+                copy = VersionCopy((stage, vid), m, self.source, advance)
+                self.destination.put_version(copy)
             except (EdopipeError, OSError) as err:
                 self.problems[(stage, vid)] = str(err)
                 log.debug("%s not copied: %s", where, err)
@@ -482,13 +484,17 @@ class _Transfer:
         )
 
 
-def push(store: Path, remote: Path, options: TransferOptions = TransferOptions()) -> TransferReport:
-    """Copy the versions of ``store`` that the refs reach, and the refs, to the store folder
-    ``remote`` (see :func:`transfer`)."""
-    return transfer(FolderStore(store), FolderStore(remote), Direction.PUSH, options)
+def push(
+    store: Path | str, remote: Path | str, options: TransferOptions = TransferOptions()
+) -> TransferReport:
+    """Copy the versions of ``store`` that the refs reach, and the refs, to ``remote``: a
+    store folder or a URL (:func:`edopipe.store.urls.open_store`; see :func:`transfer`)."""
+    return transfer(open_store(store), open_store(remote), Direction.PUSH, options)
 
 
-def pull(remote: Path, store: Path, options: TransferOptions = TransferOptions()) -> TransferReport:
-    """Copy the versions of the store folder ``remote`` that the refs reach, and the refs,
-    into ``store`` (see :func:`transfer`)."""
-    return transfer(FolderStore(remote), FolderStore(store), Direction.PULL, options)
+def pull(
+    remote: Path | str, store: Path | str, options: TransferOptions = TransferOptions()
+) -> TransferReport:
+    """Copy the versions of ``remote`` (a store folder or a URL) that the refs reach, and the
+    refs, into ``store`` (see :func:`transfer`)."""
+    return transfer(open_store(remote), open_store(store), Direction.PULL, options)

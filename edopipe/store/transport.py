@@ -15,6 +15,7 @@ import shutil
 import stat
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -64,6 +65,18 @@ def safe_relpath(value: Any, where: str) -> tuple[str, ...]:
     return parts
 
 
+@dataclass(frozen=True)
+class VersionCopy:
+    """One version to copy: which (``node``: stage and version id), its ``manifest`` as the
+    source holds it, the ``source`` store, and ``advance``, called with the bytes of every
+    block of the listed files copied."""
+
+    node: Node
+    manifest: Manifest
+    source: StoreTransport
+    advance: Callable[[int], None]
+
+
 class StoreTransport(ABC):
     """What push and pull need of a store, whichever side of the copy it is on."""
 
@@ -99,11 +112,22 @@ class StoreTransport(ABC):
     def open_file(self, stage: str, vid: str, rel: str) -> BinaryIO:
         """Open a file of a version for reading, never through a symbolic link."""
 
-    @abstractmethod
     def incomplete(self, stage: str, vid: str) -> str | None:
         """Why a version the store holds cannot be trusted as complete; None when it can.
 
         Only called for versions :meth:`has` says are there."""
+        try:
+            m = self.manifest(stage, vid)
+        except EdopipeError as err:
+            return str(err)
+        if m is None:
+            return f"{stage}/{vid} is not there"
+        return self.files_problem(stage, vid, m)
+
+    @abstractmethod
+    def files_problem(self, stage: str, vid: str, m: Manifest) -> str | None:
+        """Why the files ``m`` lists do not stand in the version as it says (missing, another
+        size); None when they do."""
 
     @abstractmethod
     def has(self, stage: str, vid: str) -> bool:
@@ -114,18 +138,9 @@ class StoreTransport(ABC):
         """Hold the store exclusively while it is written (LockedError when it is held)."""
 
     @abstractmethod
-    def put_version(
-        self,
-        stage: str,
-        vid: str,
-        manifest: Manifest,
-        source: StoreTransport,
-        advance: Callable[[int], None],
-    ) -> None:
-        """Copy a version from ``source``, verify it here and only then make it visible.
-
-        ``advance`` is called with the bytes of every block of the listed files copied.
-        """
+    def put_version(self, copy: VersionCopy) -> None:
+        """Copy a version from its source store, verify it here and only then make it
+        visible (see :class:`VersionCopy`)."""
 
     @abstractmethod
     def put_ref(self, name: str, data: bytes) -> None:
@@ -224,26 +239,19 @@ class FolderStore(StoreTransport):
         parts = (stage, vid, *safe_relpath(rel, f"{self.label}/{stage}/{vid}"))
         return _open_beneath(self.root, parts, self.label)
 
-    def incomplete(self, stage: str, vid: str) -> str | None:
-        try:
-            m = self.manifest(stage, vid)
-        except EdopipeError as err:
-            return str(err)
-        if m is None:
-            return f"{stage}/{vid} is not a folder"
+    def files_problem(self, stage: str, vid: str, m: Manifest) -> str | None:
         return files_problem(self.root / stage / vid, m)
 
     def lock(self) -> contextlib.AbstractContextManager[Any]:
         return store_lock(self.root)
 
-    def put_version(
-        self,
-        stage: str,
-        vid: str,
-        manifest: Manifest,
-        source: StoreTransport,
-        advance: Callable[[int], None],
-    ) -> None:
+    def put_version(self, copy: VersionCopy) -> None:
+        (stage, vid), manifest, source, advance = (
+            copy.node,
+            copy.manifest,
+            copy.source,
+            copy.advance,
+        )
         final = self._folder(stage, vid)
         stage_dir = final.parent
         stage_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,108 @@
+"""A store addressed by URL (fsspec): push to and pull from memory://, a version visible only
+with its manifest, the lock's lease, and schemes that are unknown or not installed."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import fsspec
+import pytest
+
+from edopipe.cli.app import main
+from edopipe.errors import LockedError, UsageError
+from edopipe.pipeline.runner import RunReport, run
+from edopipe.store.objectstore import LOCK_NAME, ObjectStore
+from edopipe.store.remote import pull, push
+from edopipe.store.urls import open_store
+from tests.pipeline.test_runner import toy, toy_file  # noqa: F401 (toy: a fixture)
+
+
+@pytest.fixture
+def memory() -> Iterator[str]:
+    """A fresh memory:// bucket, emptied afterwards (fsspec's memory filesystem is global)."""
+    fs = fsspec.filesystem("memory")
+    url = f"memory://edopipe-test-{time.monotonic_ns()}"
+    yield url
+    if fs.exists(url):
+        fs.rm(url.removeprefix("memory://"), recursive=True)
+
+
+@pytest.fixture
+def store(request: pytest.FixtureRequest, tmp_path: Path) -> tuple[Path, RunReport]:
+    """A store with one run of the toy pipeline of tests.pipeline.test_runner."""
+    request.getfixturevalue("toy")
+    return tmp_path / "store", run(toy_file(tmp_path))
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not p.name.startswith(".")
+    }
+
+
+def test_push_to_a_url_and_pull_back_give_the_same_bytes(
+    store: tuple[Path, RunReport], memory: str, tmp_path: Path
+) -> None:
+    src, first = store
+    r = push(src, memory)
+    assert len(r.copied) == len(first.stages) and not r.lossy
+    assert push(src, memory).copied == ()  # the remote holds them complete
+    back = pull(memory, tmp_path / "back")
+    assert not back.lossy
+    assert _files(tmp_path / "back") == _files(src)
+    remote = open_store(memory)
+    assert isinstance(remote, ObjectStore) and remote.ref_names() == ["toy"]
+
+
+def test_a_version_without_its_manifest_is_not_there(
+    store: tuple[Path, RunReport], memory: str
+) -> None:
+    src, first = store
+    push(src, memory)
+    remote = open_store(memory)
+    stage, vid = first.stages[0].stage, first.stages[0].version_id
+    assert remote.has(stage, vid)
+    fs = fsspec.filesystem("memory")
+    fs.rm(f"{memory.removeprefix('memory://')}/{stage}/{vid}/manifest.json")
+    assert not remote.has(stage, vid) and (stage, vid) not in remote.versions()
+    again = push(src, memory)
+    assert [c.path for c in again.copied] == [f"{stage}/{vid}"]  # copied again, manifest last
+
+
+def test_the_lock_is_a_lease(memory: str) -> None:
+    remote = open_store(memory)
+    assert isinstance(remote, ObjectStore)
+    key = f"{remote.root}/{LOCK_NAME}"
+    with remote.lock():
+        with pytest.raises(LockedError, match="is being written by another push or pull"):
+            with remote.lock():
+                pass
+    assert not remote.fs.exists(key)
+    with remote.fs.open(key, "wb") as f:  # a writer that died an hour ago
+        f.write(json.dumps({"pid": 1, "expires": time.time() - 3600}).encode())
+    with remote.lock():
+        assert json.loads(remote.fs.cat_file(key))["expires"] > time.time()
+
+
+def test_unknown_or_missing_schemes_are_usage_errors_that_create_nothing(
+    store: tuple[Path, RunReport], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    src, _ = store
+    with pytest.raises(UsageError, match=r"unknown scheme 'nosuch'"):
+        open_store("nosuch://bucket/x")
+    try:
+        import s3fs  # noqa: F401
+    except ImportError:
+        with pytest.raises(UsageError, match=r"pip install 'edopipe\[s3\]'"):
+            open_store("s3://bucket/x")
+    monkeypatch.chdir(tmp_path)
+    assert main(["push", str(src), "nosuch://bucket/x"]) == 2
+    assert "unknown scheme 'nosuch'" in capsys.readouterr().err
+    assert not (tmp_path / "nosuch:").exists()
+    assert open_store("file://" + str(src)).label == str(src)
