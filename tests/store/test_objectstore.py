@@ -4,6 +4,7 @@ with its manifest, the lock's lease, and schemes that are unknown or not install
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -96,13 +97,52 @@ def test_unknown_or_missing_schemes_are_usage_errors_that_create_nothing(
     src, _ = store
     with pytest.raises(UsageError, match=r"unknown scheme 'nosuch'"):
         open_store("nosuch://bucket/x")
-    try:
-        import s3fs  # noqa: F401
-    except ImportError:
-        with pytest.raises(UsageError, match=r"pip install 'edopipe\[s3\]'"):
-            open_store("s3://bucket/x")
+    with pytest.raises(UsageError, match=r"needs the gs:// backend.*pip install 'edopipe\[gcs\]'"):
+        open_store("gs://bucket/x")  # gcsfs is not installed here
     monkeypatch.chdir(tmp_path)
     assert main(["push", str(src), "nosuch://bucket/x"]) == 2
     assert "unknown scheme 'nosuch'" in capsys.readouterr().err
     assert not (tmp_path / "nosuch:").exists()
     assert open_store("file://" + str(src)).label == str(src)
+
+
+@pytest.fixture
+def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """An empty bucket on moto's S3 server, reached as a lab reaches MinIO: the endpoint and
+    credentials from the environment (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...)."""
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://{host}:{port}")
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    fs, _ = fsspec.core.url_to_fs("s3://edopipe-test", skip_instance_cache=True)
+    fs.mkdir("edopipe-test")
+    try:
+        yield "s3://edopipe-test/store"
+    finally:
+        server.stop()
+
+
+def test_push_to_s3_and_pull_back_with_the_lock_held_by_a_conditional_write(
+    store: tuple[Path, RunReport], s3: str, tmp_path: Path
+) -> None:
+    src, first = store
+    r = push(src, s3)
+    assert len(r.copied) == len(first.stages) and not r.lossy
+    assert push(src, s3).copied == ()
+    assert not pull(s3, tmp_path / "back").lossy
+    assert _files(tmp_path / "back") == _files(src)
+    remote = open_store(s3)
+    assert isinstance(remote, ObjectStore)
+    with remote.lock():
+        with pytest.raises(LockedError, match="is being written by another push or pull"):
+            push(src, s3)
+    secrets = (os.environ["AWS_ENDPOINT_URL"], os.environ["AWS_SECRET_ACCESS_KEY"] * 2, "AWS_")
+    fs, root = fsspec.core.url_to_fs(s3)
+    for key in fs.find(root):  # nothing of the endpoint or the credentials is in the store
+        data = fs.cat_file(key)
+        assert not any(x.encode() in data for x in secrets), key
