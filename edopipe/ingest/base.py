@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,7 +32,7 @@ class IngestOptions:
     """How to read one recording. Topic names given here win over discovery by message type.
 
     The fields a pipeline's ingest stage may set are its keys, besides ``manifest`` and how it
-    runs (:func:`pipeline_keys`); the rest (``"pipeline": False`` in their metadata) are the
+    runs; the rest (``"pipeline": False`` in their metadata) are the
     library's. :meth:`from_params` reads them from a pipeline file's plain values."""
 
     cloud_topic: str | None = None
@@ -58,7 +58,7 @@ class IngestOptions:
     @classmethod
     def from_params(cls, raw: Mapping[str, Any], where: str) -> IngestOptions:
         """The options a pipeline's ingest stage gives (plain TOML values, only the keys of
-        :func:`pipeline_keys`); ConfigError starting with ``where`` for a bad value."""
+        the fields a pipeline sets); ConfigError starting with ``where`` for a bad value."""
         for key in ("world_frame", "cloud_topic"):
             if raw.get(key) is not None and not isinstance(raw[key], str):
                 raise ConfigError(f"{where}: `{key}` must be a string, not {raw[key]!r}.")
@@ -84,11 +84,6 @@ class IngestOptions:
             sensor=SensorConfig.parse(raw.get("sensor", {}), where),
             action_tolerance_ms=float(tolerance),
         )
-
-
-def pipeline_keys() -> tuple[str, ...]:
-    """The fields of :class:`IngestOptions` a pipeline's ingest stage may set, in order."""
-    return tuple(f.name for f in fields(IngestOptions) if f.metadata.get("pipeline", True))
 
 
 @dataclass
