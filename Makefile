@@ -46,15 +46,18 @@ lint: install
 typecheck: install
 	$(BIN)/mypy
 
+# One test worker per core (at most 4): tests/conftest.py gives each worker one compute thread.
+XDIST := -n auto --maxprocesses 4
+
 pytest: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(XDIST)
 
 test: lint typecheck pytest
 
 # The inner loop: lint, types and every test not marked slow (the integrity campaigns, real
 # pybullet grids, Ray clusters); `make test` runs them all.
 check: lint typecheck install
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not slow"
 
 bench: install
 	$(BIN)/python -m benchmarks

@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# Under pytest-xdist (`make test` runs one worker per core), each worker and every process it
+# starts computes on one thread: two workers with a pool of threads each oversubscribe the
+# cores, and OpenMP threads of small ops then wait for each other. Set before torch loads.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 from edopipe.core.records import EpisodeMeta
 from edopipe.core.series import ActionSeries, GraphSeries, PointCloud, TransformSeries, WrenchSeries

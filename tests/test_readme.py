@@ -78,19 +78,44 @@ def test_the_quickstart_runs_as_written_from_an_empty_folder(tmp_path: Path) -> 
     assert "/wrench/a" in done.stdout  # the manifest named the sensors
 
 
-@pytest.mark.slow
-def test_the_readme_s_demo_table_is_what_the_demo_prints(tmp_path: Path) -> None:
+def _demo(cwd: Path) -> str:
+    """``edopipe demo`` into ``cwd/store`` as a fresh process runs it; its stdout."""
     done = subprocess.run(
-        [sys.executable, "-m", "edopipe", "demo", "--store", str(tmp_path / "store")],
-        cwd=tmp_path,
+        [sys.executable, "-m", "edopipe", "demo", "--store", "store"],
+        cwd=cwd,
         capture_output=True,
         text=True,
         timeout=900,
     )
     assert done.returncode == 0, done.stderr[-3000:]
-    printed = table_rows(done.stdout)
-    assert printed, done.stdout[-2000:]
+    return done.stdout
+
+
+@pytest.mark.slow
+def test_the_demo_runs_as_the_readme_says_and_reruns_from_its_cache(tmp_path: Path) -> None:
+    """`edopipe demo` end to end, as it ships: the built-in sim-quick pipeline into a store,
+    its first episode shown, its table (the README's, row for row) and its figures printed; a
+    second demo skips every stage."""
+    first = _demo(tmp_path)
+    stages = ["simulate", "extract-graphs", "smooth-forces", "split", "export", "train"]
+    for stage in [*stages, "evaluate"]:
+        assert re.search(rf"^{stage} [0-9a-f]{{16}} ran in ", first, re.M), stage
+    # `edopipe info` of the first simulated episode, then the table and the figures
+    assert re.search(r"store/simulate/[0-9a-f]{16}/k10\.0-b0\.01\.bandage\.mcap", first)
+    assert "metadata: edopipe.episode" in first
+    rows = re.findall(r"^\| ([^|]+?) +\| +\d+\.\d+ ± \d+\.\d+ \| +\d+\.\d+ ± ", first, re.M)
+    assert rows[:5] == ["NC", "EDO1", "EDO-Net", "OS", "OF"], rows
+    assert "floor: sensor: the mesh's true δG" in rows
+    figures = re.findall(r"^figure: (\S+\.png)$", first, re.M)
+    assert len(figures) == 4 and all((tmp_path / f).is_file() for f in figures), figures
+    printed = table_rows(first)
+    assert printed, first[-2000:]
     assert readme_rows(README) == printed, (
         "README.md's demo table is stale: run `make demo`, then "
         "`python -m benchmarks.readme_tables`"
     )
+    again = _demo(tmp_path)
+    for stage in [*stages, "evaluate"]:
+        assert re.search(rf"^{stage} [0-9a-f]{{16}} skipped: ", again, re.M), stage
+    assert "ran in" not in again
+    assert table_rows(again) == printed

@@ -23,7 +23,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from edopipe.errors import LossyResult, PartialFailure
+from edopipe.errors import LossyResult, PartialFailure, UsageError
 from edopipe.runtime.bars import bar
 
 
@@ -355,6 +355,12 @@ def show_ingest(console: Console, out: Console, report: Any, sources: int) -> No
         f"{len(report.written)} episode(s) written, {len(report.failed)} failed, "
         f"{len(report.lossy)} salvaged with losses."
     )
+    if report.mistakes:  # the others are written; the user fixes the manifest or options
+        raise UsageError(
+            f"{len(report.failed)} of {sources} recording(s) failed, {len(report.mistakes)} of "
+            "them for a mistake in the manifest or the options (above); fix it and ingest "
+            "those again."
+        )
     if report.failed:
         raise PartialFailure(f"{len(report.failed)} of {sources} recording(s) failed.")
     if report.lossy:

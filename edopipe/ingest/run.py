@@ -19,6 +19,7 @@ from edopipe.errors import (
     ConfigError,
     DuplicateSampleError,
     EdopipeError,
+    ExitCode,
     InputError,
     UsageError,
     choice,
@@ -177,6 +178,8 @@ class IngestReport:
 
     written: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
+    # the failed recordings whose error is a usage mistake (a manifest entry, a missing option)
+    mistakes: list[Path] = field(default_factory=list)
     lossy: list[tuple[Path, str]] = field(default_factory=list)
     warnings: list[tuple[Path, str]] = field(default_factory=list)
 
@@ -381,6 +384,8 @@ def ingest(
                     )
             except EdopipeError as err:
                 report.failed.append((source, str(err)))
+                if err.exit_code == ExitCode.USAGE:
+                    report.mistakes.append(source)
             except (OSError, RuntimeError) as err:  # a link loop, an unreadable file...
                 why = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
                 report.failed.append(

@@ -270,47 +270,7 @@ def test_python_dash_m_and_shell_completion(tmp_path: Path) -> None:
     assert proc.returncode == 0 and proc.stdout.split() == ["simulate"]
 
 
-@pytest.mark.slow
-def test_demo_runs_the_built_in_demo_pipeline_on_a_tiny_grid(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """`edopipe demo` end to end: the built-in sim-quick pipeline as it ships, with only its
-    grid swapped for the 2 x 2 tiny grid and its epochs cut, run into a store, its episode
-    shown, its table and figures printed; a second demo skips every stage."""
-    from edopipe.runtime.builtin import pipelines_dir
-    from tests.test_e2e import GRID
-
-    text = (pipelines_dir() / "sim-quick.toml").read_text()
-    for old, new in (
-        ('grid = "quick"', 'grid = "tiny.toml"'),
-        ('stage = "simulate"\n', 'stage = "simulate"\nsources = ["tiny.toml"]\n'),
-        ("epochs = 30", "epochs = 2"),
-        ("probe_epochs = 200", "probe_epochs = 5"),
-        ("ratios = [0.6, 0.2, 0.2]", "ratios = [0.5, 0.25, 0.25]"),
-    ):
-        assert old in text, old  # the built-in still says what this test swaps
-        text = text.replace(old, new, 1)
-    (tmp_path / "tiny.toml").write_text(GRID)
-    (tmp_path / "demo.toml").write_text(text)
-    monkeypatch.chdir(tmp_path)
-    assert main(["demo", "--pipeline", "demo.toml", "--store", "store"]) == 0
-    first = capsys.readouterr().out
-    stages = ["simulate", "extract-graphs", "smooth-forces", "split", "export", "train"]
-    for stage in [*stages, "evaluate"]:
-        assert re.search(rf"^{stage} [0-9a-f]{{16}} ran in ", first, re.M), stage
-    # `edopipe info` of the first simulated episode, then the table and the figures
-    assert re.search(r"store/simulate/[0-9a-f]{16}/k10\.0-b0\.01\.bandage\.mcap", first)
-    assert "metadata: edopipe.episode" in first
-    rows = re.findall(r"^\| ([^|]+?) +\| +\d+\.\d+ ± \d+\.\d+ \| +\d+\.\d+ ± ", first, re.M)
-    assert rows[:5] == ["NC", "EDO1", "EDO-Net", "OS", "OF"], rows
-    assert "floor: sensor: the mesh's true δG" in rows
-    figures = re.findall(r"^figure: (\S+\.png)$", first, re.M)
-    assert len(figures) == 4 and all((tmp_path / f).is_file() for f in figures), figures
-    assert main(["demo", "--pipeline", "demo.toml", "--store", "store"]) == 0
-    again = capsys.readouterr().out
-    for stage in [*stages, "evaluate"]:
-        assert re.search(rf"^{stage} [0-9a-f]{{16}} skipped: ", again, re.M), stage
-    assert "ran in" not in again
+# `edopipe demo` itself, the real pipeline end to end: tests/test_readme.py.
 
 
 def test_demo_resolves_the_built_in_pipelines_by_name(
