@@ -187,6 +187,7 @@ def extract_graphs(
     sensor_seed: o.SensorSeedOpt = 0,
     executor: o.ExecutorOpt = "process",
     workers: o.WorkersOpt = None,
+    ray_address: o.RayAddressOpt = None,
 ) -> None:
     """Extract rows x cols cloth graphs from simulation meshes or real point clouds.
 
@@ -195,6 +196,7 @@ def extract_graphs(
 
     Example: edopipe extract-graphs data/episodes --out data/graphs --rows 8 --cols 8
     """
+    o.use_ray_address(ray_address)
     from edopipe.preprocess.run import run_stage
 
     cli_checks.executor(executor)
@@ -244,6 +246,7 @@ def smooth_forces(
     sensor_seed: o.SensorSeedOpt = 0,
     executor: o.ExecutorOpt = "process",
     workers: o.WorkersOpt = None,
+    ray_address: o.RayAddressOpt = None,
 ) -> None:
     """Smooth every wrench (Savitzky-Golay) and pair the forces with each graph.
 
@@ -251,6 +254,7 @@ def smooth_forces(
 
     Example: edopipe smooth-forces data/graphs --out data/forces --window 21 --order 3
     """
+    o.use_ray_address(ray_address)
     from edopipe.preprocess.params import SmoothParams
     from edopipe.preprocess.run import run_stage
 
@@ -292,6 +296,7 @@ def simulate(
     ] = False,
     executor: o.ExecutorOpt = "process",
     workers: o.WorkersOpt = None,
+    ray_address: o.RayAddressOpt = None,
     dry_run: Annotated[bool, typer.Option(help="Print the grid and simulate nothing.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Redo complete episodes too.")] = False,
 ) -> None:
@@ -299,6 +304,7 @@ def simulate(
 
     Example: edopipe simulate --env pull,lift,bandage --grid quick --out data/sim
     """
+    o.use_ray_address(ray_address)
     from edopipe.sim.grid import load_grid
     from edopipe.sim.run import simulate as run_sim
 

@@ -8,6 +8,7 @@ shared by several commands, and the checks and conversions that turn ``ingest``'
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -38,6 +39,24 @@ QuietOpt = Annotated[
 ]
 ExecutorOpt = Annotated[str, typer.Option(help="process (local pool), ray or serial.")]
 WorkersOpt = Annotated[int | None, typer.Option(help="Parallel workers (default: cores).")]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--ray-address",
+        envvar="RAY_ADDRESS",
+        help="The Ray cluster that executor ray sends tasks to (ray://head:10001, head:6379 or "
+        "auto); default: RAY_ADDRESS, else a local Ray started for the tasks.",
+        show_default=False,
+    ),
+]
+
+
+def use_ray_address(address: str | None) -> None:
+    """Point the ray executor at ``address``: Ray's own setting, ``RAY_ADDRESS``, which
+    ``ray.init`` and :mod:`edopipe.runtime.raytasks` read."""
+    if address:
+        os.environ["RAY_ADDRESS"] = address
+
 
 # extract-graphs and smooth-forces: the sensor model (edopipe.sim.sensors)
 GraphSourceOpt = Annotated[

@@ -30,13 +30,18 @@ def run(
     dry_run: Annotated[
         bool, typer.Option(help="Check every parameter and show what would run; write nothing.")
     ] = False,
+    ray_address: o.RayAddressOpt = None,
 ) -> None:
     """Run a declared pipeline, skipping stages whose inputs and parameters are unchanged.
 
     Example: edopipe run sim-quick --dry-run
 
     Example: edopipe run pipelines/my-lab.toml --store /data/edopipe
+
+    Example: edopipe run pipelines/my-lab.toml --ray-address ray://head:10001 (for stages with
+    executor = "ray")
     """
+    o.use_ray_address(ray_address)
     if dry_run:
         from edopipe.pipeline.status import status as plan
 

@@ -334,7 +334,7 @@ def stage_key(
         paths.append(p)
     files = param_files(pipe, d, spec)
     refs += [InputRef(f"{name}:{f.shown}", f.digest) for name, f in files.items()]
-    params = {k: v for k, v in d.params.items() if k not in spec.execution_params}
+    params = spec.keyed_params(d.params)
     keyed = {r.name: r.hash for r in refs}
     keyed.update({f"stage:{o.decl.id}": o.manifest.version_id for o in upstream})
     vid = version_id(d.stage, keyed, params, spec.code_version)

@@ -128,6 +128,16 @@ class StageSpec:
     keyed: bool = False
     file_params: tuple[FileParam, ...] = ()
     params: Callable[[], Sequence[Param]] | None = None
+    identity: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None
+
+    def keyed_params(self, params: Mapping[str, Any]) -> dict[str, Any]:
+        """The parameters that enter the stage's version id: all but the execution ones, and
+        what ``identity`` says of how the stage runs that changes the bytes it writes (the
+        train stage: a run on a GPU)."""
+        out = {k: v for k, v in params.items() if k not in self.execution_params}
+        if self.identity is not None:
+            out.update(self.identity(params))
+        return out
 
     def declared(self) -> tuple[Param, ...]:
         """The parameters the stage computes with, as its ``params`` derives them from the
@@ -159,6 +169,7 @@ def register_stage(
     keyed: bool = False,
     file_params: Sequence[FileParam] = (),
     params: Callable[[], Sequence[Param]] | None = None,
+    identity: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
 ) -> StageSpec:
     """Register (or with ``replace`` re-register) a stage callable under ``name``.
 
@@ -169,7 +180,8 @@ def register_stage(
     :class:`FileParam`); the stage is given each one's path in place of its value. ``params``
     gives the parameters the stage takes, derived from where they are declared (a typed
     record, :func:`record_params`, or the library function's keywords, :func:`keyword_params`;
-    see :meth:`StageSpec.accepted`).
+    see :meth:`StageSpec.accepted`). ``identity`` gives the keys of execution parameters that
+    change the output's bytes, which then enter its version id (:meth:`StageSpec.keyed_params`).
     """
     if not replace and name in STAGES:
         raise ConfigError(f"A stage named {name!r} is already registered.")
@@ -185,6 +197,7 @@ def register_stage(
         keyed=keyed,
         file_params=tuple(file_params),
         params=params,
+        identity=identity,
     )
     STAGES[name] = spec
     return spec

@@ -342,7 +342,7 @@ def status(
 
 
 def _key_params(d: StageDecl, spec: StageSpec) -> dict[str, Any]:
-    return {k: v for k, v in d.params.items() if k not in spec.execution_params}
+    return spec.keyed_params(d.params)
 
 
 def _stale(d: StageDecl, vid: str | None, rec: str | None, reasons: list[Reason]) -> StageState:

@@ -16,14 +16,14 @@ task whose prerequisite failed, or was itself not run, is not run; its result is
 longest chain of dependants first; serially, tasks run in their given order.
 
 Ray is optional: ``executor="ray"`` connects to the cluster named by ``RAY_ADDRESS``, or
-starts a local Ray with ``workers`` CPUs (and shuts it down afterwards) when none is given.
+starts a local Ray with ``workers`` CPUs (and shuts it down afterwards) when none is given;
+each task books its :class:`~edopipe.runtime.raytasks.TaskResources` there, and is retried when
+its worker is lost (:mod:`edopipe.runtime.raytasks`).
 """
 
 from __future__ import annotations
 
 import ctypes
-import heapq
-import logging
 import multiprocessing
 import os
 import select
@@ -40,33 +40,26 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from edopipe.core.choices import ExecutorKind
-from edopipe.errors import EdopipeError, UsageError, did_you_mean
+from edopipe.errors import UsageError, did_you_mean
 from edopipe.io.atomic import pid_alive
 from edopipe.runtime.allocator import tune_allocator
 from edopipe.runtime.bars import bar
+from edopipe.runtime.graph import DependencyFailed, TaskGraph, WorkerCrashed
+from edopipe.runtime.raytasks import TaskResources, run_ray
+
+__all__ = [
+    "DependencyFailed",
+    "ExecutorKind",
+    "TaskResources",
+    "WorkerCrashed",
+    "default_workers",
+    "executor_kind",
+    "run_graph",
+    "run_tasks",
+]
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-
-class WorkerCrashed(EdopipeError):
-    """A worker process died (a crash in native code, or killed) while running a task."""
-
-
-class DependencyFailed(EdopipeError):
-    """A task of :func:`run_graph` that was not run: a task it waits for failed or was not run.
-
-    ``task`` and ``prerequisite`` are indices into the task list; ``prerequisite`` is the task
-    it waits for directly (itself perhaps not run because of another).
-    """
-
-    def __init__(self, message: str, task: int, prerequisite: int) -> None:
-        super().__init__(message)
-        self.task = task
-        self.prerequisite = prerequisite
-
-    def __reduce__(self) -> tuple[Any, tuple[str, int, int]]:
-        return type(self), (str(self), self.task, self.prerequisite)
 
 
 def default_workers() -> int:
@@ -108,10 +101,13 @@ def run_tasks(
     executor: ExecutorKind | str = ExecutorKind.PROCESS,
     workers: int | None = None,
     progress: str | None = None,
+    resources: TaskResources | Sequence[TaskResources] = TaskResources(),
 ) -> Iterator[tuple[T, R | BaseException]]:
     """Run ``fn`` on every task; yield (task, result or exception) as each one finishes."""
     tasks = list(tasks)
-    for i, result in run_graph(fn, tasks, executor=executor, workers=workers, progress=progress):
+    for i, result in run_graph(
+        fn, tasks, executor=executor, workers=workers, progress=progress, resources=resources
+    ):
         yield tasks[i], result
 
 
@@ -123,13 +119,15 @@ def run_graph(
     executor: ExecutorKind | str = ExecutorKind.PROCESS,
     workers: int | None = None,
     progress: str | None = None,
+    resources: TaskResources | Sequence[TaskResources] = TaskResources(),
 ) -> Iterator[tuple[int, R | BaseException]]:
     """Run ``fn`` on every task, task ``i`` only after the tasks ``after[i]`` have returned.
 
     Yields (index, result or exception) as each task finishes. A task whose prerequisite
     raised, or was itself not run, is not run: its result is a :class:`DependencyFailed`,
     yielded right after the failure that caused it. Indices that are out of range, a task that
-    waits for itself, or a cycle raise UsageError before anything runs.
+    waits for itself, or a cycle raise UsageError before anything runs. ``resources`` is what
+    each task (one record for all, or one per task) books on a Ray node.
     """
     kind = executor_kind(executor)
     if workers is not None and (isinstance(workers, bool) or workers < 1):
@@ -138,10 +136,13 @@ def run_graph(
     tasks = list(tasks)
     if not tasks:
         return
-    graph = _Graph(len(tasks), after, by_depth=kind is not ExecutorKind.SERIAL)
+    graph = TaskGraph(len(tasks), after, by_depth=kind is not ExecutorKind.SERIAL)
     runner: Generator[tuple[int, R | BaseException], None, None]
     if kind is ExecutorKind.RAY:
-        runner = _run_ray(fn, tasks, graph, n_workers)
+        each = [resources] * len(tasks) if isinstance(resources, TaskResources) else resources
+        if len(each) != len(tasks):
+            raise UsageError(f"There are {len(tasks)} tasks but resources for {len(each)}.")
+        runner = run_ray(fn, tasks, graph, n_workers, list(each))
     elif kind is ExecutorKind.PROCESS:
         n = min(n_workers, len(tasks))
         # Without prerequisites every task is queued at once; with them, only as many as there
@@ -158,98 +159,8 @@ def run_graph(
             runner.close()
 
 
-class _Graph:
-    """Which tasks may start: each waits for its prerequisites, and is not run if one fails."""
-
-    def __init__(self, n: int, after: Sequence[Iterable[int]] | None, *, by_depth: bool) -> None:
-        if after is not None and len(after) != n:
-            raise UsageError(f"There are {n} tasks but prerequisites for {len(after)}.")
-        parents: list[list[int]] = []
-        for i in range(n):
-            ps = list(after[i]) if after is not None else []
-            for p in ps:
-                if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p < n or p == i:
-                    raise UsageError(
-                        f"Task {i + 1} of {n} waits for {p!r}, which is not another task's index."
-                    )
-            parents.append(sorted(set(ps)))
-        self.n = n
-        self.has_prerequisites = any(parents)
-        self._children: list[list[int]] = [[] for _ in range(n)]
-        for i, ps in enumerate(parents):
-            for p in ps:
-                self._children[p].append(i)
-        # Kahn's algorithm: a topological order, or a cycle.
-        waiting = [len(ps) for ps in parents]
-        order = [i for i in range(n) if not waiting[i]]
-        for i in order:
-            for c in self._children[i]:
-                waiting[c] -= 1
-                if not waiting[c]:
-                    order.append(c)
-        if len(order) < n:
-            cycle = sorted(set(range(n)) - set(order))
-            raise UsageError(
-                "The tasks' prerequisites form a cycle (tasks "
-                + ", ".join(str(i + 1) for i in cycle)
-                + ")."
-            )
-        depth = [0] * n  # the longest chain of tasks that wait for this one
-        for i in reversed(order):
-            depth[i] = max((depth[c] + 1 for c in self._children[i]), default=0)
-        self._key = [(-depth[i] if by_depth else 0, i) for i in range(n)]
-        self._waiting = [len(ps) for ps in parents]
-        self._resolved = [False] * n
-        self._ready = [self._key[i] for i in range(n) if not parents[i]]
-        heapq.heapify(self._ready)
-
-    @property
-    def ready(self) -> bool:
-        """Whether a task may start now."""
-        return bool(self._ready)
-
-    def pop(self) -> int | None:
-        """The next task to start (the longest chain first, then the lowest index), or None."""
-        return heapq.heappop(self._ready)[1] if self._ready else None
-
-    def push(self, i: int) -> None:
-        """Put back a task that was taken but did not run (its pool broke)."""
-        heapq.heappush(self._ready, self._key[i])
-
-    def settle(self, i: int, result: Any) -> list[tuple[int, Any]]:
-        """Record task ``i``'s result; return it and those of the tasks now given up."""
-        self._resolved[i] = True
-        out: list[tuple[int, Any]] = [(i, result)]
-        if not isinstance(result, BaseException):
-            for c in self._children[i]:
-                self._waiting[c] -= 1
-                if not self._waiting[c] and not self._resolved[c]:
-                    heapq.heappush(self._ready, self._key[c])
-            return out
-        k = 0
-        while k < len(out):
-            j = out[k][0]
-            for c in self._children[j]:
-                if not self._resolved[c]:
-                    self._resolved[c] = True
-                    why = "failed" if j == i else "was not run"
-                    out.append(
-                        (
-                            c,
-                            DependencyFailed(
-                                f"Task {c + 1} of {self.n} was not run: it waits for task "
-                                f"{j + 1}, which {why}.",
-                                c,
-                                j,
-                            ),
-                        )
-                    )
-            k += 1
-        return out
-
-
 def _run_serial(
-    fn: Callable[[T], R], tasks: list[T], graph: _Graph
+    fn: Callable[[T], R], tasks: list[T], graph: TaskGraph
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     while (i := graph.pop()) is not None:
         try:
@@ -304,12 +215,6 @@ def _exit_with(owner: int) -> None:
     os._exit(1)
 
 
-def _call_tuned(fn: Callable[[T], R], task: T) -> R:
-    """Run one task in a Ray worker, with the allocator tuned as in every edopipe process."""
-    tune_allocator()
-    return fn(task)
-
-
 def _call_marked(fn: Callable[[T], R], marks: str, index: int, task: T) -> R:
     """Run one task in a pool worker, leaving a mark that it started."""
     Path(marks, str(index)).touch()
@@ -319,7 +224,7 @@ def _call_marked(fn: Callable[[T], R], marks: str, index: int, task: T) -> R:
 def _pool_round(
     fn: Callable[[T], R],
     tasks: list[T],
-    graph: _Graph,
+    graph: TaskGraph,
     workers: int,
     marks: str,
     cap: int | None,
@@ -380,7 +285,7 @@ def _pool_round(
 
 
 def _run_pool(
-    fn: Callable[[T], R], tasks: list[T], graph: _Graph, workers: int, *, cap: int | None
+    fn: Callable[[T], R], tasks: list[T], graph: TaskGraph, workers: int, *, cap: int | None
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     """Process pool. When a worker dies, the tasks that had started are rerun one at a time,
     each alone in a fresh pool, to find the one that kills it; the others are simply rerun."""
@@ -419,61 +324,3 @@ def _run_pool(
                     suspects.append(i)
                 else:
                     graph.push(i)
-
-
-def _run_ray(
-    fn: Callable[[T], R], tasks: list[T], graph: _Graph, workers: int
-) -> Generator[tuple[int, R | BaseException], None, None]:
-    try:
-        import ray
-    except ImportError as err:
-        raise UsageError(
-            "The ray executor needs the optional package ray, which is not installed; install "
-            "it with `pip install 'edopipe[ray]'`, or use --executor process."
-        ) from err
-    started = False
-    if not ray.is_initialized():
-        try:
-            if os.environ.get("RAY_ADDRESS"):
-                ray.init(logging_level=logging.WARNING, log_to_driver=False)
-            else:
-                ray.init(
-                    num_cpus=workers,
-                    include_dashboard=False,
-                    logging_level=logging.WARNING,
-                    log_to_driver=False,
-                )
-                started = True
-        except Exception as err:
-            raise UsageError(
-                f"Ray could not start or connect ({type(err).__name__}: {err}); check "
-                "RAY_ADDRESS, or use --executor process."
-            ) from err
-    try:
-        remote: Any = ray.remote(num_cpus=1, max_retries=0)(_call_tuned)
-        refs: dict[Any, int] = {}
-
-        def fill() -> None:  # Ray queues and places the tasks itself: submit all that may start
-            while (i := graph.pop()) is not None:
-                refs[remote.remote(fn, tasks[i])] = i
-
-        fill()
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                i = refs.pop(ref)
-                try:
-                    result: R | BaseException = ray.get(ref)
-                except ray.exceptions.RayTaskError as err:
-                    cause = getattr(err, "cause", None)
-                    result = cause if isinstance(cause, BaseException) else err
-                except ray.exceptions.RayError as err:
-                    result = WorkerCrashed(
-                        f"Ray lost task {i + 1} of {len(tasks)} ({type(err).__name__}: {err}); "
-                        "rerun to retry it."
-                    )
-                yield from graph.settle(i, result)
-            fill()
-    finally:
-        if started:
-            ray.shutdown()

@@ -91,7 +91,7 @@ def test_help_and_messages_keep_their_square_brackets(
         capsys, "ingest", str(rec), "--manifest", str(tmp_path / "m.toml"),
         "--out", str(tmp_path / "out"),
     )  # fmt: skip
-    assert rc == 1 and "add a [[recording]] entry or CSV line" in text
+    assert rc == 2 and "add a [[recording]] entry or CSV line" in text  # a usage mistake
 
 
 def test_evaluate_refuses_an_existing_report(
@@ -207,7 +207,9 @@ def test_one_bad_manifest_entry_does_not_stop_the_valid_ones(
         capsys, "ingest", str(good), str(bad), "--manifest", str(tmp_path / "m.toml"),
         "--out", str(out),
     )  # fmt: skip
-    assert rc == 1 and "1 episode(s) written, 1 failed" in text
+    # the valid one is written; the manifest's mistake is a usage error (exit 2)
+    assert rc == 2 and "1 episode(s) written, 1 failed" in text
+    assert "1 of 2 recording(s) failed, 1 of them for a mistake in the manifest" in text
     assert "[[recording]] entry 2 ('bad'): the environment 'bandge' is not one of" in text
     assert "Did you mean 'bandage'?" in text and "Fix that entry of the manifest" in text
     assert (out / "g1.pull.mcap").is_file()

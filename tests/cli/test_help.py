@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import shutil
 from pathlib import Path
 
 import pytest
@@ -32,26 +31,6 @@ def test_a_usage_mistake_exits_2_in_the_one_error_style(
     err = " ".join(capsys.readouterr().err.split())
     assert err.startswith("error: No such option: --no-such-flag"), err
     assert f"See `edopipe {command} --help`." in err and "Usage:" not in err
-
-
-def test_a_mistake_in_one_manifest_entry_fails_that_recording_and_exits_2(
-    tmp_path: Path, one_textile: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    rec = tmp_path / "rec"
-    shutil.copytree(one_textile, rec)
-    manifest = rec / "manifest.toml"
-    text = manifest.read_text()
-    assert 'environment = "bandage"' in text
-    manifest.write_text(text.replace('environment = "bandage"', 'environment = "bandgae"'))
-    out = tmp_path / "out"
-    rc = main(["ingest", str(rec / "t01-pull"), str(rec / "t01-bandage"), "--manifest",
-               str(manifest), "--out", str(out)])  # fmt: skip
-    captured = capsys.readouterr()
-    err = " ".join(captured.err.split())
-    assert rc == 2, err
-    assert "environment 'bandgae'" in err and "Did you mean 'bandage'?" in err, err
-    assert "1 of 2 recording(s) failed, 1 of them for a mistake in the manifest" in err, err
-    assert [p.name for p in out.iterdir() if p.suffix == ".mcap"] == ["t01.pull.mcap"]
 
 
 def test_mistakes_in_a_manifest_and_a_pipeline_file_exit_2_in_the_same_style(

@@ -289,3 +289,42 @@ def test_ray_writes_the_bytes_of_a_serial_run(
 ) -> None:
     out = _train(export, tmp_path / "train", runs=RUNS, seeds=[0, 1], executor="ray", workers=2)
     _same_bytes(serial, out)
+
+
+def test_a_run_on_a_gpu_has_a_version_id_of_its_own_and_books_a_gpu(tmp_path: Path) -> None:
+    """The device is part of a train run's identity: a GPU computes other floats than the CPU,
+    so a run on CUDA may never share a version id with the same run on the CPU, while runs on
+    the CPU keep the ids they had before the device counted."""
+    import torch
+
+    from edopipe.pipeline.stages.builtin import register_builtin
+    from edopipe.pipeline.stages.train import _TrainRun, run_device, train_identity
+
+    register_builtin()
+    spec = STAGES["train"]
+    base = {"variants": ["EDO"], "envs": ["bandage"], "epochs": 2}
+    cpu = spec.keyed_params({**base, "device": "cpu", "threads": 2, "workers": 1})
+    assert cpu == base  # execution only: neither threads nor workers nor the CPU count
+    assert spec.keyed_params({**base, "device": "cuda"}) == {**base, "devices": ["cuda"]}
+    if not torch.cuda.is_available():
+        assert run_device("auto") == "cpu" and spec.keyed_params({**base, "device": "auto"}) == base
+    runs = [
+        {"variant": "EDO", "env": "bandage", "device": "cuda:1"},
+        {"variant": "NC", "env": "lift"},
+    ]
+    assert train_identity({"runs": runs, "device": "cpu"}) == {"devices": ["cuda:1", "cpu"]}
+    run_on = {
+        "name": "r",
+        "dataset": tmp_path,
+        "out_dir": tmp_path,
+        "variant": "EDO",
+        "env": "bandage",
+        "init_from": None,
+        "freeze_adaptation": False,
+        "epochs": 1,
+        "threads": 3,
+        "options": (),
+    }
+    on_gpu = _TrainRun(**run_on, device="cuda:1").resources()  # type: ignore[arg-type]
+    on_cpu = _TrainRun(**run_on, device="cpu").resources()  # type: ignore[arg-type]
+    assert (on_gpu.cpus, on_gpu.gpus) == (3, 1) and (on_cpu.cpus, on_cpu.gpus) == (3, 0)

@@ -34,6 +34,7 @@ from edopipe.pipeline.stages.common import (
     checked,
     stage_version,
 )
+from edopipe.runtime.raytasks import TaskResources
 from edopipe.store.layout import safe_name
 
 log = logging.getLogger(__name__)
@@ -235,7 +236,12 @@ class _TrainRun:
     freeze_adaptation: bool
     epochs: int
     threads: int
+    device: str  # as the driver decided it (run_device)
     options: tuple[tuple[str, Any], ...]  # the other keywords of edopipe.train.train
+
+    def resources(self) -> TaskResources:
+        """What the run books on a Ray node: its threads, and a GPU for a CUDA run."""
+        return TaskResources(cpus=self.threads, gpus=1 if self.device.startswith("cuda") else 0)
 
 
 @dataclass(frozen=True)
@@ -292,6 +298,38 @@ def _drop_wall_clock(run_dir: Path) -> None:
     )
 
 
+def run_device(device: Any = "auto") -> str:
+    """The device a run trains on, decided on the driver: ``auto`` is CUDA when this machine
+    has it, else the CPU; a named device is kept as given and checked where the run trains
+    (a Ray worker may have the GPU that the driver lacks)."""
+    if str(device) != "auto":
+        return str(device)
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def train_identity(params: Mapping[str, Any]) -> dict[str, Any]:
+    """What of the train stage's execution changes its bytes: the device. A run on a GPU
+    computes other floats than the same run on the CPU, so when any declared run trains on
+    CUDA the version id gets each declared run's device (in the order of ``runs``); runs all on
+    the CPU add nothing, and keep the version ids they had."""
+    stage = params.get("device", "auto")
+    runs = params.get("runs")
+    declared = runs if isinstance(runs, list) and runs else [{}]
+    devices = [
+        run_device(r.get("device", stage) if isinstance(r, Mapping) else stage) for r in declared
+    ]
+    if all(torch_type(d) == "cpu" for d in devices):
+        return {}
+    return {"devices": devices}
+
+
+def torch_type(device: str) -> str:
+    """The kind of a device name: ``cuda:1`` -> ``cuda``."""
+    return device.split(":", 1)[0]
+
+
 def _train_run(run: _TrainRun) -> _TrainDone:
     """Train one run with ``run.threads`` torch threads (in a pool worker, Ray or in-process)."""
     import torch
@@ -308,6 +346,7 @@ def _train_run(run: _TrainRun) -> _TrainDone:
         init_from=run.init_from,
         freeze_adaptation=run.freeze_adaptation,
         epochs=run.epochs,
+        device=run.device,
         progress=False,
         **dict(run.options),
     )
@@ -341,9 +380,12 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     it trains the seeds of the run it starts from, or the first of them.
 
     **Execution** (``executor``, ``workers``, ``threads``, ``device``: not part of the stage's
-    version id). Independent runs train side by side: ``executor = "process"`` (default) on a
+    version id, but for a run on a GPU, whose floats differ from the CPU's: see
+    :func:`train_identity`; ``device = "auto"`` is decided on the driver, :func:`run_device`).
+    Independent runs train side by side: ``executor = "process"`` (default) on a
     local process pool of ``workers`` processes (default: the number of cores divided by
-    ``threads``), ``"ray"`` as Ray tasks (as the simulate stage does; the run folders must be on
+    ``threads``), ``"ray"`` as Ray tasks that book ``threads`` CPUs and, on CUDA, one GPU
+    each (as the simulate stage does; the run folders must be on
     a file system the Ray workers share), ``"serial"`` one after another in this process. Each
     run uses ``threads`` torch threads (default 1; a run may set its own). A run with
     ``init_from`` starts once the run it starts from has finished. Every executor writes the
@@ -428,6 +470,7 @@ def _runs_to_train(
             index[name] = len(tasks)
             after.append([] if init is None else [index[init]])
             run_threads = int(kw.pop("threads", threads))
+            device = run_device(kw.pop("device", "auto"))
             tasks.append(
                 _TrainRun(
                     name=name,
@@ -439,6 +482,7 @@ def _runs_to_train(
                     freeze_adaptation=bool(run.get("freeze_adaptation", False)),
                     epochs=int(kw.pop("epochs", train_default("epochs"))),
                     threads=run_threads,
+                    device=device,
                     options=tuple(sorted(kw.items())),
                 )
             )
@@ -510,7 +554,14 @@ def _train_all(
     before = torch.get_num_threads()
     try:
         with epoch_bars([(t.name, t.out_dir, t.epochs) for t in tasks]) as finished:
-            results = run_graph(_train_run, tasks, after, executor=kind, workers=workers)
+            results = run_graph(
+                _train_run,
+                tasks,
+                after,
+                executor=kind,
+                workers=workers,
+                resources=[t.resources() for t in tasks],
+            )
             for k, (i, result) in enumerate(results, 1):
                 name = tasks[i].name
                 finished(i)
@@ -556,6 +607,7 @@ def register() -> None:
         produces="runs",
         execution_params=TRAIN_EXECUTION,
         params=train_params,
+        identity=train_identity,
         description="EDO-Net and baselines trained on an export",
         check=checked(check_train),
     )
