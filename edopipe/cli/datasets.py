@@ -139,17 +139,36 @@ def export_cmd(
 
 @commands.command()
 def verify(
-    path: Annotated[Path, typer.Argument(help="A dataset, store entry, split file or run.")],
+    path: Annotated[
+        str,
+        typer.Argument(
+            help="A dataset, store entry, split file or run; or a store URL (s3://bucket/store, "
+            "or one version of it, s3://bucket/store/STAGE/VERSION-ID).",
+            show_default=False,
+        ),
+    ],
     as_json: o.JsonOpt = False,
 ) -> None:
     """Rehash everything and name any file or byte that changed; exits 1 when one did.
 
+    A store URL is checked where it lies, object by object: every file of every version
+    against its manifest, and every ref against the versions the store holds.
+
     Example: edopipe verify data/dataset
+
+    Example: edopipe verify s3://lab-bucket/edopipe-store
     """
     from edopipe.cli.output import verify_json
-    from edopipe.datasets import verify as check
+    from edopipe.store.urls import is_url
 
-    problems = check(path)
+    if is_url(path):
+        from edopipe.store.verify import verify_store
+
+        problems = verify_store(path)
+    else:
+        from edopipe.datasets import verify as check
+
+        problems = check(Path(path))
     if as_json:
         print_json(verify_json(path, problems))
     else:

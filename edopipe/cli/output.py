@@ -275,7 +275,7 @@ def diff_json(d: Any) -> dict[str, Any]:
     }
 
 
-def verify_json(path: Path, problems: Sequence[str]) -> dict[str, Any]:
+def verify_json(path: Path | str, problems: Sequence[str]) -> dict[str, Any]:
     """``edopipe verify --json``: whether every file matches its recorded hash, and what not."""
     return {"path": path, "ok": not problems, "problems": list(problems)}
 
