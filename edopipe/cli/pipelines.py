@@ -96,7 +96,8 @@ def gc(
         str,
         typer.Argument(
             metavar="STORE",
-            help="A store folder, or a pipeline (file or built-in name) whose store to clean.",
+            help="A store folder or URL (s3://bucket/store), or a pipeline (file or built-in "
+            "name) whose store to clean.",
             show_default=False,
         ),
     ],
@@ -107,10 +108,22 @@ def gc(
 ) -> None:
     """Remove the versions no pipeline ref and no --keep reaches (their inputs stay).
 
+    On object storage, versions without a manifest (writes that were cut) go too, once they
+    are a day old.
+
     Example: edopipe gc data/store --dry-run
 
     Example: edopipe gc sim-quick --dry-run
+
+    Example: edopipe gc s3://lab-bucket/edopipe-store --dry-run
     """
+    from edopipe.store.urls import is_url
+
+    if is_url(target):
+        from edopipe.store.gcurl import gc_url
+
+        show_lines(out, gc_url(target, keep=keep, dry_run=dry_run).lines())
+        return
     from edopipe.pipeline.runner import store_of
     from edopipe.store.gc import gc as collect
 

@@ -27,6 +27,9 @@ from edopipe.store.files import MANIFEST_NAME
 from edopipe.store.layout import REFS_DIR, leftover_owner
 from edopipe.store.manifest import Manifest
 
+UNREACHED = "no pipeline ref and no --keep reaches it"
+"""Why gc removes a version that nothing keeps."""
+
 
 def manifest_or_none(folder: Path) -> Manifest | None:
     """The manifest of the version in ``folder``; None when it has none or it does not read."""
@@ -68,7 +71,7 @@ class Removal:
 class GcReport:
     """What gc removed, or would remove."""
 
-    store: Path
+    store: Path | str  # a folder, or a URL
     removed: tuple[Removal, ...]
     kept: int
     dry_run: bool
@@ -219,7 +222,7 @@ def _plan_gc(store: Path, keep: Sequence[str | Path]) -> tuple[list[Removal], in
             kept += 1
             continue
         else:
-            why = "no pipeline ref and no --keep reaches it"
+            why = UNREACHED
         removals.append(Removal(f"{stage}/{name}", _tree_bytes(folder), why))
     return removals, kept
 

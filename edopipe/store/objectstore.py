@@ -90,6 +90,37 @@ class ObjectStore(StoreTransport):
                     out.append((stage, vid))
         return out
 
+    def leftovers(self) -> list[tuple[Node, float | None, int]]:
+        """The version folders without a manifest (writes that were cut), each with the time
+        its newest object was written (seconds since the epoch; None where the backend does
+        not say) and its bytes."""
+        out: list[tuple[Node, float | None, int]] = []
+        for stage in self._names(self.root):
+            if stage == REFS_DIR or stage.startswith(".") or not is_safe_name(stage):
+                continue
+            for vid in self._names(self._key(stage)):
+                if not is_safe_name(vid) or self.has(stage, vid):
+                    continue
+                infos = self.fs.find(self._key(stage, vid), detail=True).values()
+                times = [t for t in (_modified(i) for i in infos) if t is not None]
+                size = sum(int(i.get("size") or 0) for i in infos)
+                out.append(((stage, vid), max(times) if times else None, size))
+        return out
+
+    def version_bytes(self, stage: str, vid: str) -> int:
+        """The bytes of every object of a version."""
+        infos = self.fs.find(self._version(stage, vid), detail=True).values()
+        return sum(int(i.get("size") or 0) for i in infos)
+
+    def remove_version(self, stage: str, vid: str) -> None:
+        """Remove a version: its manifest first, so that a removal cut half-way leaves a
+        leftover (which gc clears later), never a version with files missing."""
+        base = self._version(stage, vid)
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.rm(f"{base}/{MANIFEST_NAME}")
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.rm(base, recursive=True)
+
     def _version(self, stage: str, vid: str) -> str:
         safe_component(stage, "stage", self.label)
         safe_component(vid, "version id", f"{self.label}/{stage}")
@@ -209,3 +240,19 @@ class ObjectStore(StoreTransport):
         safe_component(name, "ref", f"{self.label}/{REFS_DIR}")
         with self.fs.open(self._key(REFS_DIR, name + REF_SUFFIX), "wb") as w:
             w.write(data)
+
+
+def _modified(info: dict[str, Any]) -> float | None:
+    """When an object was last written, from what its backend reports (S3's LastModified,
+    GCS's updated, memory's created, a local file's mtime), in seconds since the epoch."""
+    for key in ("LastModified", "last_modified", "updated", "mtime", "created"):
+        value = info.get(key)
+        if value is None:
+            continue
+        if hasattr(value, "timestamp"):
+            return float(value.timestamp())
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            continue
+    return None
