@@ -3,15 +3,16 @@
 A remote is another store folder (a local path or a mounted share: DVC's "local remote").
 :func:`transfer` is the one algorithm, over two
 :class:`~edopipe.store.transport.StoreTransport` objects; push and pull only say which is the
-source. :class:`~edopipe.store.transport.FolderStore` is the transport of a store folder;
-another kind of remote (an object store) would implement the same methods.
+source. :class:`~edopipe.store.transport.FolderStore` is the transport of a store folder,
+:class:`~edopipe.store.objectstore.ObjectStore` that of a store URL.
 
 What is copied: every version folder reachable from the named pipelines' refs (default: all
 refs) and from ``keep``, with everything upstream of them (the walk ``gc`` keeps,
 :func:`edopipe.store.gc.reach`), that the destination lacks, then those refs. Versions are
 content-addressed: a version the destination holds complete (its manifest reads, names that
-version, and every file it lists has its size) is not copied again; a folder without its
-manifest, or with a file missing or of another size, is incomplete and is replaced.
+version, lists the same files with the same SHA-256 as the source's, and every file it lists
+has its size) is not copied again; a folder without its manifest, with other content, or with
+a file missing or of another size, is incomplete and is replaced.
 
 Nothing read from the source is trusted. Stage, version and ref names must each be one safe
 file name, a file a manifest lists a relative path of such names (no ``..``, no absolute
@@ -383,7 +384,8 @@ class _Transfer:
                 continue
             try:
                 there = self.destination.has(*node)
-                why = self.destination.incomplete(*node) if there else "absent"
+                expected = self.manifests[node]
+                why = self.destination.incomplete(*node, expected) if there else "absent"
             except (EdopipeError, OSError) as err:
                 self.problems[node] = str(err)
                 continue

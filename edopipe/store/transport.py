@@ -112,16 +112,27 @@ class StoreTransport(ABC):
     def open_file(self, stage: str, vid: str, rel: str) -> BinaryIO:
         """Open a file of a version for reading, never through a symbolic link."""
 
-    def incomplete(self, stage: str, vid: str) -> str | None:
+    def incomplete(self, stage: str, vid: str, expected: Manifest | None = None) -> str | None:
         """Why a version the store holds cannot be trusted as complete; None when it can.
 
-        Only called for versions :meth:`has` says are there."""
+        With ``expected`` (the source's manifest of the version, in a push or pull), the
+        version must also hold the same content: every file with the SHA-256 the source lists,
+        compared manifest to manifest (each store checked its files' hashes as they were
+        written), never by sizes alone. Only called for versions :meth:`has` says are there."""
         try:
             m = self.manifest(stage, vid)
         except EdopipeError as err:
             return str(err)
         if m is None:
             return f"{stage}/{vid} is not there"
+        if expected is not None:
+            mine = {rel: e.sha256 for rel, e in m.files.items()}
+            theirs = {rel: e.sha256 for rel, e in expected.files.items()}
+            if mine != theirs:
+                differ = sorted(
+                    r for r in mine.keys() | theirs.keys() if mine.get(r) != theirs.get(r)
+                )
+                return f"its content differs from the source's ({', '.join(differ[:3])})"
         return self.files_problem(stage, vid, m)
 
     @abstractmethod

@@ -64,7 +64,8 @@ def _inputs(export: Path) -> list[Path]:
 
 def _train(export: Path, out: Path, **params: Any) -> Path:
     out.mkdir(parents=True)
-    train_stage(_inputs(export), out, {"epochs": 2, "T": 4, **params})
+    # on the CPU, whatever the machine has: these tests compare bytes across executors
+    train_stage(_inputs(export), out, {"epochs": 2, "T": 4, "device": "cpu", **params})
     return out
 
 
@@ -248,7 +249,7 @@ def _pipeline(path: Path, store: str, train: dict[str, Any]) -> Path:
         ("episodes", {"samples": 8}),
         ("split", {"seed": 0}),
         ("export", EXPORT_KW),
-        ("train", {"epochs": 2, "T": 4, **train}),
+        ("train", {"epochs": 2, "T": 4, "device": "cpu", **train}),  # bytes compared: the CPU
     ]
     lines = ["[pipeline]", 'name = "train-executors"', f'store = "{store}"', ""]
     for stage, params in stages:

@@ -252,3 +252,32 @@ def test_the_progress_bar_appears_for_more_than_a_few_versions() -> None:
             bar(TransferProgress(10, 20, 0, versions, "gen/abc"))
             bar(TransferProgress(20, 20, versions - 1, versions, "total/def"))
         assert ("copy" in buf.getvalue()) is drawn, buf.getvalue()
+
+
+def test_a_version_with_other_content_at_the_destination_is_replaced_even_at_equal_sizes(
+    store: tuple[Path, RunReport], tmp_path: Path
+) -> None:
+    """Complete is judged by content hashes: a destination whose version lists other SHA-256s
+    than the source's (files of the same sizes, made by other code under the same id) is
+    replaced, not taken as holding the version."""
+    import dataclasses
+
+    from edopipe.store.files import MANIFEST_NAME, file_entry
+    from edopipe.store.manifest import Manifest
+
+    src, first = store
+    remote = tmp_path / "remote"
+    push(src, remote)
+    vid = first.stages[1].version_id
+    folder = remote / "double" / vid
+    m = Manifest.read(folder / MANIFEST_NAME)
+    rel = sorted(m.files)[0]
+    data = bytearray((folder / rel).read_bytes())
+    data[0] ^= 0x01  # the same size, another byte
+    (folder / rel).write_bytes(bytes(data))
+    files = {**m.files, rel: file_entry(folder / rel)}
+    (folder / MANIFEST_NAME).write_bytes(dataclasses.replace(m, files=files).to_bytes())
+    r = push(src, remote)
+    assert [c.path for c in r.copied] == [f"double/{vid}"]
+    assert f"its content differs from the source's ({rel})" in (r.copied[0].replaced or "")
+    assert _files(remote) == _files(src)
