@@ -205,22 +205,37 @@ def diff(
 
 @commands.command()
 def lineage(
-    path: Annotated[Path, typer.Argument(help="A dataset, store entry, episode or run.")],
+    path: Annotated[
+        str,
+        typer.Argument(
+            help="A dataset, store entry, episode or run; or a version of a store URL "
+            "(s3://bucket/store/STAGE/VERSION-ID).",
+            show_default=False,
+        ),
+    ],
     as_json: o.JsonOpt = False,
 ) -> None:
     """Show the chain of inputs and stages that produced a dataset or a model.
 
     Example: edopipe lineage data/store/train/0123456789abcdef
+
+    Example: edopipe lineage s3://lab-bucket/edopipe-store/export/0123456789abcdef
     """
     from edopipe.datasets import lineage as trace
+    from edopipe.store.urls import is_url
 
-    is_run = (path / "run.json").is_file() and not (path / "manifest.json").is_file()
-    if is_run:
+    local = None if is_url(path) else Path(path)
+    is_run = (
+        local is not None
+        and (local / "run.json").is_file()
+        and not (local / "manifest.json").is_file()
+    )
+    if local is not None and is_run:
         from edopipe.train.lineage import run_lineage
 
-        chain = run_lineage(path)
+        chain = run_lineage(local)
     else:
-        chain = trace(path)
+        chain = trace(local if local is not None else path)
     if as_json:
         from edopipe.cli.output import lineage_json
 

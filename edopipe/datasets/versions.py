@@ -15,7 +15,7 @@ Store layout (see docs/datasets.md): ``<store>/<stage>/<version-id>/...``.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ from edopipe.store.files import (
     check_files,
 )
 from edopipe.store.manifest import Manifest
+from edopipe.store.urls import is_url, open_store
 
 __all__ = ["DatasetDiff", "ParamChange", "diff", "lineage", "verify"]
 
@@ -107,8 +108,12 @@ def _verify_episodes(paths: Sequence[Path]) -> list[str]:
 # Describing versions: lineage and diff
 
 
-def lineage(path: Path) -> Lineage:
-    """The chain of inputs and stages behind ``path``: a store output, export, split or episodes."""
+def lineage(path: Path | str) -> Lineage:
+    """The chain of inputs and stages behind ``path``: a store output, export, split or
+    episodes; or a version of a store URL (``s3://bucket/store/STAGE/VERSION-ID``), whose
+    chain is read from the manifests of the versions upstream of it in that store."""
+    if is_url(path):
+        return _url_lineage(str(path))
     path = Path(path)
     if path.is_file() and path.name in (CARD_NAME, MANIFEST_NAME):
         path = path.parent
@@ -118,34 +123,75 @@ def lineage(path: Path) -> Lineage:
     return Lineage(path.name, tuple(steps))
 
 
+ManifestOf = Callable[[str, str], Manifest | None]
+
+
+def _url_lineage(url: str) -> Lineage:
+    base, _, vid = url.rstrip("/").rpartition("/")
+    root, _, stage = base.rpartition("/")
+    store = open_store(root) if root and stage and vid else None
+    m = store.manifest(stage, vid) if store is not None and store.exists() else None
+    if store is None or m is None:
+        raise InputError(
+            f"{url} is no version of a store; give STORE/STAGE/VERSION-ID, as `edopipe verify "
+            "STORE` lists them."
+        )
+    steps: list[LineageStep] = []
+    # A store version's chain is in the manifests upstream of it; the card's own lineage
+    # (of an export made from episodes outside any store) is not read over a URL.
+    _manifest_lineage(m, store.manifest, lambda m: [], steps, set())
+    return Lineage(vid, tuple(steps))
+
+
+def _manifest_lineage(
+    m: Manifest,
+    manifest_of: ManifestOf,
+    card_of: Callable[[Manifest], list[LineageStep]],
+    steps: list[LineageStep],
+    done: set[tuple[str, str | None]],
+) -> None:
+    """The versions upstream of ``m`` (read with ``manifest_of``), then ``m`` itself; the
+    card's chain (``card_of``) for a version that reads no store version."""
+    if (m.stage, m.version_id) in done:
+        return
+    done.add((m.stage, m.version_id))
+    seen_up: set[tuple[str, str]] = set()
+    for ref in m.inputs:
+        if ref.stage is None or ref.version_id is None:
+            continue
+        if (ref.stage, ref.version_id) in seen_up:
+            continue
+        seen_up.add((ref.stage, ref.version_id))
+        up = manifest_of(ref.stage, ref.version_id)
+        if up is not None:
+            _manifest_lineage(up, manifest_of, card_of, steps, done)
+        elif (ref.stage, ref.version_id) not in done:
+            done.add((ref.stage, ref.version_id))
+            steps.append(
+                LineageStep(ref.stage, ref.version_id, {}, note="not in the store any more")
+            )
+    if not seen_up:
+        steps.extend(card_of(m))
+    sources = tuple(r.path or r.name for r in m.inputs if r.stage is None)
+    names = tuple(r.name for r in m.inputs)
+    note = f"sources: {', '.join(sources)}" if sources else ""
+    steps.append(LineageStep(m.stage, m.version_id, m.params, names, Origin.MANIFEST, note))
+
+
 def _lineage_into(path: Path, steps: list[LineageStep], done: set[tuple[str, str | None]]) -> None:
     if path.is_dir() and (path / MANIFEST_NAME).is_file():
-        m = Manifest.read(path / MANIFEST_NAME)
-        if (m.stage, m.version_id) in done:
-            return
-        done.add((m.stage, m.version_id))
         store = path.parent.parent
-        seen_up: set[tuple[str, str]] = set()
-        for ref in m.inputs:
-            if ref.stage is None or ref.version_id is None:
-                continue
-            if (ref.stage, ref.version_id) in seen_up:
-                continue
-            seen_up.add((ref.stage, ref.version_id))
-            up = store / ref.stage / ref.version_id
-            if up.is_dir() and (up / MANIFEST_NAME).is_file():
-                _lineage_into(up, steps, done)
-            elif (ref.stage, ref.version_id) not in done:
-                done.add((ref.stage, ref.version_id))
-                steps.append(
-                    LineageStep(ref.stage, ref.version_id, {}, note="not in the store any more")
-                )
-        if not seen_up and (path / CARD_NAME).is_file():
-            _card_lineage(path, steps, done, include_self=False)
-        sources = tuple(r.path or r.name for r in m.inputs if r.stage is None)
-        names = tuple(r.name for r in m.inputs)
-        note = f"sources: {', '.join(sources)}" if sources else ""
-        steps.append(LineageStep(m.stage, m.version_id, m.params, names, Origin.MANIFEST, note))
+
+        def manifest_of(stage: str, vid: str) -> Manifest | None:
+            up = store / stage / vid / MANIFEST_NAME
+            return Manifest.read(up) if up.is_file() else None
+
+        def card_of(_: Manifest) -> list[LineageStep]:
+            if not (path / CARD_NAME).is_file():
+                return []
+            return card_steps(read_card(path, check=False), done, include_self=False)
+
+        _manifest_lineage(Manifest.read(path / MANIFEST_NAME), manifest_of, card_of, steps, done)
         return
     if path.is_dir() and (path / CARD_NAME).is_file():
         _card_lineage(path, steps, done, include_self=True)

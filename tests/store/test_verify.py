@@ -72,3 +72,23 @@ def test_a_ref_to_a_version_the_store_lacks_is_named(
 def test_a_url_with_nothing_there_is_a_usage_error(memory: str) -> None:  # noqa: F811
     with pytest.raises(UsageError, match=r"holds no store version; give a store"):
         verify_store(f"{memory}/nothing/here")
+
+
+def test_the_lineage_of_a_version_on_a_url_is_the_local_one(
+    store: tuple[Path, RunReport],  # noqa: F811
+    memory: str,  # noqa: F811
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from edopipe.datasets import lineage
+    from edopipe.errors import InputError
+
+    src, first = store
+    push(src, memory)
+    last = first.stages[-1]
+    here = lineage(src / last.stage / last.version_id)
+    there = lineage(f"{memory}/{last.stage}/{last.version_id}")
+    assert there.lines() == here.lines() and len(there.steps) == len(first.stages)
+    assert main(["lineage", f"{memory}/{last.stage}/{last.version_id}"]) == 0
+    assert capsys.readouterr().out.split() == " ".join(here.lines()).split()
+    with pytest.raises(InputError, match=r"is no version of a store; give STORE/STAGE/VERSION-ID"):
+        lineage(f"{memory}/{last.stage}/0000000000000000")
