@@ -245,9 +245,10 @@ PipelineArg = Annotated[
     ),
 ]
 StoreOpt = Annotated[
-    Path | None,
+    str | None,
     typer.Option(
-        help="Store folder (default: the pipeline's own; for a built-in, ./data/store).",
+        help="Store folder or URL (s3://bucket/store; default: the pipeline's own; for a "
+        "built-in, ./data/store).",
         show_default=False,
     ),
 ]

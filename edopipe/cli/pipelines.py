@@ -124,7 +124,7 @@ def gc(
 
         show_lines(out, gc_url(target, keep=keep, dry_run=dry_run).lines())
         return
-    from edopipe.pipeline.runner import store_of
+    from edopipe.pipeline.file import store_of
     from edopipe.store.gc import gc as collect
 
     show_lines(out, collect(store_of(target), keep=keep, dry_run=dry_run).lines())

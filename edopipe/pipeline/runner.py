@@ -45,27 +45,30 @@ inputs and the sources.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edopipe.datasets.versions import verify
 from edopipe.errors import ConfigError, EdopipeError, UnknownChoiceError, did_you_mean
 from edopipe.io.atomic import fsync_dir, store_lock, write_bytes_atomic
 from edopipe.io.jsonio import dump_json
-from edopipe.pipeline.spec import STAGES, ParamFile, StageSpec, unknown_keys
-from edopipe.runtime.builtin import pipeline_source
+from edopipe.pipeline.file import Pipeline, StageDecl, load_pipeline
+from edopipe.pipeline.spec import STAGES, ParamFile, StageSpec
 from edopipe.store.files import MANIFEST_NAME, sha256_file, tree_files
 from edopipe.store.ids import version_id
-from edopipe.store.layout import REFS_DIR, clear_partials, safe_name
+from edopipe.store.layout import REFS_DIR, clear_partials
 from edopipe.store.manifest import InputRef, Manifest, write_manifest
+
+if TYPE_CHECKING:
+    from edopipe.pipeline.mirror import StoreMirror
 
 STAGE_ORDER = (
     "simulate",
@@ -78,7 +81,6 @@ STAGE_ORDER = (
     "evaluate",
 )
 """The usual order of stages (documentation; a pipeline declares its own order)."""
-DEFAULT_STORE = Path("data/store")
 
 
 class StageError(EdopipeError):
@@ -91,36 +93,6 @@ class StageStatus(Enum):
     RAN = "ran"
     SKIPPED = "skipped"
     REBUILT = "rebuilt"
-
-
-@dataclass(frozen=True)
-class StageDecl:
-    """One stage as declared in a pipeline file."""
-
-    id: str
-    stage: str
-    params: Mapping[str, Any]
-    inputs: tuple[str, ...] | None = None
-    sources: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class Pipeline:
-    """A parsed pipeline file."""
-
-    name: str
-    path: Path
-    store: Path
-    stages: tuple[StageDecl, ...]
-    description: str = ""
-    data_base: Path | None = None  # a built-in named by name: where its data paths start
-
-    def data_path(self, rel: str) -> Path:
-        """A data path of the file (a source, the store) as the runner opens it: relative to
-        the file's folder, or for a built-in named by name to :data:`BUILTIN_DATA`."""
-        if self.data_base is None:
-            return self.path.parent / rel
-        return Path(os.path.normpath(self.data_base / rel))
 
 
 @dataclass(frozen=True)
@@ -172,88 +144,6 @@ class RunReport:
         """Human-readable lines."""
         out = [f"removed {c}, left by an interrupted run" for c in self.cleared]
         return out + [s.line() for s in self.stages]
-
-
-# --------------------------------------------------------------------------------------------
-# Pipeline files
-
-_STAGE_KEYS = {"stage", "id", "params", "inputs", "sources"}
-_PIPELINE_KEYS = {"name", "description", "store"}
-
-
-def _strings(value: Any, what: str, where: str) -> tuple[str, ...]:
-    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-        raise ConfigError(f"{where}: {what} must be a list of strings, not {value!r}.")
-    return tuple(value)
-
-
-def load_pipeline(spec: str | Path, *, store: Path | None = None) -> Pipeline:
-    """Parse and check a pipeline file, or a built-in pipeline by name (``sim-quick``); raise
-    ConfigError naming the file and the stage."""
-    path, data_base = pipeline_source(spec)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as err:
-        raise ConfigError(f"The pipeline file {path} does not exist.") from err
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"{path} is not a valid TOML pipeline file ({err}).") from err
-    head = data.get("pipeline", {})
-    if not isinstance(head, dict):
-        raise ConfigError(f"{path}: 'pipeline' must be a table, [pipeline]; fix the file.")
-    unknown_keys(head, _PIPELINE_KEYS, "[pipeline]", str(path))
-    unknown_keys(
-        data, {"pipeline", "stages"}, "top-level", str(path), " Put stages in [[stages]] tables."
-    )
-    raw = data.get("stages")
-    if not isinstance(raw, list) or not raw:
-        raise ConfigError(f"{path} declares no stages; add [[stages]] tables.")
-    decls: list[StageDecl] = []
-    ids: set[str] = set()
-    for i, s in enumerate(raw, 1):
-        where = f"{path}, stage {i}"
-        if not isinstance(s, dict) or "stage" not in s:
-            raise ConfigError(f"{where}: every [[stages]] table needs a 'stage' name.")
-        unknown_keys(s, _STAGE_KEYS, "stage", where, " Put stage options under [stages.params].")
-        if not isinstance(s["stage"], str):
-            raise ConfigError(f"{where}: 'stage' must be a stage name, not {s['stage']!r}.")
-        sid = safe_name(s.get("id", s["stage"]), "stage id", where)
-        if sid in ids:
-            raise ConfigError(f"{where}: the stage id {sid!r} is used twice; give one an 'id'.")
-        params = s.get("params", {})
-        if not isinstance(params, dict):
-            raise ConfigError(f"{where}: 'params' must be a table.")
-        inputs = _strings(s["inputs"], "inputs", where) if "inputs" in s else None
-        for up in inputs or ():
-            if up not in ids:
-                raise ConfigError(
-                    f"{where}: input {up!r} is not the id of an earlier stage "
-                    f"({', '.join(sorted(ids)) or 'there is none'})."
-                )
-        sources = _strings(s.get("sources", []), "sources", where)
-        decls.append(StageDecl(sid, str(s["stage"]), params, inputs, sources))
-        ids.add(sid)
-    if "store" in head and not isinstance(head["store"], str):
-        raise ConfigError(f"{path}: [pipeline] store must be a path (a string).")
-    name = safe_name(head.get("name", path.stem), "pipeline name", f"{path}, [pipeline]")
-    pipe = Pipeline(
-        name=name,
-        path=path,
-        store=Path(store) if store is not None else DEFAULT_STORE,
-        stages=tuple(decls),
-        description=str(head.get("description", "")),
-        data_base=data_base,
-    )
-    if store is None and "store" in head:
-        pipe = replace(pipe, store=pipe.data_path(head["store"]))
-    return pipe
-
-
-def store_of(target: str | Path) -> Path:
-    """The store folder ``target`` names: itself when it is a folder, else the store of the
-    pipeline it names (a file, or a built-in by name)."""
-    if Path(target).is_dir():
-        return Path(target)
-    return load_pipeline(target).store
 
 
 # --------------------------------------------------------------------------------------------
@@ -426,7 +316,7 @@ def stages_until(pipe: Pipeline, until: str | None) -> list[StageDecl]:
 def run(
     pipeline_toml: str | Path,
     *,
-    store: Path | None = None,
+    store: str | Path | None = None,
     force: bool = False,
     until: str | None = None,
     progress: Callable[[str], None] | None = None,
@@ -440,29 +330,66 @@ def run(
     decls = stages_until(pipe, until)
     specs = validate(pipe)
     root = pipe.store
+    mirror = _mirror(pipe)
     runs: list[StageRun] = []
-    with store_lock(root):
+    with store_lock(root), mirror.lock() if mirror is not None else contextlib.nullcontext():
         cleared = clear_partials(root)
         outputs: dict[str, StageOutput] = {}
+        at_url: dict[str, Manifest] = {}  # stages whose files are only at the store's URL
         for i, d in enumerate(decls):
             spec = specs[d.id]
             t0 = time.monotonic()
-            ups = [outputs[u] for u in upstream_ids(d, spec, decls[:i], specs)]
+            up_ids = upstream_ids(d, spec, decls[:i], specs)
+            ups = [outputs[u] for u in up_ids]
             key = stage_key(pipe, d, spec, ups)
             final = root / d.stage / key.version_id
             status, note = _cached(final, force)
+            remote = (
+                mirror.complete(d.stage, key.version_id)
+                if mirror is not None and status is not StageStatus.SKIPPED and not force
+                else None
+            )
             if status is StageStatus.SKIPPED:
-                outputs[d.id] = StageOutput(d, spec, final, Manifest.read(final / MANIFEST_NAME))
+                manifest = Manifest.read(final / MANIFEST_NAME)
+                if mirror is not None:
+                    mirror.publish(d.stage, key.version_id, manifest)
+                outputs[d.id] = StageOutput(d, spec, final, manifest)
                 runs.append(StageRun(d.id, d.stage, key.version_id, status, final, note=note))
+            elif remote is not None and mirror is not None:
+                outputs[d.id] = StageOutput(d, spec, final, remote)
+                at_url[d.id] = remote
+                note = f"held complete at {mirror.url}"
+                runs.append(
+                    StageRun(d.id, d.stage, key.version_id, StageStatus.SKIPPED, final, note=note)
+                )
             else:
+                for u in up_ids:  # what it reads comes from the URL first
+                    if u in at_url and mirror is not None:
+                        mirror.fetch(
+                            outputs[u].decl.stage, outputs[u].manifest.version_id, at_url.pop(u)
+                        )
                 manifest = _build(pipe, d, spec, key, final)
+                if mirror is not None:
+                    mirror.publish(d.stage, key.version_id, manifest)
                 outputs[d.id] = StageOutput(d, spec, final, manifest)
                 elapsed = time.monotonic() - t0
                 runs.append(StageRun(d.id, d.stage, key.version_id, status, final, elapsed, note))
             if progress:
                 progress(runs[-1].line())
         _write_ref(pipe, runs, complete=len(decls) == len(pipe.stages))
+        if mirror is not None:
+            mirror.put_ref(pipe.name)
     return RunReport(pipe.name, root, tuple(runs), tuple(cleared))
+
+
+def _mirror(pipe: Pipeline) -> StoreMirror | None:
+    """The store at the pipeline's URL with its local copy, or None for a store folder."""
+    if pipe.store_url is None:
+        return None
+    from edopipe.pipeline.mirror import StoreMirror
+
+    options = {"endpoint_url": pipe.endpoint_url} if pipe.endpoint_url else None
+    return StoreMirror(pipe.store_url, pipe.store, options)
 
 
 def _cached(final: Path, force: bool) -> tuple[StageStatus, str]:

@@ -26,11 +26,9 @@ from edopipe.errors import (
     InputError,
 )
 from edopipe.io.jsonio import jsonable
+from edopipe.pipeline.file import Pipeline, StageDecl, load_pipeline
 from edopipe.pipeline.runner import (
-    Pipeline,
-    StageDecl,
     StageOutput,
-    load_pipeline,
     stage_key,
     stages_until,
     upstream_ids,
@@ -273,7 +271,7 @@ def _upstream_reasons(
 def status(
     pipeline_toml: str | Path,
     *,
-    store: Path | None = None,
+    store: str | Path | None = None,
     force: bool = False,
     until: str | None = None,
 ) -> PipelineStatus:

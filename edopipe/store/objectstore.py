@@ -21,7 +21,9 @@ import contextlib
 import hashlib
 import json
 import os
+import threading
 import time
+import uuid
 from collections.abc import Iterator
 from typing import Any, BinaryIO
 
@@ -168,9 +170,11 @@ class ObjectStore(StoreTransport):
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the store: a lock object created only if absent, with a lease of
-        :data:`LEASE_S`; LockedError while another writer's lease runs."""
+        :data:`LEASE_S`, renewed while it is held; LockedError while another writer's lease
+        runs."""
         key = self._key(LOCK_NAME)
-        holder = {"pid": os.getpid(), "expires": time.time() + LEASE_S}
+        token = uuid.uuid4().hex  # whose lock it is, so that a renewal never takes another's
+        holder = {"pid": os.getpid(), "token": token, "expires": time.time() + LEASE_S}
         for _attempt in range(2):
             try:
                 with self.fs.open(key, "xb") as f:
@@ -190,11 +194,36 @@ class ObjectStore(StoreTransport):
                     "is absent, so edopipe does not write to it; use a store folder or a "
                     "backend that does (s3, gcs, memory)."
                 ) from err
+        stop = threading.Event()
+        renewer = threading.Thread(
+            target=self._renew, args=(key, token, stop), name="edopipe-lease", daemon=True
+        )
+        renewer.start()
         try:
             yield
         finally:
+            stop.set()
+            renewer.join()
             with contextlib.suppress(FileNotFoundError):
-                self.fs.rm(key)
+                if self._holder(key).get("token") == token:
+                    self.fs.rm(key)
+
+    def _holder(self, key: str) -> dict[str, Any]:
+        try:
+            held = json.loads(self.fs.cat_file(key))
+        except (FileNotFoundError, ValueError):
+            return {}
+        return held if isinstance(held, dict) else {}
+
+    def _renew(self, key: str, token: str, stop: threading.Event) -> None:
+        """Extend the lease every third of it while the lock is held (a pipeline run holds
+        its store for hours); never a lock that another writer took after ours lapsed."""
+        while not stop.wait(LEASE_S / 3):
+            if self._holder(key).get("token") != token:
+                return
+            holder = {"pid": os.getpid(), "token": token, "expires": time.time() + LEASE_S}
+            with contextlib.suppress(OSError):
+                self.fs.pipe_file(key, json.dumps(holder).encode())
 
     def _lapsed(self, key: str) -> bool:
         try:

@@ -24,6 +24,7 @@ from edopipe.datasets.shards import model_param_names
 from edopipe.errors import InputError, OutputExistsError, UsageError
 from edopipe.io.atomic import write_bytes_atomic
 from edopipe.model import ModelConfig, Variant
+from edopipe.runtime.cachedir import cache_dir
 from edopipe.train.config import TrainConfig, display_name, parse_variant, resolve_device
 from edopipe.train.groundtruth import Coverage, require
 from edopipe.train.params import (
@@ -75,15 +76,6 @@ def open_export(dataset_dir: Path) -> DatasetCard:
 
 VERIFIED_DIR = "verified"
 """Folder of the cache (:func:`cache_dir`) holding one marker per verified export."""
-
-
-def cache_dir() -> Path:
-    """edopipe's cache folder on this machine: ``$EDOPIPE_CACHE_DIR``, else the user's cache."""
-    given = os.environ.get("EDOPIPE_CACHE_DIR")
-    if given:
-        return Path(given)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "edopipe"
 
 
 def verify_once(card: DatasetCard) -> None:

@@ -15,7 +15,8 @@ import pytest
 from edopipe.datasets import torchdata as data
 from edopipe.datasets.versions import diff, lineage, verify
 from edopipe.errors import ConfigError, LockedError, UsageError
-from edopipe.pipeline.runner import StageError, StageStatus, load_pipeline, run
+from edopipe.pipeline.file import load_pipeline
+from edopipe.pipeline.runner import StageError, StageStatus, run
 from edopipe.pipeline.spec import STAGES, registered
 from edopipe.pipeline.stages import register_builtin
 from edopipe.store.files import MANIFEST_NAME

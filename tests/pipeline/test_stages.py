@@ -97,7 +97,8 @@ def test_every_stage_is_versioned_by_its_library_code_and_what_that_imports() ->
 
 
 def test_a_pipeline_file_cannot_set_the_store_key(tmp_path: Path) -> None:
-    from edopipe.pipeline.runner import load_pipeline, validate
+    from edopipe.pipeline.file import load_pipeline
+    from edopipe.pipeline.runner import validate
 
     (tmp_path / "p.toml").write_text(
         '[[stages]]\nstage = "simulate"\n[[stages]]\nstage = "split"\n'
@@ -309,7 +310,8 @@ def test_an_edited_grid_reruns_simulate_and_an_edited_comment_does_not(
 
 
 def _first_key(pipeline: Path) -> str:
-    from edopipe.pipeline.runner import load_pipeline, stage_key, validate
+    from edopipe.pipeline.file import load_pipeline
+    from edopipe.pipeline.runner import stage_key, validate
 
     pipe = load_pipeline(pipeline)
     specs = validate(pipe)

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from edopipe.errors import ConfigError, UsageError
-from edopipe.pipeline.runner import load_pipeline, run
+from edopipe.pipeline.file import load_pipeline
+from edopipe.pipeline.runner import run
 from edopipe.pipeline.spec import registered
 from edopipe.store.layout import clear_partials
 from tests.pipeline.test_runner import CALLS, gen, toml

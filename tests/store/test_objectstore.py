@@ -119,10 +119,11 @@ def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
-    fs, _ = fsspec.core.url_to_fs("s3://edopipe-test", skip_instance_cache=True)
-    fs.mkdir("edopipe-test")
+    bucket = f"edopipe-test-{time.monotonic_ns()}"  # moto's buckets live as long as the process
+    fs, _ = fsspec.core.url_to_fs(f"s3://{bucket}", skip_instance_cache=True)
+    fs.mkdir(bucket)
     try:
-        yield "s3://edopipe-test/store"
+        yield f"s3://{bucket}/store"
     finally:
         server.stop()
 

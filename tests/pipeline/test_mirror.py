@@ -1,0 +1,103 @@
+"""A pipeline whose store is a URL: the stages run into a local copy, every finished version is
+pushed to the URL (manifest last), a stage the URL holds complete is not run again from any
+machine, what a running stage reads is fetched first, and the URL's lock refuses a second run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import fsspec
+import pytest
+
+from edopipe.errors import LockedError
+from edopipe.pipeline.runner import StageStatus, run
+from edopipe.store.urls import open_store
+from tests.pipeline.test_runner import toy, toy_file  # noqa: F401 (toy: a fixture)
+from tests.store.test_objectstore import memory, s3  # noqa: F401 (fixtures)
+
+
+def _objects(url: str) -> dict[str, bytes]:
+    fs, root = fsspec.core.url_to_fs(url)
+    return {k.removeprefix(root).lstrip("/"): fs.cat_file(k) for k in fs.find(root)}
+
+
+def _folder(root: Path) -> dict[str, bytes]:
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not p.name.startswith(".")
+    }
+
+
+def _fresh_cache(monkeypatch: pytest.MonkeyPatch, where: Path) -> None:
+    """Another machine: an empty local cache of every store."""
+    monkeypatch.setenv("EDOPIPE_CACHE_DIR", str(where))
+
+
+def test_a_url_store_gets_the_bytes_of_a_folder_store_and_serves_every_machine(
+    toy: list[str],  # noqa: F811
+    memory: str,  # noqa: F811
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    here = run(toy_file(tmp_path))  # into the folder store beside the file
+    toy.clear()
+    _fresh_cache(monkeypatch, tmp_path / "cache-a")
+    first = run(toy_file(tmp_path), store=memory)
+    assert first.ran == ["gen", "double", "total"] and toy == ["gen", "double", "total"]
+    assert [s.version_id for s in first.stages] == [s.version_id for s in here.stages]
+    assert _objects(memory) == _folder(tmp_path / "store")  # the same bytes, refs included
+    # another machine: nothing runs, nothing is fetched
+    toy.clear()
+    _fresh_cache(monkeypatch, tmp_path / "cache-b")
+    again = run(toy_file(tmp_path), store=memory)
+    assert again.skipped == ["gen", "double", "total"] and toy == []
+    assert all(f"held complete at {memory}" in line for line in again.lines())
+    assert not any((tmp_path / "cache-b").rglob("total.txt"))
+    # the last version lost at the URL: only it runs, after what it reads is fetched
+    fs = fsspec.filesystem("memory")
+    last = first.stages[-1]
+    fs.rm(f"{memory.removeprefix('memory://')}/{last.stage}/{last.version_id}/manifest.json")
+    toy.clear()
+    _fresh_cache(monkeypatch, tmp_path / "cache-c")
+    third = run(toy_file(tmp_path), store=memory)
+    assert third.ran == ["total"] and toy == ["total"]
+    assert [s.status for s in third.stages][:2] == [StageStatus.SKIPPED] * 2
+    assert _objects(memory) == _folder(tmp_path / "store")
+
+
+def test_a_second_run_on_a_url_store_is_refused_while_one_holds_it(
+    toy: list[str],  # noqa: F811
+    memory: str,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    with open_store(memory).lock():
+        with pytest.raises(LockedError, match="is being written by another"):
+            run(toy_file(tmp_path), store=memory)
+    assert toy == [] and open_store(memory).versions() == []
+
+
+def test_a_pipeline_names_an_s3_store_and_its_endpoint(
+    toy: list[str],  # noqa: F811
+    s3: str,  # noqa: F811
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import os
+
+    endpoint = os.environ["AWS_ENDPOINT_URL"]
+    monkeypatch.delenv("AWS_ENDPOINT_URL")  # the pipeline file names it, as for MinIO
+    _fresh_cache(monkeypatch, tmp_path / "cache")
+    path = toy_file(tmp_path)
+    text = path.read_text().replace(
+        'store = "store"', f'store = "{s3}"\nendpoint_url = "{endpoint}"'
+    )
+    path.write_text(text)
+    report = run(path)
+    assert report.ran == ["gen", "double", "total"]
+    remote = open_store(s3, {"endpoint_url": endpoint})
+    assert sorted(remote.versions()) == sorted((s.stage, s.version_id) for s in report.stages)
+    assert remote.ref_names() == ["toy"]
+    fs, root = fsspec.core.url_to_fs(s3, endpoint_url=endpoint)
+    for key in fs.find(root):  # the endpoint is in no object
+        assert endpoint.encode() not in fs.cat_file(key), key

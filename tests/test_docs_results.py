@@ -1,0 +1,91 @@
+"""docs/results.md's tables come from the pipelines' own evaluation outputs
+(benchmarks/results_tables.py): the rows it picks, the paper's column, every target met or
+missed, and a rewrite that touches only its own section."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from benchmarks.results_tables import PIPELINES, RESULTS, load, rewrite, section
+
+HEADER = "table,label,variant,env,run,T,split,samples,mean,std,samples_of,kind,seed,seeds,seed_std"
+FORWARD = {  # (label, env): mean of the seed aggregate
+    ("NC", "bandage"): 0.080, ("EDO1", "bandage"): 0.0030, ("EDO-Net", "bandage"): 0.0016,
+    ("OS", "bandage"): 0.0020, ("OF", "bandage"): 0.0014,
+    ("NC", "lift"): 0.040, ("EDO1", "lift"): 0.0020, ("EDO-Net", "lift"): 0.0025,
+    ("OS", "lift"): 0.0030, ("OF", "lift"): 0.0010,
+}  # fmt: skip
+
+
+def _store(tmp: Path) -> Path:
+    store = tmp / "store"
+    out = store / "evaluate" / "abc"
+    out.mkdir(parents=True)
+    rows = []
+    for (label, env), mean in FORWARD.items():
+        # one seed's row, then the aggregate of three, which the tables must use
+        rows.append(["generalisation", label, label, env, "r", 5, "test", 8, mean * 2, 0.001,
+                     "", "model", 0, 1, ""])  # fmt: skip
+        rows.append(["generalisation", label, label, env, "r;r-s1;r-s2", 5, "test", 8, mean,
+                     0.0005, "", "model", "", 3, 0.0001])  # fmt: skip
+    for env in ("bandage", "lift"):
+        rows.append(["generalisation", "floor: per-level mean", "mean", env, "", "", "test", 7,
+                     0.05, 0.01, 8, "reference", "", 1, ""])  # fmt: skip
+    rows += [
+        ["bandage2lifting", "NC", "NC", "lift", "", 5, "test", 8, 0.04, 0.0, "", "model", "",
+         1, ""],
+        ["bandage2lifting", "EDO-Net", "EDO", "lift", "", 5, "test", 8, 0.002, 0.0, "", "model",
+         "", 1, ""],
+        ["inverse", "OI", "OI", "bandage", "", 5, "test", 8, 0.010, 0.0, "", "model", "", 1, ""],
+        ["inverse", "EDO-Net", "EDO", "bandage", "", 5, "test", 8, 0.020, 0.0, "", "model", "",
+         1, ""],
+        ["inverse", "floor: nearest cloth by parameters (action at the nearest δG)", "p",
+         "bandage", "", "", "test", 8, 0.05, 0.0, "", "reference", "", 1, ""],
+    ]  # fmt: skip
+    with (out / "results.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(HEADER.split(","))
+        w.writerows(rows)
+    probe = {"bandage": [1.0, 0.8, 0.7, 0.6, 0.6, 0.5], "lift": [1.0, 0.5, 0.9, 0.6, 0.6, 1.1]}
+    with (out / "probe.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["label", "env", "run", "T", "unseen"])
+        for env, values in probe.items():
+            for t, v in zip((1, 2, 5, 10, 20, 30), values, strict=True):
+                w.writerow(["EDO-Net", env, "edo", t, v])
+                w.writerow(["EDO-Net", env, "edo-s1", t, v + 0.2])  # seeds are averaged
+    (store / "refs").mkdir()
+    ref = {"stages": [{"stage": "evaluate", "path": "evaluate/abc"}]}
+    (store / "refs" / "sim-paper.json").write_text(json.dumps(ref))
+    return store
+
+
+def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Path) -> None:
+    res = load(_store(tmp_path), "sim-paper")
+    assert res is not None and load(tmp_path / "store", "real-bandage") is None
+    text = section(res, real=False)
+    # the seed aggregate with its seed std, the paper's figure beside it
+    assert "| NC | 80.000 ± 0.500 (± 0.100) | 29.6 | 40.000 ± 0.500 (± 0.100) | 6.585 |" in text
+    assert "| floor: per-level mean | 50.000 ± 10.000 (7 of 8) |  |" in text
+    assert "- bandage: NC / EDO-Net: met (50.00×, target ≥ 40×)" in text
+    assert "- lift: NC / EDO-Net: missed (16.00×, target ≥ 40×)" in text
+    assert "- bandage: EDO1 / EDO-Net: met (1.88×" in text
+    assert "- lift: EDO1 / EDO-Net: missed (0.80×" in text
+    assert "- lift: EDO-Net / OF: missed (2.50×, target ≤ 1.3×)" in text
+    assert "bandage: probe lower at T = 30 than at T = 1, no T 1.5× worse than the best " \
+        "smaller T: met" in text  # fmt: skip
+    assert "lift: probe lower at T = 30 than at T = 1" in text and "worst step 2.00×" in text
+    assert "1.100, 0.600, 1.000, 0.700, 0.700, 1.200" in text  # the mean over the two seeds
+    assert "- Bandage2Lifting: NC / EDO-Net: met (20.00×, target ≥ 10×)" in text
+    assert "below the nearest-by-parameters floor: met (0.010 and 0.020 against 0.050)" in text
+    assert "- inverse: EDO-Net / OI: missed (2.00×, target ≤ 1.5×)" in text
+
+
+def test_a_rewrite_replaces_only_its_own_section() -> None:
+    text = "a\n<!-- results:x -->\nold\n<!-- /results:x -->\nb\n<!-- results:y -->\nkeep\n"
+    assert rewrite(text, "x", "new") == text.replace("\nold\n", "\nnew\n")
+    doc = RESULTS.read_text(encoding="utf-8")
+    for name in PIPELINES:
+        assert f"<!-- results:{name} -->" in doc and f"<!-- /results:{name} -->" in doc, name
