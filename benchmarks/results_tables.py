@@ -1,0 +1,262 @@
+"""The result tables of docs/results.md, regenerated from what the pipelines wrote.
+
+    python -m benchmarks.results_tables [STORE] [--pipeline NAME ...]
+
+For every pipeline with a ref in the store (``data/store`` unless given; by default
+sim-paper-subset, sim-paper and real-bandage), the section of docs/results.md between
+``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` is rewritten from the ``results.csv``
+and ``probe.csv`` of the pipeline's last evaluate stage: the forward table beside the paper's
+figures (test MSE ×10⁻³, mean ± std across the test cloths, the seed std in brackets),
+Bandage2Lifting, inverse dynamics, the probe of z against T, and every target of the adaptation
+module's issue as met or missed, with its size. Sections of pipelines the store has no ref for
+are left as they are. The prose around the sections (what was run, on which machine, how long
+it took) is written by hand.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results.md"
+PIPELINES = ("sim-paper-subset", "sim-paper", "real-bandage")
+MODELS = ("NC", "EDO1", "EDO-Net", "OS", "OF")
+PROBE_T = (1, 2, 5, 10, 20, 30)
+
+# The paper's Table II, test MSE ×10⁻³ (full grid, exact simulated observations; real column
+# on 40 textiles in bandage).
+PAPER = {
+    "bandage": {"NC": 29.60, "EDO1": 0.260, "EDO-Net": 0.151, "OS": 0.992, "OF": 0.122},
+    "lift": {"NC": 6.585, "EDO1": 0.171, "EDO-Net": 0.102, "OS": 0.321, "OF": 0.081},
+    "real": {"NC": 59.37, "EDO1": 3.046, "EDO-Net": 1.481},
+}
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of an evaluation's results.csv: a model or floor in a table and environment."""
+
+    table: str
+    label: str
+    env: str
+    mean: float
+    std: float
+    seeds: int
+    seed_std: float | None
+    samples: int
+    samples_of: int | None
+
+
+@dataclass(frozen=True)
+class Results:
+    """What one evaluate stage wrote: its rows (the seed aggregate where there is one) and
+    the probe's unseen MSE of each model, environment and T, averaged over seeds."""
+
+    rows: dict[tuple[str, str, str], Row]
+    probe: dict[tuple[str, str, int], float]
+
+    def get(self, table: str, label: str, env: str) -> Row | None:
+        return self.rows.get((table, label, env))
+
+    def envs(self, table: str) -> list[str]:
+        return sorted({e for t, _, e in self.rows if t == table})
+
+
+def _float(text: str) -> float | None:
+    return float(text) if text not in ("", None) else None
+
+
+def load(store: Path, pipeline: str) -> Results | None:
+    """The results of ``pipeline``'s last evaluate stage in ``store``, or None without a ref."""
+    ref = store / "refs" / f"{pipeline}.json"
+    if not ref.is_file():
+        return None
+    stages = json.loads(ref.read_text())["stages"]
+    out = store / next(s["path"] for s in stages if s["stage"] == "evaluate")
+    rows: dict[tuple[str, str, str], Row] = {}
+    with (out / "results.csv").open(newline="") as f:
+        for r in csv.DictReader(f):
+            row = Row(
+                r["table"],
+                r["label"],
+                r["env"],
+                float(r["mean"]),
+                float(r["std"] or 0.0),
+                int(r["seeds"] or 1),
+                _float(r["seed_std"]),
+                int(r["samples"]),
+                int(r["samples_of"]) if r["samples_of"] else None,
+            )
+            key = (row.table, row.label, row.env)
+            if key not in rows or row.seeds > rows[key].seeds:  # the seed aggregate wins
+                rows[key] = row
+    sums: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    probe = out / "probe.csv"
+    if probe.is_file():
+        with probe.open(newline="") as f:
+            for r in csv.DictReader(f):
+                sums[(r["label"], r["env"], int(r["T"]))].append(float(r["unseen"]))
+    return Results(rows, {k: sum(v) / len(v) for k, v in sums.items()})
+
+
+def _cell(row: Row | None, scale: float = 1e3) -> str:
+    if row is None:
+        return "–"
+    text = f"{row.mean * scale:.3f} ± {row.std * scale:.3f}"
+    if row.seeds > 1 and row.seed_std is not None:
+        text += f" (± {row.seed_std * scale:.3f})"
+    if row.samples_of is not None and row.samples < row.samples_of:
+        text += f" ({row.samples} of {row.samples_of})"
+    return text
+
+
+def forward_table(res: Results, real: bool) -> list[str]:
+    """The forward-model table (Table II) with the paper's column beside each environment."""
+    envs = res.envs("generalisation")
+    head = "| Model |" + "".join(f" {e} | paper |" for e in envs)
+    lines = [head, "|---|" + "---:|---:|" * len(envs)]
+    labels = [m for m in MODELS if any(res.get("generalisation", m, e) for e in envs)]
+    floors = [lab for t, lab, _ in res.rows if t == "generalisation" and lab.startswith("floor")]
+    labels += list(dict.fromkeys(floors))  # in the order the evaluation wrote them
+    for label in labels:
+        cells = []
+        for e in envs:
+            paper = PAPER["real" if real else e].get(label)
+            cells += [
+                _cell(res.get("generalisation", label, e)),
+                "" if paper is None else f"{paper:g}",
+            ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _mean(res: Results, table: str, label: str, env: str) -> float | None:
+    row = res.get(table, label, env)
+    return None if row is None else row.mean
+
+
+def summary_lines(res: Results) -> list[str]:
+    """Bandage2Lifting, inverse dynamics and the probe, one paragraph each."""
+    out = []
+    b2l = {lab: r.mean for (t, lab, e), r in res.rows.items() if t == "bandage2lifting"}
+    if b2l:
+        shown = ", ".join(f"{lab} {v * 1e3:.3f}" for lab, v in b2l.items() if "floor" not in lab)
+        out.append(f"Bandage2Lifting (lift, f_φ from bandage, frozen; ×10⁻³): {shown}.")
+    inv = {lab: r.mean for (t, lab, e), r in res.rows.items() if t == "inverse"}
+    if inv:
+        shown = ", ".join(f"{lab} {v:.3f}" for lab, v in inv.items())
+        out.append(f"Inverse dynamics (bandage, normalised action MSE): {shown}.")
+    for env in sorted({e for lab, e, _ in res.probe if lab == "EDO-Net"}):
+        ts = [t for t in PROBE_T if ("EDO-Net", env, t) in res.probe]
+        shown = ", ".join(f"{res.probe[('EDO-Net', env, t)]:.3f}" for t in ts)
+        out.append(
+            f"Probe of the parameters from z (EDO-Net, unseen cloths, mean over seeds), {env}, "
+            f"T = {', '.join(map(str, ts))}: {shown}."
+        )
+    return out
+
+
+def _ratio(text: str, value: float | None, target: float, at_least: bool) -> str:
+    if value is None:
+        return f"{text}: not measured"
+    ok = value >= target if at_least else value <= target
+    bound = "≥" if at_least else "≤"
+    return f"{text}: {'met' if ok else 'missed'} ({value:.2f}×, target {bound} {target:g}×)"
+
+
+def targets(res: Results, real: bool) -> list[str]:
+    """Every target of the adaptation module's issue this run measures, met or missed."""
+    out = []
+    g = "generalisation"
+    for env in res.envs(g):
+        nc, edo = _mean(res, g, "NC", env), _mean(res, g, "EDO-Net", env)
+        edo1, of = _mean(res, g, "EDO1", env), _mean(res, g, "OF", env)
+        if real:
+            floors = [
+                r.mean
+                for (t, lab, e), r in res.rows.items()
+                if t == g and e == env and lab.startswith("floor")
+            ]
+            out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 5, True))
+            if edo is not None and floors:
+                best = min(floors)
+                verdict = "met" if edo < best else "missed"
+                ratio = f"{edo / best:.2f}× the best floor"
+                out.append(f"{env}: EDO-Net below every floor: {verdict} ({ratio})")
+            continue
+        out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 40, True))
+        out.append(
+            _ratio(f"{env}: EDO1 / EDO-Net", edo1 / edo if edo1 and edo else None, 1.5, True)
+        )
+        out.append(_ratio(f"{env}: EDO-Net / OF", edo / of if edo and of else None, 1.3, False))
+        probe = [res.probe.get(("EDO-Net", env, t)) for t in PROBE_T]
+        if all(p is not None for p in probe):
+            vals = [p for p in probe if p is not None]
+            worst = max(vals[k] / min(vals[:k]) for k in range(1, len(vals)))
+            ok = vals[-1] < vals[0] and worst <= 1.5
+            out.append(
+                f"{env}: probe lower at T = 30 than at T = 1, no T 1.5× worse than the best "
+                f"smaller T: {'met' if ok else 'missed'} (T = 30 / T = 1: "
+                f"{vals[-1] / vals[0]:.2f}×, worst step {worst:.2f}×)"
+            )
+    b = "bandage2lifting"
+    nc, edo = _mean(res, b, "NC", "lift"), _mean(res, b, "EDO-Net", "lift")
+    if nc is not None and edo is not None:
+        out.append(_ratio("Bandage2Lifting: NC / EDO-Net", nc / edo, 10, True))
+    i = "inverse"
+    oi, edo = _mean(res, i, "OI", "bandage"), _mean(res, i, "EDO-Net", "bandage")
+    floor = next(
+        (r.mean for (t, lab, e), r in res.rows.items() if t == i and "by parameters" in lab), None
+    )
+    if oi is not None and edo is not None and floor is not None:
+        ok = oi < floor and edo < floor
+        out.append(
+            f"inverse: OI and EDO-Net below the nearest-by-parameters floor: "
+            f"{'met' if ok else 'missed'} ({oi:.3f} and {edo:.3f} against {floor:.3f})"
+        )
+        out.append(_ratio("inverse: EDO-Net / OI", edo / oi, 1.5, False))
+    return out
+
+
+def section(res: Results, real: bool) -> str:
+    """The generated part of one pipeline's results."""
+    lines = forward_table(res, real)
+    lines += ["", *summary_lines(res), "", "Against the targets (generated):"]
+    lines += [f"- {t}" for t in targets(res, real)]
+    return "\n".join(lines)
+
+
+def rewrite(text: str, name: str, body: str) -> str:
+    """``text`` with the section of pipeline ``name`` replaced by ``body``."""
+    begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
+    start, stop = text.index(begin) + len(begin), text.index(end)
+    return text[:start] + "\n" + body + "\n" + text[stop:]
+
+
+def main(argv: list[str]) -> int:
+    args = list(argv)
+    names: list[str] = []
+    while "--pipeline" in args:
+        k = args.index("--pipeline")
+        names.append(args[k + 1])
+        del args[k : k + 2]
+    store = Path(args[0]) if args else ROOT / "data" / "store"
+    text = RESULTS.read_text(encoding="utf-8")
+    for name in names or PIPELINES:
+        res = load(store, name)
+        if res is None:
+            print(f"docs/results.md: {name} left as it is (no ref in {store})")
+            continue
+        text = rewrite(text, name, section(res, real=name.startswith("real")))
+        print(f"docs/results.md: {name} regenerated from {store}")
+    RESULTS.write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
