@@ -330,7 +330,7 @@ def run(
     decls = stages_until(pipe, until)
     specs = validate(pipe)
     root = pipe.store
-    mirror = _mirror(pipe)
+    mirror = mirror_of(pipe)
     runs: list[StageRun] = []
     with store_lock(root), mirror.lock() if mirror is not None else contextlib.nullcontext():
         cleared = clear_partials(root)
@@ -382,7 +382,7 @@ def run(
     return RunReport(pipe.name, root, tuple(runs), tuple(cleared))
 
 
-def _mirror(pipe: Pipeline) -> StoreMirror | None:
+def mirror_of(pipe: Pipeline) -> StoreMirror | None:
     """The store at the pipeline's URL with its local copy, or None for a store folder."""
     if pipe.store_url is None:
         return None

@@ -19,7 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edopipe.errors import (
     CorruptFileError,
@@ -29,6 +29,7 @@ from edopipe.io.jsonio import jsonable
 from edopipe.pipeline.file import Pipeline, StageDecl, load_pipeline
 from edopipe.pipeline.runner import (
     StageOutput,
+    mirror_of,
     stage_key,
     stages_until,
     upstream_ids,
@@ -39,6 +40,9 @@ from edopipe.store.files import MANIFEST_NAME
 from edopipe.store.gc import files_problem, manifest_or_none
 from edopipe.store.layout import REFS_DIR
 from edopipe.store.manifest import Manifest
+
+if TYPE_CHECKING:
+    from edopipe.pipeline.mirror import StoreMirror
 
 STATUS_SCHEMA = "edopipe.status"
 STATUS_SCHEMA_VERSION = "1.0"
@@ -173,16 +177,24 @@ class PipelineStatus:
         }
 
 
-def _read_ref(pipe: Pipeline) -> dict[str, str] | None:
+def _read_ref(pipe: Pipeline, mirror: StoreMirror | None) -> dict[str, str] | None:
     path = pipe.store / REFS_DIR / f"{pipe.name}.json"
-    if not path.is_file():
-        return None
+    where: str | Path = path
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        if mirror is not None:  # the URL's ref is the one of record
+            where = f"{mirror.url}/{REFS_DIR}/{pipe.name}.json"
+            raw = mirror.remote.read_ref(pipe.name)
+            if raw is None:
+                return None
+        elif not path.is_file():
+            return None
+        else:
+            raw = path.read_bytes()
+        data = json.loads(raw.decode("utf-8"))
         return {str(s["id"]): str(s["version_id"]) for s in data["stages"]}
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
         raise CorruptFileError(
-            f"The ref {path} is unreadable ({err}); delete it, and the next run writes it anew."
+            f"The ref {where} is unreadable ({err}); delete it, and the next run writes it anew."
         ) from err
 
 
@@ -283,7 +295,14 @@ def status(
     pipe = load_pipeline(pipeline_toml, store=store)
     decls = stages_until(pipe, until)
     specs = validate(pipe)
-    ref = _read_ref(pipe)
+    mirror = mirror_of(pipe)
+
+    def manifest(stage: str, vid: str) -> Manifest | None:
+        """The version's manifest, from the local store or copy, else from the URL."""
+        m = manifest_or_none(pipe.store / stage / vid)
+        return m if m is not None or mirror is None else mirror.complete(stage, vid)
+
+    ref = _read_ref(pipe, mirror)
     recorded = ref or {}
     outputs: dict[str, StageOutput] = {}
     runs: set[str] = set()
@@ -292,7 +311,7 @@ def status(
         spec = specs[d.id]
         ups = upstream_ids(d, spec, decls[:i], specs)
         rec = recorded.get(d.id)
-        old = manifest_or_none(pipe.store / d.stage / rec) if rec else None
+        old = manifest(d.stage, rec) if rec else None
         pending = [u for u in ups if u in runs]
         if pending:
             reasons = [Reason(Why.UPSTREAM, f"upstream stage {u!r} runs first") for u in pending]
@@ -306,8 +325,11 @@ def status(
         vid = key.version_id
         final = pipe.store / d.stage / vid
         problem = _intact(final) if final.exists() else None
-        if final.exists() and problem is None and not force:
-            m = manifest_or_none(final)
+        at_url = None
+        if mirror is not None and not force and (problem is not None or not final.exists()):
+            at_url = mirror.complete(d.stage, vid)  # run would take it from the URL
+        if ((final.exists() and problem is None) or at_url is not None) and not force:
+            m = manifest_or_none(final) if at_url is None else at_url
             assert m is not None
             outputs[d.id] = StageOutput(d, spec, final, m)
             note = (

@@ -101,3 +101,24 @@ def test_a_pipeline_names_an_s3_store_and_its_endpoint(
     fs, root = fsspec.core.url_to_fs(s3, endpoint_url=endpoint)
     for key in fs.find(root):  # the endpoint is in no object
         assert endpoint.encode() not in fs.cat_file(key), key
+
+
+def test_status_of_a_url_store_is_read_at_the_url(
+    toy: list[str],  # noqa: F811
+    memory: str,  # noqa: F811
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from edopipe.pipeline.status import State, status
+
+    _fresh_cache(monkeypatch, tmp_path / "cache-a")
+    first = run(toy_file(tmp_path), store=memory)
+    _fresh_cache(monkeypatch, tmp_path / "cache-b")  # another machine, with no local copy
+    st = status(toy_file(tmp_path), store=memory)
+    assert [s.state for s in st.stages] == [State.CACHED] * 3 and st.ref
+    last = first.stages[-1]
+    fs = fsspec.filesystem("memory")
+    fs.rm(f"{memory.removeprefix('memory://')}/{last.stage}/{last.version_id}/manifest.json")
+    st = status(toy_file(tmp_path), store=memory)
+    assert [s.state for s in st.stages] == [State.CACHED, State.CACHED, State.STALE]
+    assert "is not in the store" in st.stages[-1].reasons[0].text
