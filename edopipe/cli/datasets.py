@@ -181,8 +181,15 @@ def verify(
 
 @commands.command()
 def diff(
-    a: Annotated[Path, typer.Argument(help="First dataset version (export or split file).")],
-    b: Annotated[Path, typer.Argument(help="Second dataset version.")],
+    a: Annotated[
+        str,
+        typer.Argument(
+            help="First dataset version (export or split file; or a version of a store URL, "
+            "s3://bucket/store/export/VERSION-ID).",
+            show_default=False,
+        ),
+    ],
+    b: Annotated[str, typer.Argument(help="Second dataset version.", show_default=False)],
     as_json: o.JsonOpt = False,
 ) -> None:
     """List what differs between two dataset versions.

@@ -14,9 +14,11 @@ Store layout (see docs/datasets.md): ``<store>/<stage>/<version-id>/...``.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import tempfile
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +37,7 @@ from edopipe.store.files import (
     check_files,
 )
 from edopipe.store.manifest import Manifest
-from edopipe.store.urls import is_url, open_store
+from edopipe.store.urls import is_url, open_store, version_at
 
 __all__ = ["DatasetDiff", "ParamChange", "diff", "lineage", "verify"]
 
@@ -341,9 +343,40 @@ def _describe(path: Path) -> _Described:
     )
 
 
-def diff(a: Path, b: Path) -> DatasetDiff:
-    """What differs between dataset versions ``a`` and ``b``: episodes, parameters, splits."""
-    da, db = _describe(Path(a)), _describe(Path(b))
+def diff(a: Path | str, b: Path | str) -> DatasetDiff:
+    """What differs between dataset versions ``a`` and ``b``: episodes, parameters, splits.
+    Either may be a version of a store URL (``s3://bucket/store/export/VERSION-ID``), whose
+    card or split file is read there (checked against its manifest)."""
+    with tempfile.TemporaryDirectory(prefix="edopipe-diff-") as tmp:
+        da = _describe_url(str(a), Path(tmp) / "a") if is_url(a) else _describe(Path(a))
+        db = _describe_url(str(b), Path(tmp) / "b") if is_url(b) else _describe(Path(b))
+    return _compare(da, db)
+
+
+def _describe_url(url: str, into: Path) -> _Described:
+    """:func:`_describe` of a version at a URL, from its card or split file alone (the only
+    files a diff reads), each checked against the version's manifest as it arrives."""
+    found = version_at(url)
+    m = found[0].manifest(*found[1]) if found is not None else None
+    if found is None or m is None:
+        raise InputError(f"{url} is no version of a store; give STORE/STAGE/VERSION-ID.")
+    store, (stage, vid) = found
+    name = next((n for n in (CARD_NAME, SPLIT_NAME) if n in m.files), None)
+    if name is None:
+        raise InputError(f"{url} holds no dataset card or split file to compare.")
+    entry = m.files[name]
+    with store.open_file(stage, vid, name) as f:
+        data = f.read(entry.size + 1)
+    if len(data) != entry.size or hashlib.sha256(data).hexdigest() != entry.sha256:
+        raise CorruptFileError(f"{url}/{name} does not match its manifest; push it again.")
+    into.mkdir(parents=True)
+    (into / name).write_bytes(data)
+    d = _describe(into if name == CARD_NAME else into / name)
+    shown = d.name.split(" ", 1)[1]  # "(<its own id>)"
+    return replace(d, name=f"{url} {shown}")
+
+
+def _compare(da: _Described, db: _Described) -> DatasetDiff:
     ea, eb = da.episodes, db.episodes
     keys = sorted(set(da.params) | set(db.params))
     changes = tuple(

@@ -54,3 +54,16 @@ def open_store(spec: str | Path, options: Mapping[str, Any] | None = None) -> St
             "as s3://bucket/store, gs://bucket/store or memory://store."
         ) from err
     return ObjectStore(fs, root, text)
+
+
+def version_at(url: str) -> tuple[StoreTransport, tuple[str, str]] | None:
+    """The store and (stage, version id) that ``STORE/STAGE/VERSION-ID`` names, when that
+    store holds the version (its manifest); None otherwise."""
+    base, _, vid = url.rstrip("/").rpartition("/")
+    root, _, stage = base.rpartition("/")
+    if not (root and stage and vid) or not is_url(root):
+        return None
+    store = open_store(root)
+    if not store.exists() or not store.has(stage, vid):
+        return None
+    return store, (stage, vid)

@@ -92,3 +92,35 @@ def test_the_lineage_of_a_version_on_a_url_is_the_local_one(
     assert capsys.readouterr().out.split() == " ".join(here.lines()).split()
     with pytest.raises(InputError, match=r"is no version of a store; give STORE/STAGE/VERSION-ID"):
         lineage(f"{memory}/{last.stage}/0000000000000000")
+
+
+def test_two_exports_at_a_url_diff_as_they_do_on_disk(
+    sim_episodes: Path,
+    memory: str,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    from edopipe.datasets import diff, export, split
+    from edopipe.store.manifest import write_manifest
+    from edopipe.store.transport import FolderStore, VersionCopy
+    from edopipe.store.urls import open_store
+
+    local = tmp_path / "store"
+    for vid, seed, length in (("aaaaaaaaaaaaaaaa", 0, 30), ("bbbbbbbbbbbbbbbb", 1, 20)):
+        split([sim_episodes], tmp_path / f"{vid}.json", seed=seed)
+        folder = local / "export" / vid
+        export([sim_episodes], tmp_path / f"{vid}.json", folder, explore_length=length)
+        m = write_manifest(folder, stage="export", version_id=vid, code_version="1", params={})
+        open_store(memory).put_version(
+            VersionCopy(("export", vid), m, FolderStore(local), lambda n: None)
+        )
+    here = diff(local / "export" / "aaaaaaaaaaaaaaaa", local / "export" / "bbbbbbbbbbbbbbbb")
+    there = diff(f"{memory}/export/aaaaaaaaaaaaaaaa", f"{memory}/export/bbbbbbbbbbbbbbbb")
+    assert not there.identical and there.params == here.params and there.moved == here.moved
+    assert there.statistics_changed == here.statistics_changed
+    assert diff(
+        f"{memory}/export/aaaaaaaaaaaaaaaa", local / "export" / "aaaaaaaaaaaaaaaa"
+    ).identical
+    from edopipe.errors import InputError
+
+    with pytest.raises(InputError, match=r"is no version of a store; give STORE/STAGE/VERSION-ID"):
+        diff(f"{memory}/export/cccccccccccccccc", local / "export" / "aaaaaaaaaaaaaaaa")
