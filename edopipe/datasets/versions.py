@@ -37,7 +37,7 @@ from edopipe.store.files import (
     check_files,
 )
 from edopipe.store.manifest import Manifest
-from edopipe.store.urls import is_url, open_store, version_at
+from edopipe.store.urls import is_url, version_at
 
 __all__ = ["DatasetDiff", "ParamChange", "diff", "lineage", "verify"]
 
@@ -129,11 +129,9 @@ ManifestOf = Callable[[str, str], Manifest | None]
 
 
 def _url_lineage(url: str) -> Lineage:
-    base, _, vid = url.rstrip("/").rpartition("/")
-    root, _, stage = base.rpartition("/")
-    store = open_store(root) if root and stage and vid else None
-    m = store.manifest(stage, vid) if store is not None and store.exists() else None
-    if store is None or m is None:
+    found = version_at(url)
+    m = found[0].manifest(*found[1]) if found is not None else None
+    if found is None or m is None:
         raise InputError(
             f"{url} is no version of a store; give STORE/STAGE/VERSION-ID, as `edopipe verify "
             "STORE` lists them."
@@ -141,8 +139,8 @@ def _url_lineage(url: str) -> Lineage:
     steps: list[LineageStep] = []
     # A store version's chain is in the manifests upstream of it; the card's own lineage
     # (of an export made from episodes outside any store) is not read over a URL.
-    _manifest_lineage(m, store.manifest, lambda m: [], steps, set())
-    return Lineage(vid, tuple(steps))
+    _manifest_lineage(m, found[0].manifest, lambda m: [], steps, set())
+    return Lineage(found[1][1], tuple(steps))
 
 
 def _manifest_lineage(

@@ -17,7 +17,7 @@ from edopipe.errors import EdopipeError, UsageError
 from edopipe.store.files import BLOCK_SIZE
 from edopipe.store.layout import REFS_DIR
 from edopipe.store.transport import REF_SUFFIX, Node, StoreTransport
-from edopipe.store.urls import open_store
+from edopipe.store.urls import open_store, version_at
 
 
 def _file_problem(t: StoreTransport, node: Node, rel: str, sha256: str, size: int) -> str | None:
@@ -89,12 +89,9 @@ def verify_store(spec: str) -> list[str]:
         for node in sorted(held):
             out += verify_version(t, node)
         return out + _ref_problems(t, held)
-    base, _, vid = spec.rstrip("/").rpartition("/")
-    root, _, stage = base.rpartition("/")
-    if root and stage and vid:
-        parent = open_store(root)
-        if parent.exists() and (stage, vid) in set(parent.versions()):
-            return verify_version(parent, (stage, vid))
+    found = version_at(spec)
+    if found is not None:
+        return verify_version(*found)
     raise UsageError(
         f"{spec} holds no store version; give a store (a folder or URL with stage folders) or "
         "one of its versions, STORE/STAGE/VERSION-ID."
