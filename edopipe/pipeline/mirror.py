@@ -42,6 +42,22 @@ def local_copy(url: str) -> Path:
     return cache_dir() / STORES_DIR / hashlib.sha256(url.encode()).hexdigest()[:16]
 
 
+@contextmanager
+def _reaching(url: str, what: str) -> Iterator[None]:
+    """A failure to reach the URL's store (network, credentials, permissions) as one
+    sentence naming the URL and what was being done, never a traceback."""
+    try:
+        yield
+    except EdopipeError:
+        raise
+    except OSError as err:
+        raise EdopipeError(
+            f"Could not {what} {url} ({type(err).__name__}: {err}). Check the network, the "
+            "credentials (the backend's own configuration, such as AWS_* for S3) and "
+            "endpoint_url; the stages already pushed are kept, so run the pipeline again."
+        ) from err
+
+
 class StoreMirror:
     """The store at a URL and its local copy, as one pipeline run uses them."""
 
@@ -54,33 +70,38 @@ class StoreMirror:
     @contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the URL's store for the run (its leased lock)."""
-        with self.remote.lock():
+        with _reaching(self.url, "lock"), self.remote.lock():
             yield
 
     def complete(self, stage: str, vid: str) -> Manifest | None:
         """The manifest of the version when the URL's store holds it complete, else None."""
-        if not self.remote.has(stage, vid):
-            return None
-        m = self.remote.manifest(stage, vid)
-        if m is None or self.remote.incomplete(stage, vid, m) is not None:
-            return None
-        return m
+        with _reaching(self.url, f"read {stage}/{vid} at"):
+            if not self.remote.has(stage, vid):
+                return None
+            m = self.remote.manifest(stage, vid)
+            if m is None or self.remote.incomplete(stage, vid, m) is not None:
+                return None
+            return m
 
     def fetch(self, stage: str, vid: str, manifest: Manifest) -> None:
         """Copy a version from the URL into the local copy (checked file by file as it comes,
         put in place only once every file verifies), unless the copy holds it already."""
         if self.local.has(stage, vid) and self.local.incomplete(stage, vid, manifest) is None:
             return
-        self.local.put_version(VersionCopy((stage, vid), manifest, self.remote, lambda n: None))
+        with _reaching(self.url, f"fetch {stage}/{vid} from"):
+            copy = VersionCopy((stage, vid), manifest, self.remote, lambda n: None)
+            self.local.put_version(copy)
 
     def publish(self, stage: str, vid: str, manifest: Manifest) -> bool:
         """Push a version of the local copy to the URL unless it holds it with the same
         content; whether it was pushed."""
-        there = self.remote.has(stage, vid)
-        if there and self.remote.incomplete(stage, vid, manifest) is None:
-            return False
-        self.remote.put_version(VersionCopy((stage, vid), manifest, self.local, lambda n: None))
-        return True
+        with _reaching(self.url, f"push {stage}/{vid} to"):
+            there = self.remote.has(stage, vid)
+            if there and self.remote.incomplete(stage, vid, manifest) is None:
+                return False
+            copy = VersionCopy((stage, vid), manifest, self.local, lambda n: None)
+            self.remote.put_version(copy)
+            return True
 
     def put_ref(self, name: str) -> None:
         """Copy the pipeline's ref from the local copy to the URL."""

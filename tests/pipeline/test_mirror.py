@@ -122,3 +122,21 @@ def test_status_of_a_url_store_is_read_at_the_url(
     st = status(toy_file(tmp_path), store=memory)
     assert [s.state for s in st.stages] == [State.CACHED, State.CACHED, State.STALE]
     assert "is not in the store" in st.stages[-1].reasons[0].text
+
+
+def test_a_store_url_out_of_reach_is_one_sentence_naming_it(
+    toy: list[str],  # noqa: F811
+    memory: str,  # noqa: F811
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from edopipe.errors import EdopipeError
+    from edopipe.store.objectstore import ObjectStore
+
+    def refused(*_: object) -> bool:
+        raise PermissionError("Access Denied")
+
+    monkeypatch.setattr(ObjectStore, "has", refused)
+    _fresh_cache(monkeypatch, tmp_path / "cache")
+    with pytest.raises(EdopipeError, match=rf"Could not read gen/\w+ at {memory} \(Permission"):
+        run(toy_file(tmp_path), store=memory)
