@@ -96,30 +96,48 @@ def epoch_bars(runs: Sequence[tuple[str, Path, int]]) -> Iterator[Callable[[int]
 _EPOCH_SECONDS = re.compile(r"^epoch \d+ .* \((\d+(?:\.\d+)?) s\)$", re.MULTILINE)
 
 
-def _seconds_per_epoch(log: Path) -> float | None:
-    """The mean wall time of an epoch in a run's log as train wrote it (``.train.log``)."""
+_DATAPOINTS = re.compile(r"^start: .* train=(\d+) datapoints", re.MULTILINE)
+
+
+def _epoch_time(log: Path) -> tuple[float, int | None] | None:
+    """The mean wall time of an epoch in a run's log as train wrote it (``.train.log``), and
+    the training datapoints it went through (None where the log does not say)."""
     try:
-        times = [float(t) for t in _EPOCH_SECONDS.findall(log.read_text(errors="replace"))]
+        text = log.read_text(errors="replace")
     except OSError:
         return None
-    return sum(times) / len(times) if times else None
+    times = [float(t) for t in _EPOCH_SECONDS.findall(text)]
+    size = _DATAPOINTS.search(text)
+    return (sum(times) / len(times), int(size.group(1)) if size else None) if times else None
 
 
-def train_estimate(stage_dir: Path, runs: Sequence[tuple[str, int]], parallel: int) -> str:
+def train_estimate(
+    stage_dir: Path, runs: Sequence[tuple[str, int, int | None]], parallel: int
+) -> str:
     """What a train stage is about to do, and how long it took before: the runs ``(name,
-    epochs)``, the epochs in all, and an estimate from the wall times of the earlier runs of
-    the same names in ``stage_dir`` (the store's ``train/`` folder), when there are any."""
-    epochs = sum(e for _, e in runs)
+    epochs, training datapoints)``, the epochs in all, and an estimate from the wall times of
+    the earlier runs of the same names in ``stage_dir`` (the store's ``train/`` folder), when
+    there are any, scaled by the datapoints of each run against the earlier one's (an epoch's
+    time grows with them: the same names on a larger export take longer)."""
+    epochs = sum(e for _, e, _ in runs)
     text = f"{len(runs)} run(s), {epochs} epochs in all"
     logs = sorted(stage_dir.glob(f"*/*/.{LOG_FILE}"), key=lambda p: p.stat().st_mtime)
-    seen = {log.parent.name: s for log in logs if (s := _seconds_per_epoch(log)) is not None}
+    seen = {log.parent.name: t for log in logs if (t := _epoch_time(log)) is not None}
     if not seen:
         return text + "; no earlier run in this store to estimate the time from"
-    fallback = sum(seen.values()) / len(seen)
-    total = sum(e * seen.get(name, fallback) for name, e in runs) / max(1, min(parallel, len(runs)))
-    known = sum(name in seen for name, _ in runs)
+
+    def per_epoch(earlier: tuple[float, int | None], size: int | None) -> float:
+        seconds, then = earlier
+        return seconds * size / then if size and then else seconds
+
+    fallback = sum(s for s, _ in seen.values()) / len(seen)
+    total = sum(
+        e * (per_epoch(seen[name], size) if name in seen else fallback) for name, e, size in runs
+    ) / max(1, min(parallel, len(runs)))
+    known = sum(name in seen for name, _, _ in runs)
     about = f"{total:.0f} s" if total < 120 else f"{total / 60:.0f} min"
     return (
         f"{text}; about {about}, from the epoch times of the latest earlier runs in this store "
-        f"({known} of the {len(runs)} by name, the others at their mean)"
+        f"({known} of the {len(runs)} by name, scaled by their datapoints; the others at "
+        "their mean)"
     )

@@ -87,13 +87,17 @@ def test_the_train_stage_announces_its_runs_epochs_and_time(tmp_path: Path) -> N
     from edopipe.pipeline.progress import train_estimate
 
     stage = tmp_path / "train"
-    assert train_estimate(stage, [("edo-bandage", 30)], 2) == (
+    assert train_estimate(stage, [("edo-bandage", 30, 100)], 2) == (
         "1 run(s), 30 epochs in all; no earlier run in this store to estimate the time from"
     )
     run = stage / "0123456789abcdef" / "edo-bandage"
     run.mkdir(parents=True)
     lines = [f"epoch {i} loss 0.5 val 0.4 best 1 (2.0 s)" for i in range(1, 11)]
-    (run / ".train.log").write_text("start: EDO\n" + "\n".join(lines) + "\n")
-    text = train_estimate(stage, [("edo-bandage", 100), ("nc-bandage", 50)], 2)
+    head = "start: EDO env=bandage T=5 epochs=10 train=100 datapoints, selection on val\n"
+    (run / ".train.log").write_text(head + "\n".join(lines) + "\n")
+    text = train_estimate(stage, [("edo-bandage", 100, 100), ("nc-bandage", 50, None)], 2)
     assert text.startswith("2 run(s), 150 epochs in all; about 2 min, from the epoch times")
     assert "(1 of the 2 by name" in text
+    # the same run on an export three times the size takes three times as long an epoch
+    bigger = train_estimate(stage, [("edo-bandage", 100, 300)], 1)
+    assert "about 10 min" in bigger, bigger

@@ -529,6 +529,17 @@ def _skipped(name: str, run: dict[str, Any], kw: dict[str, Any], why: str) -> di
     }
 
 
+def _train_datapoints(dataset: Path, env: str) -> int | None:
+    """The training datapoints of ``env`` in the export (its card), for the time estimate."""
+    from edopipe.datasets import read_card
+
+    try:
+        counts = read_card(dataset, check=False).splits["train"]["counts"]["by_environment"]
+        return int(counts[env])
+    except (EdopipeError, KeyError, TypeError, ValueError):
+        return None
+
+
 def _train_all(
     tasks: list[_TrainRun], after: list[list[int]], kind: Any, workers: int, threads: int
 ) -> tuple[list[tuple[str, str]], list[str]]:
@@ -547,7 +558,7 @@ def _train_all(
         )
         log.info(f"train: {n} run(s) {where}, {threads} torch thread(s) each")
         parallel = 1 if kind is ExecutorKind.SERIAL else workers
-        plan = [(t.name, t.epochs) for t in tasks]
+        plan = [(t.name, t.epochs, _train_datapoints(t.dataset, t.env)) for t in tasks]
         log.info(f"train: {train_estimate(tasks[0].out_dir.parent.parent, plan, parallel)}")
     failed: list[tuple[str, str]] = []
     not_run: list[str] = []
