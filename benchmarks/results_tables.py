@@ -226,7 +226,7 @@ def targets(res: Results, real: bool) -> list[str]:
 def section(res: Results, real: bool) -> str:
     """The generated part of one pipeline's results."""
     lines = forward_table(res, real)
-    lines += ["", *summary_lines(res), "", "Against the targets (generated):"]
+    lines += ["", *(f"- {line}" for line in summary_lines(res)), "", "Against the targets:"]
     lines += [f"- {t}" for t in targets(res, real)]
     return "\n".join(lines)
 
