@@ -299,7 +299,8 @@ def test_a_run_on_a_gpu_has_a_version_id_of_its_own_and_books_a_gpu(tmp_path: Pa
     import torch
 
     from edopipe.pipeline.stages.builtin import register_builtin
-    from edopipe.pipeline.stages.train import _TrainRun, run_device, train_identity
+    from edopipe.pipeline.stages.train import _TrainRun
+    from edopipe.pipeline.stages.traindevice import run_device, train_identity
 
     register_builtin()
     spec = STAGES["train"]
