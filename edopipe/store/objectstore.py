@@ -82,31 +82,30 @@ class ObjectStore(StoreTransport):
             return None
         return data
 
-    def versions(self) -> list[Node]:
-        out: list[Node] = []
+    def _folders(self) -> Iterator[Node]:
+        """Every (stage, version) folder with safe names, complete or not."""
         for stage in self._names(self.root):
             if stage == REFS_DIR or stage.startswith(".") or not is_safe_name(stage):
                 continue
             for vid in self._names(self._key(stage)):
-                if is_safe_name(vid) and self.has(stage, vid):
-                    out.append((stage, vid))
-        return out
+                if is_safe_name(vid):
+                    yield stage, vid
+
+    def versions(self) -> list[Node]:
+        return [node for node in self._folders() if self.has(*node)]
 
     def leftovers(self) -> list[tuple[Node, float | None, int]]:
         """The version folders without a manifest (writes that were cut), each with the time
         its newest object was written (seconds since the epoch; None where the backend does
         not say) and its bytes."""
         out: list[tuple[Node, float | None, int]] = []
-        for stage in self._names(self.root):
-            if stage == REFS_DIR or stage.startswith(".") or not is_safe_name(stage):
+        for stage, vid in self._folders():
+            if self.has(stage, vid):
                 continue
-            for vid in self._names(self._key(stage)):
-                if not is_safe_name(vid) or self.has(stage, vid):
-                    continue
-                infos = self.fs.find(self._key(stage, vid), detail=True).values()
-                times = [t for t in (_modified(i) for i in infos) if t is not None]
-                size = sum(int(i.get("size") or 0) for i in infos)
-                out.append(((stage, vid), max(times) if times else None, size))
+            infos = self.fs.find(self._key(stage, vid), detail=True).values()
+            times = [t for t in (_modified(i) for i in infos) if t is not None]
+            size = sum(int(i.get("size") or 0) for i in infos)
+            out.append(((stage, vid), max(times) if times else None, size))
         return out
 
     def version_bytes(self, stage: str, vid: str) -> int:

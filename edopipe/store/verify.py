@@ -83,8 +83,8 @@ def verify_store(spec: str) -> list[str]:
     path or URL ``spec`` names; an empty list when every file matches its manifest and every
     ref names versions the store holds. UsageError when nothing is there."""
     t = open_store(spec)
-    if t.exists() and t.versions():
-        held = set(t.versions())
+    held = set(t.versions()) if t.exists() else set()
+    if held:
         out = []
         for node in sorted(held):
             out += verify_version(t, node)
