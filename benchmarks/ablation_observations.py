@@ -1,6 +1,7 @@
-"""Which exploratory observations EDO-Net should read: an ablation scored on the val split only.
+"""Which exploratory observations EDO-Net should read, and how: ablations scored on val only.
 
     python -m benchmarks.ablation_observations LABEL=EXPORT [LABEL=EXPORT ...]
+    EDOPIPE_ABLATION_STUDY=inputs python -m benchmarks.ablation_observations LABEL=EXPORT
 
 Each ``EXPORT`` is an export folder (``dataset.json`` and shards), e.g. the exports of
 ``pipelines/sim-paper-subset.toml`` with the rig's sensor model and without it; ``LABEL`` names
@@ -14,16 +15,26 @@ state of even-end). Every run's best checkpoint is chosen on the val loss and sc
 over cloths, at T = 5), with the probe of the parameters from z refitted on the train cloths and
 scored on the val cloths for T in 1, 2, 5, 10, 20, 30. The test split is never read.
 
+``EDOPIPE_ABLATION_STUDY=inputs`` studies f_φ's inputs instead, at the trainer's default
+observation rule and T sampling (the paper's: the first T = 5): the observed graphs at the
+export's per-axis scale or standardised per node (``explore_scale``), with or without the
+observed wrenches (``explore_forces``), for EDO-Net and EDO1 alike; NC and OF train beside
+them, on the same seeds, as the bounds of what any z can do.
+
 Environment: ``EDOPIPE_ABLATION_EPOCHS`` (default 25), ``EDOPIPE_ABLATION_SEEDS`` (default 0),
 ``EDOPIPE_ABLATION_WORKERS`` (default 2, one torch thread each), ``EDOPIPE_ABLATION_OUT``
 (default ``data/bench/ablation``; runs already finished there are reused),
 ``EDOPIPE_ABLATION_RULES`` and ``EDOPIPE_ABLATION_SAMPLING`` (comma-separated subsets). The
 schedule is sim-paper's: cosine after a 1-epoch warm-up, batch 8, lr 1e-3. It prints one
-Markdown table per export and writes it to ``<out>/ablation.md``.
+Markdown table per export and writes them to ``<out>/ablation.md`` (``ablation-inputs.md``), and
+every figure to ``<out>/ablation.json`` (``ablation-inputs.json``): per export label, config and
+environment the val MSE of each seed, and per config and T the probe of each seed, which
+``benchmarks.departures`` quotes in the README.
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import statistics
@@ -32,6 +43,8 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+
+from edopipe.train.params import train_default
 
 ENVS = ("bandage", "lift")
 PROBE_T = (1, 2, 5, 10, 20, 30)
@@ -49,6 +62,8 @@ class Job:
     sampling: str
     seed: int
     epochs: int
+    explore_scale: str = "global"  # the inputs study sets both; the other study uses the defaults
+    explore_forces: bool = False
 
 
 def _train(job: Job) -> Path:
@@ -74,6 +89,8 @@ def _train(job: Job) -> Path:
             device="cpu",
             explore_sampling=job.rule,
             T_sampling=job.sampling,
+            explore_scale=job.explore_scale,
+            explore_forces=job.explore_forces,
             progress=False,
         )
     return job.out_dir
@@ -95,7 +112,50 @@ def _jobs(label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]
     return jobs
 
 
+# The inputs study's observations: the trainer's defaults
+RULE = str(train_default("explore_sampling"))
+MODE = str(train_default("T_sampling"))
+# f_φ's inputs of the inputs study: (explore_scale, explore_forces)
+INPUTS = (("global", True), ("per-node", True), ("global", False), ("per-node", False))
+
+
+def _input_jobs(
+    label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]
+) -> list[Job]:
+    jobs = []
+    for seed in seeds:
+        for env in ENVS:
+            for scale, forces in INPUTS:
+                tag = f"{scale}-{'forces' if forces else 'graphs'}"
+                for variant in ("EDO", "EDO1"):
+                    name = f"{label}/inputs/{variant.lower()}-{tag}-{env}-s{seed}"
+                    jobs.append(
+                        Job(
+                            export,
+                            out / name,
+                            variant,
+                            env,
+                            RULE,
+                            MODE,
+                            seed,
+                            epochs,
+                            scale,
+                            forces,
+                        )
+                    )
+            for variant in ("NC", "OF"):
+                name = f"{label}/inputs/{variant.lower()}-{env}-s{seed}"
+                jobs.append(Job(export, out / name, variant, env, RULE, MODE, seed, epochs))
+    return jobs
+
+
 def _config_key(job: Job) -> str:
+    if "/inputs/" in str(job.out_dir):
+        if job.variant in ("NC", "OF"):
+            return job.variant
+        name = "EDO-Net" if job.variant == "EDO" else "EDO1"
+        reads = "graphs and wrenches" if job.explore_forces else "graphs only"
+        return f"{name}, {job.explore_scale}, {reads}"
     if job.variant == "EDO1":
         return f"EDO1, {'last observation' if job.rule == 'even-end' else 'first observation'}"
     return f"EDO-Net, {job.rule}, T {'drawn 1..30' if job.sampling == 'uniform' else 'fixed 5'}"
@@ -136,7 +196,8 @@ def _table(label: str, mse: dict, probe: dict) -> str:
         "| model, observations | bandage | lift | probe T = " + ", ".join(map(str, PROBE_T)) + " |",
         "|---|---:|---:|---|",
     ]
-    for key in sorted(mse, key=lambda k: (not k.startswith("EDO-Net"), k)):
+    order = {"EDO-Net": 0, "EDO1": 1, "OF": 2, "NC": 3}
+    for key in sorted(mse, key=lambda k: (order.get(k.split(",")[0], 4), k)):
         cells = [
             f"{1e3 * statistics.fmean(mse[key][e]):.3f}" if e in mse[key] else "" for e in ENVS
         ]
@@ -155,17 +216,29 @@ def main(argv: Sequence[str]) -> int:
     seeds = [int(s) for s in os.environ.get("EDOPIPE_ABLATION_SEEDS", "0").split(",")]
     workers = int(os.environ.get("EDOPIPE_ABLATION_WORKERS", "2"))
     tables = []
+    figures: dict[str, dict] = {}
     for arg in argv:
         label, _, export = arg.partition("=")
-        jobs = _jobs(label, Path(export), out, epochs, seeds)
+        study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
+        make = _input_jobs if study == "inputs" else _jobs
+        jobs = make(label, Path(export), out, epochs, seeds)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in pool.map(_train, jobs):
                 print(f"trained {done}", file=sys.stderr, flush=True)
         mse, probe = _score(jobs, out / label)
         tables.append(_table(label, mse, probe))
+        figures[label] = {
+            "epochs": epochs,
+            "seeds": seeds,
+            "val_mse": mse,
+            "probe": {k: {str(t): v for t, v in pr.items()} for k, pr in probe.items()},
+        }
         print(tables[-1], flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.md").write_text("\n".join(tables))
+    study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
+    name = "ablation-inputs.md" if study == "inputs" else "ablation.md"
+    (out / name).write_text("\n".join(tables))
+    (out / name.replace(".md", ".json")).write_text(json.dumps(figures, indent=1, sort_keys=True))
     return 0
 
 

@@ -18,8 +18,10 @@ same; its wall time is the epochs times the median epoch time (train.log: traini
 per-epoch val evaluation and the checkpoints) of all runs of that batch size, which a busy
 shared machine does not skew; the measured sums (mean of the two environments) are listed too.
 
-It prints the table, saves a PNG of the test MSE against wall time per schedule and batch
-(``data/bench/bench_schedule.png``, or ``$EDOPIPE_BENCH_OUT``) and returns, for each cosine and
+It prints the table, writes its figures to ``bench_schedule.json`` (which
+``benchmarks.departures`` quotes in the README), saves a PNG of the test MSE against wall time
+per schedule and batch (``data/bench/bench_schedule.png``, or ``$EDOPIPE_BENCH_OUT``) and
+returns, for each cosine and
 onecycle run, its test MSE against constant's at the same batch and budget (lower is better).
 ``EDOPIPE_BENCH_SCHEDULE_BUDGETS`` (seconds, comma separated; default 10,30,60) sets the
 budgets: the default takes about 25 min on the 2-core CI machine.
@@ -30,6 +32,7 @@ pick the batch sizes and the seed of every run; ``EDOPIPE_BENCH_SCHEDULE_EPOCHS`
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import sys
@@ -254,9 +257,26 @@ def run() -> list[Row]:
         for b in BATCHES
     }
     print("\n" + _table(results, typical))
-    png = Path(os.environ.get("EDOPIPE_BENCH_OUT", ROOT / "data" / "bench")) / (
-        "bench_schedule.png"
-    )
+    bench_out = Path(os.environ.get("EDOPIPE_BENCH_OUT", ROOT / "data" / "bench"))
+    png = bench_out / "bench_schedule.png"
+    figures = {
+        "data": what,
+        "seconds_per_epoch": typical,
+        "runs": [
+            {
+                "schedule": r.schedule,
+                "batch": r.batch,
+                "budget": r.budget,
+                "epochs": r.epochs,
+                "val": r.mean_val,
+                "test": r.mean_mse,
+                "best_epoch": r.best_epoch,
+            }
+            for r in results
+        ],
+    }
+    bench_out.mkdir(parents=True, exist_ok=True)
+    (bench_out / "bench_schedule.json").write_text(json.dumps(figures, indent=1))
     _plot(results, typical, png, f"EDO-Net on {what.split(' (')[0]}: test error against wall time")
     print(f"\nbench_schedule: figure {png}")
     rows: list[Row] = []

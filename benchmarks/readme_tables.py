@@ -3,8 +3,8 @@ table of the last ``sim-quick`` run in a store (``data/store`` unless given).
 
     python -m benchmarks.readme_tables [STORE]   # rewrite the README's demo table in place
 
-The README holds the table between the markers ``<!-- demo-table -->`` and
-``<!-- /demo-table -->``; ``tests/test_readme.py`` runs the demo and checks that the two agree.
+The README and docs/results.md hold the table between the markers ``<!-- demo-table -->`` and
+``<!-- /demo-table -->``; ``tests/test_readme.py`` runs the demo and checks that they agree.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+RESULTS = ROOT / "docs" / "results.md"
 BEGIN, END = "<!-- demo-table -->", "<!-- /demo-table -->"
 _ROW = re.compile(r"^\|\s*(?P<label>[^|]+?)\s*\|\s*(?P<a>[^|]+?)\s*\|\s*(?P<b>[^|]+?)\s*\|$")
 
@@ -53,10 +54,11 @@ def demo_markdown(store: Path) -> str:
 def main(argv: list[str]) -> int:
     store = Path(argv[0]) if argv else ROOT / "data" / "store"
     rows = table_rows(demo_markdown(store))
-    text = README.read_text()
-    start, end = text.index(BEGIN) + len(BEGIN), text.index(END)
-    README.write_text(text[:start] + "\n" + render(rows) + "\n" + text[end:])
-    print(f"README.md: the demo table, {len(rows)} rows, from {store}")
+    for doc in (README, RESULTS):
+        text = doc.read_text(encoding="utf-8")
+        start, end = text.index(BEGIN) + len(BEGIN), text.index(END)
+        doc.write_text(text[:start] + "\n" + render(rows) + "\n" + text[end:], encoding="utf-8")
+        print(f"{doc.relative_to(ROOT)}: the demo table, {len(rows)} rows, from {store}")
     return 0
 
 

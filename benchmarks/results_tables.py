@@ -8,9 +8,11 @@ sim-paper-subset, sim-paper and real-bandage), the section of docs/results.md be
 and ``probe.csv`` of the pipeline's last evaluate stage: the forward table beside the paper's
 figures (test MSE ×10⁻³, mean ± std across the test cloths, the seed std in brackets),
 Bandage2Lifting, inverse dynamics, the probe of z against T, and every target of the adaptation
-module's issue as met or missed, with its size. Sections of pipelines the store has no ref for
-are left as they are. The prose around the sections (what was run, on which machine, how long
-it took) is written by hand.
+module's issue as met or missed, with its size. For a pipeline read through the simulated
+camera, the table also gets the sensor's noise floor (:mod:`benchmarks.noise_floor`, a second
+rendering of every test cloth: about 3 s per episode), and the targets the most NC / EDO-Net
+can be beside it. Sections of pipelines the store has no ref for are left as they are. The
+prose around the sections (what was run, on which machine, how long it took) is written by hand.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+
+from benchmarks.noise_floor import NoiseFloor, noise_floor
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results.md"
@@ -115,8 +119,12 @@ def _cell(row: Row | None, scale: float = 1e3) -> str:
     return text
 
 
-def forward_table(res: Results, real: bool) -> list[str]:
-    """The forward-model table (Table II) with the paper's column beside each environment."""
+NOISE_LABEL = "floor: sensor noise: half the MSE of two measurements of each δG"
+
+
+def forward_table(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[str]:
+    """The forward-model table (Table II) with the paper's column beside each environment,
+    and the noise floor's row when it was measured."""
     envs = res.envs("generalisation")
     head = "| Model |" + "".join(f" {e} | paper |" for e in envs)
     lines = [head, "|---|" + "---:|---:|" * len(envs)]
@@ -132,6 +140,12 @@ def forward_table(res: Results, real: bool) -> list[str]:
                 "" if paper is None else f"{paper:g}",
             ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if noise is not None:
+        cells = []
+        for e in envs:
+            m, sd = noise.mean.get(e), noise.std.get(e)
+            cells += ["–" if m is None or sd is None else f"{m * 1e3:.3f} ± {sd * 1e3:.3f}", ""]
+        lines.append(f"| {NOISE_LABEL} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -169,12 +183,18 @@ def _ratio(text: str, value: float | None, target: float, at_least: bool) -> str
     return f"{text}: {'met' if ok else 'missed'} ({value:.2f}×, target {bound} {target:g}×)"
 
 
-def targets(res: Results, real: bool) -> list[str]:
-    """Every target of the adaptation module's issue this run measures, met or missed."""
+def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[str]:
+    """Every target of the adaptation module's issue this run measures, met or missed; beside
+    NC / EDO-Net, the most it can be when no model scores below the noise floor."""
     out = []
     g = "generalisation"
     for env in res.envs(g):
         nc, edo = _mean(res, g, "NC", env), _mean(res, g, "EDO-Net", env)
+        floor = None if noise is None else noise.mean.get(env)
+        if nc is not None and floor:
+            out.append(
+                f"{env}: the most NC / EDO-Net can be, NC / the noise floor: {nc / floor:.2f}×"
+            )
         edo1, of = _mean(res, g, "EDO1", env), _mean(res, g, "OF", env)
         if real:
             floors = [
@@ -223,11 +243,11 @@ def targets(res: Results, real: bool) -> list[str]:
     return out
 
 
-def section(res: Results, real: bool) -> str:
+def section(res: Results, real: bool, noise: NoiseFloor | None = None) -> str:
     """The generated part of one pipeline's results."""
-    lines = forward_table(res, real)
+    lines = forward_table(res, real, noise)
     lines += ["", *(f"- {line}" for line in summary_lines(res)), "", "Against the targets:"]
-    lines += [f"- {t}" for t in targets(res, real)]
+    lines += [f"- {t}" for t in targets(res, real, noise)]
     return "\n".join(lines)
 
 
@@ -252,7 +272,8 @@ def main(argv: list[str]) -> int:
         if res is None:
             print(f"docs/results.md: {name} left as it is (no ref in {store})")
             continue
-        text = rewrite(text, name, section(res, real=name.startswith("real")))
+        noise = noise_floor(store, name)
+        text = rewrite(text, name, section(res, real=name.startswith("real"), noise=noise))
         print(f"docs/results.md: {name} regenerated from {store}")
     RESULTS.write_text(text, encoding="utf-8")
     return 0

@@ -8,6 +8,7 @@ import csv
 import json
 from pathlib import Path
 
+from benchmarks.noise_floor import NoiseFloor
 from benchmarks.results_tables import PIPELINES, RESULTS, load, rewrite, section
 
 HEADER = "table,label,variant,env,run,T,split,samples,mean,std,samples_of,kind,seed,seeds,seed_std"
@@ -81,6 +82,15 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
     assert "- Bandage2Lifting: NC / EDO-Net: met (20.00×, target ≥ 10×)" in text
     assert "below the nearest-by-parameters floor: met (0.010 and 0.020 against 0.050)" in text
     assert "- inverse: EDO-Net / OI: missed (2.00×, target ≤ 1.5×)" in text
+    assert "noise floor" not in text  # none measured, none shown
+    noise = NoiseFloor(
+        "test", {"bandage": 0.020, "lift": 0.0004}, {"bandage": 0.002, "lift": 0.0001}, 8
+    )
+    text = section(res, real=False, noise=noise)
+    assert "| floor: sensor noise: half the MSE of two measurements of each δG | 20.000 ± " \
+        "2.000 |  | 0.400 ± 0.100 |  |" in text  # fmt: skip
+    assert "- bandage: the most NC / EDO-Net can be, NC / the noise floor: 4.00×" in text
+    assert "- lift: the most NC / EDO-Net can be, NC / the noise floor: 100.00×" in text
 
 
 def test_a_rewrite_replaces_only_its_own_section() -> None:

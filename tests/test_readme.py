@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import typer
 
+from benchmarks.noise_floor import noise_floor
 from benchmarks.readme_tables import readme_rows, table_rows
 from edopipe.cli.app import app
 
@@ -114,6 +115,11 @@ def test_the_demo_runs_as_the_readme_says_and_reruns_from_its_cache(tmp_path: Pa
         "README.md's demo table is stale: run `make demo`, then "
         "`python -m benchmarks.readme_tables`"
     )
+    # the noise floor rebuilds the demo's own measurement exactly, then draws a second one
+    same = noise_floor(tmp_path / "store", "sim-quick", offset=0)
+    assert same is not None and same.cloths == 2 and same.mean == {"lift": 0.0, "bandage": 0.0}
+    floor = noise_floor(tmp_path / "store", "sim-quick")
+    assert floor is not None and all(0 < m < 1 for m in floor.mean.values()), floor
     again = _demo(tmp_path)
     for stage in [*stages, "evaluate"]:
         assert re.search(rf"^{stage} [0-9a-f]{{16}} skipped: ", again, re.M), stage

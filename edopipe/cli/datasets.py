@@ -266,6 +266,8 @@ def train_cmd(
     explore_sampling: o.ExploreSamplingOpt = train_default("explore_sampling"),
     t_sampling: o.TSamplingOpt = train_default("T_sampling"),
     t_max: o.TMaxOpt = train_default("T_max"),
+    explore_scale: o.ExploreScaleOpt = train_default("explore_scale"),
+    explore_forces: o.ExploreForcesOpt = train_default("explore_forces"),
     epochs: o.EpochsOpt = train_default("epochs"),
     batch_size: o.BatchSizeOpt = train_default("batch_size"),
     lr: o.LrOpt = train_default("lr"),

@@ -131,6 +131,8 @@ WarmupOpt = Annotated[int | None, typer.Option(help=train_help("warmup_epochs"))
 SeedOpt = Annotated[int, typer.Option(help=train_help("seed"))]
 InverseOpt = Annotated[bool, typer.Option(help=train_help("inverse"))]
 OsWeightOpt = Annotated[float, typer.Option(help=train_help("os_weight"))]
+ExploreScaleOpt = Annotated[str, typer.Option(help=train_help("explore_scale"))]
+ExploreForcesOpt = Annotated[bool, typer.Option(help=train_help("explore_forces"))]
 InitFromOpt = Annotated[
     Path | None, typer.Option(help="A run to start from (e.g. bandage f_φ for lift).")
 ]

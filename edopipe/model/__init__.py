@@ -5,6 +5,7 @@ from edopipe.model.config import (
     INVERSE_VARIANTS,
     Connectivity,
     ModelConfig,
+    ObservationScale,
     Variant,
 )
 from edopipe.model.edonet import (
@@ -32,6 +33,7 @@ __all__ = [
     "InverseModel",
     "InverseOutput",
     "ModelConfig",
+    "ObservationScale",
     "Variant",
     "count_parameters",
     "grid_neighbours",

@@ -69,6 +69,15 @@ class Connectivity(Enum):
     EIGHT = 8  # plus the diagonals
 
 
+class ObservationScale(Enum):
+    """How the adaptation module f_φ sees the positions of the observed graphs."""
+
+    GLOBAL = "global"  # the export's per-axis normalisation, as every graph (the paper's inputs)
+    # then each node's own mean and std over the train split's observations: what tells one
+    # cloth from another is a few mm at a node, a small fraction of the per-axis spread
+    PER_NODE = "per-node"
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Sizes and switches of EDO-Net, its baselines and the inverse model (paper Sec. V-B)."""
@@ -84,6 +93,10 @@ class ModelConfig:
     M: int = 4  # message-passing steps
     connectivity: Connectivity = Connectivity.FOUR
     residual: bool = True  # h_m = h_(m-1) + Φ(...) as in the cited propagation networks
+    # f_φ's inputs: the observed graphs' scale, and whether it reads the observed wrenches
+    # (the paper's O_t = (G_t, F_t)) or the graphs alone
+    explore_scale: ObservationScale = ObservationScale.GLOBAL
+    explore_forces: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.variant, Variant):
@@ -92,10 +105,16 @@ class ModelConfig:
             raise ConfigError(
                 f"The grid connectivity must be a Connectivity, not {self.connectivity!r}."
             )
-        if not isinstance(self.residual, bool):
+        if not isinstance(self.explore_scale, ObservationScale):
             raise ConfigError(
-                f"The model switch residual must be true or false, not {self.residual!r}."
+                f"The observation scale must be an ObservationScale, not {self.explore_scale!r}."
             )
+        for switch in ("residual", "explore_forces"):
+            if not isinstance(getattr(self, switch), bool):
+                raise ConfigError(
+                    f"The model switch {switch} must be true or false, not "
+                    f"{getattr(self, switch)!r}."
+                )
         for name in ("rows", "cols"):
             if not _is_int(getattr(self, name)) or getattr(self, name) < 2:
                 raise ConfigError(f"The grid needs at least 2 {name}, got {getattr(self, name)!r}.")
@@ -116,6 +135,7 @@ class ModelConfig:
         out = asdict(self)
         out["variant"] = self.variant.value
         out["connectivity"] = self.connectivity.value
+        out["explore_scale"] = self.explore_scale.value
         return out
 
     @classmethod
@@ -131,6 +151,8 @@ class ModelConfig:
                 kw["variant"] = Variant(kw["variant"])
             if "connectivity" in kw:
                 kw["connectivity"] = Connectivity(kw["connectivity"])
+            if "explore_scale" in kw:
+                kw["explore_scale"] = ObservationScale(kw["explore_scale"])
         except ValueError as exc:
             raise ConfigError(f"Invalid model config value: {exc}.") from None
         return cls(**kw)

@@ -18,7 +18,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from edopipe.errors import UsageError
-from edopipe.model.config import FORWARD_VARIANTS, INVERSE_VARIANTS, ModelConfig, Variant
+from edopipe.model.config import (
+    FORWARD_VARIANTS,
+    INVERSE_VARIANTS,
+    ModelConfig,
+    ObservationScale,
+    Variant,
+)
 from edopipe.model.grid import GridNeighbours, grid_neighbours
 from edopipe.model.kernels import edge_kernels, native
 
@@ -54,16 +60,62 @@ class InverseOutput(NamedTuple):
     z: Tensor | None  # (B, p) z from f_φ for EDO, EDO1 and OS; None otherwise
 
 
+# The smallest per-node std of the observed positions, in the export's normalised units (1 is
+# an axis' spread over every node): a node that hardly moves (a jaw node) is not blown up.
+MIN_NODE_STD = 1e-2
+
+
 class AdaptationModule(nn.Module):
-    """f_φ: node encoder over (positions, force), attention pooling over nodes, RNN from z0."""
+    """f_φ: node encoder over (positions, force), attention pooling over nodes, RNN from z0.
+
+    Two input switches of :class:`ModelConfig`: with ``explore_scale`` per-node, the observed
+    positions are first standardised by each node's mean and std (buffers ``node_mean`` and
+    ``node_std``, (V, 3), set once from the train split by :meth:`set_node_statistics` and
+    saved with the weights); without ``explore_forces``, the observed wrenches are replaced by
+    zeros, so z is a function of the graphs alone (the force weights of the node encoder then
+    receive no gradient).
+    """
+
+    node_mean: Tensor | None
+    node_std: Tensor | None
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.force_dim = config.force_dim
+        self.use_forces = config.explore_forces
+        self.per_node = config.explore_scale is ObservationScale.PER_NODE
         self.node_encoder = MLP(NODE_DIM + config.force_dim, config.hidden, config.p)
         self.attention = nn.Linear(config.p, 1)
         self.rnn = nn.RNN(config.p, config.p, num_layers=1, nonlinearity="tanh", batch_first=True)
         self.z0 = nn.Parameter(torch.zeros(config.p))
+        # None buffers (not in the state dict) unless the positions are standardised per node
+        shape = (config.nodes, NODE_DIM)
+        self.register_buffer("node_mean", torch.zeros(shape) if self.per_node else None)
+        self.register_buffer("node_std", torch.ones(shape) if self.per_node else None)
+
+    @torch.no_grad()
+    def set_node_statistics(self, obs_graphs: Tensor) -> None:
+        """Each node's mean and std over ``obs_graphs`` (S, L, V, 3), the train split's
+        observations; the std is floored at :data:`MIN_NODE_STD`. Does nothing unless the
+        module standardises per node."""
+        if self.node_mean is None or self.node_std is None:
+            return
+        flat = obs_graphs.reshape(-1, *obs_graphs.shape[-2:]).to(torch.float64)
+        if flat.shape[0] < 2 or flat.shape[1:] != self.node_mean.shape:
+            raise UsageError(
+                f"Per-node statistics need at least two observed graphs of "
+                f"{tuple(self.node_mean.shape)}, not {tuple(obs_graphs.shape)}."
+            )
+        self.node_mean.copy_(flat.mean(0))
+        self.node_std.copy_(flat.std(0, unbiased=False).clamp_min(MIN_NODE_STD))
+
+    def _inputs(self, obs_graphs: Tensor, obs_forces: Tensor) -> tuple[Tensor, Tensor]:
+        """The observations as the encoder reads them, by the input switches."""
+        if self.node_mean is not None and self.node_std is not None:
+            obs_graphs = ((obs_graphs - self.node_mean) / self.node_std).contiguous()
+        if not self.use_forces:
+            obs_forces = torch.zeros_like(obs_forces)
+        return obs_graphs, obs_forces
 
     def _hidden(self, obs_graphs: Tensor, obs_forces: Tensor) -> Tensor:
         # fc1 over [position, force broadcast to nodes], computed as two products so the
@@ -90,16 +142,20 @@ class AdaptationModule(nn.Module):
         gradient for the observations is asked for, :meth:`forward_autograd`.
         """
         wants_input_grad = obs_graphs.requires_grad or obs_forces.requires_grad
+        obs_graphs, obs_forces = self._inputs(obs_graphs, obs_forces)
         params = dict(self.named_parameters())
         if not (torch.is_grad_enabled() and wants_input_grad) and native(
             obs_graphs, obs_forces, params["z0"]
         ):
             z: Tensor = _AdaptationFn.apply(obs_graphs, obs_forces, tuple(params), *params.values())
             return z
-        return self.forward_autograd(obs_graphs, obs_forces)
+        return self._recur(obs_graphs, obs_forces)
 
     def forward_autograd(self, obs_graphs: Tensor, obs_forces: Tensor) -> Tensor:
         """:meth:`forward` through autograd and ``nn.RNN``: the readable reference."""
+        return self._recur(*self._inputs(obs_graphs, obs_forces))
+
+    def _recur(self, obs_graphs: Tensor, obs_forces: Tensor) -> Tensor:
         z_hat, _ = self.pool(obs_graphs, obs_forces)
         h0 = self.z0.expand(1, z_hat.shape[0], -1).contiguous()
         _, h_last = self.rnn(z_hat, h0)

@@ -38,7 +38,7 @@ __all__ = [
     "resolve_device",
 ]
 
-TRAIN_CODE_VERSION = "2"
+TRAIN_CODE_VERSION = "3"
 
 
 EVAL_CHUNK = 2048

@@ -115,11 +115,17 @@ def _load_data(plan: Plan) -> dict[str, DeviceData]:
     return out
 
 
-def _new_model(plan: Plan, start: Checkpoint | None) -> tuple[nn.Module, str | None]:
+def _new_model(
+    plan: Plan, start: Checkpoint | None, train: DeviceData
+) -> tuple[nn.Module, str | None]:
     cfg = plan.config
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model = build_model(cfg)
+    adaptation = getattr(model, "adaptation", None)
+    if adaptation is not None and train.obs_graphs is not None:
+        # per-node statistics from the train split (a loaded checkpoint brings its own)
+        adaptation.set_node_statistics(train.obs_graphs.cpu())
     loaded: str | None = None
     if start is not None:
         model.load_state_dict(dict(start.model), strict=True)
@@ -451,6 +457,8 @@ def train(
     explore_sampling: ObservationRule | str = train_default("explore_sampling"),
     T_sampling: TSampling | str = train_default("T_sampling"),
     T_max: int | None = train_default("T_max"),
+    explore_scale: str = train_default("explore_scale"),
+    explore_forces: bool = train_default("explore_forces"),
 ) -> TrainResult:
     """Train one model on an export's train split into ``out_dir``; return its metrics.
 
@@ -462,7 +470,8 @@ def train(
     ``explore_sampling`` picks which of the recorded observations are read
     (:class:`~edopipe.train.params.ObservationRule`); ``T_sampling = "uniform"`` draws a new T
     on 1 .. ``T_max`` (default: every recorded observation) for each training batch, while
-    validation and evaluation stay at ``T``.
+    validation and evaluation stay at ``T``. ``explore_scale`` (global or per-node) and
+    ``explore_forces`` are f_φ's inputs (:class:`~edopipe.model.config.ModelConfig`).
     ``init_from`` is a finished run whose weights start this one: the whole forward model for a
     forward run of the same variant (Bandage2Lifting: fine-tune g on another ``env``), only f_φ
     for an inverse model; ``freeze_adaptation`` then keeps f_φ fixed. ``val_split`` (default:
@@ -489,7 +498,7 @@ def train(
     plan = replace(plan, checkpoint_every=checkpoint_every)
     plan, start = resume_point(plan, resume)
     data = _load_data(plan)
-    model, loaded = _new_model(plan, start)
+    model, loaded = _new_model(plan, start, data["train"])
     info = {"init_rel": plan.init_rel, "init_loaded": loaded}
     res = run_epochs(plan, model, data, start, info, progress)
     return _finish(plan, model, res, loaded, start)

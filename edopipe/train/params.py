@@ -32,14 +32,24 @@ class TSampling(StrEnum):
     UNIFORM = "uniform"  # each training batch draws T uniformly on 1 .. T_max (seeded)
 
 
-# The observation rule and T sampling chosen by the ablation on sim-paper-subset's val split
-# (benchmarks/ablation_observations.py, README "Departures from the paper"): the paper's
-# O_1..O_T spread over the whole pull, with T drawn per batch so that z improves with every
-# observation instead of learning T = 5 as a clock.
-EXPLORE_SAMPLING = ObservationRule.EVEN
+# The observation rule and T sampling: the paper's O_1 .. O_T at a fixed T. With f_φ reading
+# the graphs alone, the ablation on sim-paper-subset's val split (benchmarks/README.md,
+# ablation_observations) found no other rule, and no T drawn per batch, better by more than 1 %,
+# and none that made the probe of z improve with T; so the paper's text is kept.
+EXPLORE_SAMPLING = ObservationRule.FIRST
 
 
-DEFAULT_T_SAMPLING = TSampling.UNIFORM
+DEFAULT_T_SAMPLING = TSampling.FIXED
+
+
+# f_φ's inputs, chosen by the ablation on sim-paper-subset's val split
+# (benchmarks/ablation_observations.py with EDOPIPE_ABLATION_STUDY=inputs, README "Departures
+# from the paper"): the graphs alone, at the export's per-axis scale. Through the rig's F/T
+# sensors most wrench channels are mostly the recording's bias (about the channel's whole
+# spread over the grid), a code unique to each cloth that f_φ learns instead of the cloth's
+# properties; per-node scaling changed the val error by under 1 %, so the simpler scale stays.
+DEFAULT_EXPLORE_SCALE = "global"
+DEFAULT_EXPLORE_FORCES = False
 
 
 @dataclass(frozen=True)
@@ -84,6 +94,14 @@ class TrainParams:
     T_max: int | None = field(
         default=None,
         metadata={"help": "Largest T a uniform draw gives (default: every recorded one)."},
+    )
+    explore_scale: str = field(
+        default=DEFAULT_EXPLORE_SCALE,
+        metadata={"help": "How f_φ scales observed graphs: global (as every graph) or per-node."},
+    )
+    explore_forces: bool = field(
+        default=DEFAULT_EXPLORE_FORCES,
+        metadata={"help": "Whether f_φ reads the observed wrenches besides the graphs."},
     )
 
 

@@ -21,13 +21,15 @@ from torch import nn
 
 from edopipe.datasets.card import CARD_NAME, DatasetCard, read_card
 from edopipe.datasets.shards import model_param_names
-from edopipe.errors import InputError, OutputExistsError, UsageError
+from edopipe.errors import InputError, OutputExistsError, UsageError, choice
 from edopipe.io.atomic import write_bytes_atomic
-from edopipe.model import ModelConfig, Variant
+from edopipe.model import ModelConfig, ObservationScale, Variant
 from edopipe.runtime.cachedir import cache_dir
 from edopipe.train.config import TrainConfig, display_name, parse_variant, resolve_device
 from edopipe.train.groundtruth import Coverage, require
 from edopipe.train.params import (
+    DEFAULT_EXPLORE_FORCES,
+    DEFAULT_EXPLORE_SCALE,
     DEFAULT_T,
     DEFAULT_T_SAMPLING,
     EXPLORE_SAMPLING,
@@ -312,6 +314,8 @@ def plan_run(
     explore_sampling: ObservationRule | str = EXPLORE_SAMPLING,
     T_sampling: TSampling | str = DEFAULT_T_SAMPLING,
     T_max: int | None = None,
+    explore_scale: str = DEFAULT_EXPLORE_SCALE,
+    explore_forces: bool = DEFAULT_EXPLORE_FORCES,
 ) -> Plan:
     """Check every argument of :func:`edopipe.train.train` against the export; the Plan."""
     var = parse_variant(variant)
@@ -323,7 +327,7 @@ def plan_run(
     length = int(card.data["shapes"]["exploration"]["graphs"]["shape"][0])
     t_sampling, t_max = _resolve_T_draw(card, var, t_used, T_sampling, T_max)
     param_names = list(model_param_names(card))
-    model_cfg = _model_config(card, var, param_names)
+    model_cfg = _model_config(card, var, param_names, explore_scale, explore_forces)
     init_ref = init_ck = init_rel = None
     if init_from is not None:
         init_ref, init_ck, init_rel = _init_ref(Path(init_from), out_dir)
@@ -386,9 +390,22 @@ def _checked_export(dataset_dir: Path, env: str | None) -> DatasetCard:
     return card
 
 
-def _model_config(card: DatasetCard, var: Variant, param_names: list[str]) -> ModelConfig:
-    """The model's sizes, from the export's grid, wrench and parameters."""
+def _model_config(
+    card: DatasetCard,
+    var: Variant,
+    param_names: list[str],
+    explore_scale: str,
+    explore_forces: bool,
+) -> ModelConfig:
+    """The model's sizes, from the export's grid, wrench and parameters, and f_φ's inputs."""
+    scale = choice(
+        explore_scale, [s.value for s in ObservationScale], "explore_scale", error=UsageError
+    )
+    if not isinstance(explore_forces, bool):
+        raise UsageError(f"explore_forces must be true or false, not {explore_forces!r}.")
     return ModelConfig(
+        explore_scale=ObservationScale(scale),
+        explore_forces=explore_forces,
         variant=var,
         rows=int(card.graph["rows"]),
         cols=int(card.graph["cols"]),

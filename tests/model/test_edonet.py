@@ -18,6 +18,7 @@ from edopipe.model import (
     EdoNet,
     InverseModel,
     ModelConfig,
+    ObservationScale,
     Variant,
     count_parameters,
     grid_neighbours,
@@ -374,6 +375,80 @@ def test_config_validation_and_round_trip() -> None:
         ModelConfig(M=0)
     with pytest.raises(ConfigError, match="must be a Variant"):
         ModelConfig(variant="EDO")  # type: ignore[arg-type]
+    per_node = ModelConfig(explore_scale=ObservationScale.PER_NODE, explore_forces=False)
+    assert ModelConfig.from_dict(per_node.to_dict()) == per_node
+    assert per_node.to_dict()["explore_scale"] == "per-node"
+    # a checkpoint written before the switches existed reads as the paper's inputs
+    old = {k: v for k, v in ModelConfig().to_dict().items() if not k.startswith("explore_")}
+    assert ModelConfig.from_dict(old) == ModelConfig()
+    with pytest.raises(ConfigError, match="explore_forces must be true or false, not 'no'"):
+        ModelConfig(explore_forces="no")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="Invalid model config value"):
+        ModelConfig.from_dict({"explore_scale": "per-cloth"})
+
+
+# --- f_φ's input switches -------------------------------------------------------------------
+
+
+def test_without_forces_z_reads_the_graphs_alone() -> None:
+    torch.manual_seed(0)
+    on, off = EdoNet(ModelConfig()), EdoNet(ModelConfig(explore_forces=False))
+    off.load_state_dict(on.state_dict())
+    x = _inputs(ModelConfig())
+    other = dict(x, obs_forces=x["obs_forces"] + 5.0)
+    assert on.adaptation is not None and off.adaptation is not None
+    z_on = [on.adaptation(x["obs_graphs"], f) for f in (x["obs_forces"], other["obs_forces"])]
+    z_off = [off.adaptation(x["obs_graphs"], f) for f in (x["obs_forces"], other["obs_forces"])]
+    assert not torch.allclose(z_on[0], z_on[1])
+    torch.testing.assert_close(z_off[0], z_off[1])
+    # the same as the paper's module given zero wrenches, on the C++ and the autograd path
+    zero = torch.zeros_like(x["obs_forces"])
+    torch.testing.assert_close(z_off[0], on.adaptation(x["obs_graphs"], zero))
+    torch.testing.assert_close(
+        off.adaptation.forward_autograd(x["obs_graphs"], other["obs_forces"]), z_off[0]
+    )
+    # the graphs still reach z, with a gradient
+    g = x["obs_graphs"].clone().requires_grad_(True)
+    off.adaptation(g, x["obs_forces"]).sum().backward()
+    assert g.grad is not None and g.grad.abs().sum() > 0
+
+
+def test_per_node_scale_standardises_each_node_by_the_train_statistics() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(explore_scale=ObservationScale.PER_NODE)
+    model, plain = EdoNet(cfg), EdoNet(ModelConfig())
+    ada, ref = model.adaptation, plain.adaptation
+    assert ada is not None and ref is not None
+    ref.load_state_dict(
+        {k: v for k, v in ada.state_dict().items() if k not in ("node_mean", "node_std")}
+    )
+    gen = torch.Generator().manual_seed(1)
+    node_offset = torch.randn(V, 3, generator=gen)
+    train = node_offset + 0.1 * torch.randn(20, 6, V, 3, generator=gen)
+    train[..., 0, 0] = 0.5  # a node that never moves keeps the floor, not a zero std
+    ada.set_node_statistics(train)
+    flat = train.reshape(-1, V, 3).double()
+    torch.testing.assert_close(ada.node_mean, flat.mean(0).float())
+    assert float(ada.node_std[0, 0]) == pytest.approx(1e-2)
+    torch.testing.assert_close(ada.node_std[1:], flat.std(0, unbiased=False)[1:].float())
+    assert {"adaptation.node_mean", "adaptation.node_std"} <= set(model.state_dict())
+    assert not {"adaptation.node_mean", "adaptation.node_std"} & set(plain.state_dict())
+    x = _inputs(cfg)
+    scaled = (x["obs_graphs"] - ada.node_mean) / ada.node_std
+    torch.testing.assert_close(
+        ada(x["obs_graphs"], x["obs_forces"]), ref(scaled.contiguous(), x["obs_forces"])
+    )
+    torch.testing.assert_close(
+        ada.forward_autograd(x["obs_graphs"], x["obs_forces"]),
+        ada(x["obs_graphs"], x["obs_forces"]),
+    )
+    # the statistics travel with the weights
+    again = EdoNet(cfg)
+    again.load_state_dict(model.state_dict())
+    assert again.adaptation is not None
+    torch.testing.assert_close(again.adaptation.node_mean, ada.node_mean)
+    with pytest.raises(UsageError, match="Per-node statistics need at least two observed graphs"):
+        ada.set_node_statistics(train[:1, :1])
 
 
 # --- the dense model equals the edge-list reference ----------------------------------------

@@ -18,6 +18,7 @@ from edopipe.datasets.versions import verify
 from edopipe.errors import ConfigError, PartialFailure
 from edopipe.pipeline.runner import run
 from edopipe.pipeline.spec import STAGES, registered
+from edopipe.pipeline.stages.builtin import register_builtin
 from edopipe.pipeline.stages.train import _EPOCH_TIME, train_stage
 from edopipe.store.files import MANIFEST_NAME, tree_files
 from edopipe.store.manifest import Manifest
@@ -166,6 +167,8 @@ def test_the_suffix_is_the_seed_and_bad_seed_lists_are_refused(
         ),
         ({"runs": [RUNS[2], RUNS[0]]}, r"Run b2l starts from 'edo-bandage', which is not an ear"),
         ({"workers": 0}, r"`workers` must be a positive integer"),
+        ({"explore_scale": "per-cloth"}, r"explore_scale 'per-cloth' is not one of global, per-n"),
+        ({"explore_forces": "no"}, r"explore_forces must be true or false, not 'no'"),
     ]
     for i, (params, match) in enumerate(bad):
         with pytest.raises(ConfigError, match=match):
@@ -228,6 +231,7 @@ def test_a_failed_run_skips_the_runs_started_from_it_and_the_others_finish(
 
 
 def test_execution_params_are_left_out_of_the_version_id() -> None:
+    register_builtin()  # as the runner does: the test does not rely on an earlier test's run
     assert {"executor", "workers", "threads"} <= STAGES["train"].execution_params
     assert "seeds" not in STAGES["train"].execution_params
 

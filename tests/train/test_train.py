@@ -258,10 +258,54 @@ def test_a_drawn_T_trains_on_every_T_and_validates_at_T(
     assert one.config.T == 1 and one.config.T_sampling is TSampling.FIXED
 
 
+def test_per_node_statistics_come_from_the_train_split_and_travel_with_f_phi(
+    clean: Path, tmp_path: Path
+) -> None:
+    res = train(
+        clean,
+        tmp_path / "pn",
+        variant="edo",
+        env="lift",
+        T=2,
+        epochs=1,
+        explore_sampling="first",
+        T_sampling="fixed",
+        explore_scale="per-node",
+        explore_forces=False,
+        progress=False,
+    )
+    assert res.config.model.explore_forces is False
+    model = load_run(tmp_path / "pn").model
+    assert model.adaptation is not None and model.adaptation.node_mean is not None
+    # over the observations the run reads: the first two of every train cloth
+    graphs = load_split(clean, "train", "lift").explore_graphs[:, :2].reshape(-1, 16, 3).double()
+    torch.testing.assert_close(model.adaptation.node_mean, graphs.mean(0).float())
+    # an inverse run that starts from it keeps those statistics with the frozen f_φ
+    inv = train(
+        clean,
+        tmp_path / "inv",
+        variant="edo",
+        env="bandage",
+        T=2,
+        epochs=1,
+        inverse=True,
+        init_from=tmp_path / "pn",
+        freeze_adaptation=True,
+        explore_scale="per-node",
+        explore_forces=False,
+        progress=False,
+    )
+    moved = load_run(inv.run_dir).model.adaptation
+    assert moved is not None
+    torch.testing.assert_close(moved.node_mean, model.adaptation.node_mean)
+    with pytest.raises(UsageError, match="explore_scale 'per-cloth' is not one of global, per-n"):
+        train(clean, tmp_path / "bad", epochs=1, explore_scale="per-cloth", progress=False)
+
+
 def test_trainer_overfits_a_tiny_dataset(clean: Path, tmp_path: Path) -> None:
     # One environment of four cloths (32 datapoints), two batches of 16 per epoch: the train
-    # MSE (of unit-variance targets) must go to about zero. T is fixed: these clean cloths are
-    # all alike at rest, so a batch drawn at T = 1 could not tell them apart.
+    # MSE (of unit-variance targets) must go to about zero. These clean cloths are all alike at
+    # rest and differ by their pull: f_φ reads observations over the whole pull, wrenches too.
     res = train(
         clean,
         tmp_path / "run",
@@ -269,6 +313,8 @@ def test_trainer_overfits_a_tiny_dataset(clean: Path, tmp_path: Path) -> None:
         env="lift",
         T=4,
         T_sampling="fixed",
+        explore_sampling="even",
+        explore_forces=True,
         epochs=150,
         batch_size=16,
         lr=2e-3,
@@ -356,7 +402,7 @@ def test_checkpoint_embeds_dataset_version_and_config(short_run: Path, clean: Pa
     card = read_run_card(short_run)
     assert card["dataset"]["version_id"] == dataset_version(clean)
     assert card["config"] == cfg
-    assert card["exploration"]["indices"] == [0, 2, 5, 7]  # the default rule: even
+    assert card["exploration"]["indices"] == [0, 1, 2, 3]  # the default rule: the paper's first
     assert not Path(card["dataset"]["path"]).is_absolute()
     assert "/" + str(short_run.parent.parent).strip("/") not in json.dumps(card)
 
@@ -523,7 +569,17 @@ def test_an_epoch_asks_the_device_for_nothing_until_it_ends(
     # On a GPU each of these waits for the device to finish its queue; a training or an
     # evaluation epoch calls none of them, so it runs without a per-step host sync.
     out = tmp_path / "r"
-    train(clean, out, variant=variant, env="bandage", T=4, epochs=1, progress=False)
+    train(
+        clean,
+        out,
+        variant=variant,
+        env="bandage",
+        T=4,
+        epochs=1,
+        T_sampling="uniform",
+        explore_sampling="even",
+        progress=False,
+    )
     run = load_run(out)
     st = load_split(clean, "train", "bandage", normalised=True)
     pnorm = param_statistics(read_card(clean)) if variant == "OS" else None

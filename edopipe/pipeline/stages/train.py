@@ -149,6 +149,15 @@ def _observations(p: Mapping[str, Any], where: str) -> None:
     if "T_sampling" in p:
         modes = tuple(m.value for m in TSampling)
         choice(p["T_sampling"], modes, "T_sampling", where, ConfigError)
+    if "explore_scale" in p:
+        from edopipe.model.config import ObservationScale
+
+        scales = tuple(s.value for s in ObservationScale)
+        choice(p["explore_scale"], scales, "explore_scale", where, ConfigError)
+    if "explore_forces" in p and not isinstance(p["explore_forces"], bool):
+        raise ConfigError(
+            f"{where}: explore_forces must be true or false, not {p['explore_forces']!r}."
+        )
 
 
 def _plan(
@@ -411,6 +420,7 @@ def _runs_to_train(
     keys = _train_keys()
     common = {k: v for k, v in p.items() if k in keys and k != "threads"}
     has_properties = records_properties(read_card(dataset, check=False))
+    _observations(p, "The train stage")
     declared, bases, run_seeds = _plan(p, _seeds(p))
     tasks: list[_TrainRun] = []
     after: list[list[int]] = []

@@ -1,0 +1,177 @@
+"""The figures of the README's "Departures from the paper", from what the scripts measured.
+
+    python -m benchmarks.departures [STORE] [--bench DIR]
+
+The README's prose about each departure is written by hand; every figure in it sits between
+``<!-- departures:NAME -->`` and ``<!-- /departures:NAME -->`` and is rewritten here from:
+
+- ``sensors``: the camera graphs' error against the mesh, from the dataset card of the store's
+  last ``sim-paper-subset`` export (``STORE``, default ``data/store``);
+- ``observations``: ``ablation.json`` of ``benchmarks.ablation_observations`` (the observation
+  rules and T sampling, val split) under ``DIR/ablation-graphs`` (``DIR``: ``data/bench``);
+- ``inputs``: ``ablation-inputs.json`` of the same script's inputs study, under
+  ``DIR/ablation-inputs``;
+- ``schedule``: ``bench_schedule.json`` of ``benchmarks.bench_schedule`` under ``DIR``;
+- ``real-split``: the split counts of the store's last ``real-bandage`` export.
+
+A block whose source is missing is left as it is, and the script says so.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+ENVS = ("bandage", "lift")
+CHOSEN_RULE = "EDO-Net, first, T fixed 5"  # the paper's O_1 .. O_T
+DRAWN_RULE = "EDO-Net, even, T drawn 1..30"
+CHOSEN_INPUTS = "EDO-Net, global, graphs only"
+
+
+def _card(store: Path, pipeline: str) -> dict[str, Any] | None:
+    ref = store / "refs" / f"{pipeline}.json"
+    if not ref.is_file():
+        return None
+    stages = json.loads(ref.read_text())["stages"]
+    path = store / next(s["path"] for s in stages if s["stage"] == "export") / "dataset.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _json(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _mean(values: list[float]) -> float:
+    return statistics.fmean(values)
+
+
+def sensors(card: Mapping[str, Any]) -> str:
+    """The camera graphs' error against the mesh, from an export card."""
+    e = card["sensors"]["graph_error_mm"]
+    share = 100 * e["invalid_nodes"] / (e["invalid_nodes"] + e["nodes"])
+    return (
+        f"on sim-paper-subset the camera graphs' valid nodes are {e['mean']:.2f} mm from the "
+        f"mesh on average (max {e['max']:.0f} mm), and the {share:.0f} % of the nodes placed "
+        f"from their neighbours (next bullet) {e['invalid_mean']:.1f} mm"
+    )
+
+
+def _env_means(fig: Mapping[str, Any], key: str) -> dict[str, float]:
+    return {e: _mean(v) for e, v in fig["val_mse"][key].items()}
+
+
+def _pct(a: float, b: float) -> str:
+    return f"{100 * (a / b - 1):+.0f} %"
+
+
+def observations(figures: Mapping[str, Any]) -> str:
+    """How the paper's observation rule fares against the other rules and a T drawn per
+    batch, on val, from the ablation's figures."""
+    fig = figures["rig"]
+    chosen = _env_means(fig, CHOSEN_RULE)
+    edo_rows = [k for k in fig["val_mse"] if k.startswith("EDO-Net")]
+    parts = []
+    for env in ENVS:
+        best_key = min(edo_rows, key=lambda k: _mean(fig["val_mse"][k][env]))
+        best = _mean(fig["val_mse"][best_key][env])
+        parts.append(
+            f"in {env} the paper's rule is {_pct(chosen[env], best)} against the best row "
+            f"({best_key.removeprefix('EDO-Net, ')})"
+        )
+    for key, what in ((CHOSEN_RULE, "the paper's rule"), (DRAWN_RULE, "even, T drawn")):
+        probe = fig["probe"].get(key)
+        if probe:
+            ts = sorted(probe, key=int)
+            shown = ", ".join(f"{_mean(probe[t]):.2f}" for t in ts)
+            parts.append(f"the probe of z for T = {', '.join(ts)} is {shown} with {what}")
+    edo1 = _env_means(fig, "EDO1, first observation")
+    parts.append(
+        "EDO1 / EDO-Net is " + " and ".join(f"{edo1[e] / chosen[e]:.2f}× in {e}" for e in ENVS)
+    )
+    return "; ".join(parts) + f" (val, mean of {len(fig['seeds'])} seeds)"
+
+
+def inputs(figures: Mapping[str, Any]) -> str:
+    """What f_φ's inputs do, on val, from the inputs study's figures."""
+    fig = figures["rig"]
+    chosen = _env_means(fig, CHOSEN_INPUTS)
+    paper = _env_means(fig, "EDO-Net, global, graphs and wrenches")
+    per_node = _env_means(fig, "EDO-Net, per-node, graphs only")
+    nc, of = _env_means(fig, "NC"), _env_means(fig, "OF")
+    edo1 = _env_means(fig, "EDO1, global, graphs only")
+    parts = []
+    for env in ENVS:
+        parts.append(
+            f"{env}: EDO-Net {1e3 * chosen[env]:.3f} with the graphs alone against "
+            f"{1e3 * paper[env]:.3f} with the wrenches too, per-node scale "
+            f"{_pct(per_node[env], chosen[env])}, EDO1 {1e3 * edo1[env]:.3f}, OF "
+            f"{1e3 * of[env]:.3f}, NC {1e3 * nc[env]:.3f}"
+        )
+    return "; ".join(parts) + f" (val MSE ×10⁻³, mean of {len(fig['seeds'])} seeds)"
+
+
+def schedule(fig: Mapping[str, Any]) -> str:
+    """How much longer training and other schedules gain, on val, from bench_schedule."""
+    runs = fig["runs"]
+    budgets = sorted({r["budget"] for r in runs})
+    short = [r for r in runs if r["budget"] == budgets[0]]
+    long = [r for r in runs if r["budget"] == budgets[-1]]
+    base = min(r["val"] for r in short)
+    gain = 100 * (1 - min(r["val"] for r in long) / base)
+    spread = max(
+        100 * (max(r["val"] for r in group) / min(r["val"] for r in group) - 1)
+        for group in ([r for r in runs if r["budget"] == b] for b in budgets)
+    )
+    return (
+        f"{long[0]['epochs']} epochs gain {gain:.1f} % of val error over {short[0]['epochs']}, "
+        f"and constant, cosine and onecycle stay within {spread:.1f} % of each other"
+    )
+
+
+def real_split(card: Mapping[str, Any]) -> str:
+    """The real-bandage split's textile counts."""
+    counts = [card["splits"][s]["counts"]["samples"] for s in ("train", "val", "test")]
+    return " / ".join(map(str, counts)) + " textiles"
+
+
+def rewrite(text: str, name: str, body: str) -> str:
+    """``text`` with the block ``name`` replaced by ``body`` (kept on its line)."""
+    begin, end = f"<!-- departures:{name} -->", f"<!-- /departures:{name} -->"
+    start, stop = text.index(begin) + len(begin), text.index(end)
+    return text[:start] + body + text[stop:]
+
+
+def main(argv: list[str]) -> int:
+    args = list(argv)
+    bench = ROOT / "data" / "bench"
+    if "--bench" in args:
+        k = args.index("--bench")
+        bench = Path(args[k + 1])
+        del args[k : k + 2]
+    store = Path(args[0]) if args else ROOT / "data" / "store"
+    sources: dict[str, tuple[Any, Callable[[Any], str]]] = {
+        "sensors": (_card(store, "sim-paper-subset"), sensors),
+        "observations": (_json(bench / "ablation-graphs" / "ablation.json"), observations),
+        "inputs": (_json(bench / "ablation-inputs" / "ablation-inputs.json"), inputs),
+        "schedule": (_json(bench / "bench_schedule.json"), schedule),
+        "real-split": (_card(store, "real-bandage"), real_split),
+    }
+    text = README.read_text(encoding="utf-8")
+    for name, (data, make) in sources.items():
+        if data is None:
+            print(f"README.md: departures:{name} left as it is (its source is missing)")
+            continue
+        text = rewrite(text, name, make(data))
+        print(f"README.md: departures:{name} regenerated")
+    README.write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

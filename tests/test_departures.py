@@ -1,0 +1,123 @@
+"""The README's departures quote what the scripts measured (benchmarks/departures.py): each
+block's sentence from its source, and a rewrite that touches only its own block."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from benchmarks.departures import (
+    CHOSEN_INPUTS,
+    CHOSEN_RULE,
+    README,
+    inputs,
+    observations,
+    real_split,
+    rewrite,
+    schedule,
+    sensors,
+)
+
+BLOCKS = ("sensors", "inputs", "observations", "schedule", "real-split")
+
+
+def test_every_block_is_in_the_readme_once() -> None:
+    text = README.read_text(encoding="utf-8")
+    for name in BLOCKS:
+        assert text.count(f"<!-- departures:{name} -->") == 1, name
+        assert text.count(f"<!-- /departures:{name} -->") == 1, name
+
+
+def test_a_rewrite_replaces_only_its_own_block() -> None:
+    text = "a <!-- departures:x -->old<!-- /departures:x --> b <!-- departures:y -->keep<!-- /"
+    assert rewrite(text, "x", "new") == text.replace(">old<", ">new<")
+
+
+def test_the_sentences_come_from_the_figures() -> None:
+    card = {
+        "sensors": {
+            "graph_error_mm": {"mean": 2.3816, "max": 196.3, "nodes": 930, "invalid_nodes": 70,
+                               "invalid_mean": 7.47}
+        }
+    }  # fmt: skip
+    assert sensors(card) == (
+        "on sim-paper-subset the camera graphs' valid nodes are 2.38 mm from the mesh on "
+        "average (max 196 mm), and the 7 % of the nodes placed from their neighbours (next "
+        "bullet) 7.5 mm"
+    )
+    probe = {"1": [0.8, 0.6], "5": [0.5, 0.5], "30": [0.4, 0.4]}
+    obs = {
+        "rig": {
+            "seeds": [0, 1],
+            "val_mse": {
+                CHOSEN_RULE: {"bandage": [0.11, 0.09], "lift": [0.002, 0.002]},
+                "EDO-Net, even-end, T fixed 5": {"bandage": [0.08, 0.08], "lift": [0.004] * 2},
+                "EDO1, first observation": {"bandage": [0.2, 0.2], "lift": [0.003] * 2},
+            },
+            "probe": {CHOSEN_RULE: probe},
+        }
+    }
+    text = observations(obs)
+    assert text.startswith(
+        "in bandage the paper's rule is +25 % against the best row (even-end, T fixed 5); "
+        "in lift the paper's rule is +0 % against the best row (first, T fixed 5); "
+        "the probe of z for T = 1, 5, 30 is 0.70, 0.50, 0.40 with the paper's rule; "
+        "EDO1 / EDO-Net is 2.00× in bandage and 1.50× in lift"
+    ), text
+    assert text.endswith("(val, mean of 2 seeds)")
+    env = {"bandage": [0.1], "lift": [0.002]}
+    study = {
+        "rig": {
+            "seeds": [0],
+            "val_mse": {
+                CHOSEN_INPUTS: env,
+                "EDO-Net, global, graphs and wrenches": {"bandage": [0.2], "lift": [0.006]},
+                "EDO-Net, per-node, graphs only": {"bandage": [0.11], "lift": [0.002]},
+                "EDO1, global, graphs only": env,
+                "NC": {"bandage": [0.3], "lift": [0.03]},
+                "OF": {"bandage": [0.1], "lift": [0.003]},
+            },
+        }
+    }
+    text = inputs(study)
+    assert (
+        "bandage: EDO-Net 100.000 with the graphs alone against 200.000 with the wrenches "
+        "too, per-node scale +10 %, EDO1 100.000, OF 100.000, NC 300.000" in text
+    )
+    assert "lift: EDO-Net 2.000 " in text and text.endswith("(val MSE ×10⁻³, mean of 1 seeds)")
+    runs = [
+        {"schedule": s, "budget": b, "epochs": e, "val": v}
+        for s, b, e, v in [
+            ("constant", 20, 48, 0.100), ("cosine", 20, 48, 0.101),
+            ("constant", 80, 191, 0.099), ("cosine", 80, 191, 0.098),
+        ]
+    ]  # fmt: skip
+    assert schedule({"runs": runs}) == (
+        "191 epochs gain 2.0 % of val error over 48, and constant, cosine and onecycle stay "
+        "within 1.0 % of each other"
+    )
+    counts = {"train": 28, "val": 4, "test": 8}
+    split = {"splits": {s: {"counts": {"samples": n}} for s, n in counts.items()}}
+    assert real_split(split) == "28 / 4 / 8 textiles"
+
+
+def test_the_readme_has_no_unfilled_block() -> None:
+    # once generated, no block says "not measured": every source was there when it was written
+    text = README.read_text(encoding="utf-8")
+    blocks = re.findall(r"<!-- departures:([a-z-]+) -->(.*?)<!-- /departures:\1 -->", text, re.S)
+    assert {n for n, _ in blocks} == set(BLOCKS)
+    assert [n for n, body in blocks if "not measured" in body] == []
+
+
+def test_the_script_names_what_it_left(tmp_path: Path) -> None:
+    from benchmarks import departures
+
+    readme = tmp_path / "README.md"
+    readme.write_text(README.read_text(encoding="utf-8"), encoding="utf-8")
+    old = departures.README
+    departures.README = readme
+    try:
+        assert departures.main([str(tmp_path / "nostore"), "--bench", str(tmp_path)]) == 0
+    finally:
+        departures.README = old
+    assert readme.read_text(encoding="utf-8") == README.read_text(encoding="utf-8")
