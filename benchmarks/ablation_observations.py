@@ -29,7 +29,9 @@ schedule is sim-paper's: cosine after a 1-epoch warm-up, batch 8, lr 1e-3. It pr
 Markdown table per export and writes them to ``<out>/ablation.md`` (``ablation-inputs.md``), and
 every figure to ``<out>/ablation.json`` (``ablation-inputs.json``): per export label, config and
 environment the val MSE of each seed, and per config and T the probe of each seed, which
-``benchmarks.departures`` quotes in the README.
+``benchmarks.departures`` quotes in the README. The tables also replace those of
+benchmarks/README.md between ``<!-- ablation:observations -->`` (``ablation:inputs``) and its
+closing marker.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from benchmarks.common import BENCH_README, write_block
 from edopipe.train.params import train_default
 
 ENVS = ("bandage", "lift")
@@ -239,6 +242,7 @@ def main(argv: Sequence[str]) -> int:
     name = "ablation-inputs.md" if study == "inputs" else "ablation.md"
     (out / name).write_text("\n".join(tables))
     (out / name.replace(".md", ".json")).write_text(json.dumps(figures, indent=1, sort_keys=True))
+    write_block(BENCH_README, f"ablation:{study}", "\n".join(tables))
     return 0
 
 

@@ -19,10 +19,11 @@ per-epoch val evaluation and the checkpoints) of all runs of that batch size, wh
 shared machine does not skew; the measured sums (mean of the two environments) are listed too.
 
 It prints the table, writes its figures to ``bench_schedule.json`` (which
-``benchmarks.departures`` quotes in the README), saves a PNG of the test MSE against wall time
-per schedule and batch (``data/bench/bench_schedule.png``, or ``$EDOPIPE_BENCH_OUT``) and
-returns, for each cosine and
-onecycle run, its test MSE against constant's at the same batch and budget (lower is better).
+``benchmarks.departures`` quotes in the README) and the table into benchmarks/README.md and
+docs/results.md (between ``<!-- bench:schedule -->`` and its closing marker), saves a PNG of
+the test MSE against wall time per schedule and batch (``data/bench/bench_schedule.png``, or
+``$EDOPIPE_BENCH_OUT``) and returns, for each cosine and onecycle run, its test MSE against
+constant's at the same batch and budget (lower is better).
 ``EDOPIPE_BENCH_SCHEDULE_BUDGETS`` (seconds, comma separated; default 10,30,60) sets the
 budgets: the default takes about 25 min on the 2-core CI machine.
 ``EDOPIPE_BENCH_SCHEDULE_BATCHES`` (default 8,64) and ``EDOPIPE_BENCH_SCHEDULE_SEED`` (default 0)
@@ -43,7 +44,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.common import Row
+from benchmarks.common import BENCH_README, REPO, Row, write_block
 from edopipe.datasets.torchdata import load_split
 from edopipe.train.curves import epoch_seconds
 from edopipe.train.device import prepare_data
@@ -256,7 +257,10 @@ def run() -> list[Row]:
         b: statistics.median(x for r in results if r.batch == b for x in r.epoch_secs)
         for b in BATCHES
     }
-    print("\n" + _table(results, typical))
+    table = _table(results, typical)
+    print("\n" + table)
+    for doc in (BENCH_README, REPO / "docs" / "results.md"):
+        write_block(doc, "bench:schedule", table)
     bench_out = Path(os.environ.get("EDOPIPE_BENCH_OUT", ROOT / "data" / "bench"))
     png = bench_out / "bench_schedule.png"
     figures = {

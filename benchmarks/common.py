@@ -106,3 +106,17 @@ def run_in_trees(script: str, trees: dict[str, Path], root: Path, *args: str) ->
     if failed:
         raise RuntimeError(f"{script} failed in the {', '.join(failed)} tree")
     return {name: json.loads((root / name / "result.json").read_text()) for name in trees}
+
+
+BENCH_README = REPO / "benchmarks" / "README.md"
+
+
+def write_block(path: Path, name: str, body: str) -> None:
+    """Replace the text of ``path`` between ``<!-- NAME -->`` and ``<!-- /NAME -->`` by
+    ``body``: where a script writes its own table into a document."""
+    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    text = path.read_text(encoding="utf-8")
+    if begin not in text or end not in text:
+        raise ValueError(f"{path} has no {begin} ... {end} block to write {name} into.")
+    start, stop = text.index(begin) + len(begin), text.index(end)
+    path.write_text(text[:start] + "\n" + body.strip() + "\n" + text[stop:], encoding="utf-8")

@@ -7,11 +7,16 @@ Outputs are atomic and byte-deterministic; a rerun skips outputs whose recorded 
 parameters match and whose own content hash still verifies (``<file>.sha256``, written after the
 episode), and redoes the rest. A broken input is reported and skipped.
 
-Workers write each output to a temporary file; `run_stage` commits it (fsync, rename, then
-the hash record, fsynced and renamed too) in a background thread while the next episodes are
-worked on, and fsyncs the folder once at the end. A crash can lose the last renames but never
-leave a partial file under an output's name: a rerun finds those outputs missing or their
-records stale, and redoes them.
+Workers share no disk with the driver: `run_stage` hands each worker the bytes of its input
+episode (read on the driver as the task is handed out, a few per worker at a time), the worker
+writes it to a private temporary folder, runs the stage there and returns the output's bytes,
+and the driver writes them (temporary file, fsync, rename, then the hash record, fsynced and
+renamed too) in a background thread while the next episodes are worked on, and fsyncs the
+folder once at the end. So the same code runs in a local process pool and on Ray nodes that
+cannot see the driver's store. A crash can lose the last renames but never leave a partial
+file under an output's name: a rerun finds those outputs missing or their records stale, and
+redoes them. Outputs that are up to date (their hash record, input hash and parameters match)
+are found on the driver and never sent.
 
 **Sensors.** Both stages can put the rig's sensors (:mod:`edopipe.sim.sensors`) between a
 simulation and its data, after simulation, so one simulation serves noise-free and noisy
@@ -29,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -105,6 +111,20 @@ class StageReport:
             head + f"mean {mean:.2f} mm, max {measured[name]['max']:.1f} mm ({name}); "
             f"{invalid} of {nodes + invalid} nodes invalid{off}."
         ]
+
+
+class Produced(NamedTuple):
+    """A stage output made by a worker, as bytes for the driver to write."""
+
+    name: str
+    data: bytes
+    content_hash: str
+    notes: dict[str, Any] | None = None  # the lineage notes of the output
+
+    def commit(self, final: Path, *, sync_dir: bool = True) -> None:
+        """Write the episode to ``final`` atomically, then its hash record."""
+        write_bytes_atomic(final, self.data, overwrite=True, sync=Sync.FILE)
+        finish_record(final, self.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
 
 
 class Staged(NamedTuple):
@@ -296,10 +316,50 @@ def _smooth(src_path: Path, dst: Path, params: SmoothParams) -> Staged | str:
 # -- running a stage over many episodes -----------------------------------------------------------
 
 
-def _task(args: tuple[str, str, str, Any]) -> Staged | str:
-    stage, src, dst, params = args
-    fn = _extract if stage == "extract-graphs" else _smooth
-    return fn(Path(src), Path(dst), params)  # run_stage commits what is written
+def _up_to_date(stage: str, src: Path, dst: Path, params: ExtractParams | SmoothParams) -> bool:
+    """Whether ``dst`` is already ``stage``'s output of ``src`` with ``params`` (read on the
+    driver; the input is opened only when ``dst`` has a hash record)."""
+    if read_hash_record(dst) is None:
+        return False
+    try:
+        with Episode(src) as ep:
+            h = ep.content_hash()
+    except EdopipeError:
+        return False  # the worker reports the damaged input
+    return is_complete(dst, stage=stage, input_hash=h, params=asdict(params))
+
+
+def _prepare(task: tuple[str, str, Any]) -> tuple[str, str, bytes | str, Any]:
+    """A task as its worker receives it: the input's bytes read on the driver (or, where they
+    cannot be read, the sentence saying so, which the worker raises as the task's error)."""
+    stage, src, params = task
+    try:
+        data: bytes | str = Path(src).read_bytes()
+    except OSError as err:
+        data = f"Cannot read {src} ({err.strerror or err}); check the path and its permissions."
+    return stage, src, data, params
+
+
+def _work(payload: tuple[str, str, bytes | str, Any]) -> Produced:
+    """Run ``stage`` on one input's bytes in a private temporary folder; the output's bytes.
+
+    Error messages name the driver's input, not the worker's copy of it."""
+    stage, src, data, params = payload
+    if isinstance(data, str):
+        raise InputError(data)
+    name = Path(src).name
+    with tempfile.TemporaryDirectory(prefix="edopipe-stage-") as tmp:
+        here = Path(tmp) / "in" / name
+        here.parent.mkdir()
+        here.write_bytes(data)
+        del data
+        fn = _extract if stage == "extract-graphs" else _smooth
+        try:
+            staged = fn(here, Path(tmp) / "out" / name, params)
+        except EdopipeError as err:
+            raise type(err)(str(err).replace(str(here), src)) from None
+        assert isinstance(staged, Staged)  # a fresh folder holds no earlier output
+        return Produced(name, staged.temp.read_bytes(), staged.content_hash, staged.notes)
 
 
 def _distinct_names(inputs: Sequence[Path]) -> list[Path]:
@@ -335,39 +395,45 @@ def run_stage(
     with store_lock(out_dir), ThreadPoolExecutor(1, "edopipe-commit") as committer:
         if any(f.resolve().parent == out_dir.resolve() for f in files):
             raise UsageError(f"--out {out_dir} must differ from the input folder.")
-        tasks = [(stage, str(f), str(out_dir / f.name), params) for f in files]
         clear_episode_temps(out_dir, [f.name for f in files])
-        pending: list[tuple[Path, Staged, Future[None]]] = []
+        tasks = []
+        for f in files:
+            if _up_to_date(stage, f, out_dir / f.name, params):
+                report.skipped.append(out_dir / f.name)
+            else:
+                tasks.append((stage, str(f), params))
+        pending: list[tuple[Path, Path, Produced, Future[None]]] = []
         for task, result in run_tasks(
-            _task,
+            _work,
             tasks,
             executor=executor,
             workers=workers or os.cpu_count() or 1,
             progress=stage,
+            prepare=_prepare,
         ):
             src = Path(task[1])
+            final = out_dir / src.name
             if isinstance(result, BaseException):
                 if not isinstance(result, EdopipeError):
                     raise result
                 report.failed.append((src, str(result)))
                 with contextlib.suppress(FileNotFoundError):
-                    hash_record_path(Path(task[2])).unlink()
-            elif isinstance(result, Staged):
-                pending.append((src, result, committer.submit(result.commit, sync_dir=False)))
+                    hash_record_path(final).unlink()
             else:
-                report.skipped.append(Path(task[2]))
-        for src, staged, done in pending:
+                done = committer.submit(result.commit, final, sync_dir=False)
+                pending.append((src, final, result, done))
+        for src, final, produced, done in pending:
             try:
                 done.result()
             except (OSError, EdopipeError) as err:
                 report.failed.append(
-                    (src, f"{staged.final} could not be put in place ({err}); run the stage again.")
+                    (src, f"{final} could not be put in place ({err}); run the stage again.")
                 )
             else:
-                report.written.append(staged.final)
-                error = (staged.notes or {}).get("graph_error_mm")
+                report.written.append(final)
+                error = (produced.notes or {}).get("graph_error_mm")
                 if isinstance(error, dict):
-                    report.graph_errors[staged.final.name] = error
+                    report.graph_errors[final.name] = error
         if report.written:
             fsync_dir(out_dir)  # the renames of every output and hash record, at once
     return report

@@ -19,6 +19,11 @@ Ray is optional: ``executor="ray"`` connects to the cluster named by ``RAY_ADDRE
 starts a local Ray with ``workers`` CPUs (and shuts it down afterwards) when none is given;
 each task books its :class:`~edopipe.runtime.raytasks.TaskResources` there, and is retried when
 its worker is lost (:mod:`edopipe.runtime.raytasks`).
+
+``prepare`` turns a task into what its worker receives, on the driver, just before the task is
+handed out: a task that carries its inputs' bytes to a worker that shares no disk with the
+driver (extract-graphs, smooth-forces) reads them only then, and at most ``PREPARED_IN_FLIGHT``
+times the workers' count of prepared tasks wait or run at once, which bounds the driver's memory.
 """
 
 from __future__ import annotations
@@ -60,6 +65,7 @@ __all__ = [
 
 T = TypeVar("T")
 R = TypeVar("R")
+PREPARED_IN_FLIGHT = 2  # prepared tasks handed out at once, per worker
 
 
 def default_workers() -> int:
@@ -95,24 +101,32 @@ def _progress(description: str | None, total: int) -> Iterator[Callable[[], None
 
 
 def run_tasks(
-    fn: Callable[[T], R],
+    fn: Callable[[Any], R],
     tasks: Sequence[T],
     *,
     executor: ExecutorKind | str = ExecutorKind.PROCESS,
     workers: int | None = None,
     progress: str | None = None,
     resources: TaskResources | Sequence[TaskResources] = TaskResources(),
+    prepare: Callable[[T], Any] | None = None,
 ) -> Iterator[tuple[T, R | BaseException]]:
-    """Run ``fn`` on every task; yield (task, result or exception) as each one finishes."""
+    """Run ``fn`` on every task (on ``prepare(task)`` when given); yield (task, result or
+    exception) as each one finishes."""
     tasks = list(tasks)
     for i, result in run_graph(
-        fn, tasks, executor=executor, workers=workers, progress=progress, resources=resources
+        fn,
+        tasks,
+        executor=executor,
+        workers=workers,
+        progress=progress,
+        resources=resources,
+        prepare=prepare,
     ):
         yield tasks[i], result
 
 
 def run_graph(
-    fn: Callable[[T], R],
+    fn: Callable[[Any], R],
     tasks: Sequence[T],
     after: Sequence[Iterable[int]] | None = None,
     *,
@@ -120,6 +134,7 @@ def run_graph(
     workers: int | None = None,
     progress: str | None = None,
     resources: TaskResources | Sequence[TaskResources] = TaskResources(),
+    prepare: Callable[[T], Any] | None = None,
 ) -> Iterator[tuple[int, R | BaseException]]:
     """Run ``fn`` on every task, task ``i`` only after the tasks ``after[i]`` have returned.
 
@@ -127,7 +142,8 @@ def run_graph(
     raised, or was itself not run, is not run: its result is a :class:`DependencyFailed`,
     yielded right after the failure that caused it. Indices that are out of range, a task that
     waits for itself, or a cycle raise UsageError before anything runs. ``resources`` is what
-    each task (one record for all, or one per task) books on a Ray node.
+    each task (one record for all, or one per task) books on a Ray node. With ``prepare``, a
+    worker receives ``prepare(task)``, made on the driver when the task is handed out.
     """
     kind = executor_kind(executor)
     if workers is not None and (isinstance(workers, bool) or workers < 1):
@@ -138,18 +154,24 @@ def run_graph(
         return
     graph = TaskGraph(len(tasks), after, by_depth=kind is not ExecutorKind.SERIAL)
     runner: Generator[tuple[int, R | BaseException], None, None]
+    payload = _Payloads(tasks, prepare)
     if kind is ExecutorKind.RAY:
         each = [resources] * len(tasks) if isinstance(resources, TaskResources) else resources
         if len(each) != len(tasks):
             raise UsageError(f"There are {len(tasks)} tasks but resources for {len(each)}.")
-        runner = run_ray(fn, tasks, graph, n_workers, list(each))
+        cap = PREPARED_IN_FLIGHT * n_workers if prepare is not None else None
+        runner = run_ray(fn, payload, graph, n_workers, list(each), cap=cap)
     elif kind is ExecutorKind.PROCESS:
         n = min(n_workers, len(tasks))
         # Without prerequisites every task is queued at once; with them, only as many as there
-        # are workers, so that a task that has just become ready can start before the rest.
-        runner = _run_pool(fn, tasks, graph, n, cap=n if graph.has_prerequisites else None)
+        # are workers, so that a task that has just become ready can start before the rest;
+        # prepared tasks, a few per worker.
+        cap = n if graph.has_prerequisites else None
+        if prepare is not None:
+            cap = PREPARED_IN_FLIGHT * n
+        runner = _run_pool(fn, payload, graph, n, cap=cap)
     else:
-        runner = _run_serial(fn, tasks, graph)
+        runner = _run_serial(fn, payload, graph)
     with _progress(progress, len(tasks)) as advance:
         try:
             for item in runner:
@@ -159,8 +181,23 @@ def run_graph(
             runner.close()
 
 
+class _Payloads:
+    """What the workers receive for task ``i``: the task, or ``prepare(task)`` made only when
+    it is asked for (as the task is handed out), never kept."""
+
+    def __init__(self, tasks: list[Any], prepare: Callable[[Any], Any] | None) -> None:
+        self._tasks, self._prepare = tasks, prepare
+
+    def __len__(self) -> int:
+        return len(self._tasks)
+
+    def __getitem__(self, i: int) -> Any:
+        task = self._tasks[i]
+        return task if self._prepare is None else self._prepare(task)
+
+
 def _run_serial(
-    fn: Callable[[T], R], tasks: list[T], graph: TaskGraph
+    fn: Callable[[T], R], tasks: _Payloads, graph: TaskGraph
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     while (i := graph.pop()) is not None:
         try:
@@ -223,7 +260,7 @@ def _call_marked(fn: Callable[[T], R], marks: str, index: int, task: T) -> R:
 
 def _pool_round(
     fn: Callable[[T], R],
-    tasks: list[T],
+    tasks: _Payloads,
     graph: TaskGraph,
     workers: int,
     marks: str,
@@ -285,7 +322,7 @@ def _pool_round(
 
 
 def _run_pool(
-    fn: Callable[[T], R], tasks: list[T], graph: TaskGraph, workers: int, *, cap: int | None
+    fn: Callable[[T], R], tasks: _Payloads, graph: TaskGraph, workers: int, *, cap: int | None
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     """Process pool. When a worker dies, the tasks that had started are rerun one at a time,
     each alone in a fresh pool, to find the one that kills it; the others are simply rerun."""

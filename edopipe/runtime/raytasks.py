@@ -34,7 +34,7 @@ from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from edopipe.errors import EdopipeError, UsageError
 from edopipe.runtime.allocator import tune_allocator
@@ -162,14 +162,25 @@ def _check_feasible(ray: Any, resources: Sequence[TaskResources], local: bool) -
         logging.getLogger(__name__).warning(f"{text}; it waits until a node that has them joins.")
 
 
+class Indexed(Protocol):
+    """What the runners index tasks in: a list, or the executors' prepared payloads."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int) -> Any: ...
+
+
 def run_ray(
-    fn: Callable[[T], R],
-    tasks: list[T],
+    fn: Callable[[Any], R],
+    tasks: Indexed,
     graph: TaskGraph,
     workers: int,
     resources: Sequence[TaskResources],
+    *,
+    cap: int | None = None,
 ) -> Generator[tuple[int, R | BaseException], None, None]:
-    """Run the tasks of ``graph`` as Ray tasks (see the module docstring); yield results."""
+    """Run the tasks of ``graph`` as Ray tasks (see the module docstring); yield results. At
+    most ``cap`` tasks are submitted at once (None: every task that may start)."""
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -189,7 +200,7 @@ def run_ray(
         refs: dict[Any, int] = {}
 
         def fill() -> None:  # Ray queues and places the tasks itself: submit all that may start
-            while (i := graph.pop()) is not None:
+            while (cap is None or len(refs) < cap) and (i := graph.pop()) is not None:
                 r = resources[i]
                 call = remote.options(num_cpus=r.cpus, num_gpus=r.gpus, max_retries=RETRIES)
                 refs[call.remote(fn, driver, tasks[i])] = i

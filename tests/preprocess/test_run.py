@@ -326,15 +326,14 @@ def test_a_failed_commit_is_reported_for_its_episode_and_leaves_no_partial_file(
 
     for i in range(3):
         sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
-    real = edopipe.preprocess.run.commit
+    real = edopipe.preprocess.run.write_bytes_atomic
 
-    def commit(tmp: Path, final: Path, *, sync_dir: bool = True) -> None:
-        if final.name.startswith("s1."):
-            Path(tmp).unlink()  # as commit() leaves it when fsync or rename fails
+    def write(final: Path, data: bytes, **kw: Any) -> None:
+        if final.name.startswith("s1."):  # the driver's write of what the worker made
             raise OSError(28, "No space left on device")
-        real(tmp, final, sync_dir=sync_dir)
+        real(final, data, **kw)
 
-    monkeypatch.setattr(edopipe.preprocess.run, "commit", commit)
+    monkeypatch.setattr(edopipe.preprocess.run, "write_bytes_atomic", write)
     out = tmp_path / "out"
     report = run_stage("extract-graphs", [tmp_path / "in"], out, ExtractParams(), executor="serial")
     assert sorted(p.name for p in report.written) == ["s0.lift.mcap", "s2.lift.mcap"]

@@ -50,6 +50,34 @@ def check_squares(results: dict[int, object]) -> None:
             assert r == x * x
 
 
+def negate(x: int) -> int:
+    time.sleep(0.02)
+    return -x
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_prepared_tasks_are_made_as_they_are_handed_out_a_few_per_worker(executor: str) -> None:
+    # What a worker receives is made on the driver only when the task is handed out, so that a
+    # task carrying an episode's bytes holds them only while it waits or runs.
+    prepared: list[int] = []
+    in_flight: list[int] = []
+    finished = 0
+
+    def prepare(x: int) -> int:
+        prepared.append(x)
+        in_flight.append(len(prepared) - finished)
+        return 10 * x
+
+    results = []
+    for task, result in run_tasks(negate, list(range(12)), executor=executor, workers=2,
+                                  prepare=prepare):  # fmt: skip
+        finished += 1
+        results.append((task, result))
+    assert sorted(results) == [(x, -10 * x) for x in range(12)]  # the task, with its result
+    assert sorted(prepared) == list(range(12))
+    assert max(in_flight) <= (1 if executor == "serial" else 4), in_flight
+
+
 def test_serial_returns_errors_and_keeps_going() -> None:
     results = list(run_tasks(square, list(range(6)), executor="serial"))
     assert [t for t, _ in results] == list(range(6))  # serial keeps task order

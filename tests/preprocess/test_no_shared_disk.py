@@ -1,0 +1,151 @@
+"""extract-graphs and smooth-forces on a Ray node that cannot see the driver's disk.
+
+On one machine every Ray node shares the filesystem, so the worker node here starts in a mount
+namespace of its own (``unshare -m``, as root, which CI is) with an empty tmpfs over the test's
+folder, where the driver keeps its inputs and its store. Any use of a driver path by a worker
+then fails; the head node books no CPU, so every task runs on that worker node.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from edopipe.preprocess.params import ExtractParams, SmoothParams
+from edopipe.preprocess.run import run_stage
+from tests.preprocess.test_run import sim_episode
+
+pytestmark = pytest.mark.slow
+
+RAY = Path(sys.executable).with_name("ray")
+
+DRIVER = """
+import json, os, sys
+from pathlib import Path
+import ray
+from edopipe.preprocess.params import ExtractParams, SmoothParams
+from edopipe.preprocess.run import run_stage
+
+hidden = sys.argv[1]
+ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
+seen = ray.get(ray.remote(num_cpus=1)(lambda p: os.path.exists(p)).remote(hidden + "/in"))
+ray.shutdown()
+root = Path(hidden)
+g = run_stage("extract-graphs", [root / "in"], root / "ray" / "g", ExtractParams(),
+              executor="ray", workers=2)
+s = run_stage("smooth-forces", [root / "ray" / "g"], root / "ray" / "s", SmoothParams(),
+              executor="ray", workers=2)
+print(json.dumps({"worker_sees_driver_folder": seen,
+                  "failed": [why for _, why in g.failed + s.failed],
+                  "written": len(g.written) + len(s.written)}))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _can_unshare() -> bool:
+    if os.geteuid() != 0 or shutil.which("unshare") is None or not RAY.is_file():
+        return False
+    done = subprocess.run(["unshare", "-m", "true"], capture_output=True)
+    return done.returncode == 0
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[str]:
+    """A Ray head that books no CPU, and a worker node that sees an empty ``tmp_path``; the
+    head's address."""
+    if not _can_unshare():
+        pytest.skip("needs root, unshare and ray to start a node in its own mount namespace")
+    port = _free_port()
+    address = f"127.0.0.1:{port}"
+    temp = Path(tempfile.mkdtemp(prefix="edr-", dir="/tmp"))  # short: Ray's socket paths
+    common = ["--disable-usage-stats", "--block"]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    head = subprocess.Popen(
+        [str(RAY), "start", "--head", f"--port={port}", "--num-cpus=0",
+         "--include-dashboard=false", f"--temp-dir={temp / 'head'}", *common],
+        start_new_session=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    node = None
+    try:
+        time.sleep(5)
+        hide = f"mount -t tmpfs tmpfs {tmp_path} && exec {RAY} start --address={address} " \
+            f"--num-cpus=2 --temp-dir={temp / 'node'} {' '.join(common)}"  # fmt: skip
+        node = subprocess.Popen(
+            ["unshare", "-m", "--propagation", "private", "sh", "-c", hide],
+            start_new_session=True, env=env, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        deadline = time.monotonic() + 60
+        status = ""
+        while time.monotonic() < deadline:
+            done = subprocess.run(
+                [str(RAY), "status", f"--address={address}"], capture_output=True, text=True
+            )
+            status = done.stdout
+            if "2.0 CPU" in status or "0.0/2.0 CPU" in status:
+                break
+            time.sleep(1)
+        else:
+            pytest.fail(f"the worker node did not join the cluster: {status[-800:]}")
+        yield address
+    finally:
+        if node is not None:
+            _stop(node)
+        _stop(head)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_workers_that_cannot_see_the_driver_s_disk_give_the_serial_bytes(
+    cluster: str, tmp_path: Path
+) -> None:
+    for i in range(3):
+        sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER)
+    env = {**os.environ, "RAY_ADDRESS": cluster, "RAY_USAGE_STATS_ENABLED": "0"}
+    done = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    # the worker node really cannot open the driver's files, and nothing failed for it
+    assert result == {"worker_sees_driver_folder": False, "failed": [], "written": 6}
+    g = run_stage("extract-graphs", [tmp_path / "in"], tmp_path / "serial" / "g",
+                  ExtractParams(), executor="serial")  # fmt: skip
+    run_stage("smooth-forces", [tmp_path / "serial" / "g"], tmp_path / "serial" / "s",
+              SmoothParams(), executor="serial")  # fmt: skip
+    assert len(g.written) == 3
+    for kind in ("g", "s"):
+        serial = sorted((tmp_path / "serial" / kind).iterdir())
+        assert [p.name for p in serial] == sorted(
+            p.name for p in (tmp_path / "ray" / kind).iterdir()
+        )
+        for p in serial:
+            assert p.read_bytes() == (tmp_path / "ray" / kind / p.name).read_bytes(), p.name
