@@ -121,3 +121,20 @@ def test_the_script_names_what_it_left(tmp_path: Path) -> None:
     finally:
         departures.README = old
     assert readme.read_text(encoding="utf-8") == README.read_text(encoding="utf-8")
+
+
+def test_a_script_writes_its_table_only_between_its_markers(tmp_path: Path) -> None:
+    import pytest
+
+    from benchmarks.__main__ import table
+    from benchmarks.common import Row, write_block
+
+    doc = tmp_path / "doc.md"
+    doc.write_text("a\n<!-- bench:x -->\nold\n<!-- /bench:x -->\nb\n", encoding="utf-8")
+    rows = [Row("job", 2.0, 4.0, "s", "<= 1.5x", lower_is_better=True, note="n")]
+    write_block(doc, "bench:x", table(rows))
+    text = doc.read_text(encoding="utf-8")
+    assert text.startswith("a\n<!-- bench:x -->\n| benchmark |") and text.endswith("-->\nb\n")
+    assert "| job |            2 |            4 | s | 0.50x | <= 1.5x | n" in text
+    with pytest.raises(ValueError, match="has no <!-- bench:y --> ... <!-- /bench:y --> block"):
+        write_block(doc, "bench:y", "t")
