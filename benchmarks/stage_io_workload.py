@@ -9,6 +9,7 @@ of 2 workers, and writes the wall times as JSON.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,8 @@ from pathlib import Path
 
 def main(tree: str, sim_dir: str, real_dir: str, work: str, out: str) -> None:
     sys.path.insert(0, tree)
+    # the pool's workers are fresh interpreters: they must import the same tree
+    os.environ["PYTHONPATH"] = os.pathsep.join([tree, os.environ.get("PYTHONPATH", "")])
     import edopipe
     from edopipe.preprocess.params import ExtractParams, SmoothParams
     from edopipe.preprocess.run import run_stage
