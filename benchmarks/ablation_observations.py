@@ -65,8 +65,9 @@ class Job:
     sampling: str
     seed: int
     epochs: int
-    explore_scale: str = "global"  # the inputs study sets both; the other study uses the defaults
-    explore_forces: bool = False
+    # the inputs study sets both; the observations study reads the trainer's defaults
+    explore_scale: str = str(train_default("explore_scale"))
+    explore_forces: bool = bool(train_default("explore_forces"))
 
 
 def _train(job: Job) -> Path:
