@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -37,29 +38,42 @@ _state: dict[str, ModuleType | None] = {}
 
 
 def _build() -> ModuleType | None:
+    """Build (or load the cached build of) the kernels with torch's ``cpp_extension.load``.
+
+    torch rebuilds an extension whose source path changed, so a second copy of edopipe (a
+    wheel in another venv, a copy of the package) would compile the same source again, for a
+    minute. The source is compiled from a copy at a path keyed by its digest, in torch's
+    build root, so every copy of the same source shares one build."""
     import hashlib
 
-    from torch.utils.cpp_extension import load
+    from torch.utils.cpp_extension import get_default_build_root, load
 
-    digest = hashlib.sha256(_SOURCE.read_bytes()).hexdigest()[:12]
+    code = _SOURCE.read_bytes()
+    digest = hashlib.sha256(code).hexdigest()[:12]
     # Vector instructions only where this CPU has them; the capability is part of the name, so
     # a build cached in a home folder shared with other machines is reused only where it runs.
     capability = torch.backends.cpu.get_cpu_capability().lower()
     flags = ["-O3", "-mavx2", "-mfma"] if capability in ("avx2", "avx512") else ["-O3"]
     name = f"edopipe_edge_kernels_{digest}_{capability}"
     try:
-        from torch.utils.cpp_extension import _get_build_directory
-
-        if not any(Path(_get_build_directory(name, verbose=False)).glob("*.so")):
+        # one build per Python and torch, as torch's own default folder keeps them
+        abi = f"py{sys.version_info.major}{sys.version_info.minor}_torch{torch.__version__}"
+        build = Path(get_default_build_root()) / abi / name
+        build.mkdir(parents=True, exist_ok=True)
+        source = build / f"{name}.cpp"
+        if not source.is_file() or source.read_bytes() != code:
+            # a cache file, replaced whole (the model layer imports no edopipe.io)
+            scratch = source.with_name(f".{source.name}.{os.getpid()}")
+            scratch.write_bytes(code)
+            os.replace(scratch, source)
+        if not any(build.glob("*.so")):
             # The one long pause of a first run on a machine: say what it is.
             log.info("edopipe: building the CPU edge kernels (once per machine, about a minute)...")
-    except Exception:  # a private torch helper: the notice is optional
-        pass
-    try:
         return load(
             name=name,
-            sources=[str(_SOURCE)],
+            sources=[str(source)],
             extra_cflags=flags,
+            build_directory=str(build),
             verbose=False,
         )
     except Exception as err:  # no compiler, no ninja, no headers: fall back, say so once

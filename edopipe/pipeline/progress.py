@@ -22,9 +22,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from edopipe.runtime.bars import bar
+from edopipe.train.layout import LOG_NAME as LOG_FILE
+from edopipe.train.layout import METRICS_NAME
 
-METRICS_NAME = "metrics.jsonl"  # edopipe.train.METRICS_NAME, not imported: torch stays unloaded
-LOG_FILE = "train.log"  # edopipe.train.LOG_NAME, likewise
 _POLL_S = 0.5
 
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import shutil
 import time
@@ -64,11 +65,13 @@ from edopipe.pipeline.file import Pipeline, StageDecl, load_pipeline
 from edopipe.pipeline.spec import STAGES, ParamFile, StageSpec
 from edopipe.store.files import MANIFEST_NAME, sha256_file, tree_files
 from edopipe.store.ids import version_id
-from edopipe.store.layout import REFS_DIR, clear_partials
+from edopipe.store.layout import REFS_DIR, clear_partials, resumable_partial
 from edopipe.store.manifest import InputRef, Manifest, write_manifest
 
 if TYPE_CHECKING:
     from edopipe.pipeline.mirror import StoreMirror
+
+log = logging.getLogger(__name__)
 
 STAGE_ORDER = (
     "simulate",
@@ -333,7 +336,7 @@ def run(
     mirror = mirror_of(pipe)
     runs: list[StageRun] = []
     with store_lock(root), mirror.lock() if mirror is not None else contextlib.nullcontext():
-        cleared = clear_partials(root)
+        cleared = clear_partials(root, keep={n for n, sp in STAGES.items() if sp.resumable})
         outputs: dict[str, StageOutput] = {}
         at_url: dict[str, Manifest] = {}  # stages whose files are only at the store's URL
         for i, d in enumerate(decls):
@@ -412,12 +415,20 @@ def _cached(final: Path, force: bool) -> tuple[StageStatus, str]:
 
 def _build(pipe: Pipeline, d: StageDecl, spec: StageSpec, key: StageKey, final: Path) -> Manifest:
     """Run the stage into a fresh ``.partial-<pid>`` folder, write its manifest last, and
-    rename it into place (replacing a corrupt or forced old version); its manifest."""
+    rename it into place (replacing a corrupt or forced old version); its manifest.
+
+    A resumable stage (the train stage) goes on in what an interrupted attempt at the same
+    version left instead (:func:`~edopipe.store.layout.resumable_partial`), and a failure
+    leaves its folder for the next attempt; ``gc`` removes it once its writer is gone."""
     vid = key.version_id
     tmp = final.parent / f".{vid}.partial-{os.getpid()}"
-    if tmp.exists():
+    if tmp.exists() and not spec.resumable:
         shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    left = resumable_partial(final.parent, vid) if spec.resumable and not tmp.exists() else None
+    if left is not None:
+        os.replace(left, tmp)
+        log.info(f"{d.id}: resuming the unfinished output {left.name} of an interrupted run")
+    tmp.mkdir(parents=True, exist_ok=True)
     where = f"Stage {d.id!r} ({d.stage}, version {vid}) of {pipe.name}"
     try:
         _execute(spec, key.stage_params(d), list(key.paths), tmp, where, vid)
@@ -430,7 +441,8 @@ def _build(pipe: Pipeline, d: StageDecl, spec: StageSpec, key: StageKey, final: 
             inputs=key.refs,
         )
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not spec.resumable:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     old = final.parent / f".{vid}.old-{os.getpid()}"
     if final.exists():

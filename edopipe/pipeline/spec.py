@@ -129,6 +129,7 @@ class StageSpec:
     file_params: tuple[FileParam, ...] = ()
     params: Callable[[], Sequence[Param]] | None = None
     identity: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None
+    resumable: bool = False
 
     def keyed_params(self, params: Mapping[str, Any]) -> dict[str, Any]:
         """The parameters that enter the stage's version id: all but the execution ones, and
@@ -170,6 +171,7 @@ def register_stage(
     file_params: Sequence[FileParam] = (),
     params: Callable[[], Sequence[Param]] | None = None,
     identity: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
+    resumable: bool = False,
 ) -> StageSpec:
     """Register (or with ``replace`` re-register) a stage callable under ``name``.
 
@@ -182,6 +184,9 @@ def register_stage(
     record, :func:`record_params`, or the library function's keywords, :func:`keyword_params`;
     see :meth:`StageSpec.accepted`). ``identity`` gives the keys of execution parameters that
     change the output's bytes, which then enter its version id (:meth:`StageSpec.keyed_params`).
+    A ``resumable`` stage finds what an interrupted attempt at the same version left in its
+    output folder (the runner keeps it, rather than starting from an empty one) and redoes
+    only the missing work; its outputs must then be the same bytes as an uninterrupted run's.
     """
     if not replace and name in STAGES:
         raise ConfigError(f"A stage named {name!r} is already registered.")
@@ -198,6 +203,7 @@ def register_stage(
         file_params=tuple(file_params),
         params=params,
         identity=identity,
+        resumable=resumable,
     )
     STAGES[name] = spec
     return spec

@@ -50,12 +50,22 @@ from edopipe.io.atomic import pid_alive
 from edopipe.runtime.allocator import tune_allocator
 from edopipe.runtime.bars import bar
 from edopipe.runtime.graph import DependencyFailed, TaskGraph, WorkerCrashed
+from edopipe.runtime.inbox import (
+    POLL_S,
+    Inbox,
+    LocalInbox,
+    PoolInbox,
+    RayInbox,
+    Told,
+    keep_pool_queue,
+)
 from edopipe.runtime.raytasks import TaskResources, run_ray
 
 __all__ = [
     "DependencyFailed",
     "ExecutorKind",
     "TaskResources",
+    "Told",
     "WorkerCrashed",
     "default_workers",
     "executor_kind",
@@ -135,6 +145,7 @@ def run_graph(
     progress: str | None = None,
     resources: TaskResources | Sequence[TaskResources] = TaskResources(),
     prepare: Callable[[T], Any] | None = None,
+    listen: Callable[[Any], None] | None = None,
 ) -> Iterator[tuple[int, R | BaseException]]:
     """Run ``fn`` on every task, task ``i`` only after the tasks ``after[i]`` have returned.
 
@@ -143,7 +154,11 @@ def run_graph(
     yielded right after the failure that caused it. Indices that are out of range, a task that
     waits for itself, or a cycle raise UsageError before anything runs. ``resources`` is what
     each task (one record for all, or one per task) books on a Ray node. With ``prepare``, a
-    worker receives ``prepare(task)``, made on the driver when the task is handed out.
+    worker receives ``prepare(task)``, made on the driver when the task is handed out. With
+    ``listen``, a worker receives a :class:`~edopipe.runtime.inbox.Told` (the payload and a
+    ``tell`` to call with picklable messages), and ``listen`` is called in this thread with
+    each message, every message of a task before its result is yielded
+    (:mod:`edopipe.runtime.inbox`).
     """
     kind = executor_kind(executor)
     if workers is not None and (isinstance(workers, bool) or workers < 1):
@@ -154,13 +169,14 @@ def run_graph(
         return
     graph = TaskGraph(len(tasks), after, by_depth=kind is not ExecutorKind.SERIAL)
     runner: Generator[tuple[int, R | BaseException], None, None]
-    payload = _Payloads(tasks, prepare)
+    inbox = _inbox(kind, listen, getattr(fn, "__module__", ""))
+    payload = _Payloads(tasks, prepare, inbox)
     if kind is ExecutorKind.RAY:
         each = [resources] * len(tasks) if isinstance(resources, TaskResources) else resources
         if len(each) != len(tasks):
             raise UsageError(f"There are {len(tasks)} tasks but resources for {len(each)}.")
         cap = PREPARED_IN_FLIGHT * n_workers if prepare is not None else None
-        runner = run_ray(fn, payload, graph, n_workers, list(each), cap=cap)
+        runner = run_ray(fn, payload, graph, n_workers, list(each), cap=cap, inbox=inbox)
     elif kind is ExecutorKind.PROCESS:
         n = min(n_workers, len(tasks))
         # Without prerequisites every task is queued at once; with them, only as many as there
@@ -169,7 +185,7 @@ def run_graph(
         cap = n if graph.has_prerequisites else None
         if prepare is not None:
             cap = PREPARED_IN_FLIGHT * n
-        runner = _run_pool(fn, payload, graph, n, cap=cap)
+        runner = _run_pool(fn, payload, graph, n, cap=cap, inbox=inbox)
     else:
         runner = _run_serial(fn, payload, graph)
     with _progress(progress, len(tasks)) as advance:
@@ -179,21 +195,38 @@ def run_graph(
                 yield item
         finally:
             runner.close()
+            if inbox is not None:
+                inbox.close()
+
+
+def _inbox(kind: ExecutorKind, listen: Callable[[Any], None] | None, module: str) -> Inbox | None:
+    """The inbox of the executor, when the driver listens to its tasks."""
+    if listen is None:
+        return None
+    if kind is ExecutorKind.RAY:
+        return RayInbox(listen)
+    if kind is ExecutorKind.PROCESS:
+        return PoolInbox(listen, _mp_context(module))
+    return LocalInbox(listen)
 
 
 class _Payloads:
     """What the workers receive for task ``i``: the task, or ``prepare(task)`` made only when
-    it is asked for (as the task is handed out), never kept."""
+    it is asked for (as the task is handed out), never kept; with an inbox, wrapped in a
+    :class:`Told`."""
 
-    def __init__(self, tasks: list[Any], prepare: Callable[[Any], Any] | None) -> None:
-        self._tasks, self._prepare = tasks, prepare
+    def __init__(
+        self, tasks: list[Any], prepare: Callable[[Any], Any] | None, inbox: Inbox | None = None
+    ) -> None:
+        self._tasks, self._prepare, self.inbox = tasks, prepare, inbox
 
     def __len__(self) -> int:
         return len(self._tasks)
 
     def __getitem__(self, i: int) -> Any:
         task = self._tasks[i]
-        return task if self._prepare is None else self._prepare(task)
+        payload = task if self._prepare is None else self._prepare(task)
+        return payload if self.inbox is None else Told(payload, self.inbox.tell())
 
 
 def _run_serial(
@@ -220,7 +253,7 @@ def _mp_context(preload: str) -> Any:
 _PR_SET_PDEATHSIG = 1
 
 
-def _worker_init(owner: int) -> None:
+def _worker_init(owner: int, queue: Any = None) -> None:
     """Initialise a pool worker: tune the allocator, and exit when the pool's owner dies.
 
     A worker's parent is the forkserver, not the process that owns the pool, so two watches:
@@ -229,6 +262,8 @@ def _worker_init(owner: int) -> None:
     Without them a killed ``edopipe`` leaves its workers, blocked on the task queue, for good.
     """
     tune_allocator()
+    if queue is not None:
+        keep_pool_queue(queue)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None, use_errno=True)
@@ -266,6 +301,7 @@ def _pool_round(
     marks: str,
     cap: int | None,
     alone: int | None,
+    inbox: Inbox | None = None,
 ) -> Generator[tuple[int, R | BaseException], None, list[int]]:
     """Run ready tasks (or only ``alone``) in one pool, starting each as the graph allows, at
     most ``cap`` at a time; yield results; return the tasks lost to a broken pool."""
@@ -274,7 +310,7 @@ def _pool_round(
         max_workers=workers,
         mp_context=_mp_context(getattr(fn, "__module__", "")),
         initializer=_worker_init,
-        initargs=(os.getpid(),),
+        initargs=(os.getpid(), inbox.queue if isinstance(inbox, PoolInbox) else None),
     )
     running: dict[Future[R], int] = {}
     broken = False
@@ -300,7 +336,9 @@ def _pool_round(
         else:
             fill()
         while running:
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            done, _ = wait(running, POLL_S if inbox else None, return_when=FIRST_COMPLETED)
+            if inbox is not None:
+                inbox.drain()  # before any result: a task's messages come first
             for fut in sorted(done, key=running.__getitem__):
                 i = running.pop(fut)
                 try:
@@ -322,7 +360,13 @@ def _pool_round(
 
 
 def _run_pool(
-    fn: Callable[[T], R], tasks: _Payloads, graph: TaskGraph, workers: int, *, cap: int | None
+    fn: Callable[[T], R],
+    tasks: _Payloads,
+    graph: TaskGraph,
+    workers: int,
+    *,
+    cap: int | None,
+    inbox: Inbox | None = None,
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     """Process pool. When a worker dies, the tasks that had started are rerun one at a time,
     each alone in a fresh pool, to find the one that kills it; the others are simply rerun."""
@@ -332,7 +376,7 @@ def _run_pool(
         while graph.ready or suspects:
             alone = None if graph.ready else suspects.pop(0)
             lost = yield from _pool_round(
-                fn, tasks, graph, 1 if alone is not None else workers, marks, cap, alone
+                fn, tasks, graph, 1 if alone is not None else workers, marks, cap, alone, inbox
             )
             if not lost:
                 futile = 0

@@ -39,6 +39,7 @@ from typing import Any, Protocol, TypeVar
 from edopipe.errors import EdopipeError, UsageError
 from edopipe.runtime.allocator import tune_allocator
 from edopipe.runtime.graph import TaskGraph, WorkerCrashed
+from edopipe.runtime.inbox import POLL_S, Inbox
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -178,9 +179,11 @@ def run_ray(
     resources: Sequence[TaskResources],
     *,
     cap: int | None = None,
+    inbox: Inbox | None = None,
 ) -> Generator[tuple[int, R | BaseException], None, None]:
     """Run the tasks of ``graph`` as Ray tasks (see the module docstring); yield results. At
-    most ``cap`` tasks are submitted at once (None: every task that may start)."""
+    most ``cap`` tasks are submitted at once (None: every task that may start). ``inbox`` is
+    drained while the tasks run and before each result."""
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -207,7 +210,10 @@ def run_ray(
 
         fill()
         while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
+            wait = {"timeout": POLL_S} if inbox is not None else {}
+            done, _ = ray.wait(list(refs), num_returns=1, **wait)
+            if inbox is not None:
+                inbox.drain()  # before any result: a task's messages come first
             for ref in done:
                 i = refs.pop(ref)
                 try:

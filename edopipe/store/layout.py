@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,9 @@ def safe_name(value: Any, what: str, where: str) -> str:
     return value
 
 
-def clear_partials(store: Path) -> list[str]:
+def clear_partials(store: Path, keep: Collection[str] = ()) -> list[str]:
+    """Remove the leftovers of dead writers in every stage folder of ``store``; a stage named
+    in ``keep`` keeps its unfinished outputs (``.partial-``), which it resumes from."""
     cleared: list[str] = []
     if not store.is_dir():
         return cleared
@@ -46,9 +49,22 @@ def clear_partials(store: Path) -> list[str]:
             m = _LEFTOVER.fullmatch(p.name)
             # Only a leftover whose owner is provably gone: a live owner is still writing it.
             if m and int(m["pid"]) != os.getpid() and not pid_alive(int(m["pid"])):
+                if stage_dir.name in keep and ".partial-" in p.name:
+                    continue
                 shutil.rmtree(p, ignore_errors=True)
                 cleared.append(f"{stage_dir.name}/{p.name}")
     return cleared
+
+
+def resumable_partial(stage_dir: Path, version: str) -> Path | None:
+    """The newest unfinished output of ``version`` a dead writer left in ``stage_dir``
+    (``.<version>.partial-<pid>``), for a resumable stage to go on from; None if none."""
+    found = []
+    for p in stage_dir.glob(f".{version}.partial-*") if stage_dir.is_dir() else ():
+        m = _LEFTOVER.fullmatch(p.name)
+        if m and p.is_dir() and int(m["pid"]) != os.getpid() and not pid_alive(int(m["pid"])):
+            found.append((p.stat().st_mtime_ns, p.name, p))
+    return max(found)[2] if found else None
 
 
 _LEFTOVER = re.compile(r"\..+\.(?:partial|old)-(?P<pid>[0-9]{1,10})")

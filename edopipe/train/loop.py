@@ -11,7 +11,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -160,6 +160,7 @@ def run_epochs(
     start: Checkpoint | None,
     info: Mapping[str, Any],
     progress: bool,
+    on_epoch: Callable[[int, tuple[str, ...]], None] | None = None,
 ) -> _Outcome:
     cfg, out_dir = plan.config, plan.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -207,17 +208,20 @@ def run_epochs(
                     best_state = trainer.model_state()
                 mlog.write(_metric_line(_epoch_row(epoch, values, res, val is not None, trainer)))
                 mlog.flush()
+                saved: tuple[str, ...] = ()
                 if epoch % plan.checkpoint_every == 0 or epoch == cfg.epochs:
                     # best.pt first: last.pt never names a best epoch that is not on disk
                     if best_state is not None:
                         _save(plan, res, info, "best", res.best_epoch, best_state)
                         best_state = None
+                        saved = (BEST_CHECKPOINT,)
                     state, opt, sched = (
                         trainer.model_state(),
                         trainer.opt_state(),
                         trainer.sched_state(),
                     )
                     _save(plan, res, info, "last", epoch, state, opt, sched)
+                    saved = (*saved, LAST_CHECKPOINT)
                 shown = f"loss {res.train_loss:.4g}" + (
                     f" val {res.val_loss:.4g}" if val is not None else ""
                 )
@@ -226,6 +230,9 @@ def run_epochs(
                     f"({time.perf_counter() - t0:.3f} s)\n"
                 )
                 prog.update(task, advance=1, loss=escape(shown))
+                if on_epoch is not None:
+                    log.flush()
+                    on_epoch(epoch, saved)
     return res
 
 
@@ -459,6 +466,7 @@ def train(
     T_max: int | None = train_default("T_max"),
     explore_scale: str = train_default("explore_scale"),
     explore_forces: bool = train_default("explore_forces"),
+    on_epoch: Callable[[int, tuple[str, ...]], None] | None = None,
 ) -> TrainResult:
     """Train one model on an export's train split into ``out_dir``; return its metrics.
 
@@ -479,6 +487,9 @@ def train(
     ``checkpoint_every`` epochs (and after the last) best.pt and last.pt are written.
     ``schedule`` (constant, cosine or onecycle) shapes the lr after a linear warm-up of
     ``warmup_epochs`` (None: 0, 5 % or 30 % of the epochs, :mod:`edopipe.train.schedule`).
+    ``on_epoch(epoch, saved)`` is called after each epoch's lines are in metrics.jsonl and
+    train.log, with the checkpoint files it wrote (best.pt, last.pt; none between
+    checkpoints): the train stage sends them to its driver from there.
     """
     hyper = hyperparameters(locals())  # the keywords of TrainParams, as given
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
@@ -500,7 +511,7 @@ def train(
     data = _load_data(plan)
     model, loaded = _new_model(plan, start, data["train"])
     info = {"init_rel": plan.init_rel, "init_loaded": loaded}
-    res = run_epochs(plan, model, data, start, info, progress)
+    res = run_epochs(plan, model, data, start, info, progress, on_epoch)
     return _finish(plan, model, res, loaded, start)
 
 

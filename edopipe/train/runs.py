@@ -23,6 +23,13 @@ from edopipe.io.atomic import atomic_output
 from edopipe.io.jsonio import jsonable, read_json
 from edopipe.model import EdoNet, InverseModel
 from edopipe.train.config import TrainConfig
+from edopipe.train.layout import (
+    BEST_CHECKPOINT,
+    LAST_CHECKPOINT,
+    LOG_NAME,
+    METRICS_NAME,
+    RUN_CARD_NAME,
+)
 from edopipe.train.trainer import build_model
 
 __all__ = [
@@ -47,11 +54,6 @@ RUN_SCHEMA = "edopipe.run"
 RUN_SCHEMA_VERSION = "1.2"  # 1.1: ground_truth; 1.2: schedule, loss_curve
 CHECKPOINT_FORMAT = "edopipe.checkpoint"
 CHECKPOINT_VERSION = "1.1"  # 1.1: scheduler (last.pt of a scheduled run)
-RUN_CARD_NAME = "run.json"
-METRICS_NAME = "metrics.jsonl"
-LOG_NAME = "train.log"
-BEST_CHECKPOINT = "best.pt"
-LAST_CHECKPOINT = "last.pt"
 
 
 @dataclass(frozen=True)

@@ -179,6 +179,30 @@ def test_kernels_are_off_when_the_environment_says_so(monkeypatch: pytest.Monkey
         kernels._state.update(saved)
 
 
+def test_every_copy_of_the_source_shares_one_build(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """torch rebuilds an extension whose source path changed: a second copy of edopipe (a
+    wheel in another venv) compiles from the same digest-named copy of the source."""
+    import torch.utils.cpp_extension as cpp
+
+    calls: list[dict[str, object]] = []
+    monkeypatch.setattr(cpp, "get_default_build_root", lambda: str(tmp_path / "root"))
+    monkeypatch.setattr(cpp, "load", lambda **kw: calls.append(kw))
+    other = tmp_path / "copy" / "edge_kernels.cpp"
+    other.parent.mkdir()
+    other.write_bytes(kernels._SOURCE.read_bytes())
+    kernels._build()
+    monkeypatch.setattr(kernels, "_SOURCE", other)
+    kernels._build()
+    first, second = calls
+    assert first["sources"] == second["sources"]
+    assert first["build_directory"] == second["build_directory"]
+    (source,) = first["sources"]  # type: ignore[misc]
+    assert Path(source).read_bytes() == other.read_bytes()
+    assert Path(source).parent == Path(str(first["build_directory"]))
+
+
 def test_the_first_build_and_its_failure_are_logged_never_printed(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
@@ -190,7 +214,7 @@ def test_the_first_build_and_its_failure_are_logged_never_printed(
     def no_compiler(**_: object) -> None:
         raise OSError("g++ not found")
 
-    monkeypatch.setattr(cpp, "_get_build_directory", lambda name, verbose: str(tmp_path))
+    monkeypatch.setattr(cpp, "get_default_build_root", lambda: str(tmp_path))
     monkeypatch.setattr(cpp, "load", no_compiler)
     assert kernels._build() is None
     assert log_lines == [

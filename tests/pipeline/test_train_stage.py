@@ -334,3 +334,96 @@ def test_a_run_on_a_gpu_has_a_version_id_of_its_own_and_books_a_gpu(tmp_path: Pa
     on_gpu = _TrainRun(**run_on, device="cuda:1").resources()  # type: ignore[arg-type]
     on_cpu = _TrainRun(**run_on, device="cpu").resources()  # type: ignore[arg-type]
     assert (on_gpu.cpus, on_gpu.gpus) == (3, 1) and (on_cpu.cpus, on_cpu.gpus) == (3, 0)
+
+
+def test_an_interrupted_stage_keeps_its_finished_runs_and_resumes_the_others(
+    export: Path, serial: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    log_lines: list[str],
+) -> None:  # fmt: skip
+    """The driver writes every run's checkpoints as they come; an attempt cut short keeps what
+    finished and resumes each run that has a checkpoint, to the bytes of an uninterrupted run."""
+    from edopipe.pipeline.stages import train as stage
+
+    write = stage._write_run_files
+    cut = {"b2l": 1}  # after the driver has written b2l's files of epoch 1
+
+    def interrupted(run_dir: Path, files: Any) -> None:
+        write(run_dir, files)
+        names = [n for n, _ in files]
+        if cut.get(run_dir.name) and "last.pt" in names and "run.json" not in names:
+            cut[run_dir.name] -= 1
+            if not cut[run_dir.name]:
+                raise OSError("the driver went away")
+
+    monkeypatch.setattr(stage, "_write_run_files", interrupted)
+    out = tmp_path / "train"
+    with pytest.raises(PartialFailure, match="b2l: OSError"):
+        _train(export, out, runs=RUNS, executor="serial")
+    b2l = out / "b2l"
+    assert (b2l / "last.pt").is_file() and not (b2l / "run.json").exists()
+    assert len((b2l / "metrics.jsonl").read_text().splitlines()) == 1
+    monkeypatch.setattr(stage, "_write_run_files", write)
+    log_lines.clear()
+    train_stage(_inputs(export), out, {"epochs": 2, "T": 4, "device": "cpu", "runs": RUNS,
+                                       "executor": "serial"})  # fmt: skip
+    err = "\n".join(log_lines)
+    assert "train: 3 run(s) kept from an interrupted attempt of the stage" in err
+    assert re.search(r"run b2l done in [\d.]+ s \(resumed from epoch 1\)", err), err
+    for name in ("edo-bandage", "nc-lift", "b2l", "inv"):
+        _same_bytes(serial / name, out / name)
+
+
+@pytest.mark.usefixtures("episodes_stage")
+def test_a_driver_killed_mid_train_resumes_with_only_the_missing_epochs(tmp_path: Path) -> None:
+    """The runner keeps the train stage's unfinished output for its next attempt."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.pipeline.test_runner import ROOT
+
+    runs = {"runs": [RUNS[0], RUNS[1]], "executor": "process", "workers": 2, "epochs": 3}
+    clean = run(_pipeline(tmp_path / "clean.toml", "clean", runs))
+    script = tmp_path / "driver.py"
+    script.write_text(KILLED_TRAIN_DRIVER)
+    pipe = _pipeline(tmp_path / "p.toml", "store", runs)
+    done = subprocess.run(
+        [sys.executable, str(script), str(pipe)],
+        cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True,
+        text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == -9, done.stderr[-3000:]
+    (left,) = (tmp_path / "store" / "train").glob(".*.partial-*")
+    metrics = {p.parent.name: p.read_text().count("\n") for p in left.glob("*/metrics.jsonl")}
+    assert metrics.get("nc-lift") == 2, metrics  # killed after its second epoch reached the driver
+    again = run(pipe)
+    assert again.skipped == ["episodes", "split", "export"]
+    assert again.output("train").name == clean.output("train").name
+    assert not list((tmp_path / "store" / "train").glob(".*.partial-*"))
+    _same_bytes(clean.output("train"), again.output("train"))
+    log = (again.output("train") / "nc-lift" / ".train.log").read_text()
+    assert "resume at epoch 3" in log and log.count("epoch 1 ") == 1
+
+
+KILLED_TRAIN_DRIVER = """
+import os, signal, sys
+from pathlib import Path
+
+from edopipe.pipeline.runner import run
+from edopipe.pipeline.spec import registered
+from edopipe.pipeline.stages import train as stage
+from tests.pipeline import test_train_stage as t
+
+write = stage._write_run_files
+
+def killing(run_dir, files):
+    write(run_dir, files)
+    lines = (run_dir / "metrics.jsonl").read_text().count("\\n") if run_dir.name == "nc-lift" else 0
+    if lines == 2 and "run.json" not in dict(files):
+        os.kill(os.getpid(), signal.SIGKILL)  # the driver dies mid-stage
+
+if __name__ == "__main__":  # the pool's workers import this script again
+    stage._write_run_files = killing
+    with registered("episodes", t._episodes, "1", consumes=(), produces="episodes"):
+        run(Path(sys.argv[1]))
+"""

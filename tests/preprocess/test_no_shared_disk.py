@@ -75,10 +75,17 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
             proc.wait()
 
 
-@pytest.fixture
-def cluster(tmp_path: Path) -> Iterator[str]:
-    """A Ray head that books no CPU, and a worker node that sees an empty ``tmp_path``; the
+@pytest.fixture(scope="module")
+def hidden(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder the worker node cannot see: the driver's inputs and outputs go under it."""
+    return tmp_path_factory.mktemp("hidden")
+
+
+@pytest.fixture(scope="module")
+def cluster(hidden: Path) -> Iterator[str]:
+    """A Ray head that books no CPU, and a worker node that sees an empty ``hidden``; the
     head's address."""
+    tmp_path = hidden
     if not _can_unshare():
         pytest.skip("needs root, unshare and ray to start a node in its own mount namespace")
     port = _free_port()
@@ -122,8 +129,9 @@ def cluster(tmp_path: Path) -> Iterator[str]:
 
 
 def test_workers_that_cannot_see_the_driver_s_disk_give_the_serial_bytes(
-    cluster: str, tmp_path: Path
+    cluster: str, hidden: Path
 ) -> None:
+    tmp_path = hidden / "preprocess"
     for i in range(3):
         sim_episode(tmp_path / "in" / f"s{i}.lift.mcap", seed=i)
     script = tmp_path / "driver.py"
@@ -149,3 +157,63 @@ def test_workers_that_cannot_see_the_driver_s_disk_give_the_serial_bytes(
         )
         for p in serial:
             assert p.read_bytes() == (tmp_path / "ray" / kind / p.name).read_bytes(), p.name
+
+
+TRAIN_DRIVER = """
+import json, os, sys
+from pathlib import Path
+from edopipe.pipeline.stages import train as stage
+
+root = Path(sys.argv[1])
+writes = []
+write = stage._write_run_files
+stage._write_run_files = lambda d, files: (writes.append(d.name), write(d, files))[1]
+inputs = sorted(p for p in (root / "export").rglob("*") if p.is_file())
+runs = [{"variant": "EDO", "env": "bandage"},
+        {"name": "b2l", "variant": "EDO", "env": "lift", "init_from": "edo-bandage"}]
+out = root / "ray"
+out.mkdir()
+stage.train_stage(inputs, out, {"epochs": 2, "T": 4, "device": "cpu", "runs": runs,
+                                "executor": "ray", "workers": 2})
+print(json.dumps({"writes": sorted(writes)}))
+"""
+
+
+def test_training_on_workers_that_cannot_see_the_driver_s_disk_gives_the_serial_bytes(
+    cluster: str, hidden: Path
+) -> None:
+    """The train stage's workers get the export (and the run they start from) as bytes and
+    send every epoch's checkpoints to the driver, which writes them into the run folders."""
+    from edopipe.pipeline.stages.train import train_stage
+    from tests.datasets.fixtures import make_export, write_samples
+
+    root = hidden / "train"
+    write_samples(root / "episodes", 8, envs=("pull", "lift", "bandage"), levels=8, rows=4,
+                  cols=4)  # fmt: skip
+    make_export(root, rows=4, cols=4, explore_length=8, interaction_envs=["lift", "bandage"])
+    script = root / "driver.py"
+    script.write_text(TRAIN_DRIVER)
+    env = {**os.environ, "RAY_ADDRESS": cluster, "RAY_USAGE_STATS_ENABLED": "0"}
+    done = subprocess.run(
+        [sys.executable, str(script), str(root)],
+        cwd=root, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    writes = json.loads(done.stdout.strip().splitlines()[-1])["writes"]
+    # each run's two epochs reached the driver while it trained, then the finished run
+    assert writes == ["b2l"] * 3 + ["edo-bandage"] * 3
+    inputs = sorted(p for p in (root / "export").rglob("*") if p.is_file())
+    runs = [
+        {"variant": "EDO", "env": "bandage"},
+        {"name": "b2l", "variant": "EDO", "env": "lift", "init_from": "edo-bandage"},
+    ]
+    (root / "serial").mkdir()
+    train_stage(inputs, root / "serial", {"epochs": 2, "T": 4, "device": "cpu", "runs": runs,
+                                          "executor": "serial"})  # fmt: skip
+    for run in ("edo-bandage", "b2l"):
+        serial = sorted(p.name for p in (root / "serial" / run).iterdir())
+        assert serial == sorted(p.name for p in (root / "ray" / run).iterdir())
+        for name in serial:
+            if not name.startswith("."):  # the hidden originals hold wall-clock times
+                a = (root / "serial" / run / name).read_bytes()
+                assert a == (root / "ray" / run / name).read_bytes(), (run, name)

@@ -14,6 +14,7 @@ from edopipe.errors import SimulationError, UsageError
 from edopipe.runtime.executors import (
     DependencyFailed,
     ExecutorKind,
+    Told,
     WorkerCrashed,
     default_workers,
     run_graph,
@@ -53,6 +54,35 @@ def check_squares(results: dict[int, object]) -> None:
 def negate(x: int) -> int:
     time.sleep(0.02)
     return -x
+
+
+def tell_three_times(told: Told) -> int:
+    """Tell the driver three numbers while running (the last a large one), then return."""
+    x = told.payload
+    for k in range(3):
+        told.tell((x, k, b"x" * (1 << 18) if k == 2 else b""))  # over a pipe's buffer
+        time.sleep(0.01)
+    return x
+
+
+def _check_told(executor: str) -> None:
+    heard: list[tuple[int, int]] = []
+    for i, result in run_graph(tell_three_times, list(range(6)), executor=executor,
+                               workers=2, listen=lambda m: heard.append(m[:2])):  # fmt: skip
+        assert result == i
+        # every message the task sent before it returned was handled before its result
+        assert [k for x, k in heard if x == i] == [0, 1, 2]
+    assert sorted(heard) == [(x, k) for x in range(6) for k in range(3)]
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_what_a_task_tells_is_heard_before_its_result(executor: str) -> None:
+    _check_told(executor)
+
+
+@pytest.mark.slow
+def test_what_a_ray_task_tells_is_heard_before_its_result(ray_session: None) -> None:
+    _check_told("ray")
 
 
 @pytest.mark.parametrize("executor", ["serial", "process"])

@@ -13,14 +13,17 @@ from __future__ import annotations
 import logging
 import os
 import re
+import shutil
+import tempfile
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
-from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
+from edopipe.errors import ConfigError, EdopipeError, InputError, PartialFailure, choice
+from edopipe.io.atomic import Sync, fsync_dir, write_bytes_atomic
 from edopipe.pipeline.progress import epoch_bars, train_estimate
 from edopipe.pipeline.spec import (
     NO_DEFAULT,
@@ -35,8 +38,16 @@ from edopipe.pipeline.stages.common import (
     stage_version,
 )
 from edopipe.pipeline.stages.traindevice import run_device, train_identity
+from edopipe.runtime.inbox import Told
 from edopipe.runtime.raytasks import TaskResources
 from edopipe.store.layout import safe_name
+from edopipe.train.layout import (
+    BEST_CHECKPOINT,
+    LAST_CHECKPOINT,
+    LOG_NAME,
+    METRICS_NAME,
+    RUN_CARD_NAME,
+)
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +97,7 @@ def train_params() -> tuple[Param, ...]:
 
 # The wall-clock time train.log gives at the end of each epoch line.
 _EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
+_EPOCH_LINE = re.compile(r"epoch (\d+) ")
 
 
 def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
@@ -263,6 +275,30 @@ class _TrainDone:
     best_loss: float
     selection: str
     note: str | None  # the ground-truth coverage line, when the run used only part of the data
+    resumed_from: int | None = None  # the epoch of the checkpoint it resumed from
+    files: RunFiles = ()  # the finished run folder, from a worker
+
+
+def _canonical_log(text: str) -> str:
+    """train.log as an uninterrupted run writes it, without its wall-clock times.
+
+    A resumed run appends a ``resume at epoch N`` line (and its header lines again) and
+    retrains from its last checkpoint, so epochs after that checkpoint may be logged twice.
+    The canonical log keeps the first start's header and the last line logged for each
+    epoch, in order, each without its time: the same bytes whether the run was resumed or not.
+    """
+    header: list[str] = []
+    epochs: dict[int, str] = {}
+    resumed = False
+    for line in _EPOCH_TIME.sub("", text).splitlines(keepends=True):
+        m = _EPOCH_LINE.match(line)
+        if m:
+            epochs[int(m[1])] = line
+        elif line.startswith("resume at epoch "):
+            resumed = True
+        elif not resumed and not epochs:
+            header.append(line)
+    return "".join(header) + "".join(epochs[e] for e in sorted(epochs))
 
 
 def _drop_wall_clock(run_dir: Path) -> None:
@@ -270,20 +306,21 @@ def _drop_wall_clock(run_dir: Path) -> None:
 
     train.log ends each epoch line with the epoch's wall time, and loss_curve.png plots the
     losses against it: the only bytes of a run that are not a function of its inputs. The stage
-    output keeps train.log without the times and a loss curve drawn from that log (its wall-time
-    panel left empty), so that its manifest, and everything downstream, is the same on every
-    machine and executor. The files as train wrote them are kept beside them as ``.train.log``
-    and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
+    output keeps train.log without the times (and as an uninterrupted run logs it, see
+    :func:`_canonical_log`) and a loss curve drawn from that log (its wall-time panel left
+    empty), so that its manifest, and everything downstream, is the same on every machine and
+    executor, and after a resume. The files as train wrote them are kept beside them as
+    ``.train.log`` and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
     """
     from edopipe.train.loop import loss_curve_title
-    from edopipe.train.runs import LOG_NAME, read_run_card
+    from edopipe.train.runs import read_run_card
 
     log = run_dir / LOG_NAME
     if not log.is_file():
         return
     text = log.read_text()
     os.replace(log, run_dir / f".{LOG_NAME}")
-    log.write_text(_EPOCH_TIME.sub("", text))
+    log.write_text(_canonical_log(text))
     curve = run_dir / "loss_curve.png"
     if not curve.is_file():
         return
@@ -308,8 +345,13 @@ def _drop_wall_clock(run_dir: Path) -> None:
     )
 
 
-def _train_run(run: _TrainRun) -> _TrainDone:
-    """Train one run with ``run.threads`` torch threads (in a pool worker, Ray or in-process)."""
+def _train_run(
+    run: _TrainRun,
+    *,
+    resume: bool = False,
+    on_epoch: Callable[[int, tuple[str, ...]], None] | None = None,
+) -> _TrainDone:
+    """Train one run with ``run.threads`` torch threads, in the folders ``run`` names."""
     import torch
 
     from edopipe.train.loop import train
@@ -326,6 +368,8 @@ def _train_run(run: _TrainRun) -> _TrainDone:
         epochs=run.epochs,
         device=run.device,
         progress=False,
+        resume=resume,
+        on_epoch=on_epoch,
         **dict(run.options),
     )
     seconds = time.perf_counter() - t0
@@ -337,7 +381,159 @@ def _train_run(run: _TrainRun) -> _TrainDone:
         best_loss=res.best_loss,
         selection=res.selection_split,
         note=gt.line() if gt is not None and gt.partial else None,
+        resumed_from=res.resumed_from,
     )
+
+
+# -- workers that share no disk with the driver -----------------------------------------------
+
+RunFiles = tuple[tuple[str, bytes], ...]
+"""Files of one run folder as (file name, bytes), in the order they are to be written."""
+
+
+@dataclass(frozen=True)
+class _TrainPayload:
+    """A run as its worker receives it: every file it reads, as bytes read on the driver.
+
+    ``files`` are paths relative to the folder that holds the export and the stage output
+    (the export's files, the run it starts from, and the run's own files when it resumes),
+    so the worker lays them out as the driver has them and every relative path the run
+    records (its dataset, the run it starts from) comes out the same.
+    """
+
+    run: _TrainRun
+    base: str  # the driver's folder the paths are relative to (for messages only)
+    dataset: str
+    out_dir: str
+    init_from: str | None
+    files: RunFiles
+    resume: bool
+    error: str | None = None  # why the driver could not read the files; raised by the worker
+
+
+_RESUME_FILES = (METRICS_NAME, LOG_NAME, BEST_CHECKPOINT, LAST_CHECKPOINT)
+_INIT_FILES = (RUN_CARD_NAME, BEST_CHECKPOINT)
+
+
+def _export_files(dataset: Path) -> list[tuple[str, bytes]]:
+    """Every file of the export folder (its card, shards and manifest), read once per stage."""
+    from edopipe.store.files import tree_files
+
+    cached = _EXPORT_CACHE.get(dataset)
+    if cached is None:
+        cached = [(rel, (dataset / rel).read_bytes()) for rel in tree_files(dataset)]
+        _EXPORT_CACHE.clear()
+        _EXPORT_CACHE[dataset] = cached
+    return cached
+
+
+_EXPORT_CACHE: dict[Path, list[tuple[str, bytes]]] = {}
+
+
+def _prepare(run: _TrainRun) -> _TrainPayload:
+    """A run as its worker receives it (:class:`_TrainPayload`), made on the driver when the
+    run is handed out, once the run it starts from has finished."""
+    dataset, out_dir = run.dataset.resolve(), run.out_dir.resolve()
+    init = run.init_from.resolve() if run.init_from is not None else None
+    base = Path(os.path.commonpath([dataset, out_dir, *([init] if init else [])]))
+
+    def rel(p: Path) -> str:
+        return p.relative_to(base).as_posix()
+
+    resume = (out_dir / LAST_CHECKPOINT).is_file()
+    files: list[tuple[str, bytes]] = []
+    try:
+        files += [(f"{rel(dataset)}/{name}", data) for name, data in _export_files(dataset)]
+        if init is not None:
+            files += [(f"{rel(init)}/{name}", (init / name).read_bytes()) for name in _INIT_FILES]
+        for name in _RESUME_FILES if resume else ():
+            if (out_dir / name).is_file():
+                files.append((f"{rel(out_dir)}/{name}", (out_dir / name).read_bytes()))
+    except OSError as err:
+        return _TrainPayload(
+            run, str(base), rel(dataset), rel(out_dir), None, (), False,
+            error=f"Cannot read {err.filename} for run {run.name} ({err.strerror or err}); "
+            "check the store's files and their permissions, then run the stage again.",
+        )  # fmt: skip
+    return _TrainPayload(
+        run, str(base), rel(dataset), rel(out_dir), None if init is None else rel(init),
+        tuple(files), resume,
+    )  # fmt: skip
+
+
+def _run_files(run_dir: Path, names: Iterable[str]) -> RunFiles:
+    """The named files of a worker's run folder, in the order given, those that exist."""
+    return tuple((n, (run_dir / n).read_bytes()) for n in names if (run_dir / n).is_file())
+
+
+def _train_worker(told: Told) -> _TrainDone:
+    """Train one run in a private temporary folder, from the bytes the driver sent.
+
+    After every epoch the run's metrics, log and the checkpoints just written are told to the
+    driver, which writes them into the stage's run folder (progress bars and resume work
+    from there); the finished run's files come back with the result. Error messages name the
+    driver's folders, not the worker's copy."""
+    p: _TrainPayload = told.payload
+    if p.error is not None:
+        raise InputError(p.error)
+    with tempfile.TemporaryDirectory(prefix="edopipe-train-") as tmp:
+        root = Path(tmp)
+        for rel, data in p.files:
+            path = root / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+        run = replace(
+            p.run,
+            dataset=root / p.dataset,
+            out_dir=root / p.out_dir,
+            init_from=None if p.init_from is None else root / p.init_from,
+        )
+        out, name = run.out_dir, p.run.name
+
+        def sent(epoch: int, saved: tuple[str, ...]) -> None:
+            told.tell((name, _run_files(out, (METRICS_NAME, LOG_NAME, *saved))))
+
+        try:
+            done = _train_run(run, resume=p.resume, on_epoch=sent)
+        except EdopipeError as err:
+            raise type(err)(str(err).replace(tmp, p.base)) from None
+        names = sorted(f.name for f in out.iterdir() if f.is_file() and f.name != RUN_CARD_NAME)
+        return replace(done, files=_run_files(out, [*names, RUN_CARD_NAME]))
+
+
+def _write_run_files(run_dir: Path, files: RunFiles) -> None:
+    """Write files a worker sent into the stage's run folder, each atomically, in order.
+
+    A name is a plain file name of the run folder, never a path that leads elsewhere."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name, data in files:
+        if Path(name).name != name or name in ("", ".", ".."):
+            raise InputError(
+                f"A training worker sent the file {name!r} for {run_dir}, which is not a plain "
+                "file name of a run folder; nothing was written under that name."
+            )
+        write_bytes_atomic(run_dir / name, data, overwrite=True, sync=Sync.FILE)
+
+
+def _finished(run_dir: Path) -> _TrainDone | None:
+    """What a run that an earlier, interrupted attempt of the stage finished reports (its run
+    card, written last, is there); None when it has not finished."""
+    from edopipe.train.runs import read_run_card
+
+    if not (run_dir / RUN_CARD_NAME).is_file():
+        return None
+    try:
+        card = read_run_card(run_dir)
+        metrics = card["metrics"]
+        return _TrainDone(
+            seconds=0.0,
+            best_epoch=int(metrics["best_epoch"]),
+            best_loss=float(metrics["best_loss"]),
+            selection=str(card["selection"]["split"]),
+            note=None,
+        )
+    except (EdopipeError, KeyError, TypeError, ValueError):
+        return None  # trained again
 
 
 def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
@@ -363,8 +559,16 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     Independent runs train side by side: ``executor = "process"`` (default) on a
     local process pool of ``workers`` processes (default: the number of cores divided by
     ``threads``), ``"ray"`` as Ray tasks that book ``threads`` CPUs and, on CUDA, one GPU
-    each (as the simulate stage does; the run folders must be on
-    a file system the Ray workers share), ``"serial"`` one after another in this process. Each
+    each (as the simulate stage does), ``"serial"`` one after another in this process.
+    **Workers share no disk with the driver**: a worker receives the export's files (and the
+    run it starts from, and its own checkpoint when it resumes) as bytes read on the driver
+    when the run is handed out, trains in a private temporary folder, and tells the driver
+    its metrics, log and checkpoints after every epoch (:mod:`edopipe.runtime.inbox`), which
+    the driver writes into the run's folder; the finished run's files come back with its
+    result, the run card written last. **Resume**: the runner keeps the stage's unfinished
+    output when it is interrupted (a killed driver, a failed run), and the next attempt keeps
+    every run that had finished, resumes each one that had a checkpoint from it, and trains
+    the others; the bytes are those of an uninterrupted attempt. Each
     run uses ``threads`` torch threads (default 1; a run may set its own). A run with
     ``init_from`` starts once the run it starts from has finished. Every executor writes the
     same bytes: checkpoints, run cards and metrics are deterministic on the CPU, and the two
@@ -523,57 +727,95 @@ def _train_all(
     tasks: list[_TrainRun], after: list[list[int]], kind: Any, workers: int, threads: int
 ) -> tuple[list[tuple[str, str]], list[str]]:
     """Train the tasks on the executor, each after the ones it starts from, with a progress bar
-    per run and a line per finished run; the failed runs (name, why) and those not run."""
+    per run and a line per finished run; the failed runs (name, why) and those not run.
+
+    Runs an interrupted attempt of the stage finished are kept; one it left with a checkpoint
+    resumes from it (the runner keeps a train stage's unfinished output for that)."""
     import torch
 
     from edopipe.runtime.executors import DependencyFailed, ExecutorKind, run_graph
 
     n = len(tasks)
+    kept = {i: done for i, t in enumerate(tasks) if (done := _finished(t.out_dir)) is not None}
+    for i, t in enumerate(tasks):
+        if i not in kept and t.out_dir.exists() and not (t.out_dir / LAST_CHECKPOINT).is_file():
+            shutil.rmtree(t.out_dir)  # nothing to resume from: start it afresh
+    todo = [i for i in range(n) if i not in kept]
     if tasks:
         where = (
             "one after another in this process"
             if kind is ExecutorKind.SERIAL
-            else f"on {min(workers, n)} {kind.value} worker(s)"
+            else f"on {min(workers, max(1, len(todo)))} {kind.value} worker(s)"
         )
         log.info(f"train: {n} run(s) {where}, {threads} torch thread(s) each")
+        if kept:
+            log.info(f"train: {len(kept)} run(s) kept from an interrupted attempt of the stage")
         parallel = 1 if kind is ExecutorKind.SERIAL else workers
-        plan = [(t.name, t.epochs, _train_datapoints(t.dataset, t.env)) for t in tasks]
-        log.info(f"train: {train_estimate(tasks[0].out_dir.parent.parent, plan, parallel)}")
+        plan = [(tasks[i].name, tasks[i].epochs, _train_datapoints(tasks[i].dataset, tasks[i].env))
+                for i in todo]  # fmt: skip
+        if plan:
+            log.info(f"train: {train_estimate(tasks[0].out_dir.parent.parent, plan, parallel)}")
     failed: list[tuple[str, str]] = []
     not_run: list[str] = []
     before = torch.get_num_threads()
+    index = {i: k for k, i in enumerate(todo)}  # a task's index among those to run
+    out_dirs = {t.name: t.out_dir for t in tasks}
+
+    def received(message: Any) -> None:  # a worker's files of one epoch
+        name, files = message
+        _write_run_files(out_dirs[name], files)
+
     try:
         with epoch_bars([(t.name, t.out_dir, t.epochs) for t in tasks]) as finished:
+            for i, done in kept.items():
+                finished(i)
+                log.info(f"train: run {tasks[i].name} kept: best epoch {done.best_epoch}")
             results = run_graph(
-                _train_run,
-                tasks,
-                after,
+                _train_worker,
+                [tasks[i] for i in todo],
+                [[index[j] for j in after[i] if j in index] for i in todo],
                 executor=kind,
                 workers=workers,
-                resources=[t.resources() for t in tasks],
+                resources=[tasks[i].resources() for i in todo],
+                prepare=_prepare,
+                listen=received,
             )
-            for k, (i, result) in enumerate(results, 1):
+            for k, (j, result) in enumerate(results, 1):
+                i = todo[j]
                 name = tasks[i].name
+                if isinstance(result, _TrainDone):
+                    try:
+                        _write_run_files(tasks[i].out_dir, result.files)
+                        fsync_dir(tasks[i].out_dir)
+                    except (OSError, EdopipeError) as err:
+                        result = err
                 finished(i)
                 if isinstance(result, DependencyFailed):
-                    parent = tasks[result.prerequisite].name
+                    parent = tasks[todo[result.prerequisite]].name
                     state = "was not trained" if parent in not_run else "failed"
                     not_run.append(name)
                     failed.append((name, f"it starts from run {parent}, which {state}"))
-                    log.warning(f"train: [{k}/{n}] skipped run {name}: {failed[-1][1]}")
+                    log.warning(f"train: [{k}/{len(todo)}] skipped run {name}: {failed[-1][1]}")
                 elif isinstance(result, BaseException):
                     why = str(result) if isinstance(result, EdopipeError) else repr(result)
                     failed.append((name, why))
-                    log.error(f"train: [{k}/{n}] run {name} failed: {why}")
+                    log.error(f"train: [{k}/{len(todo)}] run {name} failed: {why}")
                 else:
                     if result.note is not None:
                         log.info(f"train: run {name}: {result.note}")
+                    again = (
+                        f" (resumed from epoch {result.resumed_from})"
+                        if result.resumed_from is not None
+                        else ""
+                    )
                     log.info(
-                        f"train: [{k}/{n}] run {name} done in {result.seconds:.1f} s: best epoch "
-                        f"{result.best_epoch}, {result.selection} loss {result.best_loss:.4g}"
+                        f"train: [{k}/{len(todo)}] run {name} done in {result.seconds:.1f} s"
+                        f"{again}: best epoch {result.best_epoch}, {result.selection} loss "
+                        f"{result.best_loss:.4g}"
                     )
     finally:
         torch.set_num_threads(before)  # the serial executor trains in this process
+        _EXPORT_CACHE.clear()
     return failed, not_run
 
 
@@ -598,6 +840,7 @@ def register() -> None:
         execution_params=TRAIN_EXECUTION,
         params=train_params,
         identity=train_identity,
+        resumable=True,
         description="EDO-Net and baselines trained on an export",
         check=checked(check_train),
     )
