@@ -209,7 +209,7 @@ def read_episode(path: Path, opts: ExportOptions) -> EpisodeData:
             file=path.name,
             sample_id=meta.sample_id,
             environment=meta.environment.value,
-            content_hash=ep.content_hash(),
+            content_hash=ep_mod.recorded_content_hash(path) or ep.content_hash(),
             lineage=tuple(meta.lineage),
             positions=positions,
             action=action.astype(np.float32),

@@ -85,8 +85,8 @@ def _read_all(inputs: Iterable[Path]) -> list[_Seen]:
     seen: list[_Seen] = []
     by_key: dict[tuple[str, str], Path] = {}
     for p in paths:
-        with ep_mod.open(p) as ep:
-            meta, h = ep.meta, ep.content_hash()
+        with ep_mod.open(p) as ep:  # the record's hash when it is of these very bytes
+            meta, h = ep.meta, ep_mod.recorded_content_hash(p) or ep.content_hash()
         key = (meta.sample_id, meta.environment.value)
         if key in by_key:
             raise DuplicateSampleError(

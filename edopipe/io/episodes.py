@@ -22,6 +22,7 @@ own, so reading the light channels never decompresses a cloud (see :class:`Episo
 
 from __future__ import annotations
 
+import builtins
 import hashlib
 import itertools
 import struct
@@ -91,22 +92,61 @@ def clear_episode_temps(folder: Path, names: Iterable[str]) -> None:
     clear_stale_temps(folder, [*names, *(n + HASH_SUFFIX for n in names)])
 
 
-def hash_record_bytes(path: Path, digest: str) -> bytes:
-    """The content of the hash record of episode ``path``."""
-    record = {"content_sha256": digest, "definition": CONTENT_HASH, "episode": path.name}
+def hash_record_bytes(path: Path, digest: str, file_sha256: str) -> bytes:
+    """The content of the hash record of episode ``path``: its content hash, and the SHA-256
+    of the file's bytes it was computed from (:func:`recorded_content_hash`)."""
+    record = {
+        "content_sha256": digest,
+        "definition": CONTENT_HASH,
+        "episode": path.name,
+        "file_sha256": file_sha256,
+    }
     return (canonical_json(record) + "\n").encode()
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes (streamed)."""
+    with builtins.open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def read_hash_record(path: Path) -> str | None:
     """The content hash recorded for ``path``; None if absent, unreadable or not CONTENT_HASH."""
+    record = _hash_record(path)
+    return None if record is None else record[0]
+
+
+def _hash_record(path: Path) -> tuple[str, str | None] | None:
+    """(content hash, file SHA-256 or None) of ``path``'s hash record; None when unusable."""
     import json
 
     try:
         record = json.loads(hash_record_path(path).read_text(encoding="utf-8"))
         value, definition = record["content_sha256"], record.get("definition")
+        file_hash = record.get("file_sha256")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
-    return value if isinstance(value, str) and definition == CONTENT_HASH else None
+    if not isinstance(value, str) or definition != CONTENT_HASH:
+        return None
+    return value, file_hash if isinstance(file_hash, str) else None
+
+
+def recorded_content_hash(path: Path) -> str | None:
+    """The content hash of episode ``path`` from its hash record, when the record also gives
+    the SHA-256 of the file's bytes and the file still has them; else None (compute it).
+
+    The content hash decodes every message of the episode; a SHA-256 of the file runs at disk
+    speed. Both prove the same thing of a file written by edopipe: the record was computed from
+    exactly these bytes. (They guard against damage and stale records, not against someone who
+    writes a consistent false record into the store: such a writer can replace anything.)"""
+    record = _hash_record(path)
+    if record is None or record[1] is None:
+        return None
+    try:
+        same = file_sha256(path) == record[1]
+    except OSError:
+        return None
+    return record[0] if same else None
 
 
 def episode_filename(meta: EpisodeMeta) -> str:

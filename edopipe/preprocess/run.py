@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import os
 import tempfile
 from collections.abc import Callable, Sequence
@@ -60,9 +61,11 @@ from edopipe.io.episodes import (
     Episode,
     EpisodeWriter,
     clear_episode_temps,
+    file_sha256,
     hash_record_bytes,
     hash_record_path,
     read_hash_record,
+    recorded_content_hash,
 )
 from edopipe.io.inputs import episode_inputs
 from edopipe.preprocess.camera import graphs_from_camera
@@ -124,7 +127,8 @@ class Produced(NamedTuple):
     def commit(self, final: Path, *, sync_dir: bool = True) -> None:
         """Write the episode to ``final`` atomically, then its hash record."""
         write_bytes_atomic(final, self.data, overwrite=True, sync=Sync.FILE)
-        finish_record(final, self.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
+        sync = Sync.FULL if sync_dir else Sync.FILE
+        finish_record(final, self.content_hash, hashlib.sha256(self.data).hexdigest(), sync=sync)
 
 
 class Staged(NamedTuple):
@@ -141,12 +145,16 @@ class Staged(NamedTuple):
         finish_record(self.final, self.content_hash, sync=Sync.FULL if sync_dir else Sync.FILE)
 
 
-def finish_record(path: Path, digest: str | None = None, *, sync: Sync = Sync.FULL) -> str:
-    """Record the content hash of a just-written episode (computed if not given)."""
+def finish_record(
+    path: Path, digest: str | None = None, file_digest: str | None = None, *,
+    sync: Sync = Sync.FULL,
+) -> str:  # fmt: skip
+    """Record the content hash of a just-written episode, and the SHA-256 of its bytes (each
+    computed if not given)."""
     if digest is None:
         with Episode(path) as ep:
             digest = ep.content_hash()
-    record = hash_record_bytes(path, digest)
+    record = hash_record_bytes(path, digest, file_digest or file_sha256(path))
     write_bytes_atomic(hash_record_path(path), record, overwrite=True, sync=sync)
     return digest
 
@@ -165,7 +173,8 @@ def is_complete(path: Path, *, stage: str, input_hash: str, params: dict[str, An
                 or last.get("params") != params
             ):
                 return False
-            return ep.content_hash() == recorded
+            # the record is of these very bytes (a SHA-256 of the file), or of their content
+            return recorded_content_hash(path) == recorded or ep.content_hash() == recorded
     except EdopipeError:
         return False
 
@@ -322,8 +331,8 @@ def _up_to_date(stage: str, src: Path, dst: Path, params: ExtractParams | Smooth
     if read_hash_record(dst) is None:
         return False
     try:
-        with Episode(src) as ep:
-            h = ep.content_hash()
+        with Episode(src) as ep:  # opened (and checked) even when its record gives the hash
+            h = recorded_content_hash(src) or ep.content_hash()
     except EdopipeError:
         return False  # the worker reports the damaged input
     return is_complete(dst, stage=stage, input_hash=h, params=asdict(params))

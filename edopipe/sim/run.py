@@ -457,7 +457,10 @@ def _commit(
             record.unlink()  # never leave an old record next to a new episode
         # the record's rename syncs the directory for both
         write_bytes_atomic(path, res.data, overwrite=True, sync=Sync.FILE)
-        write_bytes_atomic(record, hash_record_bytes(path, res.content_hash), overwrite=True)
+        digest = hashlib.sha256(res.data).hexdigest()
+        write_bytes_atomic(
+            record, hash_record_bytes(path, res.content_hash, digest), overwrite=True
+        )
     except OSError as err:
         return _outcome(t, Status.FAILED, f"could not be written to {out.name}/ ({err})")
     return _outcome(t, Status.WRITTEN, "new" if why == "missing" else f"replaced: {why}")

@@ -142,7 +142,9 @@ def test_verify_a_folder_of_episodes_by_their_hash_records(
         with episodes.open(d / name) as ep:
             digest = ep.content_hash()
         record = episodes.hash_record_path(d / name)
-        record.write_bytes(episodes.hash_record_bytes(d / name, digest))
+        record.write_bytes(
+            episodes.hash_record_bytes(d / name, digest, episodes.file_sha256(d / name))
+        )
     assert verify(d) == []
     write_processed(d, "s001", "lift", stiffness=77.0, bending=0.5)  # rewritten, record kept
     episodes.hash_record_path(d / "s002.pull.mcap").unlink()

@@ -378,6 +378,43 @@ def test_an_output_recorded_under_an_older_content_hash_is_redone(tmp_path: Path
     assert json.loads(record.read_text())["definition"] == episodes.CONTENT_HASH
 
 
+def test_a_record_of_the_file_s_bytes_gives_the_content_hash_without_decoding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Split and export take an episode's content hash from its record when the record's
+    SHA-256 is of the file's bytes; a changed file, or a record without it, is decoded."""
+    import json
+
+    from edopipe.datasets import split
+
+    src = sim_episode(tmp_path / "in" / "k.lift.mcap")
+    dst = tmp_path / "out" / src.name
+    extract_episode(src, dst, ExtractParams())
+    with episodes.open(dst) as ep:
+        truth = ep.content_hash()
+    record = json.loads(hash_record_path(dst).read_text())
+    assert record["file_sha256"] == episodes.file_sha256(dst)
+    assert episodes.recorded_content_hash(dst) == truth
+    decoded: list[str] = []
+    real = episodes.Episode.content_hash
+    monkeypatch.setattr(
+        episodes.Episode, "content_hash", lambda ep: decoded.append(ep.path.name) or real(ep)
+    )
+    split([dst], tmp_path / "a.json", seed=0)
+    assert decoded == [] and truth in (tmp_path / "a.json").read_text()
+    # the same file changed after its record: decoded, and the new content is what counts
+    data = bytearray(dst.read_bytes())
+    dst.write_bytes(bytes(data) + b"\0")  # bytes after the end: the file no longer matches
+    assert episodes.recorded_content_hash(dst) is None
+    del record["file_sha256"]  # a record of an older edopipe: decoded too
+    hash_record_path(dst).write_text(json.dumps(record))
+    dst.write_bytes(bytes(data))
+    assert episodes.recorded_content_hash(dst) is None
+    split([dst], tmp_path / "b.json", seed=0)
+    assert decoded == [dst.name]
+    assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()
+
+
 # -- the sensor model: camera graphs and force noise on simulated episodes ---------------------
 
 TINY_SIM = replace(TINY, cloud_points=SimConfig().cloud_points)  # the simulate tests' 5 x 5 cloth
