@@ -8,7 +8,9 @@ re-runs after changing a graph or smoothing parameter: every stage after simulat
 with the paper-subset settings. The same job runs in a ``git worktree`` of :data:`BASE_COMMIT`
 (every record through the stock reader) and in the working tree, at the same time, one process
 each, so that load hits both alike. Both then read the light channels and the whole of a
-real-style episode (30 clouds of 300k points, two 1 kHz wrenches, 1 kHz tf).
+real-style episode (30 clouds of 300k points, two 1 kHz wrenches, 1 kHz tf). A third tree, of
+:data:`URL_BASE_COMMIT` (the commit before stores addressed by URL), runs the same job beside
+them: the URL layer, and the workers that share no disk, must cost a local user nothing.
 
 ``EDOPIPE_BENCH_READPATH_GRID`` is a grid TOML to simulate instead of the default six cloths
 (18 episodes, about 5 min here); ``EDOPIPE_BENCH_BASE`` an existing tree of the old commit.
@@ -24,6 +26,7 @@ from benchmarks.cloud_episode import write_cloud_episode
 from benchmarks.common import REPO, Row, run_in_trees, tree_at
 
 BASE_COMMIT = "4017feac6583ce4be69c931c1b2c066fa0c29537"  # every record through the stock reader
+URL_BASE_COMMIT = "d7ce4d7fe7739a6264b0ac2ead5034e0bdeaefe5"  # the commit before store URLs
 STAGES = ("extract-graphs", "smooth-forces", "split", "export")
 
 
@@ -68,12 +71,24 @@ def run() -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="edopipe-bench-readpath-") as tmp:
         root = Path(tmp)
         sim, cloud = _inputs(root)
-        with tree_at(BASE_COMMIT, root) as base:
-            trees = {"old": base, "new": REPO}
+        with (
+            tree_at(BASE_COMMIT, root) as base,
+            tree_at(URL_BASE_COMMIT, root, "url-base") as url_base,
+        ):
+            trees = {"old": base, "url": url_base, "new": REPO}
             got = run_in_trees("readpath_workload.py", trees, root, str(sim), str(cloud))
-    old, new = got["old"], got["new"]
+    old, url, new = got["old"], got["url"], got["new"]
     n, short = new["episodes"], BASE_COMMIT[:7]
     rows = [
+        Row(
+            "stages after simulation (extract-graphs to export), 1 worker, local store",
+            sum(new["stages"].values()),
+            sum(url["stages"].values()),
+            "s",
+            "<= 1.0x (no slower)",
+            lower_is_better=True,
+            note=f"vs {URL_BASE_COMMIT[:7]}, before store URLs; {n} episodes",
+        ),
         Row(
             "stages after simulation (extract-graphs to export), 1 worker",
             sum(new["stages"].values()),
@@ -82,7 +97,7 @@ def run() -> list[Row]:
             "<= 0.67x (1.5x faster)",
             lower_is_better=True,
             note=f"vs {short} (stock parse of every record); {n} episodes",
-        )
+        ),
     ]
     for stage in STAGES:
         rows.append(

@@ -77,14 +77,14 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @contextmanager
-def tree_at(commit: str, root: Path) -> Iterator[Path]:
-    """A source tree of ``commit``: ``EDOPIPE_BENCH_BASE`` when set, else a ``git worktree``
-    made under ``root`` and removed afterwards."""
+def tree_at(commit: str, root: Path, name: str = "base") -> Iterator[Path]:
+    """A source tree of ``commit``: ``EDOPIPE_BENCH_BASE`` when set (for the default ``name``),
+    else a ``git worktree`` made under ``root / name`` and removed afterwards."""
     given = os.environ.get("EDOPIPE_BENCH_BASE")
-    if given:
+    if given and name == "base":
         yield Path(given)
         return
-    base = root / "base"
+    base = root / name
     git = ["git", "-C", str(REPO), "worktree"]
     subprocess.run([*git, "add", "--detach", str(base), commit], check=True, capture_output=True)
     try:

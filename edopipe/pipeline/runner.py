@@ -335,7 +335,11 @@ def run(
     root = pipe.store
     mirror = mirror_of(pipe)
     runs: list[StageRun] = []
-    with store_lock(root), mirror.lock() if mirror is not None else contextlib.nullcontext():
+    with (
+        store_lock(root),
+        mirror.lock() if mirror is not None else contextlib.nullcontext(),
+        _one_ray(decls),
+    ):
         cleared = clear_partials(root, keep={n for n, sp in STAGES.items() if sp.resumable})
         outputs: dict[str, StageOutput] = {}
         at_url: dict[str, Manifest] = {}  # stages whose files are only at the store's URL
@@ -452,6 +456,19 @@ def _build(pipe: Pipeline, d: StageDecl, spec: StageSpec, key: StageKey, final: 
     if old.exists():
         shutil.rmtree(old, ignore_errors=True)
     return manifest
+
+
+def _one_ray(decls: Sequence[StageDecl]) -> contextlib.AbstractContextManager[None]:
+    """One Ray for the whole run when a stage uses the ray executor (a local Ray of as many
+    CPUs as the largest ``workers`` such a stage asks for), instead of one start per stage."""
+    from edopipe.runtime.executors import default_workers
+
+    asked = [d.params.get("workers") for d in decls if d.params.get("executor") == "ray"]
+    if not asked:
+        return contextlib.nullcontext()
+    from edopipe.runtime.raytasks import ray_session
+
+    return ray_session(max(int(w) if w else default_workers() for w in asked))
 
 
 def validate(pipe: Pipeline, *, sources: bool = True) -> dict[str, StageSpec]:

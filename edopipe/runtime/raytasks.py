@@ -30,7 +30,8 @@ import logging
 import math
 import os
 import platform
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -163,6 +164,35 @@ def _check_feasible(ray: Any, resources: Sequence[TaskResources], local: bool) -
         logging.getLogger(__name__).warning(f"{text}; it waits until a node that has them joins.")
 
 
+def _connect(ray: Any, workers: int) -> bool:
+    """Start a local Ray of ``workers`` CPUs, or connect to ``RAY_ADDRESS``, unless Ray is up;
+    whether a local Ray was started here (and is to be shut down by the caller)."""
+    if ray.is_initialized():
+        return False
+    opts = init_options(workers)
+    try:
+        ray.init(**opts)
+    except Exception as err:
+        raise UsageError(
+            f"Ray could not start or connect ({type(err).__name__}: {err}); check "
+            "--ray-address (RAY_ADDRESS), or use --executor process."
+        ) from err
+    return "address" not in opts
+
+
+@contextmanager
+def ray_session(workers: int) -> Iterator[None]:
+    """One Ray for everything inside: a pipeline run whose stages use the ray executor starts
+    (or connects to) Ray once, not once per stage, which costs seconds each time."""
+    ray = _import_ray()
+    started = _connect(ray, workers)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
 class Indexed(Protocol):
     """What the runners index tasks in: a list, or the executors' prepared payloads."""
 
@@ -185,17 +215,7 @@ def run_ray(
     most ``cap`` tasks are submitted at once (None: every task that may start). ``inbox`` is
     drained while the tasks run and before each result."""
     ray = _import_ray()
-    started = False
-    if not ray.is_initialized():
-        opts = init_options(workers)
-        try:
-            ray.init(**opts)
-        except Exception as err:
-            raise UsageError(
-                f"Ray could not start or connect ({type(err).__name__}: {err}); check "
-                "--ray-address (RAY_ADDRESS), or use --executor process."
-            ) from err
-        started = "address" not in opts
+    started = _connect(ray, workers)
     try:
         _check_feasible(ray, resources, local=not os.environ.get("RAY_ADDRESS"))
         driver = node_versions()

@@ -350,3 +350,23 @@ def test_shipped_pipelines_parse(name: str) -> None:
         assert sp.params["ratios"] == [0.6, 0.2, 0.2]
     else:
         assert sp.params["ratios"] == [0.8, 0.1, 0.1]
+
+
+def test_stages_on_ray_share_one_ray_for_the_run(
+    toy: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ray starts (or connects) once per pipeline run, not once per stage: each start costs
+    seconds. A local Ray gets the most workers any ray stage asks for."""
+    from edopipe.runtime import raytasks
+
+    ray = pytest.importorskip("ray")
+    starts: list[int] = []
+    monkeypatch.setattr(raytasks, "_connect", lambda r, w: starts.append(w) or False)
+    monkeypatch.setattr(ray, "is_initialized", lambda: bool(starts))
+    over = {"gen": {"executor": "ray", "workers": 3}, "double": {"executor": "ray"}}
+    run(toy_file(tmp_path, **over))
+    assert toy == ["gen", "double", "total"]
+    assert starts == [3]
+    starts.clear()
+    run(toy_file(tmp_path), force=True)  # no stage on Ray: Ray is never touched
+    assert starts == []
