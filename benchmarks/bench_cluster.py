@@ -3,7 +3,8 @@
 What a lab waits for when it moves to a cluster: ``sim-quick`` up to its export (simulate,
 extract-graphs, smooth-forces, split, export), once as ``make demo`` runs it (a process pool of
 2 workers, a store folder) and once with every stage that has workers on Ray (a local Ray of 2
-CPUs, whose workers get their inputs as bytes) and its store on S3 (moto's server on
+CPUs, started once for the run, whose workers get their inputs as bytes) and its store on S3
+(moto's server on
 127.0.0.1: every version pushed, manifest last, under the store's leased lock). Both from an
 empty store, one after the other, on the same machine; the target is that the cluster costs at
 most 1.3x on one machine, where Ray and the object store add only overhead.
@@ -78,6 +79,6 @@ def run() -> list[Row]:
             "s",
             "<= 1.3x",
             lower_is_better=True,
-            note="one machine, 2 CPUs each; Ray started for each stage, S3 on moto's server",
+            note="one machine, 2 CPUs each; one Ray for the run, S3 on moto's server",
         )
     ]
