@@ -100,16 +100,16 @@ def run() -> list[Row]:
         ),
     ]
     for stage in STAGES:
-        rows.append(
-            Row(
-                f"{stage}, 1 worker",
-                n / new["stages"][stage],
-                n / old["stages"][stage],
-                "episodes/s",
-                "reported",
-                note=f"vs {short}",
+        for ref, commit in ((url, URL_BASE_COMMIT), (old, BASE_COMMIT)):
+            rows.append(
+                Row(
+                    f"{stage}, 1 worker, vs {commit[:7]}",
+                    n / new["stages"][stage],
+                    n / ref["stages"][stage],
+                    "episodes/s",
+                    "reported",
+                )
             )
-        )
     for tree, res in (("new", new), ("old", old)):
         rows.append(
             Row(

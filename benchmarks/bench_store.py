@@ -70,7 +70,17 @@ def run() -> list[Row]:
             "<= 1.10x",
             lower_is_better=True,
             note=f"vs {BASE_COMMIT[:7]} (the hand-written store); {n} episodes",
-        )
+        ),
+        Row(
+            f"stages after simulation (extract-graphs to export), {label}, 1 worker",
+            sum(t for stage, t in new["stages"].items() if stage != "simulate"),
+            sum(t for stage, t in old["stages"].items() if stage != "simulate"),
+            "s",
+            "reported",
+            lower_is_better=True,
+            note=f"vs {BASE_COMMIT[:7]}: what a user waits for after changing a stage's "
+            "parameters",
+        ),
     ]
     for stage in STAGES:
         rows.append(

@@ -1,4 +1,5 @@
-"""extract-graphs and smooth-forces on a Ray node that cannot see the driver's disk.
+"""Stages on a Ray node that cannot see the driver's disk: extract-graphs, smooth-forces, the
+train stage, and `sim-quick` end to end into an S3 store (moto's server on 127.0.0.1).
 
 On one machine every Ray node shares the filesystem, so the worker node here starts in a mount
 namespace of its own (``unshare -m``, as root, which CI is) with an empty tmpfs over the test's
@@ -29,6 +30,7 @@ from tests.preprocess.test_run import sim_episode
 pytestmark = pytest.mark.slow
 
 RAY = Path(sys.executable).with_name("ray")
+ROOT = Path(__file__).resolve().parents[2]
 
 DRIVER = """
 import json, os, sys
@@ -217,3 +219,87 @@ def test_training_on_workers_that_cannot_see_the_driver_s_disk_gives_the_serial_
             if not name.startswith("."):  # the hidden originals hold wall-clock times
                 a = (root / "serial" / run / name).read_bytes()
                 assert a == (root / "ray" / run / name).read_bytes(), (run, name)
+
+
+def _sim_quick(root: Path, store: str, executor: str) -> Path:
+    """``sim-quick`` as shipped, made small (6 cloths, short runs of four models) and with
+    ``executor`` on every stage that has workers."""
+    text = (ROOT / "pipelines" / "sim-quick.toml").read_text()
+    (root / "tiny.toml").write_text(
+        (ROOT / "pipelines" / "grids" / "quick.toml").read_text()
+        .replace("[10.0, 22.0, 34.0, 46.0]", "[10.0, 46.0]")
+    )  # fmt: skip
+    text = text.replace('store = "../data/store"', f'store = "{store}"')
+    text = text.replace('grid = "quick"', f'grid = "{root / "tiny.toml"}"')
+    text = text.replace("epochs = 30", "epochs = 2").replace(
+        "probe_epochs = 200", "probe_epochs = 5"
+    )
+    head, runs = text.split("runs = [", 1)
+    runs = runs[runs.index("]\n") + 2 :]
+    text = (
+        head
+        + (
+            'runs = [{ variant = "EDO", env = "bandage" }, { variant = "NC", env = "lift" },\n'
+            '  { name = "edo-b2l", variant = "EDO", env = "lift", init_from = "edo-bandage" },\n'
+            '  { name = "inv-edo", variant = "EDO", env = "bandage", inverse = true, '
+            'init_from = "edo-bandage", freeze_adaptation = true }]\n'
+        )
+        + runs
+    )
+    lines = []
+    for line in text.splitlines():
+        lines.append(line)
+        if line.startswith("workers = 2") or line.startswith("threads = 1  "):
+            lines.append(f'executor = "{executor}"')
+    path = root / f"{executor}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_sim_quick_on_a_ray_node_without_the_driver_s_disk_into_s3_gives_the_local_bytes(
+    cluster: str, hidden: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import fsspec
+    from moto.server import ThreadedMotoServer
+
+    from edopipe.pipeline.runner import run
+
+    root = hidden / "sim-quick"
+    root.mkdir()
+    local = run(_sim_quick(root, str(root / "store"), "process"))
+    assert [s.stage for s in local.stages][-2:] == ["train", "evaluate"]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    try:
+        host, port = server.get_host_and_port()
+        env = {
+            **os.environ, "RAY_USAGE_STATS_ENABLED": "0", "AWS_ACCESS_KEY_ID": "test",
+            "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
+            "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+            "EDOPIPE_CACHE_DIR": str(root / "cache"),  # the local copy: hidden from the node
+        }  # fmt: skip
+        for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION",
+                  "AWS_ENDPOINT_URL"):  # fmt: skip
+            monkeypatch.setenv(k, env[k])
+        fs, _ = fsspec.core.url_to_fs("s3://lab", skip_instance_cache=True)
+        fs.mkdir("lab")
+        pipe = _sim_quick(root, "s3://lab/store", "ray")
+        done = subprocess.run(
+            [str(Path(sys.executable).with_name("edopipe")), "run", str(pipe),
+             "--ray-address", cluster],
+            cwd=root, env=env, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+        objects = {
+            k.removeprefix("lab/store/"): fs.cat_file(k) for k in fs.find("lab/store")
+        }  # fmt: skip
+    finally:
+        server.stop()
+    ours = {
+        p.relative_to(root / "store").as_posix(): p.read_bytes()
+        for p in sorted((root / "store").rglob("*"))
+        if p.is_file() and not p.name.startswith(".")
+    }
+    assert sorted(objects) == sorted(ours)  # the same versions, under the same ids
+    differ = sorted(k for k in ours if objects[k] != ours[k])
+    assert differ == []
