@@ -16,6 +16,7 @@ import argparse
 import importlib
 import pkgutil
 import sys
+import traceback
 from pathlib import Path
 
 from edopipe.runtime.allocator import tune_allocator
@@ -51,18 +52,25 @@ def main() -> int:
     if args.only:
         names = [n for n in names if n in args.only]
     rows: list[tuple[str, Row]] = []
+    failed: list[str] = []
     for name in names:
         print(f"running {name} ...", file=sys.stderr, flush=True)
         mod = importlib.import_module(f"{__package__}.{name}")
-        rows.extend((name, r) for r in mod.run())
+        try:
+            got = list(mod.run())
+        except Exception:  # one broken benchmark never loses the others' figures
+            traceback.print_exc()
+            failed.append(name)
+            continue
+        rows.extend((name, r) for r in got)
+        # written as each module finishes: a later failure or interruption keeps it
+        if args.write and f"<!-- bench:{name} -->" in BENCH_README.read_text(encoding="utf-8"):
+            write_block(BENCH_README, f"bench:{name}", table(got))
+            print(f"benchmarks/README.md: bench:{name} written", file=sys.stderr)
     print("\n" + table([r for _, r in rows]))
-    if args.write:
-        text = BENCH_README.read_text(encoding="utf-8")
-        for name in names:
-            if f"<!-- bench:{name} -->" in text:
-                write_block(BENCH_README, f"bench:{name}", table([r for n, r in rows if n == name]))
-                print(f"benchmarks/README.md: bench:{name} written", file=sys.stderr)
-    return 0
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -24,10 +24,21 @@ def main(tree: str, sim_dir: str, cloud: str, work: str, out: str) -> None:
     sys.path.insert(0, tree)
     import edopipe
     from edopipe.datasets import export, split
-    from edopipe.io import episodes
-    from edopipe.preprocess.params import ExtractParams, SmoothParams
-    from edopipe.preprocess.run import run_stage
-    from edopipe.runtime.allocator import tune_allocator
+
+    try:
+        from edopipe.io import episodes
+        from edopipe.preprocess.params import ExtractParams, SmoothParams
+        from edopipe.preprocess.run import run_stage
+        from edopipe.runtime.allocator import tune_allocator
+    except ImportError:  # a tree from before the packages were laid out as the pipeline
+        from edopipe.process import (  # type: ignore[no-redef]
+            ExtractParams,
+            SmoothParams,
+            run_stage,
+        )
+
+        from edopipe import episodes  # type: ignore[no-redef]
+        from edopipe.runtime import tune_allocator  # type: ignore[no-redef]
 
     assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__
     tune_allocator()

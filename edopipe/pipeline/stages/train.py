@@ -763,6 +763,9 @@ def _train_all(
 
     def received(message: Any) -> None:  # a worker's files of one epoch
         name, files = message
+        if name not in out_dirs:
+            log.warning(f"train: a worker sent files for {name!r}, which is no run; ignored")
+            return
         _write_run_files(out_dirs[name], files)
 
     try:
