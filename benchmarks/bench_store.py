@@ -78,8 +78,7 @@ def run() -> list[Row]:
             "s",
             "reported",
             lower_is_better=True,
-            note=f"vs {BASE_COMMIT[:7]}: what a user waits for after changing a stage's "
-            "parameters",
+            note=f"vs {BASE_COMMIT[:7]}: what a user waits for after changing a stage's parameters",
         ),
     ]
     for stage in STAGES:
