@@ -17,9 +17,16 @@ def is_episode_file(path: Path) -> bool:
 
 
 def episode_files(paths: Iterable[Path]) -> list[Path]:
-    """The episode files among a stage's upstream files (which also hold split files, cards
-    and manifests), sorted; nothing is refused."""
-    return sorted(p for p in map(Path, paths) if is_episode_file(p))
+    """The episode files among a stage's inputs, sorted; nothing is refused. Upstream files
+    also hold split files, cards and manifests; a folder (a pipeline's ``sources`` may name
+    one) gives the episodes directly in it."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out += [q for q in p.iterdir() if is_episode_file(q) and q.is_file()]
+        elif is_episode_file(p):
+            out.append(p)
+    return sorted(out)
 
 
 def episode_inputs(inputs: Iterable[Path]) -> list[Path]:

@@ -44,5 +44,9 @@ def test_a_missing_path_a_foreign_file_and_an_empty_selection_are_refused(
 def test_upstream_files_are_filtered_by_the_same_name_rule(tmp_path: Path) -> None:
     files = [tmp_path / n for n in ("b.mcap", "split.json", ".a.mcap", "a.mcap", "x.mcap.sha256")]
     assert episode_files(files) == [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    folder = tmp_path / "sources"  # a folder a pipeline names as sources: its episodes
+    for name in ("c.mcap", ".d.mcap", "c.mcap.sha256"):
+        _touch(folder / name)
+    assert episode_files([folder, *files[:1]]) == [tmp_path / "b.mcap", folder / "c.mcap"]
     assert is_episode_file(Path("t01.bandage.mcap"))
     assert not is_episode_file(Path(".t01.bandage.mcap"))

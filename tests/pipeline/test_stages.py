@@ -108,6 +108,23 @@ def test_a_pipeline_file_cannot_set_the_store_key(tmp_path: Path) -> None:
         validate(load_pipeline(tmp_path / "p.toml"))
 
 
+def test_split_and_export_read_a_folder_of_episodes_named_as_sources(tmp_path: Path) -> None:
+    """A pipeline may start from episodes made elsewhere (another pipeline's smooth-forces
+    output, say, to split them by another seed): split and export read the folder."""
+    from edopipe.pipeline.runner import run
+    from tests.datasets.fixtures import write_samples
+
+    write_samples(tmp_path / "episodes", 6)
+    (tmp_path / "p.toml").write_text(
+        '[pipeline]\nname = "from-folder"\nstore = "store"\n'
+        '[[stages]]\nstage = "split"\nsources = ["episodes"]\n[stages.params]\nseed = 1\n'
+        '[[stages]]\nstage = "export"\nsources = ["episodes"]\n'
+    )
+    report = run(tmp_path / "p.toml")
+    card = json.loads((report.output("export") / "dataset.json").read_text())
+    assert sum(len(s["samples"]) for s in card["splits"].values()) == 6
+
+
 # --------------------------------------------------------------------------------------------
 # The train and evaluate stages on exports without (all) physical properties
 
