@@ -164,18 +164,19 @@ def test_workers_that_cannot_see_the_driver_s_disk_give_the_serial_bytes(
 TRAIN_DRIVER = """
 import json, os, sys
 from pathlib import Path
-from edopipe.pipeline.stages import train as stage
+from edopipe.pipeline.stages import trainwork as stage
+from edopipe.pipeline.stages.train import train_stage
 
 root = Path(sys.argv[1])
 writes = []
-write = stage._write_run_files
-stage._write_run_files = lambda d, files: (writes.append(d.name), write(d, files))[1]
+write = stage.write_run_files
+stage.write_run_files = lambda d, files: (writes.append(d.name), write(d, files))[1]
 inputs = sorted(p for p in (root / "export").rglob("*") if p.is_file())
 runs = [{"variant": "EDO", "env": "bandage"},
         {"name": "b2l", "variant": "EDO", "env": "lift", "init_from": "edo-bandage"}]
 out = root / "ray"
 out.mkdir()
-stage.train_stage(inputs, out, {"epochs": 2, "T": 4, "device": "cpu", "runs": runs,
+train_stage(inputs, out, {"epochs": 2, "T": 4, "device": "cpu", "runs": runs,
                                 "executor": "ray", "workers": 2})
 print(json.dumps({"writes": sorted(writes)}))
 """

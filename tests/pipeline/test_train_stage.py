@@ -19,7 +19,8 @@ from edopipe.errors import ConfigError, PartialFailure
 from edopipe.pipeline.runner import run
 from edopipe.pipeline.spec import STAGES, registered
 from edopipe.pipeline.stages.builtin import register_builtin
-from edopipe.pipeline.stages.train import _EPOCH_TIME, train_stage
+from edopipe.pipeline.stages.train import train_stage
+from edopipe.pipeline.stages.trainwork import EPOCH_TIME
 from edopipe.store.files import MANIFEST_NAME, tree_files
 from edopipe.store.manifest import Manifest
 from edopipe.train.runs import LOG_NAME, read_run_card
@@ -121,7 +122,7 @@ def test_wall_clock_times_stay_out_of_every_hashed_file(serial: Path) -> None:
     run_dir = serial / "edo-bandage"
     timed, kept = (run_dir / f".{LOG_NAME}").read_text(), (run_dir / LOG_NAME).read_text()
     assert re.search(r"^epoch 2 .* \(\d+\.\d+ s\)$", timed, re.M)  # train's own log
-    assert kept == _EPOCH_TIME.sub("", timed) and " s)" not in kept
+    assert kept == EPOCH_TIME.sub("", timed) and " s)" not in kept
     assert "epoch 2 loss " in kept
     listed = tree_files(serial)  # what a manifest hashes and verify checks
     assert not any(Path(p).name in WALL_CLOCK for p in listed)
@@ -303,8 +304,8 @@ def test_a_run_on_a_gpu_has_a_version_id_of_its_own_and_books_a_gpu(tmp_path: Pa
     import torch
 
     from edopipe.pipeline.stages.builtin import register_builtin
-    from edopipe.pipeline.stages.train import _TrainRun
     from edopipe.pipeline.stages.traindevice import run_device, train_identity
+    from edopipe.pipeline.stages.trainwork import TrainRun
 
     register_builtin()
     spec = STAGES["train"]
@@ -331,8 +332,8 @@ def test_a_run_on_a_gpu_has_a_version_id_of_its_own_and_books_a_gpu(tmp_path: Pa
         "threads": 3,
         "options": (),
     }
-    on_gpu = _TrainRun(**run_on, device="cuda:1").resources()  # type: ignore[arg-type]
-    on_cpu = _TrainRun(**run_on, device="cpu").resources()  # type: ignore[arg-type]
+    on_gpu = TrainRun(**run_on, device="cuda:1").resources()  # type: ignore[arg-type]
+    on_cpu = TrainRun(**run_on, device="cpu").resources()  # type: ignore[arg-type]
     assert (on_gpu.cpus, on_gpu.gpus) == (3, 1) and (on_cpu.cpus, on_cpu.gpus) == (3, 0)
 
 
@@ -342,9 +343,9 @@ def test_an_interrupted_stage_keeps_its_finished_runs_and_resumes_the_others(
 ) -> None:  # fmt: skip
     """The driver writes every run's checkpoints as they come; an attempt cut short keeps what
     finished and resumes each run that has a checkpoint, to the bytes of an uninterrupted run."""
-    from edopipe.pipeline.stages import train as stage
+    from edopipe.pipeline.stages import trainwork as stage
 
-    write = stage._write_run_files
+    write = stage.write_run_files
     cut = {"b2l": 1}  # after the driver has written b2l's files of epoch 1
 
     def interrupted(run_dir: Path, files: Any) -> None:
@@ -355,14 +356,14 @@ def test_an_interrupted_stage_keeps_its_finished_runs_and_resumes_the_others(
             if not cut[run_dir.name]:
                 raise OSError("the driver went away")
 
-    monkeypatch.setattr(stage, "_write_run_files", interrupted)
+    monkeypatch.setattr(stage, "write_run_files", interrupted)
     out = tmp_path / "train"
     with pytest.raises(PartialFailure, match="b2l: OSError"):
         _train(export, out, runs=RUNS, executor="serial")
     b2l = out / "b2l"
     assert (b2l / "last.pt").is_file() and not (b2l / "run.json").exists()
     assert len((b2l / "metrics.jsonl").read_text().splitlines()) == 1
-    monkeypatch.setattr(stage, "_write_run_files", write)
+    monkeypatch.setattr(stage, "write_run_files", write)
     log_lines.clear()
     train_stage(_inputs(export), out, {"epochs": 2, "T": 4, "device": "cpu", "runs": RUNS,
                                        "executor": "serial"})  # fmt: skip
@@ -411,10 +412,10 @@ from pathlib import Path
 
 from edopipe.pipeline.runner import run
 from edopipe.pipeline.spec import registered
-from edopipe.pipeline.stages import train as stage
+from edopipe.pipeline.stages import trainwork as stage
 from tests.pipeline import test_train_stage as t
 
-write = stage._write_run_files
+write = stage.write_run_files
 
 def killing(run_dir, files):
     write(run_dir, files)
@@ -423,7 +424,7 @@ def killing(run_dir, files):
         os.kill(os.getpid(), signal.SIGKILL)  # the driver dies mid-stage
 
 if __name__ == "__main__":  # the pool's workers import this script again
-    stage._write_run_files = killing
+    stage.write_run_files = killing
     with registered("episodes", t._episodes, "1", consumes=(), produces="episodes"):
         run(Path(sys.argv[1]))
 """

@@ -11,19 +11,14 @@ Ray, without a channel from the workers.
 from __future__ import annotations
 
 import logging
-import os
-import re
 import shutil
-import tempfile
-import time
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
-from edopipe.errors import ConfigError, EdopipeError, InputError, PartialFailure, choice
-from edopipe.io.atomic import Sync, fsync_dir, write_bytes_atomic
+from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
+from edopipe.io.atomic import fsync_dir
 from edopipe.pipeline.progress import epoch_bars, train_estimate
 from edopipe.pipeline.spec import (
     NO_DEFAULT,
@@ -33,20 +28,15 @@ from edopipe.pipeline.spec import (
     register_stage,
     unknown_keys,
 )
+from edopipe.pipeline.stages import trainwork
 from edopipe.pipeline.stages.common import (
     checked,
     stage_version,
 )
 from edopipe.pipeline.stages.traindevice import run_device, train_identity
-from edopipe.runtime.inbox import Told
-from edopipe.runtime.raytasks import TaskResources
 from edopipe.store.layout import safe_name
 from edopipe.train.layout import (
-    BEST_CHECKPOINT,
     LAST_CHECKPOINT,
-    LOG_NAME,
-    METRICS_NAME,
-    RUN_CARD_NAME,
 )
 
 log = logging.getLogger(__name__)
@@ -93,11 +83,6 @@ def train_params() -> tuple[Param, ...]:
         Param("seeds", NO_DEFAULT, "Seeds: every run trains once per seed."),
         *record_params(TrainParams),
     )
-
-
-# The wall-clock time train.log gives at the end of each epoch line.
-_EPOCH_TIME = re.compile(r" \(\d+(?:\.\d+)? s\)$", re.MULTILINE)
-_EPOCH_LINE = re.compile(r"epoch (\d+) ")
 
 
 def _runs_spec(p: dict[str, Any]) -> list[dict[str, Any]]:
@@ -245,297 +230,6 @@ def _seeds(p: dict[str, Any], where: str = "The train stage") -> list[int] | Non
     return list(seeds)
 
 
-@dataclass(frozen=True)
-class _TrainRun:
-    """One training run of the train stage, as sent to a worker (picklable)."""
-
-    name: str
-    dataset: Path
-    out_dir: Path
-    variant: str
-    env: str
-    init_from: Path | None
-    freeze_adaptation: bool
-    epochs: int
-    threads: int
-    device: str  # as the driver decided it (run_device)
-    options: tuple[tuple[str, Any], ...]  # the other keywords of edopipe.train.train
-
-    def resources(self) -> TaskResources:
-        """What the run books on a Ray node: its threads, and a GPU for a CUDA run."""
-        return TaskResources(cpus=self.threads, gpus=1 if self.device.startswith("cuda") else 0)
-
-
-@dataclass(frozen=True)
-class _TrainDone:
-    """What a worker reports of a finished run."""
-
-    seconds: float
-    best_epoch: int
-    best_loss: float
-    selection: str
-    note: str | None  # the ground-truth coverage line, when the run used only part of the data
-    resumed_from: int | None = None  # the epoch of the checkpoint it resumed from
-    files: RunFiles = ()  # the finished run folder, from a worker
-
-
-def _canonical_log(text: str) -> str:
-    """train.log as an uninterrupted run writes it, without its wall-clock times.
-
-    A resumed run appends a ``resume at epoch N`` line (and its header lines again) and
-    retrains from its last checkpoint, so epochs after that checkpoint may be logged twice.
-    The canonical log keeps the first start's header and the last line logged for each
-    epoch, in order, each without its time: the same bytes whether the run was resumed or not.
-    """
-    header: list[str] = []
-    epochs: dict[int, str] = {}
-    resumed = False
-    for line in _EPOCH_TIME.sub("", text).splitlines(keepends=True):
-        m = _EPOCH_LINE.match(line)
-        if m:
-            epochs[int(m[1])] = line
-        elif line.startswith("resume at epoch "):
-            resumed = True
-        elif not resumed and not epochs:
-            header.append(line)
-    return "".join(header) + "".join(epochs[e] for e in sorted(epochs))
-
-
-def _drop_wall_clock(run_dir: Path) -> None:
-    """Keep the wall-clock times of a finished run out of the stage output's hashed files.
-
-    train.log ends each epoch line with the epoch's wall time, and loss_curve.png plots the
-    losses against it: the only bytes of a run that are not a function of its inputs. The stage
-    output keeps train.log without the times (and as an uninterrupted run logs it, see
-    :func:`_canonical_log`) and a loss curve drawn from that log (its wall-time panel left
-    empty), so that its manifest, and everything downstream, is the same on every machine and
-    executor, and after a resume. The files as train wrote them are kept beside them as
-    ``.train.log`` and ``.loss_curve.png``, which, hidden, no manifest or hash includes.
-    """
-    from edopipe.train.loop import loss_curve_title
-    from edopipe.train.runs import read_run_card
-
-    log = run_dir / LOG_NAME
-    if not log.is_file():
-        return
-    text = log.read_text()
-    os.replace(log, run_dir / f".{LOG_NAME}")
-    log.write_text(_canonical_log(text))
-    curve = run_dir / "loss_curve.png"
-    if not curve.is_file():
-        return
-    from edopipe.train.curves import write_loss_curve
-
-    os.replace(curve, run_dir / f".{curve.name}")
-    card = read_run_card(run_dir)
-    cfg = card["config"]
-    write_loss_curve(
-        run_dir,
-        best_epoch=int(card["metrics"]["best_epoch"]),
-        selection=str(card["selection"]["split"]),
-        metric=str(card["selection"]["metric"]),
-        title=loss_curve_title(
-            run_dir.name,
-            str(cfg["variant"]),
-            bool(cfg["inverse"]),
-            cfg["env"],
-            int(cfg["batch_size"]),
-            str(cfg.get("schedule", "constant")),
-        ),
-    )
-
-
-def _train_run(
-    run: _TrainRun,
-    *,
-    resume: bool = False,
-    on_epoch: Callable[[int, tuple[str, ...]], None] | None = None,
-) -> _TrainDone:
-    """Train one run with ``run.threads`` torch threads, in the folders ``run`` names."""
-    import torch
-
-    from edopipe.train.loop import train
-
-    torch.set_num_threads(run.threads)
-    t0 = time.perf_counter()
-    res = train(
-        run.dataset,
-        run.out_dir,
-        variant=run.variant,
-        env=run.env,
-        init_from=run.init_from,
-        freeze_adaptation=run.freeze_adaptation,
-        epochs=run.epochs,
-        device=run.device,
-        progress=False,
-        resume=resume,
-        on_epoch=on_epoch,
-        **dict(run.options),
-    )
-    seconds = time.perf_counter() - t0
-    _drop_wall_clock(run.out_dir)
-    gt = res.ground_truth
-    return _TrainDone(
-        seconds=seconds,
-        best_epoch=res.best_epoch,
-        best_loss=res.best_loss,
-        selection=res.selection_split,
-        note=gt.line() if gt is not None and gt.partial else None,
-        resumed_from=res.resumed_from,
-    )
-
-
-# -- workers that share no disk with the driver -----------------------------------------------
-
-RunFiles = tuple[tuple[str, bytes], ...]
-"""Files of one run folder as (file name, bytes), in the order they are to be written."""
-
-
-@dataclass(frozen=True)
-class _TrainPayload:
-    """A run as its worker receives it: every file it reads, as bytes read on the driver.
-
-    ``files`` are paths relative to the folder that holds the export and the stage output
-    (the export's files, the run it starts from, and the run's own files when it resumes),
-    so the worker lays them out as the driver has them and every relative path the run
-    records (its dataset, the run it starts from) comes out the same.
-    """
-
-    run: _TrainRun
-    base: str  # the driver's folder the paths are relative to (for messages only)
-    dataset: str
-    out_dir: str
-    init_from: str | None
-    files: RunFiles
-    resume: bool
-    error: str | None = None  # why the driver could not read the files; raised by the worker
-
-
-_RESUME_FILES = (METRICS_NAME, LOG_NAME, BEST_CHECKPOINT, LAST_CHECKPOINT)
-_INIT_FILES = (RUN_CARD_NAME, BEST_CHECKPOINT)
-
-
-def _export_files(dataset: Path) -> list[tuple[str, bytes]]:
-    """Every file of the export folder (its card, shards and manifest), read once per stage."""
-    from edopipe.store.files import tree_files
-
-    cached = _EXPORT_CACHE.get(dataset)
-    if cached is None:
-        cached = [(rel, (dataset / rel).read_bytes()) for rel in tree_files(dataset)]
-        _EXPORT_CACHE.clear()
-        _EXPORT_CACHE[dataset] = cached
-    return cached
-
-
-_EXPORT_CACHE: dict[Path, list[tuple[str, bytes]]] = {}
-
-
-def _prepare(run: _TrainRun) -> _TrainPayload:
-    """A run as its worker receives it (:class:`_TrainPayload`), made on the driver when the
-    run is handed out, once the run it starts from has finished."""
-    dataset, out_dir = run.dataset.resolve(), run.out_dir.resolve()
-    init = run.init_from.resolve() if run.init_from is not None else None
-    base = Path(os.path.commonpath([dataset, out_dir, *([init] if init else [])]))
-
-    def rel(p: Path) -> str:
-        return p.relative_to(base).as_posix()
-
-    resume = (out_dir / LAST_CHECKPOINT).is_file()
-    files: list[tuple[str, bytes]] = []
-    try:
-        files += [(f"{rel(dataset)}/{name}", data) for name, data in _export_files(dataset)]
-        if init is not None:
-            files += [(f"{rel(init)}/{name}", (init / name).read_bytes()) for name in _INIT_FILES]
-        for name in _RESUME_FILES if resume else ():
-            if (out_dir / name).is_file():
-                files.append((f"{rel(out_dir)}/{name}", (out_dir / name).read_bytes()))
-    except OSError as err:
-        return _TrainPayload(
-            run, str(base), rel(dataset), rel(out_dir), None, (), False,
-            error=f"Cannot read {err.filename} for run {run.name} ({err.strerror or err}); "
-            "check the store's files and their permissions, then run the stage again.",
-        )  # fmt: skip
-    return _TrainPayload(
-        run, str(base), rel(dataset), rel(out_dir), None if init is None else rel(init),
-        tuple(files), resume,
-    )  # fmt: skip
-
-
-def _run_files(run_dir: Path, names: Iterable[str]) -> RunFiles:
-    """The named files of a worker's run folder, in the order given, those that exist."""
-    return tuple((n, (run_dir / n).read_bytes()) for n in names if (run_dir / n).is_file())
-
-
-def _train_worker(told: Told) -> _TrainDone:
-    """Train one run in a private temporary folder, from the bytes the driver sent.
-
-    After every epoch the run's metrics, log and the checkpoints just written are told to the
-    driver, which writes them into the stage's run folder (progress bars and resume work
-    from there); the finished run's files come back with the result. Error messages name the
-    driver's folders, not the worker's copy."""
-    p: _TrainPayload = told.payload
-    if p.error is not None:
-        raise InputError(p.error)
-    with tempfile.TemporaryDirectory(prefix="edopipe-train-") as tmp:
-        root = Path(tmp)
-        for rel, data in p.files:
-            path = root / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data)
-        run = replace(
-            p.run,
-            dataset=root / p.dataset,
-            out_dir=root / p.out_dir,
-            init_from=None if p.init_from is None else root / p.init_from,
-        )
-        out, name = run.out_dir, p.run.name
-
-        def sent(epoch: int, saved: tuple[str, ...]) -> None:
-            told.tell((name, _run_files(out, (METRICS_NAME, LOG_NAME, *saved))))
-
-        try:
-            done = _train_run(run, resume=p.resume, on_epoch=sent)
-        except EdopipeError as err:
-            raise type(err)(str(err).replace(tmp, p.base)) from None
-        names = sorted(f.name for f in out.iterdir() if f.is_file() and f.name != RUN_CARD_NAME)
-        return replace(done, files=_run_files(out, [*names, RUN_CARD_NAME]))
-
-
-def _write_run_files(run_dir: Path, files: RunFiles) -> None:
-    """Write files a worker sent into the stage's run folder, each atomically, in order.
-
-    A name is a plain file name of the run folder, never a path that leads elsewhere."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for name, data in files:
-        if Path(name).name != name or name in ("", ".", ".."):
-            raise InputError(
-                f"A training worker sent the file {name!r} for {run_dir}, which is not a plain "
-                "file name of a run folder; nothing was written under that name."
-            )
-        write_bytes_atomic(run_dir / name, data, overwrite=True, sync=Sync.FILE)
-
-
-def _finished(run_dir: Path) -> _TrainDone | None:
-    """What a run that an earlier, interrupted attempt of the stage finished reports (its run
-    card, written last, is there); None when it has not finished."""
-    from edopipe.train.runs import read_run_card
-
-    if not (run_dir / RUN_CARD_NAME).is_file():
-        return None
-    try:
-        card = read_run_card(run_dir)
-        metrics = card["metrics"]
-        return _TrainDone(
-            seconds=0.0,
-            best_epoch=int(metrics["best_epoch"]),
-            best_loss=float(metrics["best_loss"]),
-            selection=str(card["selection"]["split"]),
-            note=None,
-        )
-    except (EdopipeError, KeyError, TypeError, ValueError):
-        return None  # trained again
-
-
 def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> None:
     """Pipeline stage `train`: an export -> one run folder per declared model.
 
@@ -573,7 +267,8 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
     ``init_from`` starts once the run it starts from has finished. Every executor writes the
     same bytes: checkpoints, run cards and metrics are deterministic on the CPU, and the two
     files that hold wall-clock times are kept without them: ``train.log`` without its
-    per-epoch times, ``loss_curve.png`` redrawn from that log (see :func:`_drop_wall_clock`;
+    per-epoch times, ``loss_curve.png`` redrawn from that log (see
+    :func:`~edopipe.pipeline.stages.trainwork.drop_wall_clock`;
     train's originals are the hidden ``.train.log`` and ``.loss_curve.png``, outside the
     manifest). Every run has a progress bar of its epochs on stderr
     (:mod:`edopipe.pipeline.progress`),
@@ -613,7 +308,7 @@ def train_stage(inputs: list[Path], out_dir: Path, params: dict[str, Any]) -> No
 
 def _runs_to_train(
     p: dict[str, Any], dataset: Path, out_dir: Path, threads: int
-) -> tuple[list[_TrainRun], list[list[int]], list[dict[str, Any]]]:
+) -> tuple[list[trainwork.TrainRun], list[list[int]], list[dict[str, Any]]]:
     """Every declared run of every seed, named, as a task with the tasks it starts from; and
     the runs skipped (a model that needs physical properties the export lacks, or a run that
     starts from a skipped one), as ``not_trained.json`` entries."""
@@ -626,7 +321,7 @@ def _runs_to_train(
     has_properties = records_properties(read_card(dataset, check=False))
     _observations(p, "The train stage")
     declared, bases, run_seeds = _plan(p, _seeds(p))
-    tasks: list[_TrainRun] = []
+    tasks: list[trainwork.TrainRun] = []
     after: list[list[int]] = []
     index: dict[str, int] = {}  # task index by run name
     skipped: list[dict[str, Any]] = []
@@ -655,7 +350,7 @@ def _runs_to_train(
             run_threads = int(kw.pop("threads", threads))
             device = run_device(kw.pop("device", "auto"))
             tasks.append(
-                _TrainRun(
+                trainwork.TrainRun(
                     name=name,
                     dataset=dataset,
                     out_dir=out_dir / name,
@@ -724,7 +419,7 @@ def _train_datapoints(dataset: Path, env: str) -> int | None:
 
 
 def _train_all(
-    tasks: list[_TrainRun], after: list[list[int]], kind: Any, workers: int, threads: int
+    tasks: list[trainwork.TrainRun], after: list[list[int]], kind: Any, workers: int, threads: int
 ) -> tuple[list[tuple[str, str]], list[str]]:
     """Train the tasks on the executor, each after the ones it starts from, with a progress bar
     per run and a line per finished run; the failed runs (name, why) and those not run.
@@ -736,7 +431,11 @@ def _train_all(
     from edopipe.runtime.executors import DependencyFailed, ExecutorKind, run_graph
 
     n = len(tasks)
-    kept = {i: done for i, t in enumerate(tasks) if (done := _finished(t.out_dir)) is not None}
+    kept = {
+        i: done
+        for i, t in enumerate(tasks)
+        if (done := trainwork.finished_run(t.out_dir)) is not None
+    }
     for i, t in enumerate(tasks):
         if i not in kept and t.out_dir.exists() and not (t.out_dir / LAST_CHECKPOINT).is_file():
             shutil.rmtree(t.out_dir)  # nothing to resume from: start it afresh
@@ -766,7 +465,7 @@ def _train_all(
         if name not in out_dirs:
             log.warning(f"train: a worker sent files for {name!r}, which is no run; ignored")
             return
-        _write_run_files(out_dirs[name], files)
+        trainwork.write_run_files(out_dirs[name], files)
 
     try:
         with epoch_bars([(t.name, t.out_dir, t.epochs) for t in tasks]) as finished:
@@ -774,21 +473,21 @@ def _train_all(
                 finished(i)
                 log.info(f"train: run {tasks[i].name} kept: best epoch {done.best_epoch}")
             results = run_graph(
-                _train_worker,
+                trainwork.train_worker,
                 [tasks[i] for i in todo],
                 [[index[j] for j in after[i] if j in index] for i in todo],
                 executor=kind,
                 workers=workers,
                 resources=[tasks[i].resources() for i in todo],
-                prepare=_prepare,
+                prepare=trainwork.prepare,
                 listen=received,
             )
             for k, (j, result) in enumerate(results, 1):
                 i = todo[j]
                 name = tasks[i].name
-                if isinstance(result, _TrainDone):
+                if isinstance(result, trainwork.TrainDone):
                     try:
-                        _write_run_files(tasks[i].out_dir, result.files)
+                        trainwork.write_run_files(tasks[i].out_dir, result.files)
                         fsync_dir(tasks[i].out_dir)
                     except (OSError, EdopipeError) as err:
                         result = err
@@ -818,7 +517,7 @@ def _train_all(
                     )
     finally:
         torch.set_num_threads(before)  # the serial executor trains in this process
-        _EXPORT_CACHE.clear()
+        trainwork.EXPORT_CACHE.clear()
     return failed, not_run
 
 
