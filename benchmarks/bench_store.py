@@ -18,6 +18,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from benchmarks.cloud_episode import write_cloud_episode
 from benchmarks.common import REPO, Row, run_in_trees, tree_at
 
 BASE_COMMIT = "03f7db6935c4ab87b7b8ceddfbddd365deb28924"  # HEAD when issue 15 was started
@@ -57,8 +58,10 @@ def run() -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="edopipe-bench-store-") as tmp:
         root = Path(tmp)
         grid, label = _grid(root)
+        cloud = write_cloud_episode(root / "cloud.mcap")  # by the working tree, read by both
         with tree_at(BASE_COMMIT, root) as base:
-            got = run_in_trees("store_workload.py", {"old": base, "new": REPO}, root, grid)
+            trees = {"old": base, "new": REPO}
+            got = run_in_trees("store_workload.py", trees, root, grid, str(cloud))
     old, new = got["old"], got["new"]
     n = new["episodes"]
     rows = [

@@ -1,9 +1,10 @@
 """One tree's side of ``bench_store``: run in a subprocess whose ``sys.path`` starts at a tree.
 
-Usage: ``python store_workload.py TREE GRID WORK_DIR OUT.json``. Runs `sim-paper-subset`'s
-stages up to export (simulate, extract-graphs, smooth-forces, split, export) on ``GRID`` with
-one worker, then reads light channels and whole episodes, and writes the timings as JSON. It
-uses only what both the old and the new episode store offer.
+Usage: ``python store_workload.py TREE GRID CLOUD_EPISODE WORK_DIR OUT.json``. Runs
+`sim-paper-subset`'s stages up to export (simulate, extract-graphs, smooth-forces, split,
+export) on ``GRID`` with one worker, then reads light channels and whole episodes (its own sim
+episodes, and ``CLOUD_EPISODE``, written once by the working tree), and writes the timings as
+JSON. It uses only what both the old and the new episode store offer.
 """
 
 from __future__ import annotations
@@ -20,17 +21,28 @@ def _timed(fn: object) -> float:
     return time.perf_counter() - t0
 
 
-def main(tree: str, grid: str, work: str, out: str) -> None:
+def main(tree: str, grid: str, cloud: str, work: str, out: str) -> None:
     sys.path.insert(0, tree)
-    from cloud_episode import write_cloud_episode  # beside this script, on sys.path
 
     import edopipe
     from edopipe.datasets import export, split
-    from edopipe.io import episodes
-    from edopipe.preprocess.params import ExtractParams, SmoothParams
-    from edopipe.preprocess.run import run_stage
-    from edopipe.runtime.allocator import tune_allocator
-    from edopipe.sim.run import simulate
+
+    try:
+        from edopipe.io import episodes
+        from edopipe.preprocess.params import ExtractParams, SmoothParams
+        from edopipe.preprocess.run import run_stage
+        from edopipe.runtime.allocator import tune_allocator
+        from edopipe.sim.run import simulate
+    except ImportError:  # a tree from before the packages were laid out as the pipeline
+        from edopipe.process import (  # type: ignore[no-redef]
+            ExtractParams,
+            SmoothParams,
+            run_stage,
+        )
+        from edopipe.simulate import simulate  # type: ignore[no-redef]
+
+        from edopipe import episodes  # type: ignore[no-redef]
+        from edopipe.runtime import tune_allocator  # type: ignore[no-redef]
 
     assert Path(edopipe.__file__).resolve().is_relative_to(Path(tree).resolve()), edopipe.__file__
     tune_allocator()
@@ -81,7 +93,7 @@ def main(tree: str, grid: str, work: str, out: str) -> None:
                 ep.transforms()
                 ep.actions()
 
-    cloud_ep = write_cloud_episode(root / "cloud.mcap")
+    cloud_ep = Path(cloud)
     sims = sorted(smooth.glob("*.mcap"))
     reads: dict[str, float] = {}
     for name, paths, rounds in (("sim", sims, 3), ("cloud", [cloud_ep], 3)):
@@ -91,4 +103,4 @@ def main(tree: str, grid: str, work: str, out: str) -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:5])
+    main(*sys.argv[1:6])
