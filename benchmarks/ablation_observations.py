@@ -21,17 +21,25 @@ export's per-axis scale or standardised per node (``explore_scale``), with or wi
 observed wrenches (``explore_forces``), for EDO-Net and EDO1 alike; NC and OF train beside
 them, on the same seeds, as the bounds of what any z can do.
 
+``EDOPIPE_ABLATION_STUDY=scale`` studies how the export scales δG (``export --delta-scale``):
+given one export per scale (``per-axis=EXPORT isotropic=EXPORT``, folders of a store, so that
+their simulation can be found), EDO-Net, EDO1, OF and NC train at the trainer's defaults on the
+same seeds, and the sensor's noise floor of each export's val split is measured
+(:func:`benchmarks.noise_floor.export_noise_floor`): the most any model can gain over NC in
+that export's units.
+
 Environment: ``EDOPIPE_ABLATION_EPOCHS`` (default 25), ``EDOPIPE_ABLATION_SEEDS`` (default 0),
 ``EDOPIPE_ABLATION_WORKERS`` (default 2, one torch thread each), ``EDOPIPE_ABLATION_OUT``
 (default ``data/bench/ablation``; runs already finished there are reused),
 ``EDOPIPE_ABLATION_RULES`` and ``EDOPIPE_ABLATION_SAMPLING`` (comma-separated subsets). The
 schedule is sim-paper's: cosine after a 1-epoch warm-up, batch 8, lr 1e-3. It prints one
-Markdown table per export and writes them to ``<out>/ablation.md`` (``ablation-inputs.md``), and
-every figure to ``<out>/ablation.json`` (``ablation-inputs.json``): per export label, config and
-environment the val MSE of each seed, and per config and T the probe of each seed, which
-``benchmarks.departures`` quotes in the README. The tables also replace those of
-benchmarks/README.md between ``<!-- ablation:observations -->`` (``ablation:inputs``) and its
-closing marker.
+Markdown table per export and writes them to ``<out>/ablation.md`` (``ablation-inputs.md``,
+``ablation-scale.md``), and every figure to ``<out>/ablation.json`` (``ablation-inputs.json``,
+``ablation-scale.json``): per export label, config and environment the val MSE of each seed,
+and per config and T the probe of each seed, which ``benchmarks.departures`` quotes in the
+README. The tables also replace those of
+benchmarks/README.md between ``<!-- ablation:observations -->`` (``ablation:inputs``,
+``ablation:scale``) and its closing marker.
 """
 
 from __future__ import annotations
@@ -153,7 +161,22 @@ def _input_jobs(
     return jobs
 
 
+def _scale_jobs(
+    label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]
+) -> list[Job]:
+    """The δG scale study: the forward models at the trainer's defaults on one export."""
+    jobs = []
+    for seed in seeds:
+        for env in ENVS:
+            for variant in ("EDO", "EDO1", "OF", "NC"):
+                name = f"{label}/scale/{variant.lower()}-{env}-s{seed}"
+                jobs.append(Job(export, out / name, variant, env, RULE, MODE, seed, epochs))
+    return jobs
+
+
 def _config_key(job: Job) -> str:
+    if "/scale/" in str(job.out_dir):
+        return {"EDO": "EDO-Net"}.get(job.variant, job.variant)
     if "/inputs/" in str(job.out_dir):
         if job.variant in ("NC", "OF"):
             return job.variant
@@ -192,7 +215,7 @@ def _score(jobs: Sequence[Job], out: Path) -> tuple[dict[str, dict[str, list[flo
     return mse, probe
 
 
-def _table(label: str, mse: dict, probe: dict) -> str:
+def _table(label: str, mse: dict, probe: dict, floor: dict | None = None) -> str:
     lines = [
         f"**{label}** (val split; MSE of normalised δG ×10⁻³ at T = 5, mean over seeds; "
         "probe: unseen val MSE of the normalised parameters from z, mean of both envs)",
@@ -208,6 +231,9 @@ def _table(label: str, mse: dict, probe: dict) -> str:
         pr = probe.get(key, {})
         ps = ", ".join(f"{statistics.fmean(pr[t]):.4f}" for t in PROBE_T if t in pr)
         lines.append(f"| {key} | {cells[0]} | {cells[1]} | {ps} |")
+    if floor:
+        cells = [f"{1e3 * floor[e]:.3f}" if e in floor else "" for e in ENVS]
+        lines.append(f"| floor: sensor noise | {cells[0]} | {cells[1]} |  |")
     return "\n".join(lines) + "\n"
 
 
@@ -221,26 +247,37 @@ def main(argv: Sequence[str]) -> int:
     workers = int(os.environ.get("EDOPIPE_ABLATION_WORKERS", "2"))
     tables = []
     figures: dict[str, dict] = {}
+    study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
     for arg in argv:
         label, _, export = arg.partition("=")
-        study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
-        make = _input_jobs if study == "inputs" else _jobs
+        make = {"inputs": _input_jobs, "scale": _scale_jobs}.get(study, _jobs)
         jobs = make(label, Path(export), out, epochs, seeds)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in pool.map(_train, jobs):
                 print(f"trained {done}", file=sys.stderr, flush=True)
         mse, probe = _score(jobs, out / label)
-        tables.append(_table(label, mse, probe))
+        floor, spread = None, None
+        if study == "scale":  # what the sensor's randomness leaves, in this export's units
+            from benchmarks.noise_floor import export_noise_floor
+
+            measured = export_noise_floor(Path(export), "val")
+            floor = dict(measured.mean) if measured is not None else None
+            card = json.loads((Path(export) / "dataset.json").read_text())
+            spread = {  # the train δG's std per axis [m], what the scale is made of
+                e: card["statistics"]["by_environment"][e]["delta"]["std"] for e in ENVS
+            }
+        tables.append(_table(label, mse, probe, floor))
         figures[label] = {
             "epochs": epochs,
             "seeds": seeds,
             "val_mse": mse,
             "probe": {k: {str(t): v for t, v in pr.items()} for k, pr in probe.items()},
+            **({"noise_floor": floor} if floor else {}),
+            **({"delta_std": spread} if study == "scale" else {}),
         }
         print(tables[-1], flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
-    name = "ablation-inputs.md" if study == "inputs" else "ablation.md"
+    name = "ablation.md" if study == "observations" else f"ablation-{study}.md"
     (out / name).write_text("\n".join(tables))
     (out / name.replace(".md", ".json")).write_text(json.dumps(figures, indent=1, sort_keys=True))
     write_block(BENCH_README, f"ablation:{study}", "\n".join(tables))

@@ -12,6 +12,8 @@ The README's prose about each departure is written by hand; every figure in it s
 - ``inputs``: ``ablation-inputs.json`` of the same script's inputs study, under
   ``DIR/ablation-inputs``;
 - ``schedule``: ``bench_schedule.json`` of ``benchmarks.bench_schedule`` under ``DIR``;
+- ``delta-scale``: ``ablation-scale.json`` of the same script's δG scale study, under
+  ``DIR/ablation-scale``;
 - ``real-split``: the split counts of the store's last ``real-bandage`` export.
 
 A block whose source is missing is left as it is, and the script says so.
@@ -116,6 +118,37 @@ def inputs(figures: Mapping[str, Any]) -> str:
     return "; ".join(parts) + f" (val MSE ×10⁻³, mean of {len(fig['seeds'])} seeds)"
 
 
+def delta_scale(figures: Mapping[str, Any]) -> str:
+    """What the export's δG scale does to the separation of the models, on val, from the scale
+    study's figures (one export per scale, each with its noise floor)."""
+    parts = []
+    for label in ("per-axis", "isotropic"):
+        fig = figures.get(label)
+        if fig is None:
+            continue
+        nc, edo = _env_means(fig, "NC"), _env_means(fig, "EDO-Net")
+        edo1 = _env_means(fig, "EDO1")
+        floor = fig.get("noise_floor", {})
+        cells = []
+        for env in ENVS:
+            bound = (
+                f", at most {nc[env] / floor[env]:.1f}× by its noise floor" if env in floor else ""
+            )
+            cells.append(
+                f"{env} NC / EDO-Net {nc[env] / edo[env]:.2f}×{bound}, EDO1 / EDO-Net "
+                f"{edo1[env] / edo[env]:.2f}×"
+            )
+        parts.append(f"with the {label} scale " + "; ".join(cells))
+    spread = next(iter(figures.values())).get("delta_std")
+    if spread:
+        axes = [
+            f"{env} " + ", ".join(f"{1e3 * v:.1f}" for v in spread[env]) + " mm" for env in ENVS
+        ]
+        parts.insert(0, "the train δG's std along x, y, z is " + " and ".join(axes))
+    seeds = len(next(iter(figures.values()))["seeds"])
+    return "; ".join(parts) + f" (val, mean of {seeds} seeds)"
+
+
 def schedule(fig: Mapping[str, Any]) -> str:
     """How much longer training and other schedules gain, on val, from bench_schedule."""
     runs = fig["runs"]
@@ -160,6 +193,7 @@ def main(argv: list[str]) -> int:
         "observations": (_json(bench / "ablation-graphs" / "ablation.json"), observations),
         "inputs": (_json(bench / "ablation-inputs" / "ablation-inputs.json"), inputs),
         "schedule": (_json(bench / "bench_schedule.json"), schedule),
+        "delta-scale": (_json(bench / "ablation-scale" / "ablation-scale.json"), delta_scale),
         "real-split": (_card(store, "real-bandage"), real_split),
     }
     text = README.read_text(encoding="utf-8")

@@ -46,9 +46,34 @@ class NoiseFloor:
     cloths: int
 
 
+def _upstream(paths: dict[str, Path]) -> dict[str, Path]:
+    """``paths`` (stage -> store folder) with every stage behind its export and split, found
+    through the manifests' inputs: the versions they read, also those read as ``sources``
+    (so that a pipeline splitting another's episodes again still has their simulation)."""
+    paths = dict(paths)
+    todo = [paths[s] for s in ("export", "split") if s in paths]
+    while todo:
+        folder = todo.pop()
+        manifest = json.loads((folder / "manifest.json").read_text())
+        for entry in manifest.get("inputs", []):
+            stage, version = entry.get("stage"), entry.get("version_id")
+            if stage and version:  # a version of the store this folder is in (STORE/STAGE/ID)
+                where = folder.parents[1] / stage / version
+            elif str(entry.get("name", "")).startswith("source:"):  # a folder named as sources
+                where = Path(entry["path"])
+                stage = json.loads((where / "manifest.json").read_text())["stage"]
+            else:
+                continue
+            if stage not in paths:
+                paths[stage] = where
+                todo.append(where)
+    return paths
+
+
 def _stage_paths(store: Path, pipeline: str) -> dict[str, Path]:
+    """The store folder of each stage behind the pipeline's last export (see :func:`_upstream`)."""
     ref = json.loads((store / "refs" / f"{pipeline}.json").read_text())
-    return {s["stage"]: store / s["path"] for s in ref["stages"]}
+    return _upstream({s["stage"]: store / s["path"] for s in ref["stages"]})
 
 
 def _params(manifest_dir: Path, kind: type) -> Any:
@@ -64,11 +89,21 @@ def noise_floor(
     """The noise floor of ``pipeline``'s last run in ``store`` (see the module docstring): the
     second measurement draws with the camera's seed plus ``offset`` (0 repeats the first
     exactly, and the floor is then 0: the check that the pipeline's measurement is rebuilt)."""
+    return _floor(_stage_paths(store, pipeline), split, offset)
+
+
+def export_noise_floor(export: Path, split: str = "val", offset: int = 1) -> NoiseFloor | None:
+    """The noise floor of the store export folder ``export`` (``STORE/export/VERSION``), as
+    :func:`noise_floor` measures it for a pipeline's."""
+    export = Path(export)
+    return _floor(_upstream({"export": export}), split, offset)
+
+
+def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None:
     from edopipe.datasets.export_validate import check_options, read_episode
     from edopipe.preprocess.params import ExtractParams, SmoothParams
     from edopipe.preprocess.run import extract_episode, smooth_episode
 
-    paths = _stage_paths(store, pipeline)
     if "simulate" not in paths:
         return None
     extract = _params(paths["extract-graphs"], ExtractParams)
@@ -88,6 +123,7 @@ def noise_floor(
         action_tolerance_ms=p["action_tolerance_ms"],
         shard_rows=p["shard_rows"],
         check_hashes=False,
+        delta_scale=p.get("delta_scale", "per-axis"),
     )
     by_env = card["statistics"]["by_environment"]
     again = replace(extract, seed=extract.seed + offset)

@@ -185,7 +185,8 @@ def _ratio(text: str, value: float | None, target: float, at_least: bool) -> str
 
 def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[str]:
     """Every target of the adaptation module's issue this run measures, met or missed; beside
-    NC / EDO-Net, the most it can be when no model scores below the noise floor."""
+    NC / EDO-Net and EDO1 / EDO-Net, the most each can be when no model scores below the noise
+    floor."""
     out = []
     g = "generalisation"
     for env in res.envs(g):
@@ -196,6 +197,11 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
                 f"{env}: the most NC / EDO-Net can be, NC / the noise floor: {nc / floor:.2f}×"
             )
         edo1, of = _mean(res, g, "EDO1", env), _mean(res, g, "OF", env)
+        if edo1 is not None and floor and not real:
+            out.append(
+                f"{env}: the most EDO1 / EDO-Net can be, EDO1 / the noise floor: "
+                f"{edo1 / floor:.2f}×"
+            )
         if real:
             floors = [
                 r.mean

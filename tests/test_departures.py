@@ -10,6 +10,7 @@ from benchmarks.departures import (
     CHOSEN_INPUTS,
     CHOSEN_RULE,
     README,
+    delta_scale,
     inputs,
     observations,
     real_split,
@@ -18,7 +19,7 @@ from benchmarks.departures import (
     sensors,
 )
 
-BLOCKS = ("sensors", "inputs", "observations", "schedule", "real-split")
+BLOCKS = ("sensors", "inputs", "observations", "schedule", "real-split", "delta-scale")
 
 
 def test_every_block_is_in_the_readme_once() -> None:
@@ -96,6 +97,28 @@ def test_the_sentences_come_from_the_figures() -> None:
         "191 epochs gain 2.0 % of val error over 48, and constant, cosine and onecycle stay "
         "within 1.0 % of each other"
     )
+    scale = {
+        label: {
+            "seeds": [0, 1],
+            "val_mse": {
+                "NC": {"bandage": [0.2, 0.2], "lift": [0.03, 0.03]},
+                "EDO-Net": {"bandage": [edo, edo], "lift": [0.001, 0.001]},
+                "EDO1": {"bandage": [0.1, 0.1], "lift": [0.002, 0.002]},
+            },
+            "noise_floor": {"bandage": floor, "lift": 0.0005},
+            "delta_std": {"bandage": [0.0, 0.0024, 0.029], "lift": [0.0, 0.0033, 0.042]},
+        }
+        for label, edo, floor in (("per-axis", 0.1, 0.1), ("isotropic", 0.02, 0.01))
+    }
+    expected = (
+        "the train δG's std along x, y, z is bandage 0.0, 2.4, 29.0 mm and lift 0.0, 3.3, 42.0 mm; "
+        "with the per-axis scale bandage NC / EDO-Net 2.00×, at most 2.0× by its noise floor, "
+        "EDO1 / EDO-Net 1.00×; lift NC / EDO-Net 30.00×, at most 60.0× by its noise floor, "
+        "EDO1 / EDO-Net 2.00×; with the isotropic scale bandage NC / EDO-Net 10.00×, at most "
+        "20.0× by its noise floor, EDO1 / EDO-Net 5.00×; lift NC / EDO-Net 30.00×, at most "
+        "60.0× by its noise floor, EDO1 / EDO-Net 2.00× (val, mean of 2 seeds)"
+    )
+    assert delta_scale(scale) == expected
     counts = {"train": 28, "val": 4, "test": 8}
     split = {"splits": {s: {"counts": {"samples": n}} for s, n in counts.items()}}
     assert real_split(split) == "28 / 4 / 8 textiles"

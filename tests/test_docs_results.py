@@ -91,6 +91,9 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
         "2.000 |  | 0.400 ± 0.100 |  |" in text  # fmt: skip
     assert "- bandage: the most NC / EDO-Net can be, NC / the noise floor: 4.00×" in text
     assert "- lift: the most NC / EDO-Net can be, NC / the noise floor: 100.00×" in text
+    edo1 = res.rows[("generalisation", "EDO1", "bandage")].mean
+    bound = f"- bandage: the most EDO1 / EDO-Net can be, EDO1 / the noise floor: {edo1 / 0.02:.2f}×"
+    assert bound in text
 
 
 def test_a_rewrite_replaces_only_its_own_section() -> None:

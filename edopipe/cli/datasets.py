@@ -108,6 +108,13 @@ def export_cmd(
     check_hashes: Annotated[
         bool, typer.Option(help="Check every episode's recorded hashes before reading it.")
     ] = export_default("check_hashes"),
+    delta_scale: Annotated[
+        str,
+        typer.Option(
+            help="How the state change is scaled for training and scoring: isotropic (one "
+            "scale for x, y and z) or per-axis."
+        ),
+    ] = export_default("delta_scale"),
     overwrite: Annotated[bool, typer.Option(help="Replace an existing export.")] = False,
 ) -> None:
     """Write Arrow IPC shards and the dataset card (dataset.json) for training.
@@ -132,6 +139,7 @@ def export_cmd(
         param_names=None if param_names is None else cli_checks.names(param_names),
         shard_rows=shard_rows,
         check_hashes=check_hashes,
+        delta_scale=delta_scale,
         overwrite=overwrite,
     )
     show_export(out, result)

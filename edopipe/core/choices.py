@@ -32,6 +32,20 @@ class Schedule(StrEnum):
     ONECYCLE = "onecycle"
 
 
+class DeltaScale(StrEnum):
+    """How an export scales the state change δG it trains on and scores (``export --delta-scale``).
+
+    ``isotropic``: one scale for the three axes of a node's displacement (the root mean of the
+    per-axis variances), so an error weighs by its size in metres whatever its direction.
+    ``per-axis``: each axis by its own std; an axis the cloth barely moves along (a few mm,
+    next to the centimetres of the others) then weighs as much as the others, and any sensor
+    noise along it with it.
+    """
+
+    ISOTROPIC = "isotropic"
+    PER_AXIS = "per-axis"
+
+
 def values(kind: type[Enum]) -> tuple[str, ...]:
     """The names a closed set accepts, in the order it declares them."""
     return tuple(str(member.value) for member in kind)
@@ -44,5 +58,6 @@ INTERACTIONS = (Environment.BANDAGE.value, Environment.LIFT.value)
 EXECUTORS = tuple(sorted(values(ExecutorKind)))
 """The executors, as the command line and pipeline checks list them (by name)."""
 SCHEDULES = values(Schedule)
+DELTA_SCALES = values(DeltaScale)
 DEVICES = ("auto", "cpu", "cuda")
 """The devices a run names (besides ``cuda:N``)."""

@@ -3,17 +3,21 @@
 Rows are sorted (sample, environment, level); each sample's exploration sequence is
 ``explore_length`` pull observations evenly spaced over its recorded pull. Statistics are the
 population mean and std over the train split, per environment and pooled, with the channels
-whose std is noise floored (readers centre them and do not scale them).
+whose std is noise floored (readers centre them and do not scale them). The state change δG
+is scaled per axis or, by default, with one scale for its three axes
+(:class:`~edopipe.core.choices.DeltaScale`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.choices import DeltaScale
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV
 from edopipe.datasets.export_validate import EpisodeData, even_indices, has_mesh
 from edopipe.datasets.splitfile import SplitFile
@@ -55,6 +59,16 @@ def _stats(x: NDArray[Any], axis_len: int, group: int | None = None) -> dict[str
         "floored": floored,
         "count": len(flat),
     }
+
+
+def _isotropic(stats: dict[str, Any]) -> dict[str, Any]:
+    """``stats`` of a displacement (x, y, z) with one scale for its three axes: the root mean of
+    their variances, so that the normalised δG weighs an error by its size, not its direction.
+    Only a displacement that never moves is floored (centred, not scaled)."""
+    var = float(np.mean(np.square(stats["std"]))) if stats["count"] else 0.0
+    still = not var > 0
+    n = len(stats["std"])
+    return {**stats, "scale": [1.0 if still else math.sqrt(var)] * n, "floored": [still] * n}
 
 
 def _nan_stats(x: NDArray[np.float64]) -> dict[str, Any]:
@@ -142,9 +156,17 @@ def statistics(
     keys: Sequence[str],
     sf: SplitFile,
     ids: Sequence[str],
+    *,
+    delta_scale: DeltaScale = DeltaScale.ISOTROPIC,
 ) -> dict[str, Any]:
-    """The card's ``statistics`` of the train split's columns ``train`` (samples ``ids``)."""
+    """The card's ``statistics`` of the train split's columns ``train`` (samples ``ids``);
+    ``delta_scale`` says how the state change δG is scaled."""
     env = train["env"]
+
+    def delta(x: NDArray[Any]) -> dict[str, Any]:
+        stats = _stats(x, 3)
+        return _isotropic(stats) if delta_scale is DeltaScale.ISOTROPIC else stats
+
     positions = np.concatenate([train["g0"].reshape(-1, 3), train["gt"].reshape(-1, 3)])
     by_env: dict[str, Any] = {}
     action: dict[str, Any] = {}
@@ -155,7 +177,7 @@ def statistics(
             "positions": _stats(
                 np.concatenate([train["g0"][m].reshape(-1, 3), train["gt"][m].reshape(-1, 3)]), 3
             ),
-            "delta": _stats(train["delta"][m], 3),
+            "delta": delta(train["delta"][m]),
             "force": _stats(train["force"][m], force_dim, 3),
         }
     params = np.array(
@@ -167,9 +189,14 @@ def statistics(
         "environment in by_environment (what the readers use) and pooled; readers divide by "
         "scale: the std, or 1 where the channel is floored (std 0, or at most "
         f"{STD_FLOOR_GROUP:g} of its group's largest std or {STD_FLOOR_STAT:g} of the "
-        "statistic's)",
+        "statistic's)"
+        + (
+            "; delta has one scale for its three axes, the root mean of their variances"
+            if delta_scale is DeltaScale.ISOTROPIC
+            else ""
+        ),
         "positions": _stats(positions, 3),
-        "delta": _stats(train["delta"], 3),
+        "delta": delta(train["delta"]),
         "force": _stats(train["force"], force_dim, 3),
         "action": action,
         "explore_positions": _stats(train["explore_graphs"], 3),

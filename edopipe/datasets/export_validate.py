@@ -18,11 +18,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edopipe.core.choices import DELTA_SCALES, DeltaScale
 from edopipe.core.records import EpisodeMeta
 from edopipe.core.series import GraphSeries, NodeOrder
 from edopipe.datasets.card import ENVIRONMENTS, EXPLORATION_ENV, INTERACTION_ENVS
 from edopipe.datasets.splitfile import SplitFile
-from edopipe.errors import DuplicateSampleError, InputError, UsageError
+from edopipe.errors import DuplicateSampleError, InputError, UsageError, choice
 from edopipe.io import episodes as ep_mod
 from edopipe.io.inputs import episode_inputs
 
@@ -43,6 +44,7 @@ class ExportOptions:
     action_tolerance_ms: float
     shard_rows: int
     check_hashes: bool
+    delta_scale: DeltaScale
 
     @property
     def nodes(self) -> int:
@@ -68,6 +70,7 @@ class ExportOptions:
             "param_names": list(keys),
             "shard_rows": self.shard_rows,
             "check_hashes": self.check_hashes,
+            "delta_scale": self.delta_scale.value,
         }
 
 
@@ -83,6 +86,7 @@ def check_options(
     action_tolerance_ms: float,
     shard_rows: int,
     check_hashes: bool,
+    delta_scale: str,
 ) -> ExportOptions:
     """The export's options, checked; raise UsageError naming a bad one."""
     envs = tuple(str(e) for e in interaction_envs)
@@ -99,6 +103,7 @@ def check_options(
         raise UsageError(f"datapoints must be at least 1, not {datapoints}.")
     if not action_tolerance_ms >= 0:
         raise UsageError(f"action_tolerance_ms must be 0 or more, not {action_tolerance_ms}.")
+    scale = choice(delta_scale, DELTA_SCALES, "delta_scale", error=UsageError)
     return ExportOptions(
         rows=int(rows),
         cols=int(cols),
@@ -110,6 +115,7 @@ def check_options(
         action_tolerance_ms=float(action_tolerance_ms),
         shard_rows=int(shard_rows),
         check_hashes=bool(check_hashes),
+        delta_scale=DeltaScale(scale),
     )
 
 

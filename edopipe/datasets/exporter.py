@@ -17,6 +17,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
+from edopipe.core.choices import DeltaScale
 from edopipe.core.rig import DEFAULT_ACTION_TOLERANCE_MS, DEFAULT_DATAPOINTS
 from edopipe.datasets.card import CARD_NAME, INTERACTION_ENVS
 from edopipe.datasets.export_build import build_split, statistics
@@ -56,6 +57,7 @@ def export(
     action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS,
     shard_rows: int = DEFAULT_SHARD_ROWS,
     check_hashes: bool = True,
+    delta_scale: str = DeltaScale.ISOTROPIC.value,
     overwrite: bool = False,
     store_key: str | None = None,
 ) -> ExportResult:
@@ -66,8 +68,10 @@ def export(
     Each graph is paired with the action in force at its time (the last action at or before
     it, at most ``action_tolerance_ms`` older); ``datapoints`` per interaction episode are taken
     evenly over its levels, both ends included, each the last graph of its level; G0 is the
-    first graph of the first level. The card's ``version_id`` is the dataset's content id;
-    ``store_key`` (a pipeline's cache key, the store folder name) is recorded next to it.
+    first graph of the first level. ``delta_scale`` (:class:`~edopipe.core.choices.DeltaScale`)
+    is how the statistics scale the state change δG that models train on and are scored by.
+    The card's ``version_id`` is the dataset's content id; ``store_key`` (a pipeline's cache
+    key, the store folder name) is recorded next to it.
     """
     out_dir = Path(out_dir)
     split_file = Path(split_file)
@@ -84,6 +88,7 @@ def export(
         action_tolerance_ms=action_tolerance_ms,
         shard_rows=shard_rows,
         check_hashes=check_hashes,
+        delta_scale=delta_scale,
     )
     if (out_dir / CARD_NAME).exists() and not overwrite:
         raise OutputExistsError(
@@ -98,7 +103,13 @@ def export(
             (out_dir / CARD_NAME).unlink()
     files, entries, train = _write_shards(out_dir, read, sf, opts, keys)
     stats = statistics(
-        train, opts.interaction_envs, opts.force_dim, keys, sf, sf.splits[sf.names[0]]
+        train,
+        opts.interaction_envs,
+        opts.force_dim,
+        keys,
+        sf,
+        sf.splits[sf.names[0]],
+        delta_scale=opts.delta_scale,
     )
     card = write_card(
         out_dir,

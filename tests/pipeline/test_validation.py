@@ -56,6 +56,19 @@ def test_a_typo_in_a_later_stage_stops_the_run_before_the_first(
     assert toy == []
 
 
+def test_a_bad_delta_scale_stops_the_run_before_the_first_stage(
+    toy: list[str], tmp_path: Path
+) -> None:
+    stages = [("gen", {}), ("export", {"delta_scale": "per_axis"})]
+    with pytest.raises(
+        ConfigError,
+        match=r"p\.toml, stage 2 \('export'\): the delta_scale 'per_axis' is not one of "
+        r"isotropic, per-axis\. Did you mean 'per-axis'\? Use one of them\.",
+    ):
+        run(toml(tmp_path / "p.toml", stages))
+    assert toy == []
+
+
 def runs_file(tmp_path: Path, runs: str) -> Path:
     path = tmp_path / "r.toml"
     path.write_text(

@@ -7,7 +7,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from edopipe.errors import ConfigError
+from edopipe.core.choices import DELTA_SCALES
+from edopipe.errors import ConfigError, choice
 from edopipe.io.inputs import episode_files
 from edopipe.pipeline.spec import ParamCheck, check_params, keyword_params, register_stage
 from edopipe.pipeline.stages.common import (
@@ -32,6 +33,8 @@ def _keyword_check(fn: Callable[..., Any], stage: str) -> ParamCheck:
                 "folder in the store), not by the pipeline file; remove it from [stages.params]."
             )
         check_params(params, _keyword_names(fn), stage, where)
+        if "delta_scale" in params:  # a closed set: a typo is found before any stage runs
+            choice(params["delta_scale"], DELTA_SCALES, "delta_scale", where, error=ConfigError)
 
     return checked(body)
 
