@@ -61,6 +61,8 @@ def _upstream(paths: dict[str, Path]) -> dict[str, Path]:
                 where = folder.parents[1] / stage / version
             elif str(entry.get("name", "")).startswith("source:"):  # a folder named as sources
                 where = Path(entry["path"])
+                if not (where / "manifest.json").is_file():  # recordings, not a store version
+                    continue
                 stage = json.loads((where / "manifest.json").read_text())["stage"]
             else:
                 continue
