@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from edopipe.datasets.versions import lineage
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -46,36 +48,11 @@ class NoiseFloor:
     cloths: int
 
 
-def _upstream(paths: dict[str, Path]) -> dict[str, Path]:
-    """``paths`` (stage -> store folder) with every stage behind its export and split, found
-    through the manifests' inputs: the versions they read, also those read as ``sources``
-    (so that a pipeline splitting another's episodes again still has their simulation)."""
-    paths = dict(paths)
-    todo = [paths[s] for s in ("export", "split") if s in paths]
-    while todo:
-        folder = todo.pop()
-        manifest = json.loads((folder / "manifest.json").read_text())
-        for entry in manifest.get("inputs", []):
-            stage, version = entry.get("stage"), entry.get("version_id")
-            if stage and version:  # a version of the store this folder is in (STORE/STAGE/ID)
-                where = folder.parents[1] / stage / version
-            elif str(entry.get("name", "")).startswith("source:"):  # a folder named as sources
-                where = Path(entry["path"])
-                if not (where / "manifest.json").is_file():  # recordings, not a store version
-                    continue
-                stage = json.loads((where / "manifest.json").read_text())["stage"]
-            else:
-                continue
-            if stage not in paths:
-                paths[stage] = where
-                todo.append(where)
-    return paths
-
-
 def _stage_paths(store: Path, pipeline: str) -> dict[str, Path]:
-    """The store folder of each stage behind the pipeline's last export (see :func:`_upstream`)."""
+    """The store folder of each stage behind the pipeline's last export, through its lineage."""
     ref = json.loads((store / "refs" / f"{pipeline}.json").read_text())
-    return _upstream({s["stage"]: store / s["path"] for s in ref["stages"]})
+    exports = [s["path"] for s in ref["stages"] if s["stage"] == "export"]
+    return lineage(store / exports[-1]).folders()
 
 
 def _params(manifest_dir: Path, kind: type) -> Any:
@@ -97,8 +74,7 @@ def noise_floor(
 def export_noise_floor(export: Path, split: str = "val", offset: int = 1) -> NoiseFloor | None:
     """The noise floor of the store export folder ``export`` (``STORE/export/VERSION``), as
     :func:`noise_floor` measures it for a pipeline's."""
-    export = Path(export)
-    return _floor(_upstream({"export": export}), split, offset)
+    return _floor(lineage(Path(export)).folders(), split, offset)
 
 
 def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None:

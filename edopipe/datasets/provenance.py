@@ -12,6 +12,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
+from pathlib import Path
 from typing import Any
 
 from edopipe.core.records import canonical_json
@@ -30,7 +31,8 @@ class Origin(Enum):
 
 @dataclass(frozen=True)
 class LineageStep:
-    """One stage in the chain that produced an output."""
+    """One stage in the chain that produced an output; ``folder`` is the store folder it was
+    read from, where it is one on this machine (never written into any output)."""
 
     stage: str
     version_id: str | None
@@ -38,6 +40,7 @@ class LineageStep:
     inputs: tuple[str, ...] = ()
     origin: Origin = Origin.MANIFEST
     note: str = ""
+    folder: Path | None = None
 
     def line(self) -> str:
         """One human-readable line."""
@@ -62,6 +65,11 @@ class Lineage:
     def stages(self) -> list[str]:
         """Stage names, upstream first."""
         return [s.stage for s in self.steps]
+
+    def folders(self) -> dict[str, Path]:
+        """The store folder of each stage read from a manifest on this machine; where a stage
+        appears twice, the one nearest the output."""
+        return {s.stage: s.folder for s in self.steps if s.folder is not None}
 
 
 def card_steps(

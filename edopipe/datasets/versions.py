@@ -36,7 +36,7 @@ from edopipe.store.files import (
     MANIFEST_NAME,
     check_files,
 )
-from edopipe.store.manifest import Manifest
+from edopipe.store.manifest import InputRef, Manifest
 from edopipe.store.urls import is_url, version_at
 
 __all__ = ["DatasetDiff", "ParamChange", "diff", "lineage", "verify"]
@@ -126,6 +126,9 @@ def lineage(path: Path | str) -> Lineage:
 
 
 ManifestOf = Callable[[str, str], Manifest | None]
+"""The manifest of ``STAGE/VERSION-ID`` in the store being traced; None where it is not there."""
+SourceOf = Callable[[InputRef, list[LineageStep], set[tuple[str, str | None]]], None]
+"""Adds the chain behind a folder named as ``sources`` (an input of no store version)."""
 
 
 def _url_lineage(url: str) -> Lineage:
@@ -143,20 +146,31 @@ def _url_lineage(url: str) -> Lineage:
     return Lineage(found[1][1], tuple(steps))
 
 
+def _no_source(ref: InputRef, steps: list[LineageStep], done: set[tuple[str, str | None]]) -> None:
+    """Over a URL the folders named as sources are on the machine that ran the pipeline."""
+
+
 def _manifest_lineage(
     m: Manifest,
     manifest_of: ManifestOf,
     card_of: Callable[[Manifest], list[LineageStep]],
     steps: list[LineageStep],
     done: set[tuple[str, str | None]],
+    source_of: SourceOf = _no_source,
+    folder_of: Callable[[str, str], Path | None] = lambda stage, vid: None,
 ) -> None:
     """The versions upstream of ``m`` (read with ``manifest_of``), then ``m`` itself; the
-    card's chain (``card_of``) for a version that reads no store version."""
+    card's chain (``card_of``) for a version that reads no store version, and the chain
+    behind each folder it reads as sources (``source_of``)."""
     if (m.stage, m.version_id) in done:
         return
     done.add((m.stage, m.version_id))
     seen_up: set[tuple[str, str]] = set()
+    seen_sources: set[str] = set()
     for ref in m.inputs:
+        if ref.stage is None and ref.path is not None and ref.path not in seen_sources:
+            seen_sources.add(ref.path)
+            source_of(ref, steps, done)
         if ref.stage is None or ref.version_id is None:
             continue
         if (ref.stage, ref.version_id) in seen_up:
@@ -164,7 +178,7 @@ def _manifest_lineage(
         seen_up.add((ref.stage, ref.version_id))
         up = manifest_of(ref.stage, ref.version_id)
         if up is not None:
-            _manifest_lineage(up, manifest_of, card_of, steps, done)
+            _manifest_lineage(up, manifest_of, card_of, steps, done, source_of, folder_of)
         elif (ref.stage, ref.version_id) not in done:
             done.add((ref.stage, ref.version_id))
             steps.append(
@@ -175,7 +189,8 @@ def _manifest_lineage(
     sources = tuple(r.path or r.name for r in m.inputs if r.stage is None)
     names = tuple(r.name for r in m.inputs)
     note = f"sources: {', '.join(sources)}" if sources else ""
-    steps.append(LineageStep(m.stage, m.version_id, m.params, names, Origin.MANIFEST, note))
+    folder = folder_of(m.stage, m.version_id)
+    steps.append(LineageStep(m.stage, m.version_id, m.params, names, Origin.MANIFEST, note, folder))
 
 
 def _lineage_into(path: Path, steps: list[LineageStep], done: set[tuple[str, str | None]]) -> None:
@@ -191,7 +206,15 @@ def _lineage_into(path: Path, steps: list[LineageStep], done: set[tuple[str, str
                 return []
             return card_steps(read_card(path, check=False), done, include_self=False)
 
-        _manifest_lineage(Manifest.read(path / MANIFEST_NAME), manifest_of, card_of, steps, done)
+        _manifest_lineage(
+            Manifest.read(path / MANIFEST_NAME),
+            manifest_of,
+            card_of,
+            steps,
+            done,
+            _local_source,
+            lambda stage, vid: store / stage / vid,
+        )
         return
     if path.is_dir() and (path / CARD_NAME).is_file():
         _card_lineage(path, steps, done, include_self=True)
@@ -228,6 +251,19 @@ def _lineage_into(path: Path, steps: list[LineageStep], done: set[tuple[str, str
             )
         return
     raise InputError(f"{path} does not exist; give a store output, export, split file or folder.")
+
+
+def _local_source(
+    ref: InputRef, steps: list[LineageStep], done: set[tuple[str, str | None]]
+) -> None:
+    """The chain behind a folder named as sources that is a store version on this machine,
+    traced through its own store. The runner records a source's path relative to the
+    pipeline file, which a manifest does not name, so only a path that resolves as it stands
+    (an absolute one, or one relative to the working folder) is followed; the others stay a
+    note on the step that read them."""
+    where = Path(str(ref.path))
+    if where.is_dir() and (where / MANIFEST_NAME).is_file():
+        _lineage_into(where, steps, done)
 
 
 def _card_lineage(

@@ -262,6 +262,28 @@ def test_sources_are_hashed(tmp_path: Path) -> None:
             run(tmp_path / "s.toml")
 
 
+def test_the_lineage_follows_a_store_version_named_as_sources(
+    toy: list[str], tmp_path: Path
+) -> None:
+    first = run(toy_file(tmp_path)).output("gen")
+    (tmp_path / "b").mkdir()
+    text = '[pipeline]\nstore = "store"\n[[stages]]\nstage = "count"\nsources = [{}]\n'
+    with registered("count", count_files, "1", consumes=(), produces="raw"):
+        out = run(toml_text(tmp_path / "b" / "abs.toml", text.format(json.dumps(str(first)))))
+        lin = lineage(out.output("count"))
+        assert lin.stages() == ["gen", "count"]
+        assert lin.folders() == {"gen": first, "count": out.output("count")}
+        assert lin.steps[0].params["n"] == 3 and "sources: " in lin.steps[1].note
+        # a path relative to the pipeline file is not named by the manifest: left as a note
+        rel = run(toml_text(tmp_path / "rel.toml", text.format(f'"store/gen/{first.name}"')))
+        assert lineage(rel.output("count")).stages() == ["count"]
+
+
+def toml_text(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 # --------------------------------------------------------------------------------------------
 # The real split and export stages, fed by a dummy episode stage
 
