@@ -57,6 +57,8 @@ def _section(spec: StageSpec, command: Any) -> list[str]:
     lines += ["", "| key | default | what |", "|---|---|---|"]
     for p in spec.declared():
         what = p.help or _option_help(command, p.name)
+        if p.choices:
+            what = f"{what} One of {', '.join(f'`{c}`' for c in p.choices)}.".lstrip()
         lines.append(f"| `{p.name}` | {_value(p.default)} | {what} |")
     execution = sorted(spec.execution_params)
     if execution:

@@ -86,7 +86,7 @@ def check_options(
     action_tolerance_ms: float,
     shard_rows: int,
     check_hashes: bool,
-    delta_scale: str,
+    delta_scale: DeltaScale | str,
 ) -> ExportOptions:
     """The export's options, checked; raise UsageError naming a bad one."""
     envs = tuple(str(e) for e in interaction_envs)

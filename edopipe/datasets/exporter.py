@@ -57,7 +57,7 @@ def export(
     action_tolerance_ms: float = DEFAULT_ACTION_TOLERANCE_MS,
     shard_rows: int = DEFAULT_SHARD_ROWS,
     check_hashes: bool = True,
-    delta_scale: str = DeltaScale.ISOTROPIC.value,
+    delta_scale: DeltaScale | str = DeltaScale.ISOTROPIC.value,
     overwrite: bool = False,
     store_key: str | None = None,
 ) -> ExportResult:

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import enum
 import inspect
+import typing
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from edopipe.errors import ConfigError, did_you_mean
+from edopipe.errors import ConfigError, choice, did_you_mean
 
 
 class StageFn(Protocol):
@@ -76,11 +78,14 @@ NO_DEFAULT: Any = inspect.Parameter.empty
 @dataclass(frozen=True)
 class Param:
     """One parameter of a stage: its key, its default (:data:`NO_DEFAULT` when it must be
-    given) and its one-line help (empty when its declaration gives none)."""
+    given), its one-line help (empty when its declaration gives none) and, for a closed set,
+    the values it accepts."""
 
     name: str
     default: Any = NO_DEFAULT
     help: str = ""
+    choices: tuple[str, ...] = ()
+    """The values a closed set accepts (the Enum in its annotation); empty for an open one."""
 
 
 def record_params(record: type, skip: Iterable[str] = ()) -> tuple[Param, ...]:
@@ -101,12 +106,30 @@ def record_params(record: type, skip: Iterable[str] = ()) -> tuple[Param, ...]:
 
 def keyword_params(fn: Callable[..., Any], skip: Iterable[str] = ()) -> tuple[Param, ...]:
     """The parameters a library function declares: its keyword-only parameters with their
-    defaults, but those in ``skip`` (the ones the stage decides itself)."""
+    defaults and, where the annotation names an Enum (``DeltaScale | str``), its values; but
+    those in ``skip`` (the ones the stage decides itself)."""
     return tuple(
-        Param(p.name, p.default)
-        for p in inspect.signature(fn).parameters.values()
+        Param(p.name, p.default, choices=enum_values(p.annotation))
+        for p in inspect.signature(fn, eval_str=True).parameters.values()
         if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name not in set(skip)
     )
+
+
+def enum_values(annotation: Any) -> tuple[str, ...]:
+    """The values of the Enum an annotation names, alone or in a union; empty for none."""
+    kinds = typing.get_args(annotation) or (annotation,)
+    for kind in kinds:
+        if isinstance(kind, type) and issubclass(kind, enum.Enum):
+            return tuple(str(m.value) for m in kind)
+    return ()
+
+
+def check_choices(params: Mapping[str, Any], declared: Iterable[Param], where: str) -> None:
+    """Raise ConfigError naming the key of any closed-set parameter whose value is not one of
+    its choices, with a suggestion: the check every closed set gets from its annotation."""
+    for p in declared:
+        if p.choices and p.name in params:
+            choice(params[p.name], p.choices, p.name, where, error=ConfigError)
 
 
 @dataclass(frozen=True)

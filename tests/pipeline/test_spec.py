@@ -4,6 +4,7 @@ of the command of the same name agree, defaults included."""
 
 from __future__ import annotations
 
+import enum
 import inspect
 from typing import Any
 
@@ -12,7 +13,14 @@ import typer
 
 from edopipe.cli.app import app
 from edopipe.errors import ConfigError
-from edopipe.pipeline.spec import NO_DEFAULT, STAGES, StageSpec
+from edopipe.pipeline.spec import (
+    NO_DEFAULT,
+    STAGES,
+    StageSpec,
+    check_choices,
+    enum_values,
+    keyword_params,
+)
 from edopipe.pipeline.stages import register_builtin
 
 # The option of the command that sets a stage key, where the names (or what they take) differ;
@@ -113,3 +121,35 @@ def test_the_declared_defaults_are_those_of_the_records_and_functions() -> None:
     }
     train = {p.name: p.default for p in _spec("train").declared()}
     assert train["epochs"] == TrainParams.epochs and train["runs"] is NO_DEFAULT
+
+
+class Shade(enum.StrEnum):
+    LIGHT = "light"
+    DARK = "dark"
+
+
+def _painted(*, shade: Shade | str = "light", coats: int = 2, name: str = "") -> None:
+    """A library function with one closed-set keyword."""
+
+
+def test_a_keyword_annotated_with_an_enum_declares_its_values_and_is_checked() -> None:
+    declared = {p.name: p for p in keyword_params(_painted)}
+    assert declared["shade"].choices == ("light", "dark")
+    assert declared["coats"].choices == () and declared["name"].choices == ()
+    assert enum_values(Shade) == ("light", "dark") and enum_values(int | None) == ()
+    check_choices({"shade": "dark", "coats": 3}, declared.values(), "p.toml, stage 1")
+    with pytest.raises(
+        ConfigError,
+        match=r"^p\.toml, stage 1: the shade 'drak' is not one of light, dark\. "
+        r"Did you mean 'dark'\? Use one of them\.$",
+    ):
+        check_choices({"shade": "drak"}, declared.values(), "p.toml, stage 1")
+    with pytest.raises(ConfigError, match="the shade 3 is not one of light, dark"):
+        check_choices({"shade": 3}, declared.values(), "p.toml, stage 1")
+
+
+def test_the_export_stage_checks_every_closed_set_it_declares() -> None:
+    from edopipe.datasets import export
+
+    closed = {p.name: p.choices for p in keyword_params(export) if p.choices}
+    assert closed == {"delta_scale": ("isotropic", "per-axis")}

@@ -7,10 +7,15 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from edopipe.core.choices import DELTA_SCALES
-from edopipe.errors import ConfigError, choice
+from edopipe.errors import ConfigError
 from edopipe.io.inputs import episode_files
-from edopipe.pipeline.spec import ParamCheck, check_params, keyword_params, register_stage
+from edopipe.pipeline.spec import (
+    ParamCheck,
+    check_choices,
+    check_params,
+    keyword_params,
+    register_stage,
+)
 from edopipe.pipeline.stages.common import (
     STORE_KEY,
     checked,
@@ -20,11 +25,6 @@ from edopipe.pipeline.stages.common import (
 SPLIT_NAME = "split.json"
 
 
-def _keyword_names(fn: Callable[..., Any]) -> set[str]:
-    """The keyword-only parameters of ``fn`` a pipeline file may set."""
-    return {p.name for p in keyword_params(fn, skip={STORE_KEY})}
-
-
 def _keyword_check(fn: Callable[..., Any], stage: str) -> ParamCheck:
     def body(params: Mapping[str, Any], where: str) -> None:
         if STORE_KEY in params:
@@ -32,9 +32,9 @@ def _keyword_check(fn: Callable[..., Any], stage: str) -> ParamCheck:
                 f"{where}: `{STORE_KEY}` is set by the pipeline (the version id of the stage's "
                 "folder in the store), not by the pipeline file; remove it from [stages.params]."
             )
-        check_params(params, _keyword_names(fn), stage, where)
-        if "delta_scale" in params:  # a closed set: a typo is found before any stage runs
-            choice(params["delta_scale"], DELTA_SCALES, "delta_scale", where, error=ConfigError)
+        declared = keyword_params(fn, skip={STORE_KEY})
+        check_params(params, {p.name for p in declared}, stage, where)
+        check_choices(params, declared, where)  # a closed set's typo, before any stage runs
 
     return checked(body)
 
