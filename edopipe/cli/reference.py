@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -57,7 +58,9 @@ def _section(spec: StageSpec, command: Any) -> list[str]:
     lines += ["", "| key | default | what |", "|---|---|---|"]
     for p in spec.declared():
         what = p.help or _option_help(command, p.name)
-        if p.choices:
+        if p.choices and not all(
+            re.search(rf"(?<![\w-]){re.escape(c)}(?![\w-])", what) for c in p.choices
+        ):
             what = f"{what} One of {', '.join(f'`{c}`' for c in p.choices)}.".lstrip()
         lines.append(f"| `{p.name}` | {_value(p.default)} | {what} |")
     execution = sorted(spec.execution_params)

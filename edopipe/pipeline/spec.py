@@ -90,9 +90,10 @@ class Param:
 
 def record_params(record: type, skip: Iterable[str] = ()) -> tuple[Param, ...]:
     """The parameters a typed record (a dataclass) declares, in its order: each field with its
-    default and the ``help`` of its metadata, but those in ``skip`` and those whose metadata
-    says ``"pipeline": False``."""
+    default, the ``help`` of its metadata and, where its type names an Enum, its values; but
+    those in ``skip`` and those whose metadata says ``"pipeline": False``."""
     out = []
+    hints = typing.get_type_hints(record)
     for f in dataclasses.fields(record):
         if f.name in set(skip) or not f.metadata.get("pipeline", True):
             continue
@@ -100,7 +101,8 @@ def record_params(record: type, skip: Iterable[str] = ()) -> tuple[Param, ...]:
             value = f.default_factory()
         else:
             value = NO_DEFAULT if f.default is dataclasses.MISSING else f.default
-        out.append(Param(f.name, value, str(f.metadata.get("help", ""))))
+        help_ = str(f.metadata.get("help", ""))
+        out.append(Param(f.name, value, help_, enum_values(hints.get(f.name))))
     return tuple(out)
 
 

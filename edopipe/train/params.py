@@ -12,6 +12,7 @@ from typing import Any
 from edopipe.core.choices import Schedule
 from edopipe.core.params import default, help_line, names
 from edopipe.errors import UsageError, choice
+from edopipe.model.config import ObservationScale
 
 DEFAULT_T = 5  # the paper's tables use T = 5
 
@@ -48,7 +49,7 @@ DEFAULT_T_SAMPLING = TSampling.FIXED
 # sensors most wrench channels are mostly the recording's bias (about the channel's whole
 # spread over the grid), a code unique to each cloth that f_φ learns instead of the cloth's
 # properties; per-node scaling changed the val error by under 1 %, so the simpler scale stays.
-DEFAULT_EXPLORE_SCALE = "global"
+DEFAULT_EXPLORE_SCALE = ObservationScale.GLOBAL.value
 DEFAULT_EXPLORE_FORCES = False
 
 
@@ -70,7 +71,7 @@ class TrainParams:
     batch_size: int = field(default=8, metadata={"help": "Batch size."})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate."})
     weight_decay: float = field(default=1e-5, metadata={"help": "Adam weight decay."})
-    schedule: str = field(
+    schedule: Schedule | str = field(
         default=Schedule.CONSTANT.value,
         metadata={"help": "lr schedule: constant, cosine or onecycle."},
     )
@@ -83,11 +84,11 @@ class TrainParams:
     os_weight: float = field(
         default=1.0, metadata={"help": "Weight of OS's supervised loss on the parameters."}
     )
-    explore_sampling: str = field(
+    explore_sampling: ObservationRule | str = field(
         default=EXPLORE_SAMPLING.value,
         metadata={"help": "Which recorded observations: first, even-end or even."},
     )
-    T_sampling: str = field(
+    T_sampling: TSampling | str = field(
         default=DEFAULT_T_SAMPLING.value,
         metadata={"help": "fixed: T in every batch; uniform: T drawn per batch on 1..T_max."},
     )
@@ -95,7 +96,7 @@ class TrainParams:
         default=None,
         metadata={"help": "Largest T a uniform draw gives (default: every recorded one)."},
     )
-    explore_scale: str = field(
+    explore_scale: ObservationScale | str = field(
         default=DEFAULT_EXPLORE_SCALE,
         metadata={"help": "How f_φ scales observed graphs: global (as every graph) or per-node."},
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -34,3 +35,13 @@ def test_every_key_and_execution_parameter_is_described() -> None:
 def test_the_stages_command_prints_it(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["stages"]) == 0
     assert capsys.readouterr().out == stage_reference(COMMANDS)
+
+
+def test_every_closed_set_key_names_the_values_it_takes() -> None:
+    text = stage_reference(COMMANDS)
+    closed = [(s.name, p) for s in STAGES.values() for p in s.declared() if p.choices]
+    assert {p.name for _, p in closed} >= {"delta_scale", "schedule", "T_sampling"}, closed
+    for stage, p in closed:
+        row = next(line for line in text.splitlines() if line.startswith(f"| `{p.name}` |"))
+        for value in p.choices:
+            assert re.search(rf"(?<![\w-]){re.escape(value)}(?![\w-])", row), (stage, row)

@@ -101,7 +101,7 @@ def runs_file(tmp_path: Path, runs: str) -> Path:
         ),
         (
             '{ variant = "EDO", env = "lift", schedule = "cosin" }',
-            r"the lr schedule 'cosin' is not one of constant, cosine, onecycle\. Did you mean "
+            r"the schedule 'cosin' is not one of constant, cosine, onecycle\. Did you mean "
             r"'cosine'\?",
         ),
         (

@@ -16,13 +16,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from edopipe.core.choices import EXECUTORS, INTERACTIONS, SCHEDULES
+from edopipe.core.choices import EXECUTORS, INTERACTIONS
 from edopipe.errors import ConfigError, EdopipeError, PartialFailure, choice
 from edopipe.io.atomic import fsync_dir
 from edopipe.pipeline.progress import epoch_bars, train_estimate
 from edopipe.pipeline.spec import (
     NO_DEFAULT,
     Param,
+    check_choices,
     check_params,
     record_params,
     register_stage,
@@ -117,8 +118,6 @@ def _run_entry(run: dict[str, Any], i: int) -> str:
             )
     variant = _variant(run["variant"], where)
     choice(run["env"], INTERACTIONS, "env", where, ConfigError)
-    if "schedule" in run:
-        _schedule(run["schedule"], where)
     _observations(run, where)
     base = run.get("name") or f"{variant}-{run['env']}".lower()
     return safe_name(base, "run name", where)
@@ -131,26 +130,13 @@ def _variant(name: Any, where: str) -> str:
     return Variant.parse(name, where, ConfigError).value
 
 
-def _schedule(value: Any, where: str) -> None:
-
-    choice(value, SCHEDULES, "lr schedule", where, ConfigError)
-
-
 def _observations(p: Mapping[str, Any], where: str) -> None:
-    """Refuse an observation rule or T sampling that is not one of the known names."""
-    from edopipe.train.params import ObservationRule, TSampling
+    """Refuse a closed-set hyperparameter (a schedule, an observation rule, a T sampling, an
+    observation scale: the Enums :class:`edopipe.train.params.TrainParams` annotates them
+    with) that is not one of its names, and an ``explore_forces`` that is not a bool."""
+    from edopipe.train.params import TrainParams
 
-    if "explore_sampling" in p:
-        rules = tuple(r.value for r in ObservationRule)
-        choice(p["explore_sampling"], rules, "explore_sampling", where, ConfigError)
-    if "T_sampling" in p:
-        modes = tuple(m.value for m in TSampling)
-        choice(p["T_sampling"], modes, "T_sampling", where, ConfigError)
-    if "explore_scale" in p:
-        from edopipe.model.config import ObservationScale
-
-        scales = tuple(s.value for s in ObservationScale)
-        choice(p["explore_scale"], scales, "explore_scale", where, ConfigError)
+    check_choices(p, record_params(TrainParams), where)
     if "explore_forces" in p and not isinstance(p["explore_forces"], bool):
         raise ConfigError(
             f"{where}: explore_forces must be true or false, not {p['explore_forces']!r}."
@@ -192,8 +178,6 @@ def _plan(
 def check_train(params: Mapping[str, Any], where: str) -> None:
     p = check_params(params, _stage_keys(), "train", where)
     check_executor(p, where)
-    if "schedule" in p:
-        _schedule(p["schedule"], "The train stage")
     _observations(p, "The train stage")
     for key in ("threads", "workers", "epochs", "batch_size", "T", "T_max"):
         _positive(p, key)
