@@ -41,7 +41,10 @@ def open_store(spec: str | Path, options: Mapping[str, Any] | None = None) -> St
     import fsspec
 
     try:
-        fs, root = fsspec.core.url_to_fs(text, **dict(options or {}))
+        # fsspec hands back the filesystem it made for the same arguments earlier in this
+        # process, with the endpoint and credentials of the environment *then*; a store is
+        # opened with those in force now (a new endpoint, rotated keys in a long-lived worker).
+        fs, root = fsspec.core.url_to_fs(text, skip_instance_cache=True, **dict(options or {}))
     except ImportError as err:
         extra = EXTRAS.get(scheme)
         how = f"pip install 'edopipe[{extra}]'" if extra else f"install fsspec's {scheme} backend"

@@ -3,6 +3,7 @@ with its manifest, the lock's lease, and schemes that are unknown or not install
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -106,9 +107,9 @@ def test_unknown_or_missing_schemes_are_usage_errors_that_create_nothing(
     assert open_store("file://" + str(src)).label == str(src)
 
 
-@pytest.fixture
-def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
-    """An empty bucket on moto's S3 server, reached as a lab reaches MinIO: the endpoint and
+@contextlib.contextmanager
+def _moto_bucket(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """An empty bucket on a new moto S3 server, reached as a lab reaches MinIO: the endpoint and
     credentials from the environment (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...)."""
     from moto.server import ThreadedMotoServer
 
@@ -126,6 +127,25 @@ def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
         yield f"s3://{bucket}/store"
     finally:
         server.stop()
+
+
+@pytest.fixture
+def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """An empty bucket on moto's S3 server (:func:`_moto_bucket`)."""
+    with _moto_bucket(monkeypatch) as url:
+        yield url
+
+
+def test_a_store_opened_again_reads_the_endpoint_and_credentials_then_in_force(
+    store: tuple[Path, RunReport], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """fsspec keeps one filesystem per set of arguments; a store opened after the environment
+    changed (another endpoint, rotated credentials) must not reach the old one's server."""
+    src, first = store
+    with _moto_bucket(monkeypatch) as url:
+        assert len(push(src, url).copied) == len(first.stages)
+    with _moto_bucket(monkeypatch) as url:  # a new server on another port, the old one gone
+        assert len(push(src, url).copied) == len(first.stages)
 
 
 def test_push_to_s3_and_pull_back_with_the_lock_held_by_a_conditional_write(
