@@ -19,7 +19,8 @@ def _pipeline(tmp_path: Path) -> Path:
     for old, new in (
         ('store = "../data/store"', 'store = "store"'),
         ('sources = ["../data/recordings/real-bandage"]', 'sources = ["recordings"]'),
-        ("epochs = 1000", "epochs = 3"),
+        ("epochs = 200", "epochs = 3"),
+        ("seeds = [0, 1, 2]", "seeds = [0]"),
     ):
         assert old in text, old
         text = text.replace(old, new)
