@@ -51,6 +51,12 @@ def _option_help(command: Any, name: str) -> str:
     return ""
 
 
+def names_every(values: tuple[str, ...], text: str) -> bool:
+    """Whether ``text`` names each of ``values`` as a word of its own (``per-axis``, not the
+    ``axis`` inside it); a key's help that does so needs no list of its values after it."""
+    return all(re.search(rf"(?<![\w-]){re.escape(v)}(?![\w-])", text) for v in values)
+
+
 def _section(spec: StageSpec, command: Any) -> list[str]:
     reads = ", ".join(spec.consumes) or "its sources"
     about = spec.description[:1].upper() + spec.description[1:]
@@ -58,9 +64,7 @@ def _section(spec: StageSpec, command: Any) -> list[str]:
     lines += ["", "| key | default | what |", "|---|---|---|"]
     for p in spec.declared():
         what = p.help or _option_help(command, p.name)
-        if p.choices and not all(
-            re.search(rf"(?<![\w-]){re.escape(c)}(?![\w-])", what) for c in p.choices
-        ):
+        if p.choices and not names_every(p.choices, what):
             what = f"{what} One of {', '.join(f'`{c}`' for c in p.choices)}.".lstrip()
         lines.append(f"| `{p.name}` | {_value(p.default)} | {what} |")
     execution = sorted(spec.execution_params)

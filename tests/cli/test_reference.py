@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest
 import typer
 
 from edopipe.cli.app import app, main
-from edopipe.cli.reference import stage_reference
+from edopipe.cli.reference import names_every, stage_reference
 from edopipe.pipeline.spec import STAGES
 
 COMMANDS = typer.main.get_command(app).commands  # type: ignore[attr-defined]
@@ -43,5 +42,6 @@ def test_every_closed_set_key_names_the_values_it_takes() -> None:
     assert {p.name for _, p in closed} >= {"delta_scale", "schedule", "T_sampling"}, closed
     for stage, p in closed:
         row = next(line for line in text.splitlines() if line.startswith(f"| `{p.name}` |"))
-        for value in p.choices:
-            assert re.search(rf"(?<![\w-]){re.escape(value)}(?![\w-])", row), (stage, row)
+        assert names_every(p.choices, row), (stage, row)
+    assert names_every(("per-axis",), "isotropic or per-axis")
+    assert not names_every(("axis",), "isotropic or per-axis")

@@ -12,6 +12,8 @@ def test_every_name_of_the_package_resolves() -> None:
     for name in model.__all__:
         assert getattr(model, name) is not None, name
     assert set(model.__all__) <= set(dir(model))
+    lazy = {name for names in model._WHERE.values() for name in names}
+    assert lazy == set(model.__all__), "edopipe.model: __all__ and _WHERE name other names"
 
 
 def test_the_training_parameters_and_the_train_stage_check_load_no_torch() -> None:

@@ -118,7 +118,7 @@ def _run_entry(run: dict[str, Any], i: int) -> str:
             )
     variant = _variant(run["variant"], where)
     choice(run["env"], INTERACTIONS, "env", where, ConfigError)
-    _observations(run, where)
+    _closed_sets(run, where)
     base = run.get("name") or f"{variant}-{run['env']}".lower()
     return safe_name(base, "run name", where)
 
@@ -130,7 +130,7 @@ def _variant(name: Any, where: str) -> str:
     return Variant.parse(name, where, ConfigError).value
 
 
-def _observations(p: Mapping[str, Any], where: str) -> None:
+def _closed_sets(p: Mapping[str, Any], where: str) -> None:
     """Refuse a closed-set hyperparameter (a schedule, an observation rule, a T sampling, an
     observation scale: the Enums :class:`edopipe.train.params.TrainParams` annotates them
     with) that is not one of its names, and an ``explore_forces`` that is not a bool."""
@@ -178,7 +178,7 @@ def _plan(
 def check_train(params: Mapping[str, Any], where: str) -> None:
     p = check_params(params, _stage_keys(), "train", where)
     check_executor(p, where)
-    _observations(p, "The train stage")
+    _closed_sets(p, "The train stage")
     for key in ("threads", "workers", "epochs", "batch_size", "T", "T_max"):
         _positive(p, key)
     _plan(p, _seeds(p))
@@ -303,7 +303,7 @@ def _runs_to_train(
     keys = _train_keys()
     common = {k: v for k, v in p.items() if k in keys and k != "threads"}
     has_properties = records_properties(read_card(dataset, check=False))
-    _observations(p, "The train stage")
+    _closed_sets(p, "The train stage")
     declared, bases, run_seeds = _plan(p, _seeds(p))
     tasks: list[trainwork.TrainRun] = []
     after: list[list[int]] = []
