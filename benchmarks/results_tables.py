@@ -186,7 +186,8 @@ def _ratio(text: str, value: float | None, target: float, at_least: bool) -> str
 def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[str]:
     """Every target of the adaptation module's issue this run measures, met or missed; beside
     NC / EDO-Net and EDO1 / EDO-Net, the most each can be when no model scores below the noise
-    floor."""
+    floor, and EDO1 / OF: how much better than one observation a model told both parameters
+    exactly is (a z that knew them would gain about that over EDO1)."""
     out = []
     g = "generalisation"
     for env in res.envs(g):
@@ -201,6 +202,11 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
             out.append(
                 f"{env}: the most EDO1 / EDO-Net can be, EDO1 / the noise floor: "
                 f"{edo1 / floor:.2f}×"
+            )
+        if edo1 is not None and of and not real:
+            out.append(
+                f"{env}: what both true parameters gain over one observation, EDO1 / OF: "
+                f"{edo1 / of:.2f}×"
             )
         if real:
             floors = [

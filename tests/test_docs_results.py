@@ -75,6 +75,10 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
     assert "- bandage: EDO1 / EDO-Net: met (1.88×" in text
     assert "- lift: EDO1 / EDO-Net: missed (0.80×" in text
     assert "- lift: EDO-Net / OF: missed (2.50×, target ≤ 1.3×)" in text
+    edo1, of = (res.rows[("generalisation", v, "bandage")].mean for v in ("EDO1", "OF"))
+    gain = "- bandage: what both true parameters gain over one observation, EDO1 / OF: "
+    gain += f"{edo1 / of:.2f}×"
+    assert gain in text
     assert "bandage: probe lower at T = 30 than at T = 1, no T 1.5× worse than the best " \
         "smaller T: met" in text  # fmt: skip
     assert "lift: probe lower at T = 30 than at T = 1" in text and "worst step 2.00×" in text

@@ -1,0 +1,57 @@
+"""The ridge probe of benchmarks/observation_probe.py: it recovers a linear relation, finds
+nothing in noise, and its two solves (features above or below the rows) agree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from benchmarks.common import BENCH_README
+from benchmarks.observation_probe import _ridge_fit, _ridge_predict, ridge_probe
+
+
+def _data(n: int, d: int, seed: int, signal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Features as the observed graphs are: many noisy readings of two latent properties."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 2))
+    x = u @ rng.normal(size=(2, d)) + 0.5 * rng.normal(size=(n, d))
+    y = u if signal else rng.normal(size=(n, 2))
+    return x, y
+
+
+@pytest.mark.parametrize("d", [8, 400])
+def test_a_linear_relation_is_recovered_on_unseen_rows(d: int) -> None:
+    x, y = _data(200, d, 0, signal=True)
+    mse, per, alpha = ridge_probe(x[:120], y[:120], x[120:], y[120:])
+    assert per.shape == (2,)
+    assert mse < 0.1 * float(y[120:].var(0).mean()), (mse, alpha)
+
+
+def test_noise_is_not_fitted_on_unseen_rows() -> None:
+    x, y = _data(200, 400, 1, signal=False)
+    mse, _, alpha = ridge_probe(x[:120], y[:120], x[120:], y[120:])
+    # the best a probe can do on noise is the mean; the chosen penalty keeps it near that
+    assert mse > 0.8 * float(((y[120:] - y[:120].mean(0)) ** 2).mean()), alpha
+    assert alpha >= 10.0
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    n=st.integers(6, 30), d=st.integers(1, 40), alpha=st.floats(1e-2, 1e3), seed=st.integers(0, 99)
+)
+def test_the_kernel_and_primal_solves_agree(n: int, d: int, alpha: float, seed: int) -> None:
+    x, y = _data(n, d, seed, signal=True)
+    fit = _ridge_fit(x, y, alpha)
+    mu, sd, _, y_mean = fit
+    xs = (x - mu) / sd
+    primal = np.linalg.solve(xs.T @ xs + alpha * np.eye(d), xs.T @ (y - y_mean))
+    np.testing.assert_allclose(_ridge_predict(fit, x), xs @ primal + y_mean, rtol=1e-6, atol=1e-8)
+
+
+def test_every_table_block_is_in_the_benchmarks_readme() -> None:
+    text = BENCH_README.read_text(encoding="utf-8")
+    for label in ("sim-paper", "sim-paper-split1", "sim-paper-subset", "real-bandage"):
+        assert text.count(f"<!-- probe:{label} -->") == 1, label
+        assert text.count(f"<!-- /probe:{label} -->") == 1, label
