@@ -114,11 +114,9 @@ def z_rows(train_dir: Path, export: Path, split: str) -> dict[str, dict[int, lis
     """The same probe on the z of every forward EDO, EDO1 and OS run (one value per seed)."""
     import torch
 
+    from edopipe.evaluate.probe import probe_inputs
     from edopipe.evaluate.scoring import Data, Run, find_dataset, run_role
     from edopipe.train.config import display_name
-    from edopipe.train.device import param_statistics, prepare_data
-    from edopipe.train.groundtruth import complete
-    from edopipe.train.params import exploration_indices
     from edopipe.train.runs import RUN_CARD_NAME, load_run
 
     cpu = torch.device("cpu")
@@ -129,25 +127,13 @@ def z_rows(train_dir: Path, export: Path, split: str) -> dict[str, dict[int, lis
         run = Run(loaded, find_dataset(run_dir, loaded.card, [export]), run_role(loaded))
         if run.role != "generalisation" or not run.cfg.variant.uses_observations:
             continue
-        mean, std = param_statistics(data.card(run.dataset_dir))
         length = data.length(run.dataset_dir)
         label = f"z of {display_name(run.cfg.variant)}, {run.env}"
         ts = [1] if run.cfg.variant.value == "EDO1" else [t for t in PROBE_T if t <= length]
-        f_phi: Any = loaded.model.adaptation
         for t in ts:
-            idx = exploration_indices(length, t, run.cfg.explore_sampling)
-            zs, ys = [], []
-            for name in ("train", split):
-                st = data.split(run.dataset_dir, name, run.cfg.env)
-                d = prepare_data(st, indices=idx, params_norm=None, device=cpu)
-                keep = complete(st.params)
-                with torch.no_grad():
-                    z = f_phi(d.obs_graphs, d.obs_forces)
-                zs.append(z[keep].double().numpy())
-                ys.append(_targets(st, mean, std, keep))
-            out.setdefault(label, {}).setdefault(t, []).append(
-                ridge_probe(zs[0], ys[0], zs[1], ys[1])[0]
-            )
+            (z_tr, y_tr), (z_ev, y_ev) = probe_inputs(run, data, split, t).values()
+            fit = ridge_probe(*(v.double().numpy() for v in (z_tr, y_tr, z_ev, y_ev)))
+            out.setdefault(label, {}).setdefault(t, []).append(fit[0])
         print(f"probed {run_dir.name}", file=sys.stderr, flush=True)
     return out
 

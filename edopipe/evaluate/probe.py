@@ -22,7 +22,7 @@ from edopipe.train.device import DeviceData, param_statistics, prepare_data
 from edopipe.train.groundtruth import complete
 from edopipe.train.params import exploration_indices
 
-__all__ = ["probe_run"]
+__all__ = ["probe_inputs", "probe_run"]
 
 
 def _probe_mlp(p: int, out: int) -> nn.Module:
@@ -58,28 +58,35 @@ def _fit_probe(z_train: Tensor, y_train: Tensor, epochs: int, seed: int) -> nn.M
     return mlp.eval()
 
 
-def probe_run(
-    run: Run, data: Data, split: str, T_values: Sequence[int], epochs: int, seed: int
-) -> list[ProbeRow]:
+def probe_inputs(run: Run, data: Data, split: str, T: int) -> dict[str, tuple[Tensor, Tensor]]:
+    """z after T observations (the run's own rule) and the normalised ground-truth parameters,
+    of the train and ``split`` cloths that have every physical property: ``{name: (z, y)}``."""
     card = data.card(run.dataset_dir)
     mean, std = param_statistics(card)
     mean, std = mean.to(data.device), std.to(data.device)
+    idx = exploration_indices(data.length(run.dataset_dir), T, run.cfg.explore_sampling)
+    out = {}
+    for name in ("train", split):
+        st = data.split(run.dataset_dir, name, run.cfg.env)
+        d = prepare_data(st, indices=idx, params_norm=None, device=data.device)
+        rows_ = torch.nonzero(_complete(data, run, name)).flatten()
+        y = st.params.to(data.device, torch.float32).index_select(0, rows_)
+        out[name] = (_z(run, d).index_select(0, rows_), (y - mean) / std)
+    return out
+
+
+def probe_run(
+    run: Run, data: Data, split: str, T_values: Sequence[int], epochs: int, seed: int
+) -> list[ProbeRow]:
     length = data.length(run.dataset_dir)
     rows = []
     Ts = [1] if run.cfg.variant is Variant.EDO1 else [t for t in T_values if 1 <= t <= length]
     # Only the cloths with every physical property are fitted and scored.
     keep = {n: _complete(data, run, n) for n in ("train", split)}
     for T in Ts:
-        idx = exploration_indices(length, T, run.cfg.explore_sampling)
-        zs = {}
-        ys = {}
-        for name in ("train", split):
-            st = data.split(run.dataset_dir, name, run.cfg.env)
-            d = prepare_data(st, indices=idx, params_norm=None, device=data.device)
-            rows_ = torch.nonzero(keep[name]).flatten()
-            zs[name] = _z(run, d).index_select(0, rows_)
-            y = st.params.to(data.device, torch.float32).index_select(0, rows_)
-            ys[name] = (y - mean) / std
+        inputs = probe_inputs(run, data, split, T)
+        zs = {k: z for k, (z, _) in inputs.items()}
+        ys = {k: y for k, (_, y) in inputs.items()}
         z_mean = zs["train"].mean(0)
         z_std = zs["train"].std(0, unbiased=False).clamp_min(1e-6)
         zs = {k: (v - z_mean) / z_std for k, v in zs.items()}
