@@ -16,9 +16,17 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
+from hypothesis import settings
+
 from edopipe.core.records import EpisodeMeta
 from edopipe.core.series import ActionSeries, GraphSeries, PointCloud, TransformSeries, WrenchSeries
 from edopipe.io import episodes
+
+# No per-example deadline: hypothesis' deadline is a timing check, and a loaded machine (a CI
+# runner, or a job beside the suite) trips it with no bug in the code. Timing claims live in
+# benchmarks/, not in tests; every @settings below inherits this profile's other defaults.
+settings.register_profile("edopipe", deadline=None)
+settings.load_profile("edopipe")
 
 
 @pytest.fixture(autouse=True, scope="session")
