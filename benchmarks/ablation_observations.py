@@ -28,18 +28,25 @@ same seeds, and the sensor's noise floor of each export's val split is measured
 (:func:`benchmarks.noise_floor.export_noise_floor`): the most any model can gain over NC in
 that export's units.
 
+``EDOPIPE_ABLATION_STUDY=real`` asks the observations study's question of a real export (e.g.
+``real-bandage``'s): in the export's own interaction environments, EDO-Net under each
+observation rule and EDO1 under each distinct single observation, with NC beside them on the
+same seeds, trained with the warm-up a pipeline's train stage gets by default (5 % of the
+epochs) rather than the simulated studies' 1 epoch.
+
 Environment: ``EDOPIPE_ABLATION_EPOCHS`` (default 25), ``EDOPIPE_ABLATION_SEEDS`` (default 0),
 ``EDOPIPE_ABLATION_WORKERS`` (default 2, one torch thread each), ``EDOPIPE_ABLATION_OUT``
 (default ``data/bench/ablation``; runs already finished there are reused),
 ``EDOPIPE_ABLATION_RULES`` and ``EDOPIPE_ABLATION_SAMPLING`` (comma-separated subsets). The
 schedule is sim-paper's: cosine after a 1-epoch warm-up, batch 8, lr 1e-3. It prints one
 Markdown table per export and writes them to ``<out>/ablation.md`` (``ablation-inputs.md``,
-``ablation-scale.md``), and every figure to ``<out>/ablation.json`` (``ablation-inputs.json``,
-``ablation-scale.json``): per export label, config and environment the val MSE of each seed,
-and per config and T the probe of each seed, which ``benchmarks.departures`` quotes in the
+``ablation-scale.md``, ``ablation-real.md``), and every figure to ``<out>/ablation.json``
+(``ablation-inputs.json``, ``ablation-scale.json``, ``ablation-real.json``): per export
+label, config and environment the val MSE of each seed, and per config and T the probe of
+each seed, which ``benchmarks.departures`` quotes in the
 README. The tables also replace those of
 benchmarks/README.md between ``<!-- ablation:observations -->`` (``ablation:inputs``,
-``ablation:scale``) and its closing marker.
+``ablation:scale``, ``ablation:real``) and its closing marker.
 """
 
 from __future__ import annotations
@@ -76,6 +83,7 @@ class Job:
     # the inputs study sets both; the observations study reads the trainer's defaults
     explore_scale: str = str(train_default("explore_scale"))
     explore_forces: bool = bool(train_default("explore_forces"))
+    warmup_epochs: int | None = 1  # None: the trainer's default, as a pipeline's train stage
 
 
 def _train(job: Job) -> Path:
@@ -96,7 +104,7 @@ def _train(job: Job) -> Path:
             lr=1e-3,
             weight_decay=1e-5,
             schedule="cosine",
-            warmup_epochs=1,
+            warmup_epochs=job.warmup_epochs,
             seed=job.seed,
             device="cpu",
             explore_sampling=job.rule,
@@ -106,6 +114,13 @@ def _train(job: Job) -> Path:
             progress=False,
         )
     return job.out_dir
+
+
+def export_envs(export: Path) -> tuple[str, ...]:
+    """The interaction environments an export holds, in the order of :data:`ENVS`."""
+    card = json.loads((Path(export) / "dataset.json").read_text())
+    held = card["statistics"]["by_environment"]
+    return tuple(e for e in ENVS if e in held) or tuple(sorted(held))
 
 
 def _jobs(label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]) -> list[Job]:
@@ -121,6 +136,53 @@ def _jobs(label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]
             for rule in dict.fromkeys("even-end" if r == "even-end" else "first" for r in rules):
                 name = f"{label}/edo1-{rule}-{env}-s{seed}"
                 jobs.append(Job(export, out / name, "EDO1", env, rule, "fixed", seed, epochs))
+    return jobs
+
+
+def _real_jobs(label: str, export: Path, out: Path, epochs: int, seeds: Sequence[int]) -> list[Job]:
+    """The observations study on a real export: its own environments, NC beside, the default
+    warm-up; T sampling fixed unless ``EDOPIPE_ABLATION_SAMPLING`` says otherwise."""
+    rules = os.environ.get("EDOPIPE_ABLATION_RULES", "first,even-end,even").split(",")
+    modes = os.environ.get("EDOPIPE_ABLATION_SAMPLING", "fixed").split(",")
+    jobs = []
+    for seed in seeds:
+        for env in export_envs(export):
+            tag = f"{label}/real"
+            for rule in rules:
+                for mode in modes:
+                    name = f"{tag}/edo-{rule}-{mode}-{env}-s{seed}"
+                    jobs.append(
+                        Job(
+                            export,
+                            out / name,
+                            "EDO",
+                            env,
+                            rule,
+                            mode,
+                            seed,
+                            epochs,
+                            warmup_epochs=None,
+                        )
+                    )
+            for rule in dict.fromkeys("even-end" if r == "even-end" else "first" for r in rules):
+                name = f"{tag}/edo1-{rule}-{env}-s{seed}"
+                jobs.append(
+                    Job(
+                        export,
+                        out / name,
+                        "EDO1",
+                        env,
+                        rule,
+                        "fixed",
+                        seed,
+                        epochs,
+                        warmup_epochs=None,
+                    )
+                )
+            name = f"{tag}/nc-{env}-s{seed}"
+            jobs.append(
+                Job(export, out / name, "NC", env, RULE, MODE, seed, epochs, warmup_epochs=None)
+            )
     return jobs
 
 
@@ -175,6 +237,8 @@ def _scale_jobs(
 
 
 def _config_key(job: Job) -> str:
+    if job.variant == "NC":
+        return "NC"
     if "/scale/" in str(job.out_dir):
         return {"EDO": "EDO-Net"}.get(job.variant, job.variant)
     if "/inputs/" in str(job.out_dir):
@@ -215,26 +279,39 @@ def _score(jobs: Sequence[Job], out: Path) -> tuple[dict[str, dict[str, list[flo
     return mse, probe
 
 
-def _table(label: str, mse: dict, probe: dict, floor: dict | None = None) -> str:
+def _table(
+    label: str, mse: dict, probe: dict, floor: dict | None = None, envs: Sequence[str] = ENVS
+) -> str:
+    both = "mean of both envs" if len(envs) > 1 else envs[0]
     lines = [
-        f"**{label}** (val split; MSE of normalised δG ×10⁻³ at T = 5, mean over seeds; "
-        "probe: unseen val MSE of the normalised parameters from z, mean of both envs)",
+        f"**{label}** (val split; MSE of normalised δG ×10⁻³ at T = 5, mean over seeds "
+        f"(± seed std); probe: unseen val MSE of the normalised parameters from z, {both})",
         "",
-        "| model, observations | bandage | lift | probe T = " + ", ".join(map(str, PROBE_T)) + " |",
-        "|---|---:|---:|---|",
+        "| model, observations | "
+        + " | ".join(envs)
+        + " | probe T = "
+        + ", ".join(map(str, PROBE_T))
+        + " |",
+        "|---|" + "---:|" * len(envs) + "---|",
     ]
     order = {"EDO-Net": 0, "EDO1": 1, "OF": 2, "NC": 3}
     for key in sorted(mse, key=lambda k: (order.get(k.split(",")[0], 4), k)):
-        cells = [
-            f"{1e3 * statistics.fmean(mse[key][e]):.3f}" if e in mse[key] else "" for e in ENVS
-        ]
+        cells = [_cell(mse[key].get(e)) for e in envs]
         pr = probe.get(key, {})
         ps = ", ".join(f"{statistics.fmean(pr[t]):.4f}" for t in PROBE_T if t in pr)
-        lines.append(f"| {key} | {cells[0]} | {cells[1]} | {ps} |")
+        lines.append(f"| {key} | {' | '.join(cells)} | {ps} |")
     if floor:
-        cells = [f"{1e3 * floor[e]:.3f}" if e in floor else "" for e in ENVS]
-        lines.append(f"| floor: sensor noise | {cells[0]} | {cells[1]} |  |")
+        cells = [f"{1e3 * floor[e]:.3f}" if e in floor else "" for e in envs]
+        lines.append(f"| floor: sensor noise | {' | '.join(cells)} |  |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(values: Sequence[float] | None) -> str:
+    """Mean ×10⁻³ of the seeds' values, with their std where there are several."""
+    if not values:
+        return ""
+    mean = f"{1e3 * statistics.fmean(values):.3f}"
+    return mean if len(values) < 2 else f"{mean} ± {1e3 * statistics.stdev(values):.3f}"
 
 
 def main(argv: Sequence[str]) -> int:
@@ -250,7 +327,7 @@ def main(argv: Sequence[str]) -> int:
     study = os.environ.get("EDOPIPE_ABLATION_STUDY", "observations")
     for arg in argv:
         label, _, export = arg.partition("=")
-        make = {"inputs": _input_jobs, "scale": _scale_jobs}.get(study, _jobs)
+        make = {"inputs": _input_jobs, "scale": _scale_jobs, "real": _real_jobs}.get(study, _jobs)
         jobs = make(label, Path(export), out, epochs, seeds)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in pool.map(_train, jobs):
@@ -266,7 +343,8 @@ def main(argv: Sequence[str]) -> int:
             spread = {  # the train δG's std per axis [m], what the scale is made of
                 e: card["statistics"]["by_environment"][e]["delta"]["std"] for e in ENVS
             }
-        tables.append(_table(label, mse, probe, floor))
+        envs = export_envs(Path(export)) if study == "real" else ENVS
+        tables.append(_table(label, mse, probe, floor, envs))
         figures[label] = {
             "epochs": epochs,
             "seeds": seeds,

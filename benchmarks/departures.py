@@ -14,7 +14,10 @@ The README's prose about each departure is written by hand; every figure in it s
 - ``schedule``: ``bench_schedule.json`` of ``benchmarks.bench_schedule`` under ``DIR``;
 - ``delta-scale``: ``ablation-scale.json`` of the same script's δG scale study, under
   ``DIR/ablation-scale``;
-- ``real-split``: the split counts of the store's last ``real-bandage`` export.
+- ``real-split``: the split counts of the store's last ``real-bandage`` export;
+- ``real-observations``: ``ablation-real.json`` of the same script's real study (the
+  observation rules on ``real-bandage``'s export, val split), under ``DIR/ablation-real``,
+  against the rule that ``pipelines/real-bandage.toml`` trains with.
 
 A block whose source is missing is left as it is, and the script says so.
 """
@@ -24,12 +27,14 @@ from __future__ import annotations
 import json
 import statistics
 import sys
+import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+REAL_PIPELINE = ROOT / "pipelines" / "real-bandage.toml"
 ENVS = ("bandage", "lift")
 CHOSEN_RULE = "EDO-Net, first, T fixed 5"  # the paper's O_1 .. O_T
 DRAWN_RULE = "EDO-Net, even, T drawn 1..30"
@@ -167,6 +172,51 @@ def schedule(fig: Mapping[str, Any]) -> str:
     )
 
 
+RULE_WORDS = {
+    "first": "the first 5 observations",
+    "even-end": "5 evenly spaced ending at the last",
+    "even": "5 evenly spaced over the whole pull",
+}
+
+
+def pipeline_rule(pipeline: Path) -> str:
+    """The observation rule a pipeline's train stage declares (the trainer's default if none)."""
+    from edopipe.train.params import train_default
+
+    stages = tomllib.loads(pipeline.read_text(encoding="utf-8"))["stages"]
+    params = next(s.get("params", {}) for s in stages if s["stage"] == "train")
+    return str(params.get("explore_sampling", train_default("explore_sampling")))
+
+
+def real_observations(figures: Mapping[str, Any], rule: str) -> str:
+    """How each observation rule fares on the real textiles' val split, and what the rule the
+    real pipeline reads gains over the paper's first T."""
+    fig = figures["real-bandage"]
+    env = next(iter(fig["val_mse"]["NC"]))
+    mse = {k: _mean(v[env]) for k, v in fig["val_mse"].items()}
+    rows = [
+        f"{1e3 * mse[f'EDO-Net, {r}, T fixed 5']:.1f} with {words}"
+        for r, words in RULE_WORDS.items()
+        if f"EDO-Net, {r}, T fixed 5" in mse
+    ]
+    edo1 = [
+        f"{1e3 * mse[k]:.1f} {what}"
+        for k, what in (
+            ("EDO1, first observation", "at rest"),
+            ("EDO1, last observation", "fully pulled"),
+        )
+        if k in mse
+    ]
+    chosen, paper = mse[f"EDO-Net, {rule}, T fixed 5"], mse["EDO-Net, first, T fixed 5"]
+    text = (
+        f"on the val textiles EDO-Net's {env} MSE ×10⁻³ is " + ", ".join(rows)
+        + f" (NC {1e3 * mse['NC']:.1f}; EDO1 " + " and ".join(edo1) + "); "
+        + f"real-bandage reads {RULE_WORDS[rule]}: NC / EDO-Net {mse['NC'] / chosen:.2f}× "
+        + f"against {mse['NC'] / paper:.2f}× with the first 5"
+    )  # fmt: skip
+    return text + f" (val, mean of {len(fig['seeds'])} seeds)"
+
+
 def real_split(card: Mapping[str, Any]) -> str:
     """The real-bandage split's textile counts."""
     counts = [card["splits"][s]["counts"]["samples"] for s in ("train", "val", "test")]
@@ -195,6 +245,10 @@ def main(argv: list[str]) -> int:
         "schedule": (_json(bench / "bench_schedule.json"), schedule),
         "delta-scale": (_json(bench / "ablation-scale" / "ablation-scale.json"), delta_scale),
         "real-split": (_card(store, "real-bandage"), real_split),
+        "real-observations": (
+            _json(bench / "ablation-real" / "ablation-real.json"),
+            lambda fig: real_observations(fig, pipeline_rule(REAL_PIPELINE)),
+        ),
     }
     text = README.read_text(encoding="utf-8")
     for name, (data, make) in sources.items():

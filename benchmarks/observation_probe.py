@@ -1,14 +1,18 @@
 """How much the exploration observations themselves tell about a cloth's parameters, per T.
 
     python -m benchmarks.observation_probe EXPORT [TRAIN_DIR] [--split val] [--write LABEL]
+        [--rule RULE ...] [--per-parameter]
 
 The probe of the evaluation (paper Sec. VI-B) asks how well the parameters can be decoded from
 z after T observations. This script asks the same of the observations before f_φ: a ridge
 regression from the first T observed graphs of a cloth (normalised as the trainer reads them,
 flattened, T x V x 3 numbers) to its normalised parameters, fitted on the train cloths and
-scored on ``--split`` (val by default: nothing here is chosen on test). Where a train stage's
-folder is given, the z of each of its forward EDO, EDO1 and OS runs is probed by the same ridge,
-so the two rows differ only in what is read: what the pull shows, and what z keeps of it.
+scored on ``--split`` (val by default: nothing here is chosen on test; ``--split loo``
+leaves each train and val cloth out in turn and fits on the others, for a set whose val
+split is too small to read a trend, such as the 4 val textiles of real-bandage). Where a
+train stage's folder is given, the z of each of its forward EDO, EDO1 and OS runs is probed by
+the same ridge, so the two rows differ only in what is read: what the pull shows, and what z
+keeps of it.
 
 The ridge's penalty is chosen per T by 5-fold cross-validation over the train cloths (folds
 drawn with seed 0), the features standardised on the train cloths. The MLP of the paper's probe
@@ -18,8 +22,10 @@ does not. Ridge regression is written out (a solve per penalty) because the proj
 no learning library that has it; numpy's ``lstsq`` has no penalty.
 
 The observations follow the trainer's rule (``explore_sampling``, the first T of the pull by
-default). ``--write LABEL`` puts the table into ``benchmarks/README.md``, between the markers
-``probe:LABEL``.
+default); ``--rule`` (repeatable) names others, one row each. ``--per-parameter`` adds, for
+each rule, a row per parameter of the observed graphs' probe (its MSE alone), which shows
+which property the observations reveal at which T. ``--write LABEL`` puts the table into
+``benchmarks/README.md``, between the markers ``probe:LABEL``.
 """
 
 from __future__ import annotations
@@ -80,14 +86,30 @@ def ridge_probe(
     return float(per.mean()), per, alpha
 
 
+def leave_one_out(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per output, the MSE of each row predicted by a ridge fitted on the others (penalty
+    chosen by :func:`ridge_probe`'s cross-validation among them), and of the others' mean."""
+    probe, base = np.zeros(y.shape[1]), np.zeros(y.shape[1])
+    for i in range(len(x)):
+        rest = np.arange(len(x)) != i
+        probe += ridge_probe(x[rest], y[rest], x[i : i + 1], y[i : i + 1])[1]
+        base += (y[rest].mean(0) - y[i]) ** 2
+    return probe / len(x), base / len(x)
+
+
 def _targets(split: Any, mean: Any, std: Any, keep: Any) -> np.ndarray:
     """The split's parameters of the rows in ``keep``, normalised by the train (mean, std)."""
     return np.asarray(((split.params.double()[keep] - mean.double()) / std.double()).numpy())
 
 
-def observation_rows(export: Path, split: str, rule: str) -> dict[str, dict[int, float]]:
-    """The probe of the observed graphs per T, and the mean prediction's MSE, on ``split``."""
+def observation_rows(
+    export: Path, split: str, rules: Sequence[str], per_parameter: bool = False
+) -> dict[str, dict[int, float]]:
+    """The probe of the observed graphs per T under each rule (and, with ``per_parameter``,
+    per parameter), and the mean prediction's MSE, on ``split``; ``split = "loo"``: each of
+    the train and val cloths left out in turn (the test cloths are never read)."""
     from edopipe.datasets.card import read_card
+    from edopipe.datasets.shards import model_param_names
     from edopipe.datasets.torchdata import load_split
     from edopipe.train.device import param_statistics
     from edopipe.train.groundtruth import complete
@@ -95,18 +117,36 @@ def observation_rows(export: Path, split: str, rule: str) -> dict[str, dict[int,
 
     card = read_card(export)
     mean, std = param_statistics(card)
-    tr, ev = load_split(export, "train"), load_split(export, split)
-    rows: dict[str, dict[int, float]] = {"observed graphs": {}, "the train cloths' mean": {}}
+    loo = split == "loo"
+    tr, ev = load_split(export, "train"), load_split(export, "val" if loo else split)
+    names = list(model_param_names(card))
+    rows: dict[str, dict[int, float]] = {}
     keep_tr, keep_ev = complete(tr.params), complete(ev.params)
     y_tr = _targets(tr, mean, std, keep_tr)
     y_ev = _targets(ev, mean, std, keep_ev)
     length = tr.explore_graphs.shape[1]
-    for t in (t for t in PROBE_T if t <= length):
-        idx = list(exploration_indices(length, t, rule))
-        x_tr = tr.explore_graphs[keep_tr][:, idx].reshape(int(keep_tr.sum()), -1).double().numpy()
-        x_ev = ev.explore_graphs[keep_ev][:, idx].reshape(int(keep_ev.sum()), -1).double().numpy()
-        rows["observed graphs"][t] = ridge_probe(x_tr, y_tr, x_ev, y_ev)[0]
-        rows["the train cloths' mean"][t] = float(((y_ev - y_tr.mean(0)) ** 2).mean())
+    for rule in rules:
+        which = "observed graphs" if len(rules) == 1 else f"observed graphs, {rule}"
+        for t in (t for t in PROBE_T if t <= length):
+            idx = list(exploration_indices(length, t, rule))
+            n_tr, n_ev = int(keep_tr.sum()), int(keep_ev.sum())
+            x_tr = tr.explore_graphs[keep_tr][:, idx].reshape(n_tr, -1).double().numpy()
+            x_ev = ev.explore_graphs[keep_ev][:, idx].reshape(n_ev, -1).double().numpy()
+            if loo:
+                per, base = leave_one_out(
+                    np.concatenate([x_tr, x_ev]), np.concatenate([y_tr, y_ev])
+                )
+            else:
+                per = ridge_probe(x_tr, y_tr, x_ev, y_ev)[1]
+                base = ((y_ev - y_tr.mean(0)) ** 2).mean(0)
+            rows.setdefault(which, {})[t] = float(per.mean())
+            for k, name in enumerate(names if per_parameter else ()):
+                rows.setdefault(f"{which}: {name} alone", {})[t] = float(per[k])
+    rows["the train cloths' mean"] = {t: float(base.mean()) for t in PROBE_T if t <= length}
+    for k, name in enumerate(names if per_parameter else ()):
+        rows[f"the train cloths' mean: {name} alone"] = {
+            t: float(base[k]) for t in PROBE_T if t <= length
+        }
     return rows
 
 
@@ -146,9 +186,15 @@ def table(
     zs: dict[str, dict[int, list[float]]],
 ) -> str:
     name = f"**{label}**, export {export.name}" if label else f"**export {export.name}**"
+    how = (
+        "each train and val cloth left out in turn; MSE of the normalised parameters from a "
+        "ridge regression fitted on the others"
+        if split == "loo"
+        else f"{split} split; MSE of the normalised parameters from a ridge regression fitted "
+        "on the train cloths; z rows: mean over seeds"
+    )
     lines = [
-        f"{name} ({split} split; MSE of the normalised parameters from a ridge regression "
-        "fitted on the train cloths; z rows: mean over seeds)",
+        f"{name} ({how})",
         "",
         "| what is read | " + " | ".join(f"T = {t}" for t in PROBE_T) + " |",
         "|---|" + "---:|" * len(PROBE_T),
@@ -174,11 +220,17 @@ def main(argv: Sequence[str]) -> int:
     if "--write" in argv:
         label = argv[argv.index("--write") + 1]
         args.remove(label)
+    rules = [argv[k + 1] for k, a in enumerate(argv) if a == "--rule"]
+    for rule in rules:
+        args.remove(rule)
+    if split == "loo" and len(args) > 1:
+        print("--split loo probes the observations only; give no TRAIN_DIR.", file=sys.stderr)
+        return 2
     from edopipe.train.params import train_default
 
-    rule = str(train_default("explore_sampling"))
+    rules = rules or [str(train_default("explore_sampling"))]
     export = Path(args[0])
-    obs = observation_rows(export, split, rule)
+    obs = observation_rows(export, split, rules, "--per-parameter" in argv)
     zs = z_rows(Path(args[1]), export, split) if len(args) > 1 else {}
     text = table(label, export, split, obs, zs)
     print(text)

@@ -10,16 +10,27 @@ from benchmarks.departures import (
     CHOSEN_INPUTS,
     CHOSEN_RULE,
     README,
+    REAL_PIPELINE,
     delta_scale,
     inputs,
     observations,
+    pipeline_rule,
+    real_observations,
     real_split,
     rewrite,
     schedule,
     sensors,
 )
 
-BLOCKS = ("sensors", "inputs", "observations", "schedule", "real-split", "delta-scale")
+BLOCKS = (
+    "sensors",
+    "inputs",
+    "observations",
+    "schedule",
+    "real-split",
+    "delta-scale",
+    "real-observations",
+)
 
 
 def test_every_block_is_in_the_readme_once() -> None:
@@ -122,6 +133,35 @@ def test_the_sentences_come_from_the_figures() -> None:
     counts = {"train": 28, "val": 4, "test": 8}
     split = {"splits": {s: {"counts": {"samples": n}} for s, n in counts.items()}}
     assert real_split(split) == "28 / 4 / 8 textiles"
+
+
+def test_the_real_block_quotes_the_rule_the_real_pipeline_trains_with(tmp_path: Path) -> None:
+    fig = {
+        "real-bandage": {
+            "seeds": [0, 1, 2],
+            "val_mse": {
+                "EDO-Net, first, T fixed 5": {"bandage": [0.04, 0.04, 0.04]},
+                "EDO-Net, even-end, T fixed 5": {"bandage": [0.02, 0.02, 0.02]},
+                "EDO-Net, even, T fixed 5": {"bandage": [0.025, 0.025, 0.025]},
+                "EDO1, first observation": {"bandage": [0.05, 0.05, 0.05]},
+                "EDO1, last observation": {"bandage": [0.03, 0.03, 0.03]},
+                "NC": {"bandage": [0.06, 0.06, 0.06]},
+            },
+        }
+    }
+    assert real_observations(fig, "even-end") == (
+        "on the val textiles EDO-Net's bandage MSE ×10⁻³ is 40.0 with the first 5 "
+        "observations, 20.0 with 5 evenly spaced ending at the last, 25.0 with 5 evenly spaced "
+        "over the whole pull (NC 60.0; EDO1 50.0 at rest and 30.0 fully pulled); real-bandage "
+        "reads 5 evenly spaced ending at the last: NC / EDO-Net 3.00× against 1.50× with the "
+        "first 5 (val, mean of 3 seeds)"
+    )
+    toml = tmp_path / "p.toml"
+    toml.write_text('[[stages]]\nstage = "train"\n[stages.params]\nexplore_sampling = "even"\n')
+    assert pipeline_rule(toml) == "even"
+    toml.write_text('[[stages]]\nstage = "train"\n')
+    assert pipeline_rule(toml) == "first"  # the trainer's default
+    assert pipeline_rule(REAL_PIPELINE) in ("first", "even-end", "even")
 
 
 def test_the_readme_has_no_unfilled_block() -> None:

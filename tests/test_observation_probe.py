@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from benchmarks.common import BENCH_README
-from benchmarks.observation_probe import _ridge_fit, _ridge_predict, ridge_probe
+from benchmarks.observation_probe import _ridge_fit, _ridge_predict, leave_one_out, ridge_probe
 
 
 def _data(n: int, d: int, seed: int, signal: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -50,8 +50,28 @@ def test_the_kernel_and_primal_solves_agree(n: int, d: int, alpha: float, seed: 
     np.testing.assert_allclose(_ridge_predict(fit, x), xs @ primal + y_mean, rtol=1e-6, atol=1e-8)
 
 
+def test_leave_one_out_reads_what_each_output_carries() -> None:
+    # the first output is carried by the features, the second is noise: the per-output MSE
+    # says which, and the mean's MSE is the baseline each is compared with
+    x, y = _data(40, 30, 2, signal=True)
+    y[:, 1] = np.random.default_rng(3).normal(size=40)
+    probe, base = leave_one_out(x, y)
+    assert probe.shape == base.shape == (2,)
+    assert probe[0] < 0.2 * base[0], (probe, base)
+    assert probe[1] > 0.8 * base[1], (probe, base)
+    # the baseline is each row against the mean of the others
+    rest_means = np.array([np.delete(y, i, 0).mean(0) for i in range(40)])
+    np.testing.assert_allclose(base, ((rest_means - y) ** 2).mean(0))
+
+
 def test_every_table_block_is_in_the_benchmarks_readme() -> None:
     text = BENCH_README.read_text(encoding="utf-8")
-    for label in ("sim-paper", "sim-paper-split1", "sim-paper-subset", "real-bandage"):
+    for label in (
+        "sim-paper",
+        "sim-paper-split1",
+        "sim-paper-subset",
+        "real-bandage",
+        "real-bandage-loo",
+    ):
         assert text.count(f"<!-- probe:{label} -->") == 1, label
         assert text.count(f"<!-- /probe:{label} -->") == 1, label
