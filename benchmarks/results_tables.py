@@ -215,6 +215,12 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
                 if t == g and e == env and lab.startswith("floor")
             ]
             out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 5, True))
+            if edo1 is not None and edo:
+                paper = PAPER["real"]["EDO1"] / PAPER["real"]["EDO-Net"]
+                out.append(
+                    f"{env}: EDO1 / EDO-Net: {edo1 / edo:.2f}× (no target; the paper's real "
+                    f"column: {paper:.2f}×)"
+                )
             if edo is not None and floors:
                 best = min(floors)
                 verdict = "met" if edo < best else "missed"

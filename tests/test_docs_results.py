@@ -100,6 +100,16 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
     assert bound in text
 
 
+def test_the_real_targets(tmp_path: Path) -> None:
+    res = load(_store(tmp_path), "sim-paper")
+    assert res is not None
+    text = section(res, real=True)
+    assert "- bandage: NC / EDO-Net: met (50.00×, target ≥ 5×)" in text
+    assert "- bandage: EDO1 / EDO-Net: 1.88× (no target; the paper's real column: 2.06×)" in text
+    assert "- bandage: EDO-Net below every floor: met (0.03× the best floor)" in text
+    assert "EDO-Net / OF" not in text and "target ≥ 40×" not in text
+
+
 def test_a_rewrite_replaces_only_its_own_section() -> None:
     text = "a\n<!-- results:x -->\nold\n<!-- /results:x -->\nb\n<!-- results:y -->\nkeep\n"
     assert rewrite(text, "x", "new") == text.replace("\nold\n", "\nnew\n")

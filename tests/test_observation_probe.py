@@ -3,6 +3,8 @@ nothing in noise, and its two solves (features above or below the rows) agree.""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -75,3 +77,31 @@ def test_every_table_block_is_in_the_benchmarks_readme() -> None:
     ):
         assert text.count(f"<!-- probe:{label} -->") == 1, label
         assert text.count(f"<!-- /probe:{label} -->") == 1, label
+
+
+def test_the_observation_rows_of_an_export(sim_export: Path) -> None:
+    from benchmarks.observation_probe import observation_rows, table
+    from edopipe.datasets.card import read_card
+    from edopipe.datasets.shards import model_param_names
+
+    rows = observation_rows(sim_export, "val", ["first", "even"], per_parameter=True)
+    names = list(model_param_names(read_card(sim_export)))
+    assert names
+    expected = {
+        f"observed graphs, {rule}{part}"
+        for rule in ("first", "even")
+        for part in ("", *(f": {n} alone" for n in names))
+    }
+    assert expected | {"the train cloths' mean"} <= set(rows)
+    # the mean over parameters is the mean of the per-parameter rows
+    for rule in ("first", "even"):
+        for t, v in rows[f"observed graphs, {rule}"].items():
+            per = [rows[f"observed graphs, {rule}: {n} alone"][t] for n in names]
+            assert v == pytest.approx(sum(per) / len(per))
+    # at T = 1 both rules read the cloth at rest
+    assert rows["observed graphs, first"][1] == rows["observed graphs, even"][1]
+    loo = observation_rows(sim_export, "loo", ["first"])
+    assert set(loo) == {"observed graphs", "the train cloths' mean"}
+    assert all(np.isfinite(v) for d in loo.values() for v in d.values())
+    text = table("x", sim_export, "loo", loo, {})
+    assert "each train and val cloth left out in turn" in text
