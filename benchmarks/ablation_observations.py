@@ -144,44 +144,19 @@ def _real_jobs(label: str, export: Path, out: Path, epochs: int, seeds: Sequence
     warm-up; T sampling fixed unless ``EDOPIPE_ABLATION_SAMPLING`` says otherwise."""
     rules = os.environ.get("EDOPIPE_ABLATION_RULES", "first,even-end,even").split(",")
     modes = os.environ.get("EDOPIPE_ABLATION_SAMPLING", "fixed").split(",")
+    singles = dict.fromkeys("even-end" if r == "even-end" else "first" for r in rules)
     jobs = []
-    for seed in seeds:
-        for env in export_envs(export):
-            tag = f"{label}/real"
-            for rule in rules:
-                for mode in modes:
-                    name = f"{tag}/edo-{rule}-{mode}-{env}-s{seed}"
-                    jobs.append(
-                        Job(
-                            export,
-                            out / name,
-                            "EDO",
-                            env,
-                            rule,
-                            mode,
-                            seed,
-                            epochs,
-                            warmup_epochs=None,
-                        )
-                    )
-            for rule in dict.fromkeys("even-end" if r == "even-end" else "first" for r in rules):
-                name = f"{tag}/edo1-{rule}-{env}-s{seed}"
-                jobs.append(
-                    Job(
-                        export,
-                        out / name,
-                        "EDO1",
-                        env,
-                        rule,
-                        "fixed",
-                        seed,
-                        epochs,
-                        warmup_epochs=None,
-                    )
-                )
-            name = f"{tag}/nc-{env}-s{seed}"
+    for seed, env in ((s, e) for s in seeds for e in export_envs(export)):
+        where = f"{label}/real/{{}}-{env}-s{seed}"
+        specs = [
+            *((f"edo-{r}-{m}", "EDO", r, m) for r in rules for m in modes),
+            *((f"edo1-{r}", "EDO1", r, "fixed") for r in singles),
+            ("nc", "NC", RULE, MODE),
+        ]
+        for name, variant, rule, mode in specs:
+            path = out / where.format(name)
             jobs.append(
-                Job(export, out / name, "NC", env, RULE, MODE, seed, epochs, warmup_epochs=None)
+                Job(export, path, variant, env, rule, mode, seed, epochs, warmup_epochs=None)
             )
     return jobs
 
