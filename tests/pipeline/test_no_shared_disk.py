@@ -110,7 +110,9 @@ def cluster(hidden: Path) -> Iterator[str]:
             start_new_session=True, env=env, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )  # fmt: skip
-        deadline = time.monotonic() + 60
+        # a node joins in seconds on an idle machine; beside the rest of the suite on 2 cores it
+        # has taken over a minute
+        deadline = time.monotonic() + 300
         status = ""
         while time.monotonic() < deadline:
             done = subprocess.run(
