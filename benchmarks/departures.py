@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import statistics
 import sys
-import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -181,10 +180,10 @@ RULE_WORDS = {
 
 def pipeline_rule(pipeline: Path) -> str:
     """The observation rule a pipeline's train stage declares (the trainer's default if none)."""
+    from edopipe.pipeline.file import load_pipeline
     from edopipe.train.params import train_default
 
-    stages = tomllib.loads(pipeline.read_text(encoding="utf-8"))["stages"]
-    params = next(s.get("params", {}) for s in stages if s["stage"] == "train")
+    params = next(d.params for d in load_pipeline(pipeline).stages if d.stage == "train")
     return str(params.get("explore_sampling", train_default("explore_sampling")))
 
 
