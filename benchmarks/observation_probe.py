@@ -89,12 +89,18 @@ def ridge_probe(
 def leave_one_out(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per output, the MSE of each row predicted by a ridge fitted on the others (penalty
     chosen by :func:`ridge_probe`'s cross-validation among them), and of the others' mean."""
-    probe, base = np.zeros(y.shape[1]), np.zeros(y.shape[1])
+    probe = np.zeros(y.shape[1])
     for i in range(len(x)):
         rest = np.arange(len(x)) != i
         probe += ridge_probe(x[rest], y[rest], x[i : i + 1], y[i : i + 1])[1]
-        base += (y[rest].mean(0) - y[i]) ** 2
-    return probe / len(x), base / len(x)
+    return probe / len(x), loo_baseline(y)
+
+
+def loo_baseline(y: np.ndarray) -> np.ndarray:
+    """Per output, the MSE of each row predicted by the mean of the others."""
+    n = len(y)
+    rest_means = (y.sum(0) - y) / (n - 1)
+    return ((rest_means - y) ** 2).mean(0)
 
 
 def _targets(split: Any, mean: Any, std: Any, keep: Any) -> np.ndarray:
@@ -125,20 +131,20 @@ def observation_rows(
     y_tr = _targets(tr, mean, std, keep_tr)
     y_ev = _targets(ev, mean, std, keep_ev)
     length = tr.explore_graphs.shape[1]
+    n_tr, n_ev = int(keep_tr.sum()), int(keep_ev.sum())
+    base = (
+        loo_baseline(np.concatenate([y_tr, y_ev])) if loo else ((y_ev - y_tr.mean(0)) ** 2).mean(0)
+    )
     for rule in rules:
         which = "observed graphs" if len(rules) == 1 else f"observed graphs, {rule}"
         for t in (t for t in PROBE_T if t <= length):
             idx = list(exploration_indices(length, t, rule))
-            n_tr, n_ev = int(keep_tr.sum()), int(keep_ev.sum())
             x_tr = tr.explore_graphs[keep_tr][:, idx].reshape(n_tr, -1).double().numpy()
             x_ev = ev.explore_graphs[keep_ev][:, idx].reshape(n_ev, -1).double().numpy()
             if loo:
-                per, base = leave_one_out(
-                    np.concatenate([x_tr, x_ev]), np.concatenate([y_tr, y_ev])
-                )
+                per = leave_one_out(np.concatenate([x_tr, x_ev]), np.concatenate([y_tr, y_ev]))[0]
             else:
                 per = ridge_probe(x_tr, y_tr, x_ev, y_ev)[1]
-                base = ((y_ev - y_tr.mean(0)) ** 2).mean(0)
             rows.setdefault(which, {})[t] = float(per.mean())
             for k, name in enumerate(names if per_parameter else ()):
                 rows.setdefault(f"{which}: {name} alone", {})[t] = float(per[k])
