@@ -5,7 +5,9 @@
 For every pipeline with a ref in the store (``data/store`` unless given; by default
 sim-paper-subset, sim-paper and real-bandage), the section of docs/results.md between
 ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` is rewritten from the ``results.csv``
-and ``probe.csv`` of the pipeline's last evaluate stage: the forward table beside the paper's
+and ``probe.csv`` of the pipeline's last evaluate stage (with ``per_cloth.csv``, where it was
+written, to compare EDO-Net with a floor on the cloths the floor scores): the forward table
+beside the paper's
 figures (test MSE ×10⁻³, mean ± std across the test cloths, the seed std in brackets),
 Bandage2Lifting, inverse dynamics, the probe of z against T, and every target of the adaptation
 module's issue as met or missed, with its size. For a pipeline read through the simulated
@@ -21,7 +23,8 @@ import csv
 import json
 import sys
 from collections import defaultdict
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from benchmarks.noise_floor import NoiseFloor, noise_floor
@@ -54,6 +57,14 @@ class Row:
     seed_std: float | None
     samples: int
     samples_of: int | None
+    per_cloth: tuple[tuple[str, float], ...] = ()  # from per_cloth.csv, where it was written
+
+    def on(self, cloths: Sequence[str]) -> float | None:
+        """The mean over ``cloths`` of this row's per-cloth MSEs; None unless it scored all."""
+        per = dict(self.per_cloth)
+        if not cloths or any(c not in per for c in cloths):
+            return None
+        return sum(per[c] for c in cloths) / len(cloths)
 
 
 @dataclass(frozen=True)
@@ -83,6 +94,7 @@ def load(store: Path, pipeline: str) -> Results | None:
     stages = json.loads(ref.read_text())["stages"]
     out = store / next(s["path"] for s in stages if s["stage"] == "evaluate")
     rows: dict[tuple[str, str, str], Row] = {}
+    runs: dict[tuple[str, str, str], str] = {}  # the run (or runs joined) each row is
     with (out / "results.csv").open(newline="") as f:
         for r in csv.DictReader(f):
             row = Row(
@@ -99,6 +111,16 @@ def load(store: Path, pipeline: str) -> Results | None:
             key = (row.table, row.label, row.env)
             if key not in rows or row.seeds > rows[key].seeds:  # the seed aggregate wins
                 rows[key] = row
+                runs[key] = r["run"]
+    per_cloth = out / "per_cloth.csv"
+    if per_cloth.is_file():  # written by evaluations since per-cloth scores were added
+        cloths: dict[tuple[str, str, str], list[tuple[str, float]]] = defaultdict(list)
+        with per_cloth.open(newline="") as f:
+            for r in csv.DictReader(f):
+                key = (r["table"], r["label"], r["env"])
+                if key in runs and r["run"] == runs[key]:
+                    cloths[key].append((r["sample_id"], float(r["mse"])))
+        rows = {k: replace(v, per_cloth=tuple(cloths.get(k, ()))) for k, v in rows.items()}
     sums: dict[tuple[str, str, int], list[float]] = defaultdict(list)
     probe = out / "probe.csv"
     if probe.is_file():
@@ -210,10 +232,9 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
             )
         if real:
             floors = [
-                r.mean
-                for (t, lab, e), r in res.rows.items()
+                r for (t, lab, e), r in res.rows.items()
                 if t == g and e == env and lab.startswith("floor")
-            ]
+            ]  # fmt: skip
             out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 5, True))
             if edo1 is not None and edo:
                 paper = PAPER["real"]["EDO1"] / PAPER["real"]["EDO-Net"]
@@ -221,11 +242,9 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
                     f"{env}: EDO1 / EDO-Net: {edo1 / edo:.2f}× (no target; the paper's real "
                     f"column: {paper:.2f}×)"
                 )
-            if edo is not None and floors:
-                best = min(floors)
-                verdict = "met" if edo < best else "missed"
-                ratio = f"{edo / best:.2f}× the best floor"
-                out.append(f"{env}: EDO-Net below every floor: {verdict} ({ratio})")
+            edo_row = res.get(g, "EDO-Net", env)
+            if edo_row is not None and floors:
+                out.append(_below_floors(env, edo_row, floors))
             continue
         out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 40, True))
         out.append(
@@ -259,6 +278,29 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
         )
         out.append(_ratio("inverse: EDO-Net / OI", edo / oi, 1.5, False))
     return out
+
+
+def _below_floors(env: str, edo: Row, floors: Sequence[Row]) -> str:
+    """EDO-Net below every floor, each compared on the cloths it scores: a floor by parameters
+    cannot score a cloth without them, so EDO-Net's mean is then taken over the same cloths
+    (from per_cloth.csv); the line also gives EDO-Net's mean over every test cloth against the
+    best floor, as the table shows them."""
+    ratios = []
+    notes = []
+    for f in floors:
+        matched = edo.on([c for c, _ in f.per_cloth]) if f.samples_of is not None else None
+        ratios.append((matched if matched is not None else edo.mean) / f.mean)
+        if matched is not None:
+            notes.append(
+                f"{matched / f.mean:.2f}× {f.label.removeprefix('floor: ')} on the "
+                f"{f.samples} of {f.samples_of} cloths it scores"
+            )
+    best = min(f.mean for f in floors)
+    verdict = "met" if max(ratios) < 1 else "missed"
+    detail = f"{edo.mean / best:.2f}× the best floor over every cloth"
+    if notes:
+        detail += "; " + "; ".join(notes)
+    return f"{env}: EDO-Net below every floor, each on the cloths it scores: {verdict} ({detail})"
 
 
 def section(res: Results, real: bool, noise: NoiseFloor | None = None) -> str:

@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 
 from benchmarks.noise_floor import NoiseFloor
-from benchmarks.results_tables import PIPELINES, RESULTS, load, rewrite, section
+from benchmarks.results_tables import PIPELINES, RESULTS, Row, _below_floors, load, rewrite, section
 
 HEADER = "table,label,variant,env,run,T,split,samples,mean,std,samples_of,kind,seed,seeds,seed_std"
 FORWARD = {  # (label, env): mean of the seed aggregate
@@ -106,7 +106,10 @@ def test_the_real_targets(tmp_path: Path) -> None:
     text = section(res, real=True)
     assert "- bandage: NC / EDO-Net: met (50.00×, target ≥ 5×)" in text
     assert "- bandage: EDO1 / EDO-Net: 1.88× (no target; the paper's real column: 2.06×)" in text
-    assert "- bandage: EDO-Net below every floor: met (0.03× the best floor)" in text
+    assert (
+        "- bandage: EDO-Net below every floor, each on the cloths it scores: met (0.03× the best "
+        "floor over every cloth)" in text
+    )
     assert "EDO-Net / OF" not in text and "target ≥ 40×" not in text
 
 
@@ -116,3 +119,47 @@ def test_a_rewrite_replaces_only_its_own_section() -> None:
     doc = RESULTS.read_text(encoding="utf-8")
     for name in PIPELINES:
         assert f"<!-- results:{name} -->" in doc and f"<!-- /results:{name} -->" in doc, name
+
+
+def _row(label: str, per: dict[str, float], samples_of: int | None = None) -> Row:
+    mean = sum(per.values()) / len(per)
+    return Row("generalisation", label, "bandage", mean, 0.0, 3, 0.0, len(per), samples_of,
+               tuple(per.items()))  # fmt: skip
+
+
+def test_a_floor_that_scores_fewer_cloths_is_compared_on_those_cloths() -> None:
+    # EDO-Net is poor on t8, which the parameters floor cannot score (no properties): over
+    # every cloth it is above that floor, on the seven the floor scores it is well below
+    edo = _row("EDO-Net", {**{f"t{i}": 0.02 for i in range(1, 8)}, "t8": 0.9})
+    params = _row("floor: nearest cloth by parameters", {f"t{i}": 0.08 for i in range(1, 8)}, 8)
+    level = _row("floor: per-level mean", {f"t{i}": 0.3 for i in range(1, 9)})
+    line = _below_floors("bandage", edo, [level, params])
+    assert line == (
+        "bandage: EDO-Net below every floor, each on the cloths it scores: met (1.62× the best "
+        "floor over every cloth; 0.25× nearest cloth by parameters on the 7 of 8 cloths it "
+        "scores)"
+    )
+    # EDO-Net above that floor on its own cloths is a miss
+    worse = _row("EDO-Net", {f"t{i}": 0.1 for i in range(1, 9)})
+    assert ": missed (1.25× the best floor over every cloth; 1.25× nearest" in _below_floors(
+        "bandage", worse, [level, params]
+    )
+
+
+def test_per_cloth_scores_are_read_for_the_row_the_tables_use(tmp_path: Path) -> None:
+    store = _store(tmp_path)
+    out = store / "evaluate" / "abc"
+    with (out / "per_cloth.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["table", "label", "variant", "env", "dataset_version", "run", "split",
+                    "kind", "seed", "seeds", "sample_id", "mse"])  # fmt: skip
+        for run, mse in (("r", 0.5), ("r;r-s1;r-s2", 0.25)):  # one seed, then the aggregate
+            for c in ("t1", "t2"):
+                w.writerow(["generalisation", "EDO-Net", "EDO", "bandage", "v", run, "test",
+                            "model", "", 3, c, mse])  # fmt: skip
+    res = load(store, "sim-paper")
+    assert res is not None
+    edo = res.rows[("generalisation", "EDO-Net", "bandage")]
+    assert edo.per_cloth == (("t1", 0.25), ("t2", 0.25))
+    assert edo.on(["t2"]) == 0.25 and edo.on(["t3"]) is None
+    assert res.rows[("generalisation", "NC", "bandage")].per_cloth == ()

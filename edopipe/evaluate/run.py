@@ -46,7 +46,10 @@ and :mod:`~edopipe.evaluate.qualitative`; here :func:`evaluate` calls one functi
 figure.
 
 Outputs in ``out_dir``: ``<table>.md`` and ``<table>.csv`` per table, ``results.csv`` (every
-number), PNG figures and ``report.md`` linking them all. The CSVs hold one row per run
+number), ``per_cloth.csv`` (every row of ``results.csv`` once per cloth it scored: its
+``sample_id`` and ``mse``, in the units of ``results.csv``'s ``mean``, so that a mean can be read
+apart or two rows compared on the cloths both scored), PNG figures and ``report.md`` linking
+them all. The CSVs hold one row per run
 (``kind`` model, its ``seed``), one per group of seeds (``kind`` model, ``seed`` empty,
 ``seeds`` k, ``seed_std``, ``run`` the runs joined by ``;``) and one per floor (``kind``
 reference, ``variant`` the floor's key, ``run`` empty).
@@ -82,6 +85,7 @@ from edopipe.evaluate.tables import (
     FORWARD_ORDER,
     FORWARD_SCALE,
     INVERSE_ORDER,
+    PER_CLOTH_HEADER,
     ResultRow,
     Scored,
     Tables,
@@ -90,6 +94,7 @@ from edopipe.evaluate.tables import (
     column_name,
     csv_rows,
     ordered,
+    per_cloth_rows,
     seed_lines,
 )
 from edopipe.runtime.bars import bar
@@ -129,8 +134,8 @@ def score_runs(runs: Sequence[Run], data: Data, split: str, advance: Advance) ->
     """Every run's test MSE per cloth, and its table row."""
     scored: list[Scored] = []
     for run in runs:
-        per, of = score(run, data, split)
-        mean, std = spread(per)
+        scores = score(run, data, split)
+        mean, std = spread(scores.per)
         cfg = run.cfg
         row = ResultRow(
             table="inverse" if run.role == "inverse" else "generalisation",
@@ -141,14 +146,15 @@ def score_runs(runs: Sequence[Run], data: Data, split: str, advance: Advance) ->
             run=run.loaded.name,
             T=cfg.T,
             split=split,
-            samples=int(per.numel()),
+            samples=int(scores.per.numel()),
             mean=mean,
             std=std,
             selection=str(run.loaded.card["selection"]["split"]),
-            samples_of=of,
+            samples_of=scores.samples_of,
             seed=cfg.seed,
+            per_cloth=scores.pairs(),
         )
-        scored.append(Scored(run, row, per))
+        scored.append(Scored(run, row, scores.per))
         advance(f"scored {run.loaded.name}")
     return scored
 
@@ -288,9 +294,13 @@ def qualitative_figures(t: Tables, runs: Sequence[Run]) -> None:
 
 
 def write_index(t: Tables, runs: Sequence[Run]) -> Path:
-    """``results.csv`` (every number) and ``report.md``, which links every table and figure."""
+    """``results.csv`` (every number), ``per_cloth.csv`` (every cloth of every row) and
+    ``report.md``, which links every table and figure."""
     t.csvs["results"] = write_text(
         t.out_dir / "results.csv", csv_bytes(CSV_HEADER, csv_rows(t.results))
+    )
+    t.csvs["per_cloth"] = write_text(
+        t.out_dir / "per_cloth.csv", csv_bytes(PER_CLOTH_HEADER, per_cloth_rows(t.results))
     )
     headers = ["run", "model", "env", "T", "seed", "role", "dataset", "best epoch", "selection"]
     runs_md = markdown_table(

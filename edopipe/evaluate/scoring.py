@@ -30,9 +30,11 @@ from edopipe.train.runs import LoadedRun
 from edopipe.train.trainer import forward
 
 __all__ = [
+    "ClothScores",
     "Data",
     "Floor",
     "Run",
+    "cloth_ids",
     "cloth_mse",
     "find_dataset",
     "predict",
@@ -133,7 +135,9 @@ class Data:
     def length(self, d: Path) -> int:
         return int(self.card(d).data["shapes"]["exploration"]["graphs"]["shape"][0])
 
-    def prepared(self, run: Run, split: str, T: int | None = None) -> DeviceData:
+    def scored_split(self, run: Run, split: str) -> SplitTensors:
+        """The split as ``run`` is scored on it: only the cloths with every physical property
+        when its model needs them (an :class:`InputError` when none has)."""
         cfg = run.cfg
         st = self.split(run.dataset_dir, split, cfg.env)
         if st.g0.shape[0] == 0:
@@ -152,6 +156,11 @@ class Data:
                     f"run {run.loaded.name} ({display_name(cfg.variant)}) cannot be scored on it",
                     ", or leave the run out",
                 )
+        return st
+
+    def prepared(self, run: Run, split: str, T: int | None = None) -> DeviceData:
+        cfg = run.cfg
+        st = self.scored_split(run, split)
         t = cfg.T if T is None else T
         idx = (
             exploration_indices(self.length(run.dataset_dir), t, cfg.explore_sampling)
@@ -194,6 +203,12 @@ def cloth_mse(pred: Tensor, target: Tensor, sample: Tensor) -> Tensor:
     return _per_sample(err, sample)
 
 
+def cloth_ids(sample: Tensor, ids: Sequence[str]) -> tuple[str, ...]:
+    """The sample ids of the cloths :func:`cloth_mse` scores, in its order: those of ``ids``
+    (a split's sample ids) that ``sample`` (each datapoint's index into them) holds."""
+    return tuple(ids[i] for i in torch.unique(sample).cpu().tolist())
+
+
 def spread(per: Tensor) -> tuple[float, float]:
     """Mean and population std across cloths (NaN without any)."""
     if not per.numel():
@@ -201,16 +216,31 @@ def spread(per: Tensor) -> tuple[float, float]:
     return float(per.mean()), float(per.std(unbiased=False))
 
 
-def score(run: Run, data: Data, split: str) -> tuple[Tensor, int | None]:
-    """The per-cloth MSEs, and (when restricted to the cloths with properties) all the split's."""
+@dataclass(frozen=True)
+class ClothScores:
+    """One model's or floor's MSE per cloth scored, and the cloths' sample ids, in one order."""
+
+    per: Tensor  # (k,) float64
+    cloths: tuple[str, ...]  # (k,) the sample ids
+    samples_of: int | None  # the split's cloths, when fewer than all were scored
+
+    def pairs(self) -> tuple[tuple[str, float], ...]:
+        """(sample id, MSE) of every cloth scored."""
+        return tuple(zip(self.cloths, (float(x) for x in self.per), strict=True))
+
+
+def score(run: Run, data: Data, split: str) -> ClothScores:
+    """The per-cloth MSEs of a run, and (when restricted to the cloths with properties) how
+    many cloths the split has."""
     d = data.prepared(run, split)
     pred, target = predict(run, d)
     per = cloth_mse(pred, target, d.sample)
+    cloths = cloth_ids(d.sample, data.scored_split(run, split).sample_ids)
     of = None
     if needs_ground_truth(run.cfg.variant, run.cfg.inverse):
         full = len(set(data.split(run.dataset_dir, split, run.cfg.env).sample.tolist()))
         of = full if full != per.numel() else None
-    return per, of
+    return ClothScores(per, cloths, of)
 
 
 def _train_split(card: DatasetCard) -> str:
@@ -238,8 +268,7 @@ class Floor:
     """One floor scored on one (export, env, split): per-cloth MSEs, or why it was not."""
 
     prediction: FloorPrediction
-    per: Tensor | None
-    samples_of: int | None
+    scores: ClothScores | None  # None when the floor was not computed
 
 
 def score_floors(
@@ -269,17 +298,13 @@ def score_floors(
     out = []
     for f in preds:
         if f.pred is None:
-            out.append(Floor(f, None, None))
+            out.append(Floor(f, None))
             continue
-        keep = f.scored
-        if keep is None:
-            per = cloth_mse(f.pred, test_fd.target, test_fd.sample)
-        else:
-            rows = torch.nonzero(keep).flatten()
-            per = cloth_mse(
-                f.pred.index_select(0, rows),
-                test_fd.target.index_select(0, rows),
-                test_fd.sample.index_select(0, rows),
-            )
-        out.append(Floor(f, per, cloths if per.numel() != cloths else None))
+        pred, target, sample = f.pred, test_fd.target, test_fd.sample
+        if f.scored is not None:
+            rows = torch.nonzero(f.scored).flatten()
+            pred, target, sample = (x.index_select(0, rows) for x in (pred, target, sample))
+        per = cloth_mse(pred, target, sample)
+        ids = cloth_ids(sample, test_st.sample_ids)
+        out.append(Floor(f, ClothScores(per, ids, cloths if per.numel() != cloths else None)))
     return out

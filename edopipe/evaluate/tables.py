@@ -27,6 +27,7 @@ __all__ = [
     "FORWARD_ORDER",
     "FORWARD_SCALE",
     "INVERSE_ORDER",
+    "PER_CLOTH_HEADER",
     "Line",
     "ResultRow",
     "Scored",
@@ -36,6 +37,7 @@ __all__ = [
     "column_name",
     "csv_rows",
     "ordered",
+    "per_cloth_rows",
     "seed_lines",
 ]
 
@@ -70,6 +72,13 @@ class ResultRow:
     seed: int | None = None  # the run's training seed (None for a group and a floor)
     seeds: int = 1  # runs in the row
     seed_std: float | None = None  # std across seeds of the runs' means (a group only)
+    # (sample id, MSE) of every cloth scored, in the split's order (``per_cloth.csv``)
+    per_cloth: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def cloths(self) -> tuple[str, ...]:
+        """The sample ids of the cloths this row's mean is over."""
+        return tuple(c for c, _ in self.per_cloth)
 
 
 @dataclass(frozen=True)
@@ -111,7 +120,7 @@ def seed_lines(entries: Sequence[Scored]) -> list[Line]:
     for members in groups.values():
         members = sorted(members, key=lambda e: (e.run.cfg.seed, e.row.run))
         seeds = [m.run.cfg.seed for m in members]
-        same_cloths = len({m.per.numel() for m in members}) == 1
+        same_cloths = len({m.row.cloths for m in members}) == 1
         if len(members) == 1 or len(set(seeds)) != len(seeds) or not same_cloths:
             out.extend(Line(m.row, (m.row,)) for m in members)
             continue
@@ -126,6 +135,7 @@ def seed_lines(entries: Sequence[Scored]) -> list[Line]:
             seed=None,
             seeds=len(members),
             seed_std=float(means.std(unbiased=False)),
+            per_cloth=tuple(zip(members[0].row.cloths, per.tolist(), strict=True)),
         )
         out.append(Line(group, tuple(m.row for m in members), group))
     return out
@@ -222,6 +232,29 @@ def csv_rows(rows: Sequence[ResultRow]) -> list[list[Any]]:
     return [[getattr(r, k) for k in CSV_HEADER] for r in rows]
 
 
+# per_cloth.csv: a row's identity (as in results.csv), then one cloth and its MSE
+PER_CLOTH_HEADER = (
+    "table",
+    "label",
+    "variant",
+    "env",
+    "dataset_version",
+    "run",
+    "split",
+    "kind",
+    "seed",
+    "seeds",
+    "sample_id",
+    "mse",
+)
+
+
+def per_cloth_rows(rows: Sequence[ResultRow]) -> list[list[Any]]:
+    """One CSV row per row of ``rows`` and cloth it scored, in the rows' order."""
+    head = PER_CLOTH_HEADER[:-2]
+    return [[*(getattr(r, k) for k in head), c, m] for r in rows for c, m in r.per_cloth]
+
+
 def b2l_row(run: Run, row: ResultRow) -> ResultRow:
     """Label a run of the Bandage2Lifting table: transferred as is, direct ones as X(L)."""
     var = run.cfg.variant
@@ -314,11 +347,11 @@ class Tables:
             where = column_name((env, version), multi, self.names)
             for f in self._floors[key]:
                 p = f.prediction
-                if f.per is None:
+                if f.scores is None:
                     notes.append(f"{p.label}: not computed for {where}: {p.note}.")
                     self.skipped[f"{p.label} ({table}, {where})"] = str(p.note)
                     continue
-                mean, std = spread(f.per)
+                mean, std = spread(f.scores.per)
                 rows.append(
                     ResultRow(
                         table=table,
@@ -329,12 +362,13 @@ class Tables:
                         run="",
                         T=None,
                         split=self.split,
-                        samples=int(f.per.numel()),
+                        samples=int(f.scores.per.numel()),
                         mean=mean,
                         std=std,
                         selection="",
-                        samples_of=f.samples_of,
+                        samples_of=f.scores.samples_of,
                         kind="reference",
+                        per_cloth=f.scores.pairs(),
                     )
                 )
         return rows, notes

@@ -276,6 +276,42 @@ def test_runs_that_differ_only_by_seed_are_one_row_with_the_std_across_seeds(
     assert len(_csv(sim_report.csv["results"])) == len(sim_report.results())
 
 
+def test_per_cloth_csv_has_every_cloth_of_every_row_and_their_mean_is_the_row(
+    sim: dict[str, Path], sim_report: EvaluateReport
+) -> None:
+    per = _csv(sim_report.csv["per_cloth"])
+    assert list(per[0]) == [
+        "table",
+        "label",
+        "variant",
+        "env",
+        "dataset_version",
+        "run",
+        "split",
+        "kind",
+        "seed",
+        "seeds",
+        "sample_id",
+        "mse",
+    ]
+    test_cloths = list(read_card(sim["export"]).splits["test"]["samples"])
+    for row in sim_report.results():
+        mine = [
+            r
+            for r in per
+            if (r["table"], r["label"], r["run"], r["env"])
+            == (row.table, row.label, row.run, row.env)
+        ]
+        assert [r["sample_id"] for r in mine] == test_cloths == list(row.cloths)
+        assert [float(r["mse"]) for r in mine] == [m for _, m in row.per_cloth]
+        assert float(np.mean([float(r["mse"]) for r in mine])) == pytest.approx(row.mean, rel=1e-9)
+    # a group's MSE of a cloth is the mean of its seeds' MSEs of that cloth
+    (group,) = [g for g in sim_report.seed_groups if g.table == "generalisation"]
+    runs = {r.run: dict(r.per_cloth) for r in sim_report.rows if r.table == "generalisation"}
+    for cloth, mse in group.per_cloth:
+        assert mse == pytest.approx((runs["nc"][cloth] + runs["nc-s1"][cloth]) / 2, rel=1e-9)
+
+
 def test_one_seed_has_no_seed_columns_in_the_table(
     sim: dict[str, Path], sim_report: EvaluateReport, tmp_path: Path
 ) -> None:
@@ -330,6 +366,11 @@ def test_cloths_without_parameters_are_left_out_of_that_floor_and_counted(
     assert "(n = 1 of 2)" in line
     assert "(n = 1 of 2)" not in next(ln for ln in md.splitlines() if ln.startswith("| NC "))
     assert "(n = k of N): a floor by parameters, scored on the k of the N test cloths" in md
+    # per_cloth.csv names the test cloth that floor could not score, and scores it for NC
+    per = _csv(rep.csv["per_cloth"])
+    floor_cloths = [r["sample_id"] for r in per if r["variant"] == "nearest-params"]
+    nc_cloths = [r["sample_id"] for r in per if r["run"] == "nc"]
+    assert nc_cloths == splits["test"] and floor_cloths == splits["test"][1:]
 
 
 def test_measured_graphs_get_a_sensor_floor_scored_against_the_mesh(tmp_path: Path) -> None:
