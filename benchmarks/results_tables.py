@@ -283,24 +283,21 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
 def _below_floors(env: str, edo: Row, floors: Sequence[Row]) -> str:
     """EDO-Net below every floor, each compared on the cloths it scores: a floor by parameters
     cannot score a cloth without them, so EDO-Net's mean is then taken over the same cloths
-    (from per_cloth.csv); the line also gives EDO-Net's mean over every test cloth against the
-    best floor, as the table shows them."""
+    (from per_cloth.csv; over every cloth where that file is missing). The line gives EDO-Net's
+    MSE over each floor's."""
+    parts = []
     ratios = []
-    notes = []
     for f in floors:
         matched = edo.on([c for c, _ in f.per_cloth]) if f.samples_of is not None else None
-        ratios.append((matched if matched is not None else edo.mean) / f.mean)
-        if matched is not None:
-            notes.append(
-                f"{matched / f.mean:.2f}× {f.label.removeprefix('floor: ')} on the "
-                f"{f.samples} of {f.samples_of} cloths it scores"
-            )
-    best = min(f.mean for f in floors)
+        ratio = (edo.mean if matched is None else matched) / f.mean
+        ratios.append(ratio)
+        where = "" if matched is None else f" on the {f.samples} of {f.samples_of} cloths it scores"
+        parts.append(f"{ratio:.2f}× {f.label.removeprefix('floor: ')}{where}")
     verdict = "met" if max(ratios) < 1 else "missed"
-    detail = f"{edo.mean / best:.2f}× the best floor over every cloth"
-    if notes:
-        detail += "; " + "; ".join(notes)
-    return f"{env}: EDO-Net below every floor, each on the cloths it scores: {verdict} ({detail})"
+    return (
+        f"{env}: EDO-Net below every floor, each on the cloths it scores: {verdict} "
+        f"(EDO-Net / floor: {'; '.join(parts)})"
+    )
 
 
 def section(res: Results, real: bool, noise: NoiseFloor | None = None) -> str:

@@ -107,8 +107,8 @@ def test_the_real_targets(tmp_path: Path) -> None:
     assert "- bandage: NC / EDO-Net: met (50.00×, target ≥ 5×)" in text
     assert "- bandage: EDO1 / EDO-Net: 1.88× (no target; the paper's real column: 2.06×)" in text
     assert (
-        "- bandage: EDO-Net below every floor, each on the cloths it scores: met (0.03× the best "
-        "floor over every cloth)" in text
+        "- bandage: EDO-Net below every floor, each on the cloths it scores: met (EDO-Net / "
+        "floor: 0.03× per-level mean)" in text
     )
     assert "EDO-Net / OF" not in text and "target ≥ 40×" not in text
 
@@ -135,13 +135,12 @@ def test_a_floor_that_scores_fewer_cloths_is_compared_on_those_cloths() -> None:
     level = _row("floor: per-level mean", {f"t{i}": 0.3 for i in range(1, 9)})
     line = _below_floors("bandage", edo, [level, params])
     assert line == (
-        "bandage: EDO-Net below every floor, each on the cloths it scores: met (1.62× the best "
-        "floor over every cloth; 0.25× nearest cloth by parameters on the 7 of 8 cloths it "
-        "scores)"
+        "bandage: EDO-Net below every floor, each on the cloths it scores: met (EDO-Net / floor: "
+        "0.43× per-level mean; 0.25× nearest cloth by parameters on the 7 of 8 cloths it scores)"
     )
     # EDO-Net above that floor on its own cloths is a miss
     worse = _row("EDO-Net", {f"t{i}": 0.1 for i in range(1, 9)})
-    assert ": missed (1.25× the best floor over every cloth; 1.25× nearest" in _below_floors(
+    assert ": missed (EDO-Net / floor: 0.33× per-level mean; 1.25× nearest" in _below_floors(
         "bandage", worse, [level, params]
     )
 
