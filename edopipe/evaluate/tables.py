@@ -207,13 +207,11 @@ def _pivot(
     return markdown_table(headers, body), body
 
 
+# what names a row in the CSVs: its table, label, model or floor, column and run(s)
+_ROW_KEY = ("table", "label", "variant", "env", "dataset_version", "run")
+
 CSV_HEADER = (
-    "table",
-    "label",
-    "variant",
-    "env",
-    "dataset_version",
-    "run",
+    *_ROW_KEY,
     "T",
     "split",
     "samples",
@@ -234,12 +232,7 @@ def csv_rows(rows: Sequence[ResultRow]) -> list[list[Any]]:
 
 # per_cloth.csv: a row's identity (as in results.csv), then one cloth and its MSE
 PER_CLOTH_HEADER = (
-    "table",
-    "label",
-    "variant",
-    "env",
-    "dataset_version",
-    "run",
+    *_ROW_KEY,
     "split",
     "kind",
     "seed",
