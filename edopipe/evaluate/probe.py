@@ -4,7 +4,8 @@ For every forward EDO, EDO1 or OS run, f_φ is frozen and an MLP (3 hidden layer
 is refitted for every T, full batch with Adam, from z standardised with the train samples' mean
 and std at that T (so that every T is probed on the same scale, whatever the spread of z) to
 the normalised ground-truth parameters of the train samples; its MSE on the train (seen) and
-test (unseen) samples is reported against T. The observations follow the run's own rule.
+test (unseen) samples is reported against T, over all parameters and for each one (which
+property z carries, and which it does not). The observations follow the run's own rule.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from edopipe.datasets.shards import model_param_names
 from edopipe.evaluate.report import ProbeRow
 from edopipe.evaluate.scoring import Data, Run
 from edopipe.model import Variant
@@ -83,6 +85,7 @@ def probe_run(
     Ts = [1] if run.cfg.variant is Variant.EDO1 else [t for t in T_values if 1 <= t <= length]
     # Only the cloths with every physical property are fitted and scored.
     keep = {n: _complete(data, run, n) for n in ("train", split)}
+    names = tuple(model_param_names(data.card(run.dataset_dir)))
     for T in Ts:
         inputs = probe_inputs(run, data, split, T)
         zs = {k: z for k, (z, _) in inputs.items()}
@@ -92,8 +95,8 @@ def probe_run(
         zs = {k: (v - z_mean) / z_std for k, v in zs.items()}
         mlp = _fit_probe(zs["train"], ys["train"], epochs, seed)
         with torch.no_grad():
-            seen = torch.nn.functional.mse_loss(mlp(zs["train"]), ys["train"])
-            unseen = torch.nn.functional.mse_loss(mlp(zs[split]), ys[split])
+            seen = (mlp(zs["train"]) - ys["train"]).pow(2).mean(0)  # per parameter
+            unseen = (mlp(zs[split]) - ys[split]).pow(2).mean(0)
         rows.append(
             ProbeRow(
                 label=display_name(run.cfg.variant),
@@ -102,10 +105,13 @@ def probe_run(
                 run=run.loaded.name,
                 T=T,
                 train_T=run.cfg.T,
-                seen=float(seen),
-                unseen=float(unseen),
+                seen=float(seen.mean()),
+                unseen=float(unseen.mean()),
                 seen_n=(int(keep["train"].sum()), keep["train"].numel()),
                 unseen_n=(int(keep[split].sum()), keep[split].numel()),
+                params=names,
+                seen_each=tuple(float(x) for x in seen),
+                unseen_each=tuple(float(x) for x in unseen),
             )
         )
     return rows

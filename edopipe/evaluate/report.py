@@ -315,6 +315,9 @@ class ProbeRow:
     unseen: float
     seen_n: tuple[int, int] = (0, 0)  # train cloths probed (with every property), of all
     unseen_n: tuple[int, int] = (0, 0)  # the same on the evaluated split
+    params: tuple[str, ...] = ()  # the parameters probed, in the order of the two below
+    seen_each: tuple[float, ...] = ()  # seen MSE of each parameter (``seen`` is their mean)
+    unseen_each: tuple[float, ...] = ()  # unseen MSE of each parameter
 
 
 def _cloths(counts: tuple[int, int]) -> str:
@@ -323,14 +326,25 @@ def _cloths(counts: tuple[int, int]) -> str:
     return str(n) if k == n else f"{k} of {n}"
 
 
+def _each(p: ProbeRow, values: Sequence[float], names: Sequence[str]) -> list[float | None]:
+    """``values`` (one per parameter of ``p``) in the order of ``names``; None where ``p``
+    did not probe that parameter (another export's)."""
+    mine = dict(zip(p.params, values, strict=True))
+    return [mine.get(n) for n in names]
+
+
 def write_probe(rows: Sequence[ProbeRow], out_dir: Path) -> tuple[str, Path, Path, Path]:
     """The probe's Markdown section, ``probe.md``, ``probe.csv`` and ``probe_mse_vs_T.png``.
 
     Where only the cloths with every physical property were probed, the title says so and the
-    table, CSV and legend give how many (k of N).
+    table, CSV and legend give how many (k of N). The table gives the unseen MSE of each
+    parameter as well, and ``probe.csv`` both MSEs of each (``seen_<name>``,
+    ``unseen_<name>``; empty for a run whose export lacks that parameter).
     """
     out_dir = Path(out_dir)
-    head = ["Model", "env", "run", "T", "seen MSE", "unseen MSE", "cloths seen", "unseen"]
+    names = list(dict.fromkeys(n for p in rows for n in p.params))  # every parameter probed
+    head = ["Model", "env", "run", "T", "seen MSE", "unseen MSE"]
+    head += [f"unseen: {n}" for n in names] + ["cloths seen", "unseen"]
     body = [
         [
             p.label,
@@ -339,6 +353,7 @@ def write_probe(rows: Sequence[ProbeRow], out_dir: Path) -> tuple[str, Path, Pat
             str(p.T),
             f"{p.seen:.4f}",
             f"{p.unseen:.4f}",
+            *(f"{v:.4f}" if v is not None else "" for v in _each(p, p.unseen_each, names)),
             _cloths(p.seen_n),
             _cloths(p.unseen_n),
         ]
@@ -352,10 +367,12 @@ def write_probe(rows: Sequence[ProbeRow], out_dir: Path) -> tuple[str, Path, Pat
     section = f"## {title}\n\n{markdown_table(head, body)}"
     md = write_text(out_dir / "probe.md", section)
     header = ["label", "variant", "env", "run", "T", "train_T", "seen", "unseen"]
+    header += ["seen_samples", "seen_of", "unseen_samples", "unseen_of"]
+    header += [f"{kind}_{n}" for n in names for kind in ("seen", "unseen")]
     csv_path = write_text(
         out_dir / "probe.csv",
         csv_bytes(
-            [*header, "seen_samples", "seen_of", "unseen_samples", "unseen_of"],
+            header,
             [
                 [
                     p.label,
@@ -368,6 +385,15 @@ def write_probe(rows: Sequence[ProbeRow], out_dir: Path) -> tuple[str, Path, Pat
                     p.unseen,
                     *p.seen_n,
                     *p.unseen_n,
+                    *(
+                        v
+                        for pair in zip(
+                            _each(p, p.seen_each, names),
+                            _each(p, p.unseen_each, names),
+                            strict=True,
+                        )
+                        for v in pair
+                    ),
                 ]
                 for p in rows
             ],

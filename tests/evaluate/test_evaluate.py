@@ -131,6 +131,15 @@ def test_probe_reports_mse_against_T_for_seen_and_unseen(report: EvaluateReport)
     assert all(float(r["seen"]) >= 0 and float(r["unseen"]) >= 0 for r in rows)
     assert report.figures["probe"].name == "probe_mse_vs_T.png"
     assert len(report.probe) == len(rows)
+    # each parameter's MSE as well: the overall MSE is their mean
+    for p in report.probe:
+        assert p.params == ("bending_stiffness", "elastic_stiffness")
+        assert p.unseen == pytest.approx(sum(p.unseen_each) / 2, rel=1e-5)
+        assert p.seen == pytest.approx(sum(p.seen_each) / 2, rel=1e-5)
+    first = next(p for p in report.probe if p.run == "edo_bandage")
+    assert float(edo[0]["unseen_elastic_stiffness"]) == pytest.approx(first.unseen_each[1])
+    md = report.tables["probe"].read_text()
+    assert "| unseen: bending_stiffness | unseen: elastic_stiffness |" in md
 
 
 def test_bandage2lifting_and_inverse_tables_are_labelled_from_the_run_cards(
