@@ -1,6 +1,6 @@
-"""The sensor's noise floor of a simulated pipeline: how close two measurements of one δG come.
+"""The sensor's noise floor of a pipeline: how close two measurements of one δG come.
 
-    python -m benchmarks.noise_floor [STORE] --pipeline NAME [--split test]
+    python -m benchmarks.noise_floor [STORE] --pipeline NAME [--split test] [--recordings DIR]
 
 A model is scored against the δG the rig *measures*. Part of what separates a measurement from
 the cloth's true δG is systematic (the same cloth state gives the same camera graph, and a
@@ -16,8 +16,19 @@ perfect predictor of the measured δG: no model can score below it on average, s
 NC's error to it is the most any conditioned model can gain over NC.
 
 The pipeline must be simulated and read through the simulated camera (``graph_source =
-"camera"``); for others (real recordings, mesh graphs) there is nothing to measure and
-:func:`noise_floor` returns None. The rendering takes about 3 s per episode on one core here.
+"camera"``), or ingest a sample set of ``edopipe samples real``. For a simulated pipeline the
+rendering takes about 3 s per episode on one core here. For a sample set, the same textiles
+are recorded again with the sensors' seed ``offset`` higher
+(:func:`edopipe.ingest.synthetic.write_real_samples` with ``sensor_seed``: the same textiles,
+motions and stamps through independent camera and F/T noise; about 3 min for 40 textiles),
+ingested by the pipeline's own ingest stage and parameters, and each test episode extracted
+and smoothed by its own extract-graphs and smooth-forces parameters. The spec that wrote the
+set is read from the first line of its manifest (:func:`edopipe.ingest.textiles.spec_header`);
+the set written again must have the same manifest otherwise and the same bag metadata
+(durations, stamps, message counts). The set is the ingest stage's source as the pipeline
+named it, relative to ``pipelines/``, unless ``--recordings DIR`` names it. For other
+pipelines (a lab's own recordings, mesh graphs) there is nothing to measure and
+:func:`noise_floor` returns None.
 """
 
 from __future__ import annotations
@@ -28,11 +39,14 @@ import sys
 import tempfile
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from edopipe.datasets.versions import lineage
+
+if TYPE_CHECKING:
+    from edopipe.ingest.textiles import RealSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,12 +77,18 @@ def _params(manifest_dir: Path, kind: type) -> Any:
 
 
 def noise_floor(
-    store: Path, pipeline: str, split: str = "test", offset: int = 1
+    store: Path,
+    pipeline: str,
+    split: str = "test",
+    offset: int = 1,
+    recordings: Path | None = None,
 ) -> NoiseFloor | None:
     """The noise floor of ``pipeline``'s last run in ``store`` (see the module docstring): the
-    second measurement draws with the camera's seed plus ``offset`` (0 repeats the first
-    exactly, and the floor is then 0: the check that the pipeline's measurement is rebuilt)."""
-    return _floor(_stage_paths(store, pipeline), split, offset)
+    second measurement draws with the sensors' seed plus ``offset`` (0 repeats the first
+    exactly, and the floor is then 0: the check that the pipeline's measurement is rebuilt).
+    ``recordings``: a real pipeline's sample set, where its ingest source is not relative to
+    ``pipelines/``."""
+    return _floor(_stage_paths(store, pipeline), split, offset, recordings)
 
 
 def export_noise_floor(export: Path, split: str = "val", offset: int = 1) -> NoiseFloor | None:
@@ -77,17 +97,74 @@ def export_noise_floor(export: Path, split: str = "val", offset: int = 1) -> Noi
     return _floor(lineage(Path(export)).folders(), split, offset)
 
 
-def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None:
+def _recordings(ingest: Path, given: Path | None) -> tuple[Path, RealSpec] | None:
+    """The recordings folder the ingest stage read (``given``, else its source relative to the
+    pipelines folder, as the built-in pipelines name it) and the spec that wrote it, where it
+    is a sample set of ``samples real``."""
+    from edopipe.ingest.textiles import spec_of_header
+
+    inputs = json.loads((ingest / "manifest.json").read_text())["inputs"]
+    folders = [given] if given is not None else []
+    folders += [
+        (ROOT / "pipelines" / entry["path"]).resolve()
+        for entry in inputs
+        if str(entry.get("name", "")).startswith("source:") and given is None
+    ]
+    for folder in folders:
+        manifest = folder / "manifest.toml"
+        head = manifest.read_text(encoding="utf-8").splitlines()[:1] if manifest.is_file() else []
+        spec = spec_of_header(head[0]) if head else None
+        if spec is not None:
+            return folder, spec
+    return None
+
+
+def _again(paths: dict[str, Path], tmp: Path, offset: int, given: Path | None) -> Path | None:
+    """The pipeline's sample set recorded again through other sensor draws and ingested by its
+    ingest stage: the folder of the second episodes, or None for a lab's own recordings."""
+    from edopipe.ingest.synthetic import write_real_samples
+    from edopipe.pipeline.stages.ingest import ingest_stage
+
+    found = _recordings(paths["ingest"], given)
+    if found is None:
+        return None
+    first, spec = found
+    lines = (first / "manifest.toml").read_text(encoding="utf-8").splitlines()
+    again = replace(spec, sensor_seed=spec.sensors + offset)
+    second = write_real_samples(tmp / "recordings", again)
+    same = second.manifest.read_text(encoding="utf-8").splitlines()[1:] == lines[1:] and all(
+        (first / bag.name / "metadata.yaml").read_bytes()  # durations, stamps, message counts
+        == (bag / "metadata.yaml").read_bytes()
+        for bag in second.recordings
+    )
+    if not same:
+        raise ValueError(
+            f"{first} is not the sample set its manifest's first line names (the manifest or the "
+            "recordings' metadata differ from a set written again); no second recording of it "
+            "can be made."
+        )
+    params = json.loads((paths["ingest"] / "manifest.json").read_text())["params"]
+    ingest_stage([second.root], tmp / "ingest", dict(params))
+    return tmp / "ingest"
+
+
+def _floor(
+    paths: dict[str, Path], split: str, offset: int, recordings: Path | None = None
+) -> NoiseFloor | None:
     from edopipe.datasets.export_validate import check_options, read_episode
     from edopipe.preprocess.params import ExtractParams, SmoothParams
     from edopipe.preprocess.run import extract_episode, smooth_episode
 
-    if "simulate" not in paths:
-        return None
     extract = _params(paths["extract-graphs"], ExtractParams)
-    if extract.graph_source != "camera":
-        return None
     smooth = _params(paths["smooth-forces"], SmoothParams)
+    if "simulate" in paths:
+        if extract.graph_source != "camera":
+            return None
+        again = replace(extract, seed=extract.seed + offset)
+    elif "ingest" in paths and _recordings(paths["ingest"], recordings) is not None:
+        again = extract  # the second recording carries its own sensor draws
+    else:
+        return None
     card = json.loads((paths["export"] / "dataset.json").read_text())
     p = card["params"]
     opts = check_options(
@@ -104,10 +181,11 @@ def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None
         delta_scale=p.get("delta_scale", "per-axis"),
     )
     by_env = card["statistics"]["by_environment"]
-    again = replace(extract, seed=extract.seed + offset)
     per_cloth: dict[str, list[float]] = {}
     samples = card["splits"][split]["samples"]
     with tempfile.TemporaryDirectory(prefix="edopipe-noise-") as tmp:
+        raw = paths.get("simulate") or _again(paths, Path(tmp), offset, recordings)
+        assert raw is not None
         for sid in samples:
             for env in opts.interaction_envs:
                 name = f"{sid}.{env}.mcap"
@@ -115,7 +193,7 @@ def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None
                 graphs, smoothed = Path(tmp) / "g" / name, Path(tmp) / "s" / name
                 graphs.parent.mkdir(exist_ok=True)
                 smoothed.parent.mkdir(exist_ok=True)
-                extract_episode(paths["simulate"] / name, graphs, again)
+                extract_episode(raw / name, graphs, again)
                 smooth_episode(graphs, smoothed, smooth)
                 second = read_episode(smoothed, opts)
                 scale = np.asarray(by_env[env]["delta"]["scale"], np.float64)
@@ -135,23 +213,25 @@ def _floor(paths: dict[str, Path], split: str, offset: int) -> NoiseFloor | None
 
 def main(argv: list[str]) -> int:
     args = list(argv)
-    pipeline, split = None, "test"
-    for flag in ("--pipeline", "--split"):
+    pipeline, split, recordings = None, "test", None
+    for flag in ("--pipeline", "--split", "--recordings"):
         if flag in args:
             k = args.index(flag)
             value = args[k + 1]
             del args[k : k + 2]
             if flag == "--pipeline":
                 pipeline = value
-            else:
+            elif flag == "--split":
                 split = value
+            else:
+                recordings = Path(value)
     if pipeline is None:
         print(__doc__, file=sys.stderr)
         return 2
     store = Path(args[0]) if args else ROOT / "data" / "store"
-    floor = noise_floor(store, pipeline, split)
+    floor = noise_floor(store, pipeline, split, recordings=recordings)
     if floor is None:
-        print(f"{pipeline}: no simulated camera, no noise floor to measure")
+        print(f"{pipeline}: no simulated camera and no sample set, no noise floor to measure")
         return 0
     for env, mean in floor.mean.items():
         print(

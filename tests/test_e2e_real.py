@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+from benchmarks.noise_floor import noise_floor
 from edopipe.cli.app import main
 from edopipe.ingest.synthetic import RealSpec, write_real_samples
 
@@ -54,5 +55,11 @@ def test_real_recordings_run_to_the_report(tmp_path: Path) -> None:
     # 70/10/20 of 5 textiles: 3 train, 1 val, 1 test
     assert counts["samples"] == 3 and counts["by_environment"] == {"bandage": 3 * 30}
     assert card["splits"]["val"]["counts"]["samples"] == 1
+    # The sensors' noise floor: the same textiles recorded again, through the pipeline's own
+    # ingest, extract-graphs and smooth-forces; the same draws give the same δG exactly
+    same = noise_floor(store, "real-bandage", offset=0, recordings=samples.root)
+    assert same is not None and same.cloths == 1 and same.mean == {"bandage": 0.0}
+    floor = noise_floor(store, "real-bandage", recordings=samples.root)
+    assert floor is not None and 0 < floor.mean["bandage"] < 1, floor
     # A second run skips every stage.
     assert main(["run", str(toml)]) == 0

@@ -49,6 +49,7 @@ from edopipe.ingest.textiles import (
     cloth_points,
     level_of,
     pull_motion,
+    spec_header,
     textiles_of,
 )
 from edopipe.sim.cloth import grid_mesh
@@ -224,7 +225,7 @@ def _write_bag(
     logs = clouds + np.round(rng.uniform(0.030, 0.038, len(clouds)) * 1e9).astype(np.int64)
     m = motion(tex, spec, (clouds - t0) / 1e9)
     phase = float(rng.uniform(0, 2 * np.pi))
-    noise = stream_rng(spec.seed, tex.sample_id, env, "camera")
+    noise = stream_rng(spec.sensors, tex.sample_id, env, "camera")
     pf = T["sensor_msgs/msg/PointField"]
     fields = [pf(name=c, offset=o, datatype=7, count=1) for c, o in _FIELDS]
     keep = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
@@ -296,7 +297,7 @@ def _wrench_events(
         pull = m.dir_a * (MIRROR if topic == 2 else 1.0) * m.tension[:, None]
         force = (pull + np.array([0, 0, -4.905 * tex.mass])) @ rot  # sensor frame: tool's axes
         exact = WrenchSeries(frame, frame, st, force, np.cross([0.0, 0.0, FT_LEVER], force))
-        ft_rng = stream_rng(spec.seed, tex.sample_id, env, f"force/{frame}")
+        ft_rng = stream_rng(spec.sensors, tex.sample_id, env, f"force/{frame}")
         read = add_force_noise(exact, sensor_model(Preset.RIG).force, ft_rng)  # bias and noise
         ft = np.hstack([read.force, read.torque])
         logs = st + np.round(rng.uniform(3e-4, 6e-4, len(st)) * 1e9).astype(np.int64)
@@ -333,8 +334,7 @@ def _manifest(textiles: Sequence[Textile], spec: RealSpec) -> str:
     }
     unlabelled = ", ".join(t.sample_id for t in textiles if not t.labelled) or "none"
     lines = [
-        f"# {len(textiles)} textiles from edopipe.ingest.synthetic.write_real_samples, "
-        f"seed {spec.seed}:",
+        spec_header(spec),
         "# a pulling exploratory action (tNN-pull) and a partial bandage (tNN-bandage) each.",
         f"# Without physical properties: {unlabelled}.",
         "",
@@ -377,6 +377,8 @@ def _resolved(spec: RealSpec | None, small: bool, **given: Any) -> RealSpec:
         ("storage must be mcap or sqlite3", spec.storage in ("mcap", "sqlite3")),
         ("without_properties must name textiles of the set",
          set(spec.without_properties or ()) <= set(ids)),
+        ("sensor_seed must be a non-negative integer",
+         spec.sensor_seed is None or (type(spec.sensor_seed) is int and spec.sensor_seed >= 0)),
     )  # fmt: skip
     if problems := [what for what, ok in checks if not ok]:
         raise UsageError(f"Cannot write the sample set: {'; '.join(problems)}.")
@@ -395,6 +397,7 @@ def write_real_samples(
     storage: str | None = None,
     small: bool = False,
     without_properties: Sequence[str] | None = None,
+    sensor_seed: int | None = None,
 ) -> RealSampleSet:
     """Write realistic robot recordings of ``textiles`` textiles (default 4) into ``out_dir``.
 
@@ -429,9 +432,11 @@ def write_real_samples(
     - bandage only: ``/bandage/force_cmd`` std_msgs/Float64 at 20 Hz, each gripper's commanded
       pull [N]: ``levels`` steps from 0 to 1 N, 0.5 s each.
 
-    Camera and force noise are drawn from :func:`edopipe.sim.sensors.stream_rng` of the seed, the
-    textile's sample id, the environment and the stream; the rest (tracking noise, latencies,
-    colours) from the recording's own generator.
+    Camera and force noise are drawn from :func:`edopipe.sim.sensors.stream_rng` of the seed
+    (``sensor_seed`` where given), the textile's sample id, the environment and the stream; the
+    rest (tracking noise, latencies, colours) from the recording's own generator of the seed.
+    So ``sensor_seed`` records the same set again, the same textiles, motions and stamps, through
+    independent camera and F/T noise: a second measurement of every δG.
 
     The physics is analytic (:mod:`edopipe.ingest.textiles`).
     """
@@ -445,6 +450,7 @@ def write_real_samples(
         points=points,
         storage=storage,
         without_properties=None if without_properties is None else tuple(without_properties),
+        sensor_seed=sensor_seed,
     )
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):

@@ -14,8 +14,10 @@ sink by about F / k and a cloth that bends less easily drapes wider.
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,6 +74,59 @@ class RealSpec:
     compress: bool = True  # zstd MCAP chunks, as rosbag2's MCAP storage writes by default
     without_properties: tuple[str, ...] | None = None  # None: the last textile
     wrench_topics: tuple[str, str] = ("/ft_a/wrench", "/ft_b/wrench")  # of gripper A and B
+    # the draws of the depth camera and the F/T sensors; None: ``seed``. Another value records
+    # the same textiles, motions and stamps again through independent sensor noise.
+    sensor_seed: int | None = None
+
+    @property
+    def sensors(self) -> int:
+        """The seed of the sensor streams (:func:`edopipe.sim.sensors.stream_rng`)."""
+        return self.seed if self.sensor_seed is None else self.sensor_seed
+
+
+_HEADER = re.compile(
+    r"# (?P<n>\d+) textiles from edopipe\.ingest\.synthetic\.write_real_samples, "
+    r"seed (?P<seed>\d+)(?:, spec (?P<spec>\{.*\}))?:$"
+)
+
+
+def spec_header(spec: RealSpec) -> str:
+    """The first line of a sample set's manifest: the size and seed it was written with, and
+    every other field of ``spec`` that is not the default (as JSON), so that
+    :func:`spec_of_header` can write the same set again."""
+    changed = {
+        f.name: getattr(spec, f.name)
+        for f in fields(RealSpec)
+        if f.name not in ("textiles", "seed") and getattr(spec, f.name) != f.default
+    }
+    extra = f", spec {json.dumps(changed, sort_keys=True)}" if changed else ""
+    return (
+        f"# {spec.textiles} textiles from edopipe.ingest.synthetic.write_real_samples, "
+        f"seed {spec.seed}{extra}:"
+    )
+
+
+def spec_of_header(line: str) -> RealSpec | None:
+    """The :class:`RealSpec` a manifest's first line names (:func:`spec_header`), or None where
+    the line is not such a header (a lab's own manifest) or names fields this code lacks."""
+    match = _HEADER.match(line.rstrip("\n"))
+    if match is None:
+        return None
+    try:
+        given = json.loads(match.group("spec") or "{}")
+    except json.JSONDecodeError:
+        return None
+    known = {f.name for f in fields(RealSpec)}
+    if not isinstance(given, dict) or not set(given) <= known:
+        return None
+    tuples = {k: tuple(v) for k, v in given.items() if isinstance(v, list)}
+    values = {
+        **given,
+        **tuples,
+        "textiles": int(match.group("n")),
+        "seed": int(match.group("seed")),
+    }
+    return RealSpec(**values)
 
 
 SMALL = {"points": 2000, "level_seconds": 0.2, "pull_seconds": 3.5}

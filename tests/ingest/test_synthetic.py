@@ -19,6 +19,7 @@ from edopipe.core.series import quat_to_matrix
 from edopipe.errors import OutputExistsError, UsageError
 from edopipe.ingest import textiles
 from edopipe.ingest.synthetic import RealSampleSet, RealSpec, write_real_samples
+from edopipe.ingest.textiles import spec_of_header
 from edopipe.preprocess.graphs import GripperPose, graph_from_cloud, transform_points
 from edopipe.sim.sensors import D435
 
@@ -281,6 +282,61 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path: Path) -> None:
     assert fa == fb
     assert fa["t01-pull/t01-pull.mcap"] != fc["t01-pull/t01-pull.mcap"]
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial folder left
+
+
+def test_a_sensor_seed_records_the_same_set_again_through_other_sensor_noise(
+    tmp_path: Path,
+) -> None:
+    a = write_real_samples(tmp_path / "a", TINY)
+    b = write_real_samples(tmp_path / "b", TINY, sensor_seed=5)
+    assert a.textiles == b.textiles  # the same textiles
+    head = b.manifest.read_text().splitlines()[0]
+    assert head.endswith('"sensor_seed": 5}:') and spec_of_header(head) == b.spec
+    for env in ("pull", "bandage"):
+        one, two = Bag(a.root / f"t01-{env}"), Bag(b.root / f"t01-{env}")
+        for topic in one.msgs:  # the same stamps, log times and motion of every message
+            assert one.logs[topic] == two.logs[topic]
+        assert [_matrix(m.transforms[0]).tolist() for m in one.msgs["/tf"]] == [
+            _matrix(m.transforms[0]).tolist() for m in two.msgs["/tf"]
+        ]
+        # the camera and the F/T sensors drew again: the cloth's points move by the depth
+        # noise (millimetres), not by a new cloth; the wrenches by the sensor's noise
+        p1, p2 = (_points(bag.msgs["/camera/depth/points"][-1]) for bag in (one, two))
+        both = np.isfinite(p1).all(axis=1) & np.isfinite(p2).all(axis=1)
+        moved = np.linalg.norm(p1[both] - p2[both], axis=1)
+        assert 0.0005 < float(np.median(moved)) < 0.01
+        f1, f2 = (
+            np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in bag.msgs[
+                "/ft_a/wrench"]])
+            for bag in (one, two)
+        )  # fmt: skip
+        assert not np.array_equal(f1, f2) and float(np.abs(f1 - f2).mean()) < 0.5
+    with pytest.raises(UsageError, match="sensor_seed must be a non-negative integer"):
+        write_real_samples(tmp_path / "x", TINY, sensor_seed=-1)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        RealSpec(),
+        RealSpec(textiles=40, seed=1),
+        TINY,
+        replace(TINY, sensor_seed=3, storage="sqlite3", compress=False),
+        replace(TINY, without_properties=("t01",), wrench_topics=("/a/ft", "/b/ft")),
+    ],
+)
+def test_a_manifest_s_first_line_names_the_spec_that_wrote_the_set(spec: RealSpec) -> None:
+    head = textiles.spec_header(spec)
+    assert textiles.spec_of_header(head) == spec
+    if spec == RealSpec(textiles=40, seed=1):  # the defaults name only the size and the seed
+        assert head == "# 40 textiles from edopipe.ingest.synthetic.write_real_samples, seed 1:"
+
+
+def test_a_manifest_not_written_by_samples_real_names_no_spec() -> None:
+    assert textiles.spec_of_header("# recordings of the lab's rig, 2026-05-01") is None
+    line = "# 4 textiles from edopipe.ingest.synthetic.write_real_samples, seed 0, spec "
+    assert textiles.spec_of_header(line + '{"colour_depth": 8}:') is None  # an unknown field
+    assert textiles.spec_of_header(line + "{not json}:") is None
 
 
 def test_sqlite3_storage_and_options(tmp_path: Path) -> None:
