@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from benchmarks.noise_floor import NoiseFloor, noise_floor
@@ -74,6 +75,8 @@ class Results:
 
     rows: dict[tuple[str, str, str], Row]
     probe: dict[tuple[str, str, int], float]
+    # (label, env, T, parameter) -> the unseen MSE of that parameter, where probe.csv has it
+    probe_each: dict[tuple[str, str, int, str], float] = field(default_factory=dict)
 
     def get(self, table: str, label: str, env: str) -> Row | None:
         return self.rows.get((table, label, env))
@@ -122,12 +125,22 @@ def load(store: Path, pipeline: str) -> Results | None:
                     cloths[key].append((r["sample_id"], float(r["mse"])))
         rows = {k: replace(v, per_cloth=tuple(cloths.get(k, ()))) for k, v in rows.items()}
     sums: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    each: dict[tuple[str, str, int, str], list[float]] = defaultdict(list)
     probe = out / "probe.csv"
     if probe.is_file():
         with probe.open(newline="") as f:
             for r in csv.DictReader(f):
-                sums[(r["label"], r["env"], int(r["T"]))].append(float(r["unseen"]))
-    return Results(rows, {k: sum(v) / len(v) for k, v in sums.items()})
+                key = (r["label"], r["env"], int(r["T"]))
+                sums[key].append(float(r["unseen"]))
+                for col, value in r.items():
+                    name = col.removeprefix("unseen_")
+                    if name != col and name not in ("samples", "of") and value not in ("", None):
+                        each[(*key, name)].append(float(value))
+    return Results(
+        rows,
+        {k: sum(v) / len(v) for k, v in sums.items()},
+        {k: sum(v) / len(v) for k, v in each.items()},
+    )
 
 
 def _cell(row: Row | None, scale: float = 1e3) -> str:
@@ -190,9 +203,15 @@ def summary_lines(res: Results) -> list[str]:
     for env in sorted({e for lab, e, _ in res.probe if lab == "EDO-Net"}):
         ts = [t for t in PROBE_T if ("EDO-Net", env, t) in res.probe]
         shown = ", ".join(f"{res.probe[('EDO-Net', env, t)]:.3f}" for t in ts)
+        names = sorted({n for lab, e, _, n in res.probe_each if lab == "EDO-Net" and e == env})
+        per = "".join(
+            f"; {n}: "
+            + ", ".join(f"{res.probe_each.get(('EDO-Net', env, t, n), math.nan):.3f}" for t in ts)
+            for n in names
+        )
         out.append(
             f"Probe of the parameters from z (EDO-Net, unseen cloths, mean over seeds), {env}, "
-            f"T = {', '.join(map(str, ts))}: {shown}."
+            f"T = {', '.join(map(str, ts))}: {shown}{per}."
         )
     return out
 

@@ -52,11 +52,13 @@ def _store(tmp: Path) -> Path:
     probe = {"bandage": [1.0, 0.8, 0.7, 0.6, 0.6, 0.5], "lift": [1.0, 0.5, 0.9, 0.6, 0.6, 1.1]}
     with (out / "probe.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["label", "env", "run", "T", "unseen"])
+        w.writerow(["label", "env", "run", "T", "unseen", "unseen_samples", "unseen_k",
+                    "unseen_b"])  # fmt: skip
         for env, values in probe.items():
             for t, v in zip((1, 2, 5, 10, 20, 30), values, strict=True):
-                w.writerow(["EDO-Net", env, "edo", t, v])
-                w.writerow(["EDO-Net", env, "edo-s1", t, v + 0.2])  # seeds are averaged
+                # each parameter's MSE: the stiffness read well, the bending not
+                w.writerow(["EDO-Net", env, "edo", t, v, 8, 0.0, 2 * v])
+                w.writerow(["EDO-Net", env, "edo-s1", t, v + 0.2, 8, 0.2, 2 * v + 0.2])
     (store / "refs").mkdir()
     ref = {"stages": [{"stage": "evaluate", "path": "evaluate/abc"}]}
     (store / "refs" / "sim-paper.json").write_text(json.dumps(ref))
@@ -83,6 +85,8 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
         "smaller T: met" in text  # fmt: skip
     assert "lift: probe lower at T = 30 than at T = 1" in text and "worst step 2.00×" in text
     assert "1.100, 0.600, 1.000, 0.700, 0.700, 1.200" in text  # the mean over the two seeds
+    # and each parameter's, where probe.csv has them
+    assert "1.200; b: 2.100, 1.100, 1.900, 1.300, 1.300, 2.300; k: 0.100, 0.100, 0.100" in text
     assert "- Bandage2Lifting: NC / EDO-Net: met (20.00×, target ≥ 10×)" in text
     assert "below the nearest-by-parameters floor: met (0.010 and 0.020 against 0.050)" in text
     assert "- inverse: EDO-Net / OI: missed (2.00×, target ≤ 1.5×)" in text
