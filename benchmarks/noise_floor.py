@@ -1,19 +1,24 @@
-"""The sensor's noise floor of a pipeline: how close two measurements of one δG come.
+"""The sensor's noise floor of a pipeline: how close two measurements of one graph come.
 
     python -m benchmarks.noise_floor [STORE] --pipeline NAME [--split test] [--recordings DIR]
 
-A model is scored against the δG the rig *measures*. Part of what separates a measurement from
-the cloth's true δG is systematic (the same cloth state gives the same camera graph, and a
-model can learn it); the rest is the sensor's randomness (depth noise, dropouts), which no
-model can predict. This script measures that random part: for every cloth of ``--split`` (the
-evaluation's test split by default) and every interaction environment of the pipeline's
-export, the simulated episode is seen by the camera a second time, by the pipeline's own
-extract-graphs and smooth-forces parameters with the camera's ``seed`` one higher (an
-independent draw of every random figure), and read by the export's own datapoint rule. Half
-the MSE between the two measured δG, normalised with the export's train statistics and
-averaged like a model's error (per cloth, then over cloths), is the expected error of a
-perfect predictor of the measured δG: no model can score below it on average, so the ratio of
-NC's error to it is the most any conditioned model can gain over NC.
+A model is scored against the δG the rig *measures*: δG = G_t - G_0, both graphs measured.
+Part of what separates a measurement from the cloth's true state is systematic (the same cloth
+state gives the same camera graph, and a model can learn it); the rest is the sensor's
+randomness (depth noise, dropouts). This script measures that random part: for every cloth of
+``--split`` (the evaluation's test split by default) and every interaction environment of the
+pipeline's export, the episode is measured a second time with independent draws of every
+random figure, by the pipeline's own extract-graphs and smooth-forces parameters, and read by
+the export's own datapoint rule.
+
+A model reads the measured G_0 of the very datapoint it predicts, so the noise of G_0 is in its
+input, and a model can learn to undo part of it. Only the noise of G_t is beyond every model.
+The floor is therefore half the MSE between the two measurements of each G_t, normalised like
+δG with the export's train statistics and averaged like a model's error (per cloth, then over
+cloths): no model can score below it on average, and NC / the floor is the most any
+conditioned model can gain over NC. Half the MSE between the two measured δG
+(``with_g0``) counts G_0's noise too; it is what a model that knew the cloth exactly but
+could not undo G_0's noise would score, and models can score below it.
 
 The pipeline must be simulated and read through the simulated camera (``graph_source =
 "camera"``), or ingest a sample set of ``edopipe samples real``. For a simulated pipeline the
@@ -37,7 +42,7 @@ import json
 import statistics
 import sys
 import tempfile
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,13 +58,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @dataclass(frozen=True)
 class NoiseFloor:
-    """Half the MSE between two measurements of each δG, per interaction environment: the mean
-    and std over the cloths of ``split``, and how many cloths."""
+    """Half the MSE between two measurements of each G_t, normalised like δG, per interaction
+    environment: the mean and std over the cloths of ``split``, and how many cloths; and the
+    mean of half the MSE between two measured δG (G_0's noise as well)."""
 
     split: str
     mean: dict[str, float]
     std: dict[str, float]
     cloths: int
+    with_g0: dict[str, float] = field(default_factory=dict)  # half the MSE of two measured δG
 
 
 def _stage_paths(store: Path, pipeline: str) -> dict[str, Path]:
@@ -104,12 +111,10 @@ def _recordings(ingest: Path, given: Path | None) -> tuple[Path, RealSpec] | Non
     from edopipe.ingest.textiles import spec_of_header
 
     inputs = json.loads((ingest / "manifest.json").read_text())["inputs"]
-    folders = [given] if given is not None else []
-    folders += [
-        (ROOT / "pipelines" / entry["path"]).resolve()
-        for entry in inputs
-        if str(entry.get("name", "")).startswith("source:") and given is None
-    ]
+    sources = [e["path"] for e in inputs if str(e.get("name", "")).startswith("source:")]
+    folders = (
+        [given] if given is not None else [(ROOT / "pipelines" / s).resolve() for s in sources]
+    )
     for folder in folders:
         manifest = folder / "manifest.toml"
         head = manifest.read_text(encoding="utf-8").splitlines()[:1] if manifest.is_file() else []
@@ -181,7 +186,8 @@ def _floor(
         delta_scale=p.get("delta_scale", "per-axis"),
     )
     by_env = card["statistics"]["by_environment"]
-    per_cloth: dict[str, list[float]] = {}
+    per_cloth: dict[str, list[float]] = {}  # G_t's noise: the floor
+    both: dict[str, list[float]] = {}  # δG's: G_t's and G_0's
     samples = card["splits"][split]["samples"]
     with tempfile.TemporaryDirectory(prefix="edopipe-noise-") as tmp:
         raw = paths.get("simulate") or _again(paths, Path(tmp), offset, recordings)
@@ -197,9 +203,10 @@ def _floor(
                 smooth_episode(graphs, smoothed, smooth)
                 second = read_episode(smoothed, opts)
                 scale = np.asarray(by_env[env]["delta"]["scale"], np.float64)
-                d1 = (first.positions - first.g0).astype(np.float64) / scale
-                d2 = (second.positions - second.g0).astype(np.float64) / scale
-                per_cloth.setdefault(env, []).append(0.5 * float(((d1 - d2) ** 2).mean()))
+                gt = (first.positions - second.positions).astype(np.float64) / scale
+                g0 = (first.g0 - second.g0).astype(np.float64) / scale
+                per_cloth.setdefault(env, []).append(0.5 * float((gt**2).mean()))
+                both.setdefault(env, []).append(0.5 * float(((gt - g0) ** 2).mean()))
                 graphs.unlink()
                 smoothed.unlink()
                 print(f"noise floor: {name} done", file=sys.stderr, flush=True)
@@ -208,6 +215,7 @@ def _floor(
         mean={e: statistics.fmean(v) for e, v in per_cloth.items()},
         std={e: statistics.pstdev(v) for e, v in per_cloth.items()},
         cloths=len(samples),
+        with_g0={e: statistics.fmean(v) for e, v in both.items()},
     )
 
 
@@ -236,7 +244,8 @@ def main(argv: list[str]) -> int:
     for env, mean in floor.mean.items():
         print(
             f"{pipeline} {env}: noise floor {mean * 1e3:.3f} ± {floor.std[env] * 1e3:.3f} ×10⁻³ "
-            f"over {floor.cloths} {split} cloths"
+            f"over {floor.cloths} {split} cloths (two measured δG: "
+            f"{floor.with_g0[env] * 1e3:.3f})"
         )
     return 0
 

@@ -7,14 +7,15 @@ sim-paper-subset, sim-paper and real-bandage), the section of docs/results.md be
 ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` is rewritten from the ``results.csv``
 and ``probe.csv`` of the pipeline's last evaluate stage (with ``per_cloth.csv``, where it was
 written, to compare EDO-Net with a floor on the cloths the floor scores): the forward table
-beside the paper's
-figures (test MSE ×10⁻³, mean ± std across the test cloths, the seed std in brackets),
-Bandage2Lifting, inverse dynamics, the probe of z against T, and every target of the adaptation
-module's issue as met or missed, with its size. For a pipeline read through the simulated
-camera, the table also gets the sensor's noise floor (:mod:`benchmarks.noise_floor`, a second
-rendering of every test cloth: about 3 s per episode), and the targets the most NC / EDO-Net
-can be beside it. Sections of pipelines the store has no ref for are left as they are. The
-prose around the sections (what was run, on which machine, how long it took) is written by hand.
+beside the paper's figures (test MSE ×10⁻³, mean ± std across the test cloths, the seed std in
+brackets), Bandage2Lifting, inverse dynamics, the probe of z against T, and every target of
+the adaptation module's issue as met or missed, with its size. For a pipeline read through the
+simulated camera, or run on a sample set of ``samples real``, the table also gets the sensor's
+noise floor (:mod:`benchmarks.noise_floor`, a second measurement of every test cloth: about
+3 s per simulated episode, some 6 min for a real set of 40 textiles), and the targets the most
+NC / EDO-Net can be beside it. Sections of pipelines the store has no ref for are left as they
+are. The prose around the sections (what was run, on which machine, how long it took) is
+written by hand.
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ def _cell(row: Row | None, scale: float = 1e3) -> str:
     return text
 
 
-NOISE_LABEL = "floor: sensor noise: half the MSE of two measurements of each δG"
+NOISE_LABEL = "floor: sensor noise: half the MSE of two measurements of each G_t"
 
 
 def forward_table(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[str]:

@@ -95,7 +95,7 @@ def test_the_tables_and_targets_come_from_the_evaluation_s_results(tmp_path: Pat
         "test", {"bandage": 0.020, "lift": 0.0004}, {"bandage": 0.002, "lift": 0.0001}, 8
     )
     text = section(res, real=False, noise=noise)
-    assert "| floor: sensor noise: half the MSE of two measurements of each δG | 20.000 ± " \
+    assert "| floor: sensor noise: half the MSE of two measurements of each G_t | 20.000 ± " \
         "2.000 |  | 0.400 ± 0.100 |  |" in text  # fmt: skip
     assert "- bandage: the most NC / EDO-Net can be, NC / the noise floor: 4.00×" in text
     assert "- lift: the most NC / EDO-Net can be, NC / the noise floor: 100.00×" in text
