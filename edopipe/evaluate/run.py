@@ -154,7 +154,7 @@ def score_runs(runs: Sequence[Run], data: Data, split: str, advance: Advance) ->
             seed=cfg.seed,
             per_cloth=scores.pairs(),
         )
-        scored.append(Scored(run, row, scores.per))
+        scored.append(Scored(run, row))
         advance(f"scored {run.loaded.name}")
     return scored
 
@@ -247,7 +247,7 @@ def bandage2lifting_table(t: Tables, scored: Sequence[Scored]) -> None:
         return
     targets = {(run.env, run.loaded.dataset_version) for run in transfer}
     b2l = [
-        Scored(e.run, b2l_row(e.run, e.row), e.per)
+        Scored(e.run, b2l_row(e.run, e.row))
         for e in scored
         if e.run.role != "inverse" and (e.run.env, e.row.dataset_version) in targets
     ]

@@ -83,11 +83,15 @@ class ResultRow:
 
 @dataclass(frozen=True)
 class Scored:
-    """A run's row in one table, with its per-cloth MSEs."""
+    """A run's row in one table (its per-cloth MSEs are the row's ``per_cloth``)."""
 
     run: Run
     row: ResultRow
-    per: Tensor
+
+    @property
+    def per(self) -> Tensor:
+        """The row's per-cloth MSEs, (cloths,) float64."""
+        return torch.tensor([m for _, m in self.row.per_cloth], dtype=torch.float64)
 
 
 @dataclass(frozen=True)
