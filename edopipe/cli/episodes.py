@@ -350,6 +350,13 @@ def samples_real(
     small: Annotated[
         bool, typer.Option(help="Fewer cloud points, 0.2 s levels, a 3.5 s pull (for tests).")
     ] = False,
+    sensor_seed: Annotated[
+        int | None,
+        typer.Option(
+            help="Seed of the camera and F/T noise alone (default: --seed): the same textiles "
+            "recorded again, a second measurement of every graph."
+        ),
+    ] = None,
 ) -> None:
     """Write realistic rosbag2 recordings of textiles and the manifest that ingest reads.
 
@@ -360,8 +367,13 @@ def samples_real(
     The manifest gives frames, actions and (but for the last textile) physical properties.
 
     Example: edopipe samples real data/recordings/try --textiles 4
+
+    Example: edopipe samples real data/recordings/again --textiles 4 --sensor-seed 1
     """
     from edopipe.cli.output import show_sample_set
     from edopipe.ingest.synthetic import write_real_samples
 
-    show_sample_set(out, write_real_samples(out_dir, textiles=textiles, seed=seed, small=small))
+    written = write_real_samples(
+        out_dir, textiles=textiles, seed=seed, small=small, sensor_seed=sensor_seed
+    )
+    show_sample_set(out, written)

@@ -19,7 +19,7 @@ from edopipe.core.series import quat_to_matrix
 from edopipe.errors import OutputExistsError, UsageError
 from edopipe.ingest import textiles
 from edopipe.ingest.synthetic import RealSampleSet, RealSpec, write_real_samples
-from edopipe.ingest.textiles import spec_of_header
+from edopipe.ingest.textiles import SMALL, spec_of_header
 from edopipe.preprocess.graphs import GripperPose, graph_from_cloud, transform_points
 from edopipe.sim.sensors import D435
 
@@ -380,6 +380,13 @@ def test_cli_writes_a_set_and_names_the_next_command(
     assert "seed 3" in (target / "manifest.toml").read_text()
     assert main(["samples", "real", str(target)]) == 1  # refuses to overwrite
     assert main(["samples", "real", str(tmp_path / "n"), "--textiles", "0"]) == 2
+    again = tmp_path / "again"
+    argv = ["samples", "real", str(again), "--textiles", "1", "--seed", "3", "--small"]
+    assert main([*argv, "--sensor-seed", "4"]) == 0
+    head = (again / "manifest.toml").read_text().splitlines()[0]
+    assert spec_of_header(head) == replace(RealSpec(textiles=1, seed=3, sensor_seed=4), **SMALL)
+    assert main([*argv[:2], str(tmp_path / "bad"), "--sensor-seed", "-1"]) == 2
+    assert "sensor_seed must be a non-negative integer" in capsys.readouterr().err
 
 
 def test_a_rig_s_own_topic_names_need_no_edit_of_the_pipeline(tmp_path: Path) -> None:
