@@ -252,9 +252,10 @@ def targets(res: Results, real: bool, noise: NoiseFloor | None = None) -> list[s
             )
         if real:
             floors = [
-                r for (t, lab, e), r in res.rows.items()
+                r
+                for (t, lab, e), r in res.rows.items()
                 if t == g and e == env and lab.startswith("floor")
-            ]  # fmt: skip
+            ]
             out.append(_ratio(f"{env}: NC / EDO-Net", nc / edo if nc and edo else None, 5, True))
             if edo1 is not None and edo:
                 paper = PAPER["real"]["EDO1"] / PAPER["real"]["EDO-Net"]
