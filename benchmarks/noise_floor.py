@@ -124,15 +124,12 @@ def _recordings(ingest: Path, given: Path | None) -> tuple[Path, RealSpec] | Non
     return None
 
 
-def _again(paths: dict[str, Path], tmp: Path, offset: int, given: Path | None) -> Path | None:
-    """The pipeline's sample set recorded again through other sensor draws and ingested by its
-    ingest stage: the folder of the second episodes, or None for a lab's own recordings."""
+def _again(paths: dict[str, Path], found: tuple[Path, RealSpec], tmp: Path, offset: int) -> Path:
+    """The pipeline's sample set (``found``: its folder and spec) recorded again through other
+    sensor draws and ingested by its ingest stage: the folder of the second episodes."""
     from edopipe.ingest.synthetic import write_real_samples
     from edopipe.pipeline.stages.ingest import ingest_stage
 
-    found = _recordings(paths["ingest"], given)
-    if found is None:
-        return None
     first, spec = found
     lines = (first / "manifest.toml").read_text(encoding="utf-8").splitlines()
     again = replace(spec, sensor_seed=spec.sensors + offset)
@@ -162,11 +159,12 @@ def _floor(
 
     extract = _params(paths["extract-graphs"], ExtractParams)
     smooth = _params(paths["smooth-forces"], SmoothParams)
+    found = _recordings(paths["ingest"], recordings) if "ingest" in paths else None
     if "simulate" in paths:
         if extract.graph_source != "camera":
             return None
         again = replace(extract, seed=extract.seed + offset)
-    elif "ingest" in paths and _recordings(paths["ingest"], recordings) is not None:
+    elif found is not None:
         again = extract  # the second recording carries its own sensor draws
     else:
         return None
@@ -190,8 +188,10 @@ def _floor(
     both: dict[str, list[float]] = {}  # δG's: G_t's and G_0's
     samples = card["splits"][split]["samples"]
     with tempfile.TemporaryDirectory(prefix="edopipe-noise-") as tmp:
-        raw = paths.get("simulate") or _again(paths, Path(tmp), offset, recordings)
-        assert raw is not None
+        raw = paths.get("simulate")
+        if raw is None:
+            assert found is not None
+            raw = _again(paths, found, Path(tmp), offset)
         for sid in samples:
             for env in opts.interaction_envs:
                 name = f"{sid}.{env}.mcap"
