@@ -108,7 +108,7 @@ def test_the_demo_runs_as_the_readme_says_and_reruns_from_its_cache(tmp_path: Pa
     assert rows[:5] == ["NC", "EDO1", "EDO-Net", "OS", "OF"], rows
     assert "floor: sensor: the mesh's true δG" in rows
     figures = re.findall(r"^figure: (\S+\.png)$", first, re.M)
-    assert len(figures) == 4 and all((tmp_path / f).is_file() for f in figures), figures
+    assert len(figures) == 5 and all((tmp_path / f).is_file() for f in figures), figures
     printed = table_rows(first)
     assert printed, first[-2000:]
     assert readme_rows(README) == printed, (

@@ -121,18 +121,26 @@ def plot_lines(
     ylabel: str,
     title: str,
     styles: tuple[str, str] | None = None,
+    xticks: Mapping[str, Sequence[str]] | None = None,
+    legend_below: bool = False,
 ) -> Path:
     """One subplot per panel (e.g. per environment) of lines; log-scaled y when it spans >20x.
 
     With ``styles`` (what a solid line means, what a dashed one means), the legend names each
     colour once and adds two grey entries for the line styles, so that a reader can tell the two
-    kinds of line apart; otherwise every line has its own entry.
+    kinds of line apart; otherwise every line has its own entry. ``xticks`` names, per panel,
+    the points x = 0, 1, ... (e.g. the cloths), the names written under the axis.
+    ``legend_below``: one legend for every panel, under them, clear of the lines (for many).
     """
     from matplotlib.lines import Line2D
 
     n = max(len(panels), 1)
     title = textwrap.fill(title, int(13 * 4.6 * n))  # a long title wraps to the figure's width
-    fig = _figure(4.6 * n, 3.6 + (0.3 if styles else 0.0) + 0.2 * title.count("\n"))
+    labels_all = list(dict.fromkeys(ln.label for lines in panels.values() for ln in lines))
+    legend_rows = math.ceil(len(labels_all) / 4) if legend_below else 0
+    height = 3.6 + (0.3 if styles else 0.0) + 0.2 * title.count("\n") + 0.22 * legend_rows
+    fig = _figure(4.6 * n, height)
+    below: dict[str, Any] = {}  # label -> its line, for the legend under the panels
     for k, (name, lines) in enumerate(panels.items()):
         ax = fig.add_subplot(1, n, k + 1)
         ys = [v for ln in lines for v in ln.y if math.isfinite(v) and v > 0]
@@ -142,7 +150,7 @@ def plot_lines(
             if styles is not None:  # one entry per colour: the first line of that label
                 label = "_nolegend_" if ln.label in named else ln.label
                 named.add(ln.label)
-            ax.plot(
+            (drawn,) = ax.plot(
                 ln.x,
                 ln.y,
                 linestyle="--" if ln.dashed else "-",
@@ -151,8 +159,13 @@ def plot_lines(
                 color=_COLOURS[ln.colour % len(_COLOURS)],
                 label=label,
             )
+            below.setdefault(ln.label, drawn)
         if ys and max(ys) / min(ys) > 20:
             ax.set_yscale("log")
+        names = (xticks or {}).get(name)
+        if names:
+            upright = sum(len(n) for n in names) > 48  # too long to stand side by side
+            ax.set_xticks(range(len(names)), names, rotation=90 if upright else 0, fontsize=7)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.set_title(name)
@@ -162,9 +175,16 @@ def plot_lines(
             handles.append(Line2D([], [], color="0.35", linestyle="-", linewidth=1.5))
             handles.append(Line2D([], [], color="0.35", linestyle="--", linewidth=1.5))
             labels.extend(styles)
-        ax.legend(handles, labels, fontsize=7)
+        if not legend_below:
+            ax.legend(handles, labels, fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
+    if legend_below:
+        fig.legend(
+            [below[k] for k in labels_all], labels_all, loc="lower center", ncol=4, fontsize=7
+        )
+        fig.tight_layout(rect=(0, (0.22 * legend_rows + 0.1) / height, 1, 1))
+    else:
+        fig.tight_layout()
     return save_png(fig, path)
 
 

@@ -48,8 +48,8 @@ figure.
 Outputs in ``out_dir``: ``<table>.md`` and ``<table>.csv`` per table, ``results.csv`` (every
 number), ``per_cloth.csv`` (every row of ``results.csv`` once per cloth it scored: its
 ``sample_id`` and ``mse``, in the units of ``results.csv``'s ``mean``, so that a mean can be read
-apart or two rows compared on the cloths both scored), PNG figures and ``report.md`` linking
-them all. The CSVs hold one row per run
+apart or two rows compared on the cloths both scored; ``per_cloth.png`` draws them for the
+generalisation table), PNG figures and ``report.md`` linking them all. The CSVs hold one row per run
 (``kind`` model, its ``seed``), one per group of seeds (``kind`` model, ``seed`` empty,
 ``seeds`` k, ``seed_std``, ``run`` the runs joined by ``;``) and one per floor (``kind``
 reference, ``variant`` the floor's key, ``run`` empty).
@@ -71,10 +71,12 @@ from edopipe.evaluate.params import DEFAULT_PROBE_T, EvaluateParams
 from edopipe.evaluate.probe import probe_run
 from edopipe.evaluate.qualitative import qualitative
 from edopipe.evaluate.report import (
+    Line,
     ProbeRow,
     csv_bytes,
     markdown_table,
     plot_bars,
+    plot_lines,
     write_probe,
     write_text,
 )
@@ -196,7 +198,36 @@ def generalisation_table(t: Tables, scored: Sequence[Scored]) -> str:
         caption=caption,
         references={p: [(r.label, r.mean) for r in floors if panel(r) == p] for p in panels},
     )
+    t.figures["per_cloth"] = per_cloth_figure(
+        {p: [r for r in (*shown, *floors) if panel(r) == p] for p in panels},
+        t.out_dir / "per_cloth.png",
+        split,
+    )
     return md
+
+
+def per_cloth_figure(panels: Mapping[str, Sequence[ResultRow]], path: Path, split: str) -> Path:
+    """``per_cloth.png``: every model's and floor's MSE on each cloth of the split, one panel per
+    table column, the cloths in split order; so that one cloth that carries a mean shows."""
+    cloths = {
+        p: list(dict.fromkeys(c for r in rows for c in r.cloths)) for p, rows in panels.items()
+    }
+    lines: dict[str, list[Line]] = {}
+    for p, rows in panels.items():
+        where = {c: i for i, c in enumerate(cloths[p])}
+        for k, r in enumerate(rows):
+            x = [float(where[c]) for c in r.cloths]
+            y = [m for _, m in r.per_cloth]
+            lines.setdefault(p, []).append(Line(x, y, r.label, r.kind == "reference", k))
+    return plot_lines(
+        lines,
+        path,
+        xlabel=f"{split} cloth (sample id)",
+        ylabel=f"{split} MSE of δG (normalised units)",
+        title=f"Each {split} cloth's error (models solid, floors dashed)",
+        xticks=cloths,
+        legend_below=True,
+    )
 
 
 def probe_figure(

@@ -68,9 +68,13 @@ def _csv(path: Path) -> list[dict[str, str]]:
 
 def test_every_table_and_figure_is_written(report: EvaluateReport) -> None:
     assert set(report.tables) == {"generalisation", "probe", "bandage2lifting", "inverse"}
-    assert {"generalisation", "probe", "qualitative_bandage", "qualitative_lift"} <= set(
-        report.figures
-    )
+    assert {
+        "generalisation",
+        "per_cloth",
+        "probe",
+        "qualitative_bandage",
+        "qualitative_lift",
+    } <= set(report.figures)
     for p in report.paths():
         assert p.is_file() and p.parent == report.out_dir, p
     for p in report.figures.values():
@@ -189,7 +193,7 @@ def test_a_subset_gives_the_same_numbers_and_says_what_is_missing(
     }
     assert set(sub.skipped) == {"bandage2lifting", "inverse"}
     assert "Not evaluated" in sub.report.read_text()
-    assert set(sub.figures) == {"generalisation", "probe", "qualitative_bandage"}
+    assert set(sub.figures) == {"generalisation", "per_cloth", "probe", "qualitative_bandage"}
 
 
 def test_the_two_most_different_cloths_are_drawn() -> None:
