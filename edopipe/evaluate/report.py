@@ -137,7 +137,8 @@ def plot_lines(
     n = max(len(panels), 1)
     title = textwrap.fill(title, int(13 * 4.6 * n))  # a long title wraps to the figure's width
     labels_all = list(dict.fromkeys(ln.label for lines in panels.values() for ln in lines))
-    legend_rows = math.ceil(len(labels_all) / 4) if legend_below else 0
+    columns = min(4, 2 * n)  # two legend entries fit side by side under each panel
+    legend_rows = math.ceil(len(labels_all) / columns) if legend_below else 0
     height = 3.6 + (0.3 if styles else 0.0) + 0.2 * title.count("\n") + 0.22 * legend_rows
     fig = _figure(4.6 * n, height)
     below: dict[str, Any] = {}  # label -> its line, for the legend under the panels
@@ -180,7 +181,7 @@ def plot_lines(
     fig.suptitle(title)
     if legend_below:
         fig.legend(
-            [below[k] for k in labels_all], labels_all, loc="lower center", ncol=4, fontsize=7
+            [below[k] for k in labels_all], labels_all, loc="lower center", ncol=columns, fontsize=7
         )
         fig.tight_layout(rect=(0, (0.22 * legend_rows + 0.1) / height, 1, 1))
     else:
