@@ -53,11 +53,21 @@ def split_cmd(
         list[str],
         typer.Option(help="Hold out a parameter range for test: NAME=LOW:HIGH (repeatable)."),
     ] = [],  # noqa: B006
+    folds: Annotated[
+        int | None,
+        typer.Option(help="Cross-validation: cut the samples into this many folds by sample."),
+    ] = None,
+    fold: Annotated[
+        int, typer.Option(help="Cross-validation: the fold (0-based) that is the test split.")
+    ] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing split file.")] = False,
 ) -> None:
     """Split samples (never datapoints) into train/val/test by sample id.
 
     Example: edopipe split data/forces --out data/split.json --ratios 80/10/10 --seed 0
+
+    Example, fold 2 of a 5-fold cross-validation (the test ratio is then 1/5):
+    edopipe split data/forces --out data/split.json --ratios 70/10/20 --folds 5 --fold 2
     """
     from edopipe.cli.output import show_split
     from edopipe.datasets import split
@@ -71,6 +81,8 @@ def split_cmd(
         seed=seed,
         stratify=stratify,
         holdout=ranges or None,
+        folds=folds,
+        fold=fold,
         overwrite=overwrite,
     )
     show_split(out, result)

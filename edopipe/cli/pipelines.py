@@ -15,6 +15,7 @@ from edopipe.cli.output import (
     print_json,
     show_lines,
     show_results,
+    shown,
 )
 
 commands = command_group()
@@ -54,6 +55,40 @@ def run(
     )
     out.print(f"{report.pipeline}: {len(report.ran)} stage(s) ran, {len(report.skipped)} skipped")
     show_results(out, report)
+
+
+@commands.command()
+def crossval(
+    pipeline: o.PipelineArg,
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Folder for the pooled table (crossval.md and .csv).")
+    ],
+    folds: Annotated[int, typer.Option(help="Folds by sample; the test ratio is 1/folds.")] = 5,
+    store: o.StoreOpt = None,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace a cross-validation already in --out.")
+    ] = False,
+) -> None:
+    """Run a pipeline once per fold of a K-fold split by sample and pool the folds' scores.
+
+    Fold k is the pipeline with folds = K and fold = k in its split stage, under the name
+    NAME-foldkofK; the stages before the split run once for all folds. Every sample is tested
+    once, so the pooled table scores each model and floor on every sample of the set.
+
+    Example: edopipe crossval real-bandage --folds 5 --out data/crossval/real-bandage
+    """
+    from edopipe.pipeline.crossval import cross_validate
+
+    report = cross_validate(
+        pipeline,
+        out_dir,
+        folds=folds,
+        store=store,
+        overwrite=overwrite,
+        progress=lambda line: out.print(line),
+    )
+    out.print(report.table.read_text(encoding="utf-8"), markup=False, highlight=False)
+    out.print(f"table: {shown(report.table)}")
 
 
 @commands.command()

@@ -13,6 +13,11 @@ Options:
 - ``holdout``: parameter ranges (closed intervals, all of them must hold) whose samples all go
   to the last split (test) and nowhere else, for extrapolation tests. The other samples are then
   divided among the other splits by their ratios.
+- ``folds`` and ``fold``: K-fold cross-validation by sample. The sorted sample ids are permuted
+  by the seed and cut into ``folds`` parts of near-equal size; part ``fold`` is the test split
+  and the other samples are divided among the other splits by their ratios. The K splits of one
+  seed (``fold`` = 0 .. K-1) test every sample exactly once, so a model's scores over them cover
+  every sample. The test ratio must be 1/K.
 """
 
 from __future__ import annotations
@@ -240,6 +245,47 @@ def _balanced_draw(
     return chosen
 
 
+@dataclass(frozen=True)
+class Folds:
+    """Which fold of a K-fold cross-validation a split is: ``fold`` of ``count`` (0-based)."""
+
+    count: int
+    fold: int
+
+
+def check_folds(
+    folds: object, fold: object, ratios: Sequence[float], n_samples: int | None = None
+) -> Folds | None:
+    """Validate ``folds`` and ``fold`` against the ratios (and the number of samples, when
+    known); ``None`` when no cross-validation is asked for."""
+    if folds is None:
+        if fold not in (None, 0):
+            raise UsageError(
+                f"fold = {fold!r} is given without folds; give folds (the number of folds, 2 or "
+                "more) as well, or leave fold out."
+            )
+        return None
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise UsageError(f"folds must be a whole number of folds, 2 or more, not {folds!r}.")
+    if isinstance(fold, bool) or not isinstance(fold, int) or not 0 <= fold < folds:
+        raise UsageError(
+            f"fold must be a whole number from 0 to {folds - 1} (one of the {folds} folds), "
+            f"not {fold!r}."
+        )
+    if abs(ratios[-1] - 1.0 / folds) > 1e-6:
+        raise UsageError(
+            f"With folds = {folds} each sample is tested in one fold of {folds}, so the test "
+            f"ratio must be 1/{folds} = {1.0 / folds:.6g}, not {ratios[-1]:.6g}; give ratios "
+            f"that end in {1.0 / folds:.6g}."
+        )
+    if n_samples is not None and folds > n_samples:
+        raise UsageError(
+            f"There are {n_samples} samples, too few for {folds} folds; give folds = "
+            f"{n_samples} or fewer."
+        )
+    return Folds(folds, fold)
+
+
 def _assign_samples(
     ids: list[str],
     names: Sequence[str],
@@ -248,13 +294,19 @@ def _assign_samples(
     seed: int,
     stratify: bool,
     phys: Mapping[str, Mapping[str, float]],
+    folds: Folds | None = None,
 ) -> dict[str, list[str]]:
     """The sample ids of each split: with a holdout ``box``, the samples inside it are the last
-    split and the rest are drawn into the others by their ratios; else all are drawn."""
+    split; with ``folds``, the samples of the fold; the rest are drawn into the other splits by
+    their ratios. Else all are drawn."""
     rng = np.random.default_rng(seed)
-    if not box:
+    if folds is not None:
+        parts = np.array_split(rng.permutation(len(ids)), folds.count)
+        held = sorted(ids[int(i)] for i in parts[folds.fold])
+    elif not box:
         return _assign(ids, names, ratios, rng, stratify, phys)
-    held = [s for s in ids if _in_box(phys[s], box, s)]
+    else:
+        held = [s for s in ids if _in_box(phys[s], box, s)]
     if not held:
         raise UsageError(
             f"No sample falls inside the holdout range {dict(box)}; widen it or leave it out."
@@ -305,13 +357,17 @@ def split(
     seed: int = 0,
     stratify: bool = False,
     holdout: Mapping[str, tuple[float, float]] | None = None,
+    folds: int | None = None,
+    fold: int = 0,
     overwrite: bool = False,
     store_key: str | None = None,
 ) -> SplitResult:
     """Split the samples of ``inputs`` by sample id and write the split file ``out``.
 
     ``ratios`` default to 80/10/10 for simulated and 80/20 for real episodes (from
-    ``meta.source``). The result depends on the set of sample ids, never on the input order.
+    ``meta.source``). ``folds`` and ``fold`` make the test split fold ``fold`` of ``folds``
+    (K-fold cross-validation by sample, module docstring); the test ratio must then be
+    1/``folds``. The result depends on the set of sample ids, never on the input order.
     The file's ``id`` is the split's content id; ``store_key`` (a pipeline's cache key, the
     store folder name) is recorded next to it when given.
     """
@@ -330,8 +386,15 @@ def split(
     r = check_ratios(ratios)
     names = SPLIT_NAMES[len(r)]
     box = _check_holdout(holdout)
+    cv = check_folds(folds, fold, r)
+    if cv is not None and box:
+        raise UsageError(
+            "A split takes either a holdout range or folds, not both: both decide the test "
+            "samples. Leave one out."
+        )
     phys = _physical(seen)
-    assigned = _assign_samples(sorted(phys), names, r, box, int(seed), stratify, phys)
+    check_folds(folds, fold, r, len(phys))
+    assigned = _assign_samples(sorted(phys), names, r, box, int(seed), stratify, phys, cv)
     splits = {n: tuple(sorted(assigned.get(n, []))) for n in names}
     check_disjoint(splits, str(out))
     envs: dict[str, list[str]] = {}
@@ -344,7 +407,13 @@ def split(
         ),
         key=lambda e: e.file,
     )
-    options = {"stratify": bool(stratify), "holdout": {k: list(v) for k, v in box.items()} or None}
+    options: dict[str, Any] = {
+        "stratify": bool(stratify),
+        "holdout": {k: list(v) for k, v in box.items()} or None,
+    }
+    if cv is not None:  # absent otherwise, so that a split without folds keeps its bytes and id
+        options["folds"] = cv.count
+        options["fold"] = cv.fold
     data: dict[str, Any] = {
         "schema": SPLIT_SCHEMA,
         "schema_version": SPLIT_SCHEMA_VERSION,

@@ -135,7 +135,7 @@ def plot_lines(
     from matplotlib.lines import Line2D
 
     n = max(len(panels), 1)
-    title = textwrap.fill(title, int(13 * 4.6 * n))  # a long title wraps to the figure's width
+    title = textwrap.fill(title, int(10 * 4.6 * n))  # a long title wraps to the figure's width
     labels_all = list(dict.fromkeys(ln.label for lines in panels.values() for ln in lines))
     columns = min(4, 2 * n)  # two legend entries fit side by side under each panel
     legend_rows = math.ceil(len(labels_all) / columns) if legend_below else 0

@@ -58,7 +58,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from edopipe.datasets.versions import verify
-from edopipe.errors import ConfigError, EdopipeError, UnknownChoiceError, did_you_mean
+from edopipe.errors import (
+    ConfigError,
+    EdopipeError,
+    UnknownChoiceError,
+    UsageError,
+    did_you_mean,
+)
 from edopipe.io.atomic import fsync_dir, store_lock, write_bytes_atomic
 from edopipe.io.jsonio import dump_json
 from edopipe.pipeline.file import Pipeline, StageDecl, load_pipeline
@@ -317,7 +323,7 @@ def stages_until(pipe: Pipeline, until: str | None) -> list[StageDecl]:
 
 
 def run(
-    pipeline_toml: str | Path,
+    pipeline_toml: str | Path | Pipeline,
     *,
     store: str | Path | None = None,
     force: bool = False,
@@ -326,10 +332,20 @@ def run(
 ) -> RunReport:
     """Run a pipeline file's stages in order into the store, skipping unchanged verified outputs.
 
-    ``force`` reruns every stage; ``until`` stops after the stage with that id; ``progress`` is
-    called with one line per stage as it finishes.
+    ``pipeline_toml`` is a file, a built-in by name, or a :class:`Pipeline` already loaded (one
+    derived from a file, as each fold of :mod:`edopipe.pipeline.crossval` is), which carries its
+    store. ``force`` reruns every stage; ``until`` stops after the stage with that id;
+    ``progress`` is called with one line per stage as it finishes.
     """
-    pipe = load_pipeline(pipeline_toml, store=store)
+    if isinstance(pipeline_toml, Pipeline):
+        if store is not None:
+            raise UsageError(
+                f"The pipeline {pipeline_toml.name} was loaded with its store "
+                f"({pipeline_toml.store}); give the store when loading it, not to run()."
+            )
+        pipe = pipeline_toml
+    else:
+        pipe = load_pipeline(pipeline_toml, store=store)
     decls = stages_until(pipe, until)
     specs = validate(pipe)
     root = pipe.store

@@ -136,6 +136,54 @@ def test_holdout_with_stratify(grid143: Path, tmp_path: Path) -> None:
     )
 
 
+def test_folds_test_every_sample_once(tmp_path: Path) -> None:
+    write_samples(tmp_path / "e", 40, envs=("pull",), source="real", levels=2)
+    tests: list[str] = []
+    for k in range(5):
+        sf = split(
+            [tmp_path / "e"], tmp_path / f"f{k}.json", ratios=(0.7, 0.1, 0.2), folds=5, fold=k
+        ).split
+        assert sf.counts == {"train": 28, "val": 4, "test": 8}
+        assert sf.options["folds"] == 5 and sf.options["fold"] == k
+        tests += sf.splits["test"]
+    assert sorted(tests) == sorted(set(tests)) and len(tests) == 40
+    again = split(
+        [tmp_path / "e"], tmp_path / "again.json", ratios=(0.7, 0.1, 0.2), folds=5, fold=3
+    ).split
+    assert again.id == read_split(tmp_path / "f3.json").id
+    other = split(
+        [tmp_path / "e"], tmp_path / "s1.json", ratios=(0.7, 0.1, 0.2), folds=5, fold=3, seed=1
+    ).split
+    assert other.splits["test"] != again.splits["test"]
+    plain = split([tmp_path / "e"], tmp_path / "plain.json", ratios=(0.7, 0.1, 0.2)).split
+    assert "folds" not in plain.options and plain.id != again.id
+    two = split([tmp_path / "e"], tmp_path / "two.json", ratios=(0.75, 0.25), folds=4).split
+    assert two.counts == {"train": 30, "test": 10}
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"folds": 1}, "folds must be a whole number of folds, 2 or more, not 1"),
+        ({"folds": True}, "folds must be a whole number of folds, 2 or more, not True"),
+        ({"folds": 5, "fold": 5}, "fold must be a whole number from 0 to 4 .* not 5"),
+        ({"folds": 5, "fold": "1"}, "fold must be a whole number from 0 to 4 .* not '1'"),
+        ({"fold": 2}, "fold = 2 is given without folds"),
+        ({"folds": 4}, "test ratio must be 1/4 = 0.25, not 0.2"),
+        ({"folds": 50, "ratios": (0.96, 0.02, 0.02)}, "40 samples, too few for 50 folds"),
+        (
+            {"folds": 5, "holdout": {"elastic_stiffness": (0.0, 1e9)}},
+            "either a holdout range or folds",
+        ),
+    ],
+)
+def test_bad_folds(tmp_path: Path, kw: dict[str, object], match: str) -> None:
+    write_samples(tmp_path / "e", 40, envs=("pull",), source="sim", levels=2)
+    args: dict[str, object] = {"ratios": (0.7, 0.1, 0.2), **kw}
+    with pytest.raises(UsageError, match=match):
+        split([tmp_path / "e"], tmp_path / "s.json", **args)  # type: ignore[arg-type]
+
+
 def test_default_ratios_for_real_data(tmp_path: Path) -> None:
     write_samples(tmp_path / "e", 40, envs=("pull",), source="real", levels=2)
     res = split([tmp_path / "e"], tmp_path / "s.json")
