@@ -1,6 +1,7 @@
 """The result tables of docs/results.md, regenerated from what the pipelines wrote.
 
     python -m benchmarks.results_tables [STORE] [--pipeline NAME ...]
+    python -m benchmarks.results_tables --crossval DIR NAME
 
 For every pipeline with a ref in the store (``data/store`` unless given; by default
 sim-paper-subset, sim-paper and real-bandage), the section of docs/results.md between
@@ -14,8 +15,10 @@ simulated camera, or run on a sample set of ``samples real``, the table also get
 noise floor (:mod:`benchmarks.noise_floor`, a second measurement of every test cloth: about
 3 s per simulated episode, some 6 min for a real set of 40 textiles), and the targets the most
 NC / EDO-Net can be beside it. Sections of pipelines the store has no ref for are left as they
-are. The prose around the sections (what was run, on which machine, how long it took) is
-written by hand.
+are. With ``--crossval DIR NAME``, the section ``crossval-NAME`` is rewritten instead from the
+cross-validation in DIR (``edopipe crossval``): every row pooled over all the samples, each
+tested once, and the targets on those pooled scores. The prose around the sections (what was
+run, on which machine, how long it took) is written by hand.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from benchmarks.noise_floor import NoiseFloor, noise_floor
+from edopipe.evaluate.crossval import Pooled
+from edopipe.pipeline.crossval import read_crossval
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results.md"
@@ -329,6 +334,59 @@ def section(res: Results, real: bool, noise: NoiseFloor | None = None) -> str:
     return "\n".join(lines)
 
 
+def crossval_section(pooled: Pooled, real: bool) -> str:
+    """The generated part of a cross-validation's results (``edopipe crossval``): every row
+    pooled over all the samples, each fold's NC / EDO-Net, and the targets on the pooled
+    scores."""
+    rows = [r for r in pooled.rows if r.table == "generalisation"]
+    envs = list(dict.fromkeys(r.env for r in rows))
+    head = "| Model |" + "".join(f" {e} | paper |" for e in envs)
+    lines = [head, "|---|" + "---:|---:|" * len(envs)]
+    labels = [m for m in MODELS if any(r.label == m for r in rows)]
+    labels += list(dict.fromkeys(r.label for r in rows if r.kind == "reference"))
+    for label in labels:
+        cells = []
+        for e in envs:
+            r = pooled.get("generalisation", label, e)
+            paper = PAPER["real" if real else e].get(label)
+            text = "–"
+            if r is not None:
+                text = f"{r.mean * 1e3:.3f} ± {r.std * 1e3:.3f}"
+                if r.seed_std is not None:
+                    text += f" (± {r.seed_std * 1e3:.3f})"
+                if len(r.per_cloth) < r.of:
+                    text += f" ({len(r.per_cloth)} of {r.of})"
+            cells += [text, "" if paper is None else f"{paper:g}"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Against the targets, over every sample:"]
+    for e in envs:
+        nc = pooled.get("generalisation", "NC", e)
+        edo = pooled.get("generalisation", "EDO-Net", e)
+        if nc is None or edo is None:
+            continue
+        per_fold = [
+            f"{a / b:.2f}×"
+            for a, b in zip(nc.fold_means, edo.fold_means, strict=True)
+            if a is not None and b is not None
+        ]
+        target = 5.0 if real else 40.0
+        lines.append(f"- {_ratio(f'{e}: NC / EDO-Net', nc.mean / edo.mean, target, True)}")
+        lines.append(f"- {e}: NC / EDO-Net in each fold: {', '.join(per_fold)}")
+        parts, worst = [], 0.0
+        for f in (r for r in rows if r.env == e and r.kind == "reference"):
+            mine = [c for c, _ in f.per_cloth]
+            ratio = edo.on(mine) / f.on(mine)
+            worst = max(worst, ratio)
+            where = f" on the {len(mine)} of {f.of} it scores" if len(mine) < f.of else ""
+            parts.append(f"{ratio:.2f}× {f.label.removeprefix('floor: ')}{where}")
+        verdict = "met" if worst < 1 else "missed"
+        lines.append(
+            f"- {e}: EDO-Net below every floor, each on the samples it scores: {verdict} "
+            f"(EDO-Net / floor: {'; '.join(parts)})"
+        )
+    return "\n".join(lines)
+
+
 def rewrite(text: str, name: str, body: str) -> str:
     """``text`` with the section of pipeline ``name`` replaced by ``body``."""
     begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
@@ -338,6 +396,14 @@ def rewrite(text: str, name: str, body: str) -> str:
 
 def main(argv: list[str]) -> int:
     args = list(argv)
+    if "--crossval" in args:  # --crossval DIR NAME: the section crossval-NAME from DIR
+        k = args.index("--crossval")
+        folder, name = Path(args[k + 1]), args[k + 2]
+        body = crossval_section(read_crossval(folder), real=name.startswith("real"))
+        text = rewrite(RESULTS.read_text(encoding="utf-8"), f"crossval-{name}", body)
+        RESULTS.write_text(text, encoding="utf-8")
+        print(f"docs/results.md: crossval-{name} regenerated from {folder}")
+        return 0
     names: list[str] = []
     while "--pipeline" in args:
         k = args.index("--pipeline")

@@ -166,3 +166,29 @@ def test_per_cloth_scores_are_read_for_the_row_the_tables_use(tmp_path: Path) ->
     assert edo.per_cloth == (("t1", 0.25), ("t2", 0.25))
     assert edo.on(["t2"]) == 0.25 and edo.on(["t3"]) is None
     assert res.rows[("generalisation", "NC", "bandage")].per_cloth == ()
+
+
+def test_a_cross_validation_s_section_pools_every_sample() -> None:
+    from benchmarks.results_tables import crossval_section
+    from edopipe.evaluate.crossval import ClothScore, pool
+
+    def s(fold: int, label: str, kind: str, sample: str, mse: float) -> ClothScore:
+        return ClothScore(fold, "generalisation", label, "bandage", kind, None, sample, mse)
+
+    scores = [
+        *(s(0, "NC", "model", c, 0.3) for c in ("a", "b")),
+        *(s(1, "NC", "model", c, 0.1) for c in ("c", "d")),
+        *(s(0, "EDO-Net", "model", c, 0.02) for c in ("a", "b")),
+        *(s(1, "EDO-Net", "model", c, 0.04) for c in ("c", "d")),
+        *(s(f, "floor: nearest cloth by parameters", "reference", c, 0.05) for f, c in
+          ((0, "a"), (1, "c"), (1, "d"))),
+    ]  # fmt: skip
+    text = crossval_section(pool(2, scores), real=True)
+    assert "| NC | 200.000 ± 100.000 | 59.37 |" in text
+    assert "| floor: nearest cloth by parameters | 50.000 ± 0.000 (3 of 4) |  |" in text
+    assert "- bandage: NC / EDO-Net: met (6.67×, target ≥ 5×)" in text
+    assert "- bandage: NC / EDO-Net in each fold: 15.00×, 2.50×" in text
+    # on the 3 samples the floor scores, EDO-Net's mean is (0.02 + 0.04 + 0.04) / 3
+    assert (
+        "met (EDO-Net / floor: 0.67× nearest cloth by parameters on the 3 of 4 it scores)" in text
+    )

@@ -19,7 +19,7 @@ import csv
 import io
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -160,45 +160,60 @@ def read_fold(fold: int, evaluate_dir: Path) -> list[ClothScore]:
 
 
 def parse_per_cloth(fold: int, raw: bytes, where: str) -> list[ClothScore]:
-    """Parse the bytes of a ``per_cloth.csv``; raise CorruptFileError naming ``where``."""
+    """Parse the bytes of a fold's ``per_cloth.csv``; raise CorruptFileError naming ``where``."""
+    return [_score(fold, rec, n, where) for n, rec in _records(raw, where, PER_CLOTH_HEADER)]
+
+
+def parse_pooled_per_cloth(raw: bytes, where: str) -> list[ClothScore]:
+    """Parse the bytes of a cross-validation's ``per_cloth.csv`` (every fold's lines, with the
+    fold); raise CorruptFileError naming ``where``."""
+    out = []
+    for n, rec in _records(raw, where, POOLED_PER_CLOTH_HEADER):
+        try:
+            fold = int(rec["fold"])
+        except ValueError as err:
+            raise CorruptFileError(f"{where}, line {n}: {err}.") from err
+        out.append(_score(fold, rec, n, where))
+    return out
+
+
+def _records(raw: bytes, where: str, header: Sequence[str]) -> Iterator[tuple[int, dict[str, str]]]:
+    """The lines of a CSV whose header must be ``header``, as (line number, fields)."""
+    if len(raw) > MAX_PER_CLOTH_BYTES:
+        raise CorruptFileError(
+            f"{where} is {len(raw)} bytes, more than the {MAX_PER_CLOTH_BYTES} a per-cloth table "
+            "can be; it is damaged or not ours."
+        )
     try:
         text = raw.decode()
     except UnicodeDecodeError as err:
         raise CorruptFileError(f"{where} is not UTF-8 text ({err}).") from err
     reader = csv.reader(io.StringIO(text))
-    header = tuple(next(reader, ()))
-    if header != PER_CLOTH_HEADER:
+    got = tuple(next(reader, ()))
+    if got != tuple(header):
         raise CorruptFileError(
-            f"{where} has the header {list(header)}, not a per-cloth table's "
-            f"{list(PER_CLOTH_HEADER)}; it was not written by this version of edopipe."
+            f"{where} has the header {list(got)}, not a per-cloth table's {list(header)}; it "
+            "was not written by this version of edopipe."
         )
-    col = {k: i for i, k in enumerate(PER_CLOTH_HEADER)}
-    out: list[ClothScore] = []
     for n, rec in enumerate(reader, 2):
-        if len(rec) != len(PER_CLOTH_HEADER):
+        if len(rec) != len(header):
             raise CorruptFileError(
-                f"{where}, line {n}: {len(rec)} fields where {len(PER_CLOTH_HEADER)} belong."
+                f"{where}, line {n}: {len(rec)} fields where {len(header)} belong."
             )
-        try:
-            seed = int(rec[col["seed"]]) if rec[col["seed"]] else None
-            mse = float(rec[col["mse"]])
-        except ValueError as err:
-            raise CorruptFileError(f"{where}, line {n}: {err}.") from err
-        if not math.isfinite(mse) or mse < 0:
-            raise CorruptFileError(f"{where}, line {n}: the MSE {mse!r} is not a finite error.")
-        out.append(
-            ClothScore(
-                fold,
-                rec[col["table"]],
-                rec[col["label"]],
-                rec[col["env"]],
-                rec[col["kind"]],
-                seed,
-                rec[col["sample_id"]],
-                mse,
-            )
-        )
-    return out
+        yield n, dict(zip(header, rec, strict=True))
+
+
+def _score(fold: int, rec: Mapping[str, str], n: int, where: str) -> ClothScore:
+    try:
+        seed = int(rec["seed"]) if rec["seed"] else None
+        mse = float(rec["mse"])
+    except ValueError as err:
+        raise CorruptFileError(f"{where}, line {n}: {err}.") from err
+    if not math.isfinite(mse) or mse < 0:
+        raise CorruptFileError(f"{where}, line {n}: the MSE {mse!r} is not a finite error.")
+    return ClothScore(
+        fold, rec["table"], rec["label"], rec["env"], rec["kind"], seed, rec["sample_id"], mse
+    )
 
 
 def pool(folds: int, scores: Sequence[ClothScore]) -> Pooled:

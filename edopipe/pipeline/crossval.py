@@ -22,10 +22,17 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from edopipe.datasets.splitter import check_folds, check_ratios
-from edopipe.errors import ConfigError, OutputExistsError, UsageError
+from edopipe.errors import (
+    ConfigError,
+    CorruptFileError,
+    InputError,
+    OutputExistsError,
+    UsageError,
+)
 from edopipe.evaluate.crossval import (
     ClothScore,
     Pooled,
+    parse_pooled_per_cloth,
     pool,
     pooled_csv,
     pooled_figure,
@@ -34,7 +41,7 @@ from edopipe.evaluate.crossval import (
     read_fold,
 )
 from edopipe.io.atomic import write_bytes_atomic
-from edopipe.io.jsonio import digest, dump_json
+from edopipe.io.jsonio import digest, dump_json, read_json
 from edopipe.pipeline.file import Pipeline, load_pipeline
 from edopipe.pipeline.runner import RunReport, run
 
@@ -153,3 +160,29 @@ def cross_validate(
     record["digest"] = digest(record)
     write_bytes_atomic(out / "crossval.json", dump_json(record), overwrite=True)
     return CrossValReport(pipe.name, out, tuple(runs), pooled)
+
+
+def read_crossval(out_dir: Path) -> Pooled:
+    """The pooled scores of a cross-validation folder, its ``crossval.json`` and its
+    ``per_cloth.csv`` checked (the record's digest, the file's SHA-256) before they are read."""
+    where = Path(out_dir)
+    record = read_json(where / "crossval.json", "cross-validation record")
+    if record.get("schema") != CROSSVAL_SCHEMA or record.get("digest") != digest(record):
+        raise CorruptFileError(
+            f"{where / 'crossval.json'} is not an intact cross-validation record (its schema or "
+            "digest does not match); run `edopipe crossval` again with --overwrite."
+        )
+    folds = record.get("folds")
+    sha = (record.get("files") or {}).get("per_cloth.csv")
+    try:
+        raw = (where / "per_cloth.csv").read_bytes()
+    except FileNotFoundError as err:
+        raise InputError(
+            f"{where / 'per_cloth.csv'} is missing; run `edopipe crossval` again with --overwrite."
+        ) from err
+    if not isinstance(folds, int) or hashlib.sha256(raw).hexdigest() != sha:
+        raise CorruptFileError(
+            f"{where / 'per_cloth.csv'} does not match its record in crossval.json; run "
+            "`edopipe crossval` again with --overwrite."
+        )
+    return pool(folds, parse_pooled_per_cloth(raw, str(where / "per_cloth.csv")))

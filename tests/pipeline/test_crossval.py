@@ -15,7 +15,7 @@ from edopipe.cli.app import main
 from edopipe.errors import ConfigError, CorruptFileError, InputError, OutputExistsError, UsageError
 from edopipe.evaluate.crossval import ClothScore, parse_per_cloth, pool, read_fold
 from edopipe.evaluate.tables import PER_CLOTH_HEADER
-from edopipe.pipeline.crossval import cross_validate, fold_pipeline
+from edopipe.pipeline.crossval import cross_validate, fold_pipeline, read_crossval
 from edopipe.pipeline.file import load_pipeline
 from edopipe.pipeline.spec import registered
 
@@ -78,6 +78,10 @@ def test_every_sample_is_tested_once_and_the_folds_pool(tmp_path: Path) -> None:
     assert rows[("NC", "bandage")]["samples"] == "8" and rows[("NC", "bandage")]["of"] == "8"
     text = (out / "crossval.md").read_text()
     assert "2-fold cross-validation by sample" in text and "| NC | 8 of 8 |" in text
+    assert read_crossval(out) == again.pooled
+    (out / "per_cloth.csv").write_bytes((out / "per_cloth.csv").read_bytes() + b"\n")
+    with pytest.raises(CorruptFileError, match="per_cloth.csv does not match its record"):
+        read_crossval(out)
     # a fold's per-cloth table that no longer matches its manifest is refused
     ev = again.runs[0].output("evaluate")
     (ev / "per_cloth.csv").write_bytes((ev / "per_cloth.csv").read_bytes().replace(b"0.", b"9."))
