@@ -126,7 +126,7 @@ def cross_validate(
     fold_pipes = [fold_pipeline(pipe, folds, k) for k in range(folds)]  # all checked first
     runs: list[RunReport] = []
     scores: list[ClothScore] = []
-    provenance: dict[int, str] = {}
+    evaluated: dict[int, str] = {}  # fold -> its evaluate version
     for k, fp in enumerate(fold_pipes):
         if progress:
             progress(f"fold {k} of {folds} ({fp.name})")
@@ -134,9 +134,11 @@ def cross_validate(
         runs.append(report)
         ev = [s for s in report.stages if s.stage == "evaluate"][-1]
         scores += read_fold(k, ev.out_dir)
-        provenance[k] = f"{fp.name}: evaluate {ev.version_id}"
+        evaluated[k] = ev.version_id
     pooled = pool(folds, scores)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "crossval.json").unlink(missing_ok=True)  # the record goes last: none until then
+    provenance = {k: f"{fp.name}: evaluate {evaluated[k]}" for k, fp in enumerate(fold_pipes)}
     title = f"{pipe.name}: {folds}-fold cross-validation"
     files = {
         "crossval.md": pooled_markdown(pooled, title, provenance, scale).encode(),
@@ -152,7 +154,7 @@ def cross_validate(
         "pipeline_file": os.path.basename(pipe.path),
         "folds": folds,
         "fold_runs": [
-            {"fold": k, "pipeline": fp.name, "evaluate": provenance[k].rsplit(" ", 1)[-1]}
+            {"fold": k, "pipeline": fp.name, "evaluate": evaluated[k]}
             for k, fp in enumerate(fold_pipes)
         ],
         "files": {n: hashlib.sha256(data).hexdigest() for n, data in sorted(files.items())},
