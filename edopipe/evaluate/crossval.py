@@ -332,7 +332,7 @@ def pooled_markdown(p: Pooled, title: str, provenance: Mapping[int, str], scale:
             if r.seed_std is not None:
                 cell += f" (± {r.seed_std * scale:.3f})"
             ratio = p.ratio_to_best(r)
-            rtext = f"{ratio:.3g}×" if ratio is not None else ""
+            rtext = "" if ratio is None else f"{ratio:.2f}×" if ratio >= 0.01 else f"{ratio:.2g}×"
             fm = " | ".join("" if m is None else f"{m * scale:.3f}" for m in r.fold_means)
             out.append(f"| {r.label} | {len(r.per_cloth)} of {r.of} | {cell} | {rtext} | {fm} |")
     out += ["", "Folds:"]
