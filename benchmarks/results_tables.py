@@ -334,56 +334,52 @@ def section(res: Results, real: bool, noise: NoiseFloor | None = None) -> str:
     return "\n".join(lines)
 
 
-def crossval_section(pooled: Pooled, real: bool) -> str:
-    """The generated part of a cross-validation's results (``edopipe crossval``): every row
-    pooled over all the samples, each fold's NC / EDO-Net, and the targets on the pooled
-    scores."""
-    rows = [r for r in pooled.rows if r.table == "generalisation"]
-    envs = list(dict.fromkeys(r.env for r in rows))
-    head = "| Model |" + "".join(f" {e} | paper |" for e in envs)
-    lines = [head, "|---|" + "---:|---:|" * len(envs)]
-    labels = [m for m in MODELS if any(r.label == m for r in rows)]
-    labels += list(dict.fromkeys(r.label for r in rows if r.kind == "reference"))
-    for label in labels:
-        cells = []
-        for e in envs:
-            r = pooled.get("generalisation", label, e)
-            paper = PAPER["real" if real else e].get(label)
-            text = "–"
-            if r is not None:
-                text = f"{r.mean * 1e3:.3f} ± {r.std * 1e3:.3f}"
-                if r.seed_std is not None:
-                    text += f" (± {r.seed_std * 1e3:.3f})"
-                if len(r.per_cloth) < r.of:
-                    text += f" ({len(r.per_cloth)} of {r.of})"
-            cells += [text, "" if paper is None else f"{paper:g}"]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "Against the targets, over every sample:"]
-    for e in envs:
-        nc = pooled.get("generalisation", "NC", e)
-        edo = pooled.get("generalisation", "EDO-Net", e)
-        if nc is None or edo is None:
-            continue
-        per_fold = [
-            f"{a / b:.2f}×"
-            for a, b in zip(nc.fold_means, edo.fold_means, strict=True)
-            if a is not None and b is not None
-        ]
-        target = 5.0 if real else 40.0
-        lines.append(f"- {_ratio(f'{e}: NC / EDO-Net', nc.mean / edo.mean, target, True)}")
-        lines.append(f"- {e}: NC / EDO-Net in each fold: {', '.join(per_fold)}")
-        parts, worst = [], 0.0
-        for f in (r for r in rows if r.env == e and r.kind == "reference"):
-            mine = [c for c, _ in f.per_cloth]
-            ratio = edo.on(mine) / f.on(mine)
-            worst = max(worst, ratio)
-            where = f" on the {len(mine)} of {f.of} it scores" if len(mine) < f.of else ""
-            parts.append(f"{ratio:.2f}× {f.label.removeprefix('floor: ')}{where}")
-        verdict = "met" if worst < 1 else "missed"
-        lines.append(
-            f"- {e}: EDO-Net below every floor, each on the samples it scores: {verdict} "
-            f"(EDO-Net / floor: {'; '.join(parts)})"
+def pooled_results(pooled: Pooled) -> Results:
+    """A cross-validation's pooled rows as the rows of one evaluation, so that its section is
+    drawn and judged as a pipeline's is (a row's samples are then every sample of the set)."""
+    rows = {}
+    for r in pooled.rows:
+        n = len(r.per_cloth)
+        rows[(r.table, r.label, r.env)] = Row(
+            r.table,
+            r.label,
+            r.env,
+            r.mean,
+            r.std,
+            len(r.seed_means) or 1,
+            r.seed_std,
+            n,
+            r.of if n < r.of else None,
+            r.per_cloth,
         )
+    return Results(rows, {})
+
+
+def crossval_section(pooled: Pooled, real: bool) -> str:
+    """The generated part of a cross-validation's results (``edopipe crossval``): the forward
+    table over every sample, the targets on it, and each fold's NC / EDO-Net."""
+    res = pooled_results(pooled)
+    lines = [*forward_table(res, real), "", "Against the targets, over every sample:"]
+    for env in res.envs("generalisation"):
+        nc = pooled.get("generalisation", "NC", env)
+        edo = res.get("generalisation", "EDO-Net", env)
+        edo_row = pooled.get("generalisation", "EDO-Net", env)
+        if nc is None or edo is None or edo_row is None:
+            continue
+        target = 5.0 if real else 40.0
+        lines.append(f"- {_ratio(f'{env}: NC / EDO-Net', nc.mean / edo.mean, target, True)}")
+        per_fold = ", ".join(
+            f"{a / b:.2f}×"
+            for a, b in zip(nc.fold_means, edo_row.fold_means, strict=True)
+            if a is not None and b is not None
+        )
+        lines.append(f"- {env}: NC / EDO-Net in each fold: {per_fold}")
+        floors = [
+            r
+            for (t, label, e), r in res.rows.items()
+            if (t, e) == ("generalisation", env) and label.startswith("floor")
+        ]
+        lines.append(f"- {_below_floors(env, edo, floors)}")
     return "\n".join(lines)
 
 

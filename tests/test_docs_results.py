@@ -190,5 +190,6 @@ def test_a_cross_validation_s_section_pools_every_sample() -> None:
     assert "- bandage: NC / EDO-Net in each fold: 15.00×, 2.50×" in text
     # on the 3 samples the floor scores, EDO-Net's mean is (0.02 + 0.04 + 0.04) / 3
     assert (
-        "met (EDO-Net / floor: 0.67× nearest cloth by parameters on the 3 of 4 it scores)" in text
+        "met (EDO-Net / floor: 0.67× nearest cloth by parameters on the 3 of 4 cloths it scores)"
+        in text
     )

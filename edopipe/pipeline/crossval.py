@@ -94,7 +94,8 @@ def fold_pipeline(pipe: Pipeline, folds: int, fold: int) -> Pipeline:
         if not isinstance(ratios, list) or not all(isinstance(x, int | float) for x in ratios):
             raise ConfigError(f"{pipe.path}: the split stage's ratios must be a list of numbers.")
         check_folds(folds, fold, check_ratios(ratios))
-    else:
+    else:  # the default ratios depend on the episodes: the split stage checks them; here only
+        # folds and fold themselves
         check_folds(folds, fold, [1.0 / folds])
     params = {**d.params, "folds": folds, "fold": fold}
     stages = tuple(replace(x, params=params) if x is d else x for x in pipe.stages)
