@@ -90,8 +90,9 @@ class PooledRow:
 
     @property
     def seed_std(self) -> float | None:
-        """Sample std of the pooled mean across seeds; ``None`` for fewer than two seeds."""
-        return statistics.stdev(self.seed_means) if len(self.seed_means) > 1 else None
+        """Std of the pooled mean across seeds, a population std as the evaluation's own
+        ``seed_std`` is; ``None`` for fewer than two seeds."""
+        return statistics.pstdev(self.seed_means) if len(self.seed_means) > 1 else None
 
     def on(self, samples: Sequence[str]) -> float:
         """Mean MSE over ``samples`` (which this row must score)."""

@@ -131,7 +131,7 @@ def test_pool_refuses_a_sample_tested_twice_and_pools_seeds() -> None:
     ]
     row = pool(2, scores).rows[0]
     assert row.per_cloth == (("a", 2.0), ("b", 4.0)) and row.fold_means == (2.0, 4.0)
-    assert row.seed_means == (2.0, 4.0) and row.seed_std == pytest.approx(2**0.5)
+    assert row.seed_means == (2.0, 4.0) and row.seed_std == pytest.approx(1.0)
 
 
 def test_a_damaged_per_cloth_table_is_named() -> None:
